@@ -1,0 +1,3 @@
+from ufm_coreg.cli.main import main
+
+main()

@@ -1,0 +1,106 @@
+"""The matcher interface every matcher implements (UFM, the classical matcher, OpenCV baselines).
+
+Pixel convention at this boundary: ``x`` = column, ``y`` = row, 0-based, the centre of the top-left
+pixel is (0, 0). Keypoints are in the pixel coordinates of the arrays passed in.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+__all__ = ["MatchResult", "BaseMatcher", "drop_invalid"]
+
+
+@dataclass
+class MatchResult:
+    """Putative correspondences between ``image0`` and ``image1``.
+
+    keypoints0, keypoints1: (N, 2) float64, (x, y) in each image's pixels.
+    confidence: (N,) in [0, 1], higher is better.
+    sigma2: (N,) positional variance in image1 pixels² (fine-level uncertainty), or None when the
+        matcher has no such estimate.
+    extras: matcher-specific diagnostics (timings, counts) that are JSON-serialisable.
+    """
+
+    keypoints0: np.ndarray
+    keypoints1: np.ndarray
+    confidence: np.ndarray
+    sigma2: np.ndarray | None = None
+    extras: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.keypoints0 = np.asarray(self.keypoints0, dtype=np.float64).reshape(-1, 2)
+        self.keypoints1 = np.asarray(self.keypoints1, dtype=np.float64).reshape(-1, 2)
+        self.confidence = np.asarray(self.confidence, dtype=np.float64).reshape(-1)
+        if self.sigma2 is not None:
+            self.sigma2 = np.asarray(self.sigma2, dtype=np.float64).reshape(-1)
+        n = len(self.keypoints0)
+        if len(self.keypoints1) != n or len(self.confidence) != n or (
+            self.sigma2 is not None and len(self.sigma2) != n
+        ):
+            raise ValueError("MatchResult arrays must have the same length")
+
+    def __len__(self) -> int:
+        return len(self.keypoints0)
+
+    @classmethod
+    def empty(cls, **extras) -> "MatchResult":
+        z = np.zeros((0, 2))
+        return cls(z, z.copy(), np.zeros(0), None, dict(extras))
+
+    def subset(self, keep: np.ndarray) -> "MatchResult":
+        keep = np.asarray(keep)
+        return MatchResult(
+            self.keypoints0[keep],
+            self.keypoints1[keep],
+            self.confidence[keep],
+            None if self.sigma2 is None else self.sigma2[keep],
+            dict(self.extras),
+        )
+
+
+@runtime_checkable
+class BaseMatcher(Protocol):
+    """What the engine, the evaluation tools and the notebooks call.
+
+    ``image0``/``image1``: numpy arrays H×W or H×W×C of any numeric dtype, any size (the two may differ).
+    ``modalities``: names from :mod:`ufm_coreg.modalities` for image0 and image1.
+    ``mask0``/``mask1``: optional boolean arrays, True where a pixel is valid; no keypoint may fall on
+    an invalid pixel. NaN/inf pixels count as invalid.
+    """
+
+    name: str
+
+    def match(
+        self,
+        image0: np.ndarray,
+        image1: np.ndarray,
+        modalities: Sequence[str] = ("optical", "optical"),
+        mask0: np.ndarray | None = None,
+        mask1: np.ndarray | None = None,
+    ) -> MatchResult: ...
+
+    def match_batch(
+        self,
+        pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+        modalities: Sequence[str] = ("optical", "optical"),
+        masks: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
+    ) -> list[MatchResult]: ...
+
+
+def drop_invalid(result: MatchResult, mask0: np.ndarray | None, mask1: np.ndarray | None) -> MatchResult:
+    """Remove matches whose keypoint (rounded to the nearest pixel) falls outside or on an invalid pixel."""
+    keep = np.ones(len(result), bool)
+    for kp, mask in ((result.keypoints0, mask0), (result.keypoints1, mask1)):
+        if mask is None:
+            continue
+        h, w = mask.shape[:2]
+        c = np.rint(kp[:, 0]).astype(int)
+        r = np.rint(kp[:, 1]).astype(int)
+        inside = (c >= 0) & (c < w) & (r >= 0) & (r < h)
+        ok = np.zeros(len(kp), bool)
+        ok[inside] = mask[r[inside], c[inside]]
+        keep &= ok
+    return result.subset(keep)
