@@ -1,0 +1,185 @@
+"""Pair-set construction, tested by construction with coordinate-encoded images, then on real data."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ufm_coreg.eval.metrics import apply_homography
+from ufm_coreg.eval.pairs import (
+    EvalPair,
+    border_mask,
+    crop_pair,
+    make_pair_set,
+    pair_rng,
+    random_homography,
+    random_similarity,
+    rewarp_to_small_similarity,
+    translation,
+    warp_crop,
+    warp_with_homography,
+)
+
+
+def coord_image(h, w):
+    """Two float32 channels holding each pixel's own (x, y)."""
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    return np.dstack([x, y])
+
+
+def similarity(angle_deg, scale, tx, ty):
+    t = math.radians(angle_deg)
+    return np.array([[scale * math.cos(t), -scale * math.sin(t), tx],
+                     [scale * math.sin(t), scale * math.cos(t), ty], [0, 0, 1.0]])
+
+
+def test_warp_with_homography_convention():
+    src = coord_image(50, 60)
+    M = translation(3.0, -2.0)  # out(q) = src(q + (3, -2))
+    out, valid = warp_with_homography(src, M, (40, 40))
+    assert valid[5, 5] and not valid[0, 0]  # row 0 samples src row -2: outside
+    np.testing.assert_allclose(out[5, 5], [5 + 3.0, 5 - 2.0], atol=1e-4)
+    assert (out[~valid] == 0).all()
+
+
+def test_srif_product_rewarp_by_construction():
+    """image2 = image1 warped by A; the re-warp must leave exactly S: image2'(S p) = image1(p)."""
+    h1, w1 = 200, 240
+    img1 = coord_image(h1, w1)
+    A = similarity(40.0, 0.8, 120.0, -30.0)  # image1 px -> image2 px
+    img2, valid2 = warp_with_homography(img1, np.linalg.inv(A), (260, 300))  # img2(A p) = img1(p)
+    assert valid2.mean() > 0.3
+    S = random_similarity(pair_rng(0, "test"), ((w1 - 1) / 2, (h1 - 1) / 2))
+    out, valid = rewarp_to_small_similarity(img1[..., 0], img2, A[:2], S, mask2=valid2)
+    assert out.shape[:2] == (h1, w1) and valid.mean() > 0.3
+    # at every valid q the content is that of image1 at p = S^-1 q
+    q = np.argwhere(valid)[:, ::-1].astype(float)  # (x, y)
+    p = apply_homography(np.linalg.inv(S), q)
+    err = np.abs(out[valid] - p).max()
+    assert err < 0.1  # two bilinear resamplings with OpenCV's 1/32-px interpolation tables
+    # the wrong composition (A·S instead of A·S⁻¹) would be far off
+    wrong = apply_homography(S, q)
+    assert np.abs(out[valid] - wrong).max() > 1.0
+
+
+def test_random_similarity_bounds():
+    for k in range(50):
+        rng = pair_rng(7, k)
+        S = random_similarity(rng, (100.0, 80.0), 5.0, 0.05, 30.0)
+        s = math.sqrt(abs(np.linalg.det(S[:2, :2])))
+        ang = math.degrees(math.atan2(S[1, 0], S[0, 0]))
+        shift = apply_homography(S, [[100.0, 80.0]])[0] - [100.0, 80.0]  # the centre moves by the shift only
+        assert 0.95 <= s <= 1.05 and abs(ang) <= 5.0 and np.hypot(*shift) <= 30.0 + 1e-9
+    np.testing.assert_array_equal(random_similarity(pair_rng(1, "a"), (0, 0)), random_similarity(pair_rng(1, "a"), (0, 0)))
+    assert not np.allclose(random_similarity(pair_rng(1, "a"), (0, 0)), random_similarity(pair_rng(1, "b"), (0, 0)))
+
+
+def test_crop_pair_updates_h():
+    H = similarity(3.0, 1.02, 5.0, -4.0)
+    img = np.zeros((100, 120), np.uint8)
+    pair = EvalPair("s", "c", "0", img, img.copy(), H, ("optical", "optical"), None, np.ones((100, 120), bool))
+    c = crop_pair(pair, (10, 20, 90, 80))
+    assert c.image0.shape == (60, 80) and c.mask1.shape == (60, 80)
+    pts = np.array([[0.0, 0.0], [30.5, 17.0], [79.0, 59.0]])
+    o = np.array([10.0, 20.0])
+    np.testing.assert_allclose(apply_homography(c.H_gt, pts) + o, apply_homography(H, pts + o), atol=1e-9)
+
+
+def test_warp_crop_by_construction():
+    """Same-grid pairs: image1(H p) = B(p + o) with image0 = crop of A at offset o."""
+    B = coord_image(120, 400)
+    H = random_homography(pair_rng(0, "same"), (120, 300))
+    o = (57, 0)
+    img1, valid = warp_crop(B, o, H, (120, 300))
+    assert valid.mean() > 0.7
+    p = np.argwhere(np.ones((120, 300), bool))[::97, ::-1].astype(float)
+    q = apply_homography(H, p)
+    inside = (q[:, 0] >= 1) & (q[:, 0] <= 298) & (q[:, 1] >= 1) & (q[:, 1] <= 118)
+    qi = np.rint(q[inside]).astype(int)
+    ok = valid[qi[:, 1], qi[:, 0]]
+    # sample image1 exactly at q = H p (bilinear) and compare with B(p + o) = p + o
+    import cv2
+
+    mx = q[inside][ok, 0].astype(np.float32)[None]
+    my = q[inside][ok, 1].astype(np.float32)[None]
+    got = cv2.remap(img1, mx, my, cv2.INTER_LINEAR)[0]
+    np.testing.assert_allclose(got, p[inside][ok] + o, atol=0.05)
+
+
+def test_random_homography_is_small():
+    H = random_homography(pair_rng(0, "x"), (128, 256))
+    c = np.array([[0, 0], [255, 0], [255, 127], [0, 127.0]])
+    d = np.linalg.norm(apply_homography(H, c) - c, axis=1)
+    assert d.max() < 15 + 2 * 2**0.5 + 256 * (0.05 + math.sin(math.radians(5))) and abs(H[2, :2]).max() < 1e-3
+
+
+def test_border_mask():
+    img = np.full((60, 60), 120, np.uint8)
+    img[:10, :] = 0  # fill border
+    img[30:34, 30:34] = 0  # dark feature inside: stays valid
+    m = border_mask(img, threshold=10, grow=2)
+    assert not m[:12].any()  # the fill plus the 2-px growth
+    assert m[12:].all()  # including the dark feature that does not touch the frame
+
+
+# ------------------------------------------------------------------------------- on real data
+def test_srif_sets_on_shared_data(shared_data):
+    prod = make_pair_set("srif-product", root=shared_data, limit=2, categories=["Optical-Depth", "Optical-Map"])
+    assert [(s.category, s.id) for s in prod] == [("Optical-Depth", "141"), ("Optical-Depth", "142"),
+                                                  ("Optical-Map", "141"), ("Optical-Map", "142")]
+    p = prod[0].load()
+    assert p.image0.shape == p.image1.shape == p.mask0.shape == p.mask1.shape
+    assert p.mask1.mean() > 0.5 and p.modalities == ("optical", "depth")
+    S = p.H_gt
+    ang = math.degrees(math.atan2(S[1, 0], S[0, 0]))
+    assert abs(ang) <= 5.0 and 0.95 <= math.sqrt(abs(np.linalg.det(S[:2, :2]))) <= 1.05
+    np.testing.assert_array_equal(p.image1, prod[0].load().image1)  # deterministic
+    pub = make_pair_set("srif-published", root=shared_data, limit=1, categories=["Optical-SAR"])
+    q = pub[0].load()
+    want = np.loadtxt(shared_data / "srif" / "Optical-SAR" / "gt_141.txt").reshape(2, 3)
+    np.testing.assert_allclose(q.H_gt[:2], want)
+    assert q.mask1.mean() < 0.95  # rotated SAR image: black corners masked out
+
+
+def test_srif_product_residual_is_small_on_real_pair(shared_data):
+    """Undo H_gt on a product-regime Optical-Depth pair: the classical correlation finds no motion left."""
+    from ufm_coreg.matching.classical import ClassicalMatcher
+
+    p = make_pair_set("srif-product", root=shared_data, limit=1, categories=["Optical-Depth"])[0].load()
+    back, v = warp_with_homography(p.image1, p.H_gt, p.image0.shape, src_valid=p.mask1)
+    r = ClassicalMatcher(max_shift=16).match(p.image0, back, p.modalities, p.mask0, v)
+    assert len(r) >= 5
+    assert np.abs(np.median(r.keypoints0 - r.keypoints1, axis=0)).max() < 1.0
+
+
+def test_same_grid_set_on_shared_data(shared_data):
+    specs = make_pair_set("same-grid", root=shared_data)
+    cats = {s.category for s in specs}
+    assert {"SAR-Optical (S1 VV / S2 red)", "Red-NIR (L8 B4/B5)", "Red-Thermal (L8 B4/B10)"} <= cats
+    ids = {s.id for s in specs}
+    assert "bigearthnet/S1A_IW_GRDH_1SDV_20180204T043253_35VPK_57_38#0" in ids
+    assert sum(i.startswith("sen1floods11/") for i in ids) == 2
+    sp = next(s for s in specs if s.id == "landsat8/B4-B7#1")
+    p = sp.load()
+    assert p.image0.shape == p.image1.shape == (121, 300) and p.meta["rows"] == [482, 603]
+    assert p.modalities == ("optical", "swir")
+    # red and SWIR2 correlate strongly once image1 is brought back with H_gt, much less 4 px off
+    back, v = warp_with_homography(p.image1, p.H_gt, p.image0.shape, src_valid=p.mask1)
+    m = v & p.mask0
+
+    def ncc(a, b):
+        a, b = a[m] - a[m].mean(), b[m] - b[m].mean()
+        return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+    assert ncc(p.image0, back) > 0.85
+    assert ncc(np.roll(p.image0, 4, axis=1), back) < ncc(p.image0, back) - 0.2
+    sen = next(s for s in specs if s.id.startswith("sen1floods11/")).load()
+    assert sen.image0.shape == (128, 256) and sen.meta["rows"] == [384, 512]
+
+
+def test_unknown_set():
+    from ufm_coreg.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown evaluation set"):
+        make_pair_set("hpatches")

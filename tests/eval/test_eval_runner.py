@@ -1,0 +1,177 @@
+"""Runner selftests (truth in -> AUC 100, 20 px off -> AUC@10 0), rotation search, outputs and the CLI."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from ufm_coreg.eval.metrics import apply_homography
+from ufm_coreg.eval.pairs import EvalPair, translation, warp_with_homography
+from ufm_coreg.eval.report import markdown_table, write_results
+from ufm_coreg.eval.runner import evaluate, match_pair, rotate_image
+from ufm_coreg.matching.base import MatchResult
+
+
+def texture(h, w, seed=0):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), 3)
+    return img + 0.5 * cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32), (0, 0), 10) * 4
+
+
+class Oracle:
+    """Returns a grid of exact matches from the pair's ground truth, optionally moved by ``offset``."""
+
+    def __init__(self, name, H_of, offset=(0.0, 0.0)):
+        self.name, self.H_of, self.offset = name, H_of, np.asarray(offset, float)
+
+    def match(self, image0, image1, modalities=("optical", "optical"), mask0=None, mask1=None):
+        H = self.H_of(image0)
+        ys, xs = np.mgrid[8:image0.shape[0] - 8:16, 8:image0.shape[1] - 8:16]
+        k0 = np.c_[xs.ravel(), ys.ravel()].astype(float)
+        return MatchResult(k0, apply_homography(H, k0) + self.offset, np.ones(len(k0)))
+
+    def match_batch(self, pairs, modalities=("optical", "optical"), masks=None):
+        return [self.match(a, b) for a, b in pairs]
+
+
+class PhaseShift:
+    """A shift-only matcher (global phase correlation): blind to rotations, so it needs the search."""
+
+    name = "phase"
+
+    def match(self, image0, image1, modalities=("optical", "optical"), mask0=None, mask1=None):
+        import cv2
+
+        if image0.shape != image1.shape:
+            return MatchResult.empty()
+        (dx, dy), resp = cv2.phaseCorrelate(image0.astype(np.float32), image1.astype(np.float32))
+        ys, xs = np.mgrid[16:image0.shape[0] - 16:24, 16:image0.shape[1] - 16:24]
+        k0 = np.c_[xs.ravel(), ys.ravel()].astype(float)
+        return MatchResult(k0, k0 + [dx, dy], np.full(len(k0), min(max(resp, 0.0), 1.0)))
+
+    def match_batch(self, pairs, modalities=("optical", "optical"), masks=None):
+        return [self.match(a, b) for a, b in pairs]
+
+
+def make_pairs(n=4):
+    pairs, table = [], {}
+    for i in range(n):
+        img0 = texture(96, 128, seed=i)
+        H = translation(3.0 + i, -2.0) @ np.array([[1.01, -0.02, 0], [0.02, 1.01, 0], [0, 0, 1]])
+        img1, v1 = warp_with_homography(img0, np.linalg.inv(H), img0.shape)
+        table[id(img0)] = H
+        pairs.append(EvalPair("synthetic", "cat-a" if i < 2 else "cat-b", str(i), img0, img1, H,
+                              ("optical", "optical"), None, v1))
+    return pairs, (lambda image0: table[id(image0)])
+
+
+def test_truth_gives_auc_100_and_20px_gives_0():
+    pairs, H_of = make_pairs()
+    res = evaluate({"truth": Oracle("truth", H_of), "off20": Oracle("off20", H_of, (20.0, 0.0))}, pairs)
+    t = res["summary"]["truth"]["synthetic"]
+    assert t["overall"]["n_pairs"] == 4 and t["cat-a"]["n_pairs"] == 2 and t["cat-b"]["n_pairs"] == 2
+    assert [t["overall"][k] for k in ("auc@3", "auc@5", "auc@10")] == pytest.approx([100, 100, 100], abs=1e-3)
+    assert t["overall"]["mma@1"] == 1.0 and t["overall"]["success_rate"] == 1.0
+    assert t["overall"]["HV_rmse"] == pytest.approx(0.0, abs=1e-6)
+    o = res["summary"]["off20"]["synthetic"]["overall"]
+    assert o["auc@10"] == 0.0 and o["success_rate"] == 0.0 and o["mma"][-1] == 0.0
+    assert o["median_corner_error"] == pytest.approx(20.0, abs=1e-3)
+    assert math.isnan(o["HV_rmse"])
+    rows = [r for r in res["pairs"] if r["matcher"] == "truth"]
+    assert len(rows) == 4 and all(r["n_inliers"] == r["n_matches"] > 0 for r in rows)
+    assert o["fps"] > 0 and o["weights_mb"] is None
+
+
+def test_a_crashing_matcher_is_a_failed_pair():
+    pairs, _ = make_pairs(2)
+
+    class Broken:
+        name = "broken"
+
+        def match(self, *a, **k):
+            raise RuntimeError("boom")
+
+    res = evaluate({"broken": Broken()}, pairs, warmup=True)
+    assert all("boom" in r["error"] for r in res["pairs"])
+    assert res["summary"]["broken"]["synthetic"]["overall"]["success_rate"] == 0.0
+
+
+@pytest.mark.parametrize("angle", [90, 180, 270, 30])
+def test_rotate_image_maps_coordinates(angle):
+    h, w = 40, 60
+    y, x = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.dstack([x, y])
+    rot, valid, R = rotate_image(img, angle)
+    q = np.argwhere(valid)[::7][:, ::-1].astype(float)
+    p = apply_homography(np.linalg.inv(R), q)
+    tol = 1e-6 if angle % 90 == 0 else 0.1
+    np.testing.assert_allclose(rot[valid][::7], p, atol=tol)
+    if angle == 90:
+        assert rot.shape[:2] == (w, h)
+        # counter-clockwise as displayed: the top-right pixel goes to the top-left
+        np.testing.assert_array_equal(rot[0, 0], [w - 1, 0])
+
+
+def test_rotation_search_finds_the_quarter_turn():
+    img0 = texture(128, 128, seed=5)
+    rot, _, R = rotate_image(img0, 90)
+    img1 = np.roll(rot, (3, -5), axis=(0, 1))  # then shifted by (-5, +3)
+    H_gt = translation(-5.0, 3.0) @ R
+    pair = EvalPair("synthetic", "rot", "0", img0, img1, H_gt, ("optical", "optical"))
+    res0, _, info0 = match_pair(PhaseShift(), pair, rotation_search=False)
+    res, secs, info = match_pair(PhaseShift(), pair, rotation_search=True)
+    assert info0["rotation"] == 0.0 and info["rotation"] == 270.0  # undoing a 90° turn
+    err = np.linalg.norm(apply_homography(H_gt, res.keypoints0) - res.keypoints1, axis=1)
+    inner = (res.keypoints0 > 24).all(1) & (res.keypoints0 < 104).all(1)  # away from the roll seam
+    assert np.median(err[inner]) < 0.5
+    err0 = np.linalg.norm(apply_homography(H_gt, res0.keypoints0) - res0.keypoints1, axis=1)
+    assert np.median(err0) > 20
+    out = evaluate({"phase": PhaseShift()}, [pair], rotation_search=True)
+    assert out["pairs"][0]["rotation"] == 270.0 and out["config"]["rotation_search"] is True
+
+
+def test_outputs_markdown_json_png(tmp_path):
+    pairs, H_of = make_pairs()
+    res = evaluate({"truth": Oracle("truth", H_of), "off20": Oracle("off20", H_of, (20.0, 0.0))}, pairs)
+    md = markdown_table(res)
+    assert "### synthetic" in md and "| **overall** | truth | 4 | 100.0 | 100.0 | 100.0 |" in md
+    assert "| cat-b | off20 | 2 | 0.0 | 0.0 | 0.0 |" in md
+    written = write_results(res, tmp_path)
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["summary"]["truth"]["synthetic"]["overall"]["auc@10"] == pytest.approx(100.0)
+    assert data["summary"]["off20"]["synthetic"]["overall"]["HV_rmse"] is None  # NaN -> null
+    png = tmp_path / "mma_synthetic.png"
+    assert written["mma:synthetic"] == png and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert png.stat().st_size > 10_000
+
+
+def test_cli_evaluate_same_grid(shared_data, tmp_path):
+    from ufm_coreg.cli.main import cli
+
+    out = tmp_path / "ev"
+    r = CliRunner().invoke(cli, ["evaluate", "--set", "same-grid", "--matchers", "sift", "--limit", "1",
+                                 "--data", str(shared_data), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "### same-grid" in r.output and "| **overall** | sift | 5 |" in r.output
+    data = json.loads((out / "results.json").read_text())
+    assert data["config"]["set"] == "same-grid" and data["config"]["limit"] == 1
+    assert len(data["pairs"]) == 5 and {p["matcher"] for p in data["pairs"]} == {"sift"}
+    assert (out / "results.md").exists() and (out / "mma_same-grid.png").exists()
+    # L8 red/SWIR2 is an easy pair for SIFT
+    row = next(p for p in data["pairs"] if p["category"] == "Red-SWIR (L8 B4/B7)")
+    assert row["corner_error"] < 5
+
+
+def test_cli_evaluate_errors(tmp_path, shared_data):
+    from ufm_coreg.cli.main import cli
+
+    r = CliRunner().invoke(cli, ["evaluate", "--matchers", "surf", "--data", str(shared_data),
+                                 "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "unknown matcher 'surf'" in r.output
+    r = CliRunner().invoke(cli, ["evaluate", "--set", "hpatches", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2

@@ -1,0 +1,98 @@
+"""A stand-in for the ``ufm-coreg`` CLI that speaks its protocol (DESIGN.md, "CLI contract").
+
+Used only to test the QGIS engine bridge's plumbing (progress, messages, errors, cancel) without the
+real engine; the acceptance tests in test_qgis_coregister.py run the real one. Behaviour is chosen
+by the environment variable FAKE_UFM_MODE:
+
+  ok            progress 0..100 (with one out-of-order value), info, warning, a noise line,
+                writes -o OUTPUT (via a temporary file + rename) and the optional files, --json summary
+  error         the engine's no-overlap error: JSON error event + one-line message, exit 2
+  fail          a co-registration failure (exit 1) with only the plain one-line message
+  crash         a Python traceback and exit 1 (no JSON error event)
+  hang          one progress line, a temporary output file, then waits; SIGINT removes the
+                temporary file and exits 130 (like the real engine)
+  hang-stubborn like hang but ignores SIGINT and SIGTERM (only SIGKILL stops it)
+
+FAKE_UFM_LOG, when set, is a file where the fake appends its argv (one JSON list per line) and pid.
+"""
+import json
+import os
+import signal
+import sys
+import time
+
+
+def emit(obj):
+    sys.stderr.write(json.dumps(obj) + "\n")
+    sys.stderr.flush()
+
+
+def opt(argv, name):
+    return argv[argv.index(name) + 1] if name in argv else None
+
+
+def main(argv):
+    mode = os.environ.get("FAKE_UFM_MODE", "ok")
+    log = os.environ.get("FAKE_UFM_LOG")
+    if log:
+        with open(log, "a", encoding="utf-8") as f:
+            f.write(json.dumps({"argv": argv, "pid": os.getpid()}) + "\n")
+    output = opt(argv, "-o")
+    tmp = None
+    if output:
+        folder, base = os.path.split(os.path.abspath(output))
+        tmp = os.path.join(folder, "." + base + ".tmp-fake")
+
+    if mode == "ok":
+        for pct, msg in ((0, "opening rasters"), (20, "matching tiles"), (10, "late line"),
+                         (60, "fitting"), (100, "done")):
+            emit({"event": "progress", "progress": pct, "message": msg})
+            time.sleep(0.02)
+        emit({"event": "info", "message": "fake: 12 GCPs kept"})
+        emit({"event": "warning", "message": "fake: low texture in 2 tiles"})
+        sys.stderr.write("a stray line that is not JSON\n")
+        with open(tmp, "w") as f:
+            f.write("raster")
+        os.replace(tmp, output)
+        for name in ("--points", "--gcps", "--report"):
+            if opt(argv, name):
+                with open(opt(argv, name), "w") as f:
+                    f.write("{}" if name == "--report" else "x")
+        print(json.dumps({"status": "aligned", "output": output, "report": opt(argv, "--report"),
+                          "transform": "shift", "n_gcps": 12, "rmse_px": 0.25,
+                          "shift_px": [2.5, -1.5], "verdict": "good"}))
+        return 0
+    if mode == "error":
+        msg = ("the rasters do not overlap: moving.tif and reference.tif share no area; "
+               "check that both are georeferenced in the right place")
+        emit({"event": "progress", "progress": 0, "message": "opening rasters"})
+        emit({"event": "error", "message": msg, "exit_code": 2})
+        sys.stderr.write("ufm-coreg: error: " + msg + "\n")
+        return 2
+    if mode == "fail":
+        sys.stderr.write("ufm-coreg: error: too few GCPs: 2 kept, 3 needed; use a larger "
+                         "--tile-size or --matcher ufm\n")
+        return 1
+    if mode == "crash":
+        sys.stderr.write("Traceback (most recent call last):\n  File \"x.py\", line 1\n"
+                         "ZeroDivisionError: division by zero\n")
+        return 1
+    if mode in ("hang", "hang-stubborn"):
+        if mode == "hang-stubborn":
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        with open(tmp, "w") as f:
+            f.write("partial")
+        emit({"event": "progress", "progress": 5, "message": "matching tiles"})
+        try:
+            time.sleep(120)
+        except KeyboardInterrupt:
+            os.remove(tmp)
+            sys.stderr.write("ufm-coreg: interrupted; no output was written\n")
+            return 130
+        return 0
+    raise SystemExit(f"unknown FAKE_UFM_MODE {mode}")
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

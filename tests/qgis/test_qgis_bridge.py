@@ -1,0 +1,260 @@
+"""The engine bridge's plumbing, against fake_engine.py (which speaks the CLI's JSON protocol).
+
+These check what the real engine cannot be made to do on demand (hang, ignore SIGINT, crash);
+test_qgis_coregister.py runs the same paths with the real engine.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("qgis.core", reason="qgis is not importable; tests/qgis run under /usr/bin/python3")
+
+from qgis.core import QgsProcessingException, QgsProcessingFeedback  # noqa: E402
+
+from qgis_helpers import write_tif  # noqa: E402
+
+pytestmark = pytest.mark.qgis
+
+
+class RecordingFeedback(QgsProcessingFeedback):
+    """Keeps every progress value and message; cancels after ``cancel_after`` progress updates."""
+
+    def __init__(self, cancel_after=None):
+        super().__init__()
+        self.values, self.infos, self.warnings, self.errors, self.texts = [], [], [], [], []
+        self.cancel_after = cancel_after
+
+    def setProgress(self, value):  # noqa: N802
+        self.values.append(value)
+        super().setProgress(value)
+        if self.cancel_after is not None and len(self.values) >= self.cancel_after:
+            self.cancel()
+
+    def setProgressText(self, text):  # noqa: N802
+        self.texts.append(text)
+
+    def pushInfo(self, info):  # noqa: N802
+        self.infos.append(info)
+
+    def pushWarning(self, warning):  # noqa: N802
+        self.warnings.append(warning)
+
+    def reportError(self, error, fatalError=False):  # noqa: N802
+        self.errors.append(error)
+
+
+@pytest.fixture
+def pair(tmp_path):
+    img = (np.arange(64 * 64).reshape(64, 64) % 251).astype(np.uint8)
+    gt = (500000.0, 10.0, 0.0, 4000000.0, 0.0, -10.0)
+    return write_tif(tmp_path / "mov.tif", img, gt), write_tif(tmp_path / "ref.tif", img, gt)
+
+
+def _run(params, feedback=None):
+    import processing
+
+    return processing.run("ufm:coregister", params, feedback=feedback or RecordingFeedback())
+
+
+def test_command_line_mapping_and_summary(fake_engine, pair, tmp_path):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    fb = RecordingFeedback()
+    out = tmp_path / "out" / "aligned.tif"  # folder does not exist yet
+    res = _run({"MOVING": moving, "REFERENCE": reference, "MOVING_BAND": 1, "REFERENCE_BAND": 1,
+                "MOVING_MODALITY": "sar", "REFERENCE_MODALITY": 1, "TRANSFORM": 3,
+                "RESAMPLING": "lanczos", "MATCHER": "classical", "TILE_SIZE": 256, "MAX_TILES": 9,
+                "DEVICE": "cpu", "OUTPUT": str(out), "GCPS": str(tmp_path / "g.gpkg"),
+                "POINTS": str(tmp_path / "g.points"), "REPORT": str(tmp_path / "r.json")}, fb)
+    argv = fake_engine.calls()[-1]["argv"]
+    assert argv[:5] == ["coregister", moving, reference, "-o", str(out)]
+
+    def opt(name):
+        return argv[argv.index(name) + 1]
+
+    assert (opt("--moving-modality"), opt("--reference-modality")) == ("sar", "optical")
+    assert opt("--transform") == "poly2"
+    assert (opt("--resampling"), opt("--matcher"), opt("--device")) == ("lanczos", "classical", "cpu")
+    assert (opt("--tile-size"), opt("--max-tiles")) == ("256", "9")
+    assert (opt("--moving-band"), opt("--reference-band")) == ("1", "1")
+    assert opt("--gcps") == str(tmp_path / "g.gpkg") and opt("--points") == str(tmp_path / "g.points")
+    assert opt("--report") == str(tmp_path / "r.json")
+    assert opt("--progress") == "json" and "--json" in argv and "--overwrite" in argv
+
+    assert res["OUTPUT"] == str(out) and out.read_text() == "raster"
+    assert res["GCPS"] == str(tmp_path / "g.gpkg") and res["POINTS"] == str(tmp_path / "g.points")
+    assert res["REPORT"] == str(tmp_path / "r.json")
+    assert (res["VERDICT"], res["TRANSFORM"], res["N_GCPS"], res["RMSE_PX"]) == ("good", "shift", 12, 0.25)
+    assert (res["SHIFT_X_PX"], res["SHIFT_Y_PX"]) == (2.5, -1.5)
+    # progress: every value relayed, never decreasing (the fake sends 20 then 10), ends at 100
+    assert fb.values[0] == 0 and fb.values[-1] == 100
+    assert all(b >= a for a, b in zip(fb.values, fb.values[1:])), fb.values
+    assert "matching tiles" in fb.texts
+    assert "fake: 12 GCPs kept" in fb.infos
+    assert "fake: low texture in 2 tiles" in fb.warnings
+    assert any("verdict good" in i and "RMSE 0.250 px" in i for i in fb.infos), fb.infos
+    assert not [p for p in os.listdir(out.parent) if p.startswith(".")], "temporary file left"
+
+
+def test_defaults_leave_optional_outputs_off(fake_engine, pair, tmp_path):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    res = _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif")})
+    argv = fake_engine.calls()[-1]["argv"]
+    for flag in ("--gcps", "--points", "--report", "--tile-size", "--max-tiles"):
+        assert flag not in argv
+    assert argv[argv.index("--transform") + 1] == "auto"
+    assert argv[argv.index("--resampling") + 1] == "cubic"
+    assert argv[argv.index("--matcher") + 1] == "auto"
+    assert "GCPS" not in res and "POINTS" not in res
+
+
+@pytest.mark.parametrize("mode,expected", [
+    ("error", "the rasters do not overlap: moving.tif and reference.tif share no area"),
+    ("fail", "too few GCPs: 2 kept, 3 needed"),
+    ("crash", "the ufm-coreg engine failed (exit status 1): ZeroDivisionError: division by zero"),
+])
+def test_engine_errors_become_processing_exceptions(fake_engine, pair, tmp_path, mode, expected):
+    fake_engine.mode(mode)
+    moving, reference = pair
+    with pytest.raises(QgsProcessingException) as info:
+        _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif")})
+    message = str(info.value)
+    assert message.startswith(expected), message
+    assert "ufm-coreg: error:" not in message
+    assert not (tmp_path / "a.tif").exists()
+
+
+@pytest.mark.parametrize("mode", ["hang", "hang-stubborn"])
+def test_cancel_stops_the_engine_and_leaves_nothing(fake_engine, pair, tmp_path, mode, monkeypatch):
+    import ufm_coreg_qgis.engine as engine
+
+    fake_engine.mode(mode)
+    moving, reference = pair
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    real_run = engine.run_engine
+    monkeypatch.setattr(engine, "run_engine", lambda cmd, fb, **kw: real_run(cmd, fb, grace_s=1.0))
+    fb = RecordingFeedback(cancel_after=1)
+    started = time.monotonic()
+    with pytest.raises(QgsProcessingException, match="Cancelled by the user"):
+        _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(out_dir / "a.tif"),
+              "POINTS": str(out_dir / "a.points")}, fb)
+    elapsed = time.monotonic() - started
+    assert elapsed < 15, f"cancel took {elapsed:.1f} s (the fake sleeps 120 s)"
+    assert fb.values == [5.0]
+    pid = fake_engine.calls()[-1]["pid"]
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)  # the engine process is gone
+    assert os.listdir(out_dir) == [], "partial output left behind"
+
+
+def test_existing_outputs_survive_a_failure(fake_engine, pair, tmp_path):
+    fake_engine.mode("fail")
+    moving, reference = pair
+    existing = tmp_path / "a.tif"
+    existing.write_text("previous result")
+    with pytest.raises(QgsProcessingException):
+        _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(existing)})
+    assert existing.read_text() == "previous result"
+
+
+def test_missing_engine_is_a_clear_error(plugin, use_engine, pair, tmp_path, monkeypatch):
+    use_engine("")
+    monkeypatch.setenv("PATH", str(tmp_path))
+    moving, reference = pair
+    with pytest.raises(QgsProcessingException, match="engine was not found"):
+        _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif")})
+
+
+# ---------------------------------------------------------------- engine module without Processing
+
+
+class PlainFeedback:
+    def __init__(self):
+        self.events = []
+
+    def progress(self, percent, message):
+        self.events.append(("progress", percent, message))
+
+    def info(self, message):
+        self.events.append(("info", message))
+
+    def warning(self, message):
+        self.events.append(("warning", message))
+
+    def error(self, message):
+        self.events.append(("error", message))
+
+    def debug(self, message):
+        self.events.append(("debug", message))
+
+    def is_cancelled(self):
+        return False
+
+
+def test_resolve_engine_forms(tmp_path, fake_engine):
+    from ufm_coreg_qgis import engine
+
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    py = venv / "bin" / "python3"
+    py.symlink_to(sys.executable)
+    assert engine.resolve_engine(str(py), environ={}) == [str(py), "-m", "ufm_coreg"]
+    # a folder with only a python in it -> python -m ufm_coreg; with ufm-coreg -> that program
+    assert engine.resolve_engine(str(venv), environ={}) == [str(py), "-m", "ufm_coreg"]
+    exe = venv / "bin" / "ufm-coreg"
+    exe.write_text("#!/bin/sh\n")
+    exe.chmod(0o755)
+    assert engine.resolve_engine(str(venv), environ={}) == [str(exe)]
+    # setting beats the environment, the environment beats PATH; a wrong setting does not fall through
+    assert engine.resolve_engine(None, environ={engine.ENV_VAR: str(exe)}) == [str(exe)]
+    assert engine.resolve_engine(str(fake_engine.path), environ={engine.ENV_VAR: str(exe)}) == [
+        str(fake_engine.path)]
+    assert engine.resolve_engine(str(tmp_path / "nope"), environ={engine.ENV_VAR: str(exe)}) is None
+    # a python without ufm_coreg is reported by engine_status
+    ok, msg = engine.engine_status(str(py), environ={})
+    assert ok is False and "cannot import ufm_coreg" in msg
+
+
+def test_engine_environment_drops_qgis_python_and_gdal_variables():
+    from ufm_coreg_qgis import engine
+
+    env = engine.engine_environment({"PATH": "/bin", "PYTHONHOME": "/qgis", "PYTHONPATH": "/qgis/py",
+                                     "GDAL_DATA": "/qgis/gdal", "PROJ_LIB": "/qgis/proj", "HOME": "/h"})
+    assert env["PATH"] == "/bin" and env["HOME"] == "/h" and env["PYTHONUNBUFFERED"] == "1"
+    for name in ("PYTHONHOME", "PYTHONPATH", "GDAL_DATA", "PROJ_LIB"):
+        assert name not in env
+
+
+def test_run_engine_directly(fake_engine, tmp_path):
+    from ufm_coreg_qgis import engine
+
+    fake_engine.mode("ok")
+    fb = PlainFeedback()
+    out = tmp_path / "x.tif"
+    run = engine.run_engine([str(fake_engine.path), "coregister", "m", "r", "-o", str(out),
+                             "--progress", "json", "--json"], fb)
+    assert run.returncode == 0 and run.summary["n_gcps"] == 12
+    assert run.progress == [0, 20, 20, 60, 100]
+    assert ("debug", "a stray line that is not JSON") in fb.events
+    assert run.stderr_tail == ["a stray line that is not JSON"]
+
+    fake_engine.mode("error")
+    with pytest.raises(engine.EngineError) as info:
+        engine.run_engine([str(fake_engine.path), "-o", str(out)], PlainFeedback())
+    assert info.value.exit_code == 2
+    assert str(info.value).startswith("the rasters do not overlap")
+
+
+def test_strip_error_prefix():
+    from ufm_coreg_qgis.engine import strip_error_prefix
+
+    assert strip_error_prefix("ufm-coreg: error: no overlap; fix it\n") == "no overlap; fix it"
+    assert strip_error_prefix("Error: bad option") == "bad option"
+    assert strip_error_prefix("plain") == "plain"

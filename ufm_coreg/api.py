@@ -1,0 +1,602 @@
+"""The engine's one entry point: ``coregister`` (and ``apply_solution`` to re-apply a saved solution).
+
+Front ends (CLI, QGIS, notebooks) translate their arguments into a :class:`~ufm_coreg.config.CoregConfig`
+and call one function here. Data flow (DESIGN.md): open + validate both rasters -> work grid over the
+overlap -> tiles (coarse validity check, even cap) -> executor runs tile tasks in batches (progress
+and cancellation between batches) -> GCPs on the work grid -> staged filtering -> transform fit
+(cross-validated choice for ``auto``) -> final model-based rejection -> aligned raster written window
+by window + exports + JSON report, all atomically (temporary files renamed at the very end; on any
+error or interruption no partial output remains). Inputs are never modified.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, CoregistrationError, InputError, NoOverlapError, TooFewGCPsError
+from .progress import NullReporter, Stage, check_cancelled
+
+log = logging.getLogger(__name__)
+
+__all__ = ["coregister", "apply_solution", "CoregResult", "resolve_matcher", "resolve_modality"]
+
+
+@dataclass
+class CoregResult:
+    """What a run returns.
+
+    status: ``"aligned"``; transform: the fitted ``T`` (reference work px -> moving work px);
+    gcps: the GCPs kept after every filter (work-grid pixels); report: the report dict (also written
+    as JSON when a report path applies); outputs: kind -> path of every file written
+    (``raster``, ``report``, ``points``, ``gcps``, ``gcp_csv``, ``vrt``).
+    """
+
+    status: str
+    transform: Any
+    gcps: Any
+    report: dict
+    outputs: dict = field(default_factory=dict)
+
+    @property
+    def output(self) -> str | None:
+        return self.outputs.get("raster")
+
+    @property
+    def report_path(self) -> str | None:
+        return self.outputs.get("report")
+
+    def summary(self) -> dict:
+        """The ``--json`` summary: status, output, report, transform, n_gcps, rmse_px, shift_px, verdict."""
+        acc = self.report.get("accuracy", {})
+        return {
+            "status": self.status,
+            "output": self.output,
+            "report": self.report_path,
+            "transform": self.report.get("fit", {}).get("chosen"),
+            "n_gcps": int(len(self.gcps)) if self.gcps is not None else 0,
+            "rmse_px": acc.get("rmse_px"),
+            "shift_px": acc.get("mean_shift_px"),
+            "verdict": self.report.get("verdict"),
+        }
+
+
+# --------------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------------
+
+
+class _Timer:
+    def __init__(self):
+        self.t = {}
+        self._start = time.perf_counter()
+        self._last = self._start
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.t[name] = round(self.t.get(name, 0.0) + now - self._last, 4)
+        self._last = now
+
+    def done(self) -> dict:
+        out = dict(self.t)
+        out["total"] = round(time.perf_counter() - self._start, 4)
+        return out
+
+
+def _make_config(config, overrides):
+    from .config import CoregConfig
+
+    if config is None:
+        cfg = CoregConfig()
+    elif isinstance(config, CoregConfig):
+        cfg = config
+    elif isinstance(config, dict):
+        cfg = CoregConfig.from_dict(config)
+    else:
+        raise ConfigError(f"config must be a CoregConfig or a dict, got {type(config).__name__}")
+    return cfg.replace(overrides) if overrides else cfg
+
+
+def resolve_matcher(matching) -> tuple[str, str]:
+    """``(name, reason)`` of the matcher to run for a :class:`~ufm_coreg.config.MatchingConfig`."""
+    name = matching.matcher
+    if name != "auto":
+        return name, "chosen by the user"
+    try:
+        from .matching.registry import resolve_auto_matcher
+    except ImportError:
+        return "classical", "matcher registry not installed; the classical matcher is the built-in default"
+    return resolve_auto_matcher()
+
+
+def resolve_modality(requested: str, info, bands, sample) -> tuple[str, str, str]:
+    """``(modality, source, reason)``: the user's choice or a guess from the data and names."""
+    from .modalities import get_modality, guess_modality
+
+    if requested and requested != "auto":
+        return get_modality(requested).name, "given", "set by the user"
+    desc = info.descriptions[bands.bands[0] - 1] if len(bands.bands) == 1 else None
+    mod, reason = guess_modality(sample, name=Path(info.path).name, band_description=desc)
+    return mod, "guessed", reason
+
+
+def _plan_outputs(cfg, output, inputs: list[str]) -> dict:
+    """kind -> validated Path for every output of this run."""
+    from .geo.warp import check_output_path
+
+    o = cfg.output
+    targets: dict[str, Path] = {}
+    if output is not None:
+        targets["raster"] = check_output_path(output, inputs, o.overwrite, "output")
+    report = o.report
+    if report == "auto":
+        report = None if output is None else str(Path(output).with_suffix("")) + ".report.json"
+    for kind, value in (("report", report), ("points", o.points), ("gcps", o.gcps), ("gcp_csv", o.gcp_csv),
+                        ("vrt", o.vrt)):
+        if value:
+            targets[kind] = check_output_path(value, inputs, o.overwrite, f"{kind} output")
+    if "gcps" in targets and targets["gcps"].suffix.lower() not in (".gpkg", ".geojson", ".json"):
+        raise ConfigError(f"--gcps must end in .gpkg or .geojson, got {targets['gcps'].name}")
+    seen = {}
+    for kind, p in targets.items():
+        if p in seen:
+            raise ConfigError(f"the {kind} and {seen[p]} outputs are the same file {p}; give different paths")
+        seen[p] = kind
+    return targets
+
+
+def _batches(items, n):
+    for i in range(0, len(items), n):
+        yield items[i: i + n]
+
+
+def _reject(T, gcps, k):
+    """Adapter over :func:`ufm_coreg.geo.filtering.reject_by_model` (GCPSet or (set, info) or a mask)."""
+    from .geo.filtering import reject_by_model
+
+    out = reject_by_model(T, gcps, k)
+    info = {}
+    if isinstance(out, tuple):
+        out, info = out[0], (out[1] if len(out) > 1 else {})
+    if isinstance(out, np.ndarray) and out.dtype == bool:
+        out = gcps.subset(out)
+    return out, (info if isinstance(info, dict) else {"info": info})
+
+
+def _fit(gcps, fit_cfg, warnings: list) -> tuple[Any, dict]:
+    """Fit ``T`` on the kept GCPs; returns ``(T, fit report)``."""
+    from .geo.transforms import MIN_POINTS, fit_transform, select_transform
+
+    w = gcps.weights()
+    kind = fit_cfg.transform
+    n = len(gcps)
+    try:
+        if n < fit_cfg.min_gcps:
+            raise TooFewGCPsError(
+                f"only {n} good GCPs survived filtering, fewer than the {fit_cfg.min_gcps} required; "
+                "the images may not overlap in content or differ too much: try more tiles (--max-tiles), "
+                "a lower --min-valid, another --matcher, or --fallback shift"
+            )
+        if kind == "auto":
+            T, rep = select_transform(gcps.ref_xy, gcps.mov_xy, w, candidates=fit_cfg.candidates)
+            rep = dict(rep)
+        else:
+            T = fit_transform(kind, gcps.ref_xy, gcps.mov_xy, w)
+            rep = {"chosen": kind, "reason": "set by the user", "cv_rmse_px": {}, "n_points": n}
+        rep["fallback_used"] = False
+        return T, rep
+    except TooFewGCPsError as exc:
+        if fit_cfg.fallback != "shift" or n < MIN_POINTS["shift"]:
+            raise
+        T = fit_transform("shift", gcps.ref_xy, gcps.mov_xy, w)
+        msg = f"fallback to a shift: {exc}"
+        warnings.append(msg)
+        return T, {"chosen": "shift", "reason": msg, "cv_rmse_px": {}, "n_points": n, "fallback_used": True}
+
+
+def _displacement_stats(T, grid) -> dict:
+    """Mean and max of ``T(p) - p`` over an 11×11 lattice of the work grid."""
+    xs = np.linspace(0, grid.width - 1, 11)
+    ys = np.linspace(0, grid.height - 1, 11)
+    gx, gy = np.meshgrid(xs, ys)
+    p = np.stack([gx.ravel(), gy.ravel()], 1)
+    d = T(p) - p
+    r = np.hypot(d[:, 0], d[:, 1])
+    return {"mean_shift_px": d.mean(0).tolist(), "max_shift_px": float(r.max()),
+            "mean_shift_map": (d.mean(0) * grid.res).tolist()}
+
+
+def _accuracy(T, gcps, grid) -> dict:
+    from .geo.transforms import ce90, residuals, rmse
+
+    res = residuals(T, gcps) if len(gcps) else np.zeros((0, 2))
+    radial = np.hypot(res[:, 0], res[:, 1]) if len(res) else np.zeros(0)
+    out = {
+        "n_gcps": int(len(gcps)),
+        "rmse_px": rmse(res),
+        "rmse_map": rmse(res) * grid.res,
+        "ce90_px": ce90(res),
+        "max_px": float(radial.max()) if len(radial) else None,
+        "mean_residual_px": res.mean(0).tolist() if len(res) else None,
+        "map_units_per_px": grid.res,
+        "note": "residuals of the GCPs the fit used (T(ref_xy) - mov_xy), work-grid pixels",
+    }
+    out.update(_displacement_stats(T, grid))
+    return out
+
+
+def _gcp_export_arrays(gcps, T, grid, mov_info):
+    """Moving native pixel coords, reference map coords and residuals of ``gcps`` for the exports."""
+    from .geo.grid import map_to_pixel, transform_xy
+
+    mov_map = transform_xy(grid.crs_wkt, mov_info.crs_wkt, grid.to_map(gcps.mov_xy))
+    mov_pixel = map_to_pixel(mov_info.transform, mov_map)
+    map_xy = grid.to_map(gcps.ref_xy)
+    res = T(gcps.ref_xy) - gcps.mov_xy
+    fields = {"confidence": gcps.confidence, "sigma2": gcps.sigma2, "tile_id": gcps.tile_id,
+              "residual_px": np.hypot(res[:, 0], res[:, 1])}
+    return mov_pixel, map_xy, res, fields
+
+
+def _write_exports(targets, outs, gcps, T, grid, mov_info, written: dict) -> None:
+    if not any(k in targets for k in ("points", "gcps", "gcp_csv", "vrt")):
+        return
+    from .geo import exports
+
+    mov_pixel, map_xy, res, fields = _gcp_export_arrays(gcps, T, grid, mov_info)
+    crs_wkt = grid.crs_wkt
+    if "points" in targets:
+        tmp = outs.temp_for(targets["points"])
+        exports.write_points(tmp, mov_pixel, map_xy, crs_wkt=crs_wkt, residuals=res, fields=fields)
+        written["points"] = str(targets["points"])
+    if "gcps" in targets:
+        tmp = outs.temp_for(targets["gcps"])
+        exports.write_gcp_vector(tmp, mov_pixel, map_xy, crs_wkt=crs_wkt, residuals=res, fields=fields)
+        written["gcps"] = str(targets["gcps"])
+    if "gcp_csv" in targets:
+        tmp = outs.temp_for(targets["gcp_csv"])
+        exports.write_gcp_csv(tmp, mov_pixel, map_xy, crs_wkt=crs_wkt, residuals=res, fields=fields)
+        written["gcp_csv"] = str(targets["gcp_csv"])
+    if "vrt" in targets:
+        tmp = outs.temp_for(targets["vrt"])
+        exports.write_gcp_vrt(tmp, mov_info.path, mov_pixel, map_xy, crs_wkt=crs_wkt)
+        written["vrt"] = str(targets["vrt"])
+
+
+# --------------------------------------------------------------------------------------------------
+# coregister
+# --------------------------------------------------------------------------------------------------
+
+
+def coregister(moving, reference, output=None, config=None, progress=None, executor=None, **overrides) -> CoregResult:
+    """Co-register ``moving`` onto ``reference``; write the aligned raster to ``output`` if given.
+
+    moving, reference: paths of rasters GDAL reads (GeoTIFF, COG, JPEG 2000, VRT, ...).
+    output: path of the aligned raster (on the reference grid), or None to only compute the solution.
+    config: a :class:`~ufm_coreg.config.CoregConfig` or a dict (nested or flat keys); ``overrides``
+    are flat keys on top (``tile_size=256, matcher="classical"``).
+    progress: a :class:`~ufm_coreg.progress.Reporter` (default: silent, never cancelled).
+    executor: an :class:`~ufm_coreg.execute.base.Executor` (default: in-process, or a local pool when
+    ``workers > 1``); one passed in is not closed here.
+
+    Raises :class:`~ufm_coreg.errors.InputError`/``NoOverlapError``/``OutputError``/``ConfigError``
+    (bad input, exit code 2), :class:`~ufm_coreg.errors.TooFewGCPsError` (exit code 1),
+    :class:`~ufm_coreg.errors.CancelledError` (exit code 130). Nothing is written unless it succeeds.
+    """
+    from .geo.raster import gdal_env
+
+    cfg = _make_config(config, overrides)
+    reporter = progress or NullReporter()
+    timer = _Timer()
+    with gdal_env(cfg.input.gdal_cache_mb):
+        return _coregister(moving, reference, output, cfg, reporter, executor, timer)
+
+
+def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> CoregResult:
+    from .execute import make_executor
+    from .execute.tasks import MatcherSpec, TileTask, read_tile_pair, run_tile_task
+    from .geo.filtering import filter_gcps
+    from .geo.gcps import GCPSet
+    from .geo.grid import GridSpec, plan_work_grid, same_crs
+    from .geo.raster import open_raster, select_bands
+    from .geo.report import REPORT_FORMAT, REPORT_VERSION, Solution, write_json
+    from .geo.tiling import lay_tiles, read_coverage, select_tiles
+    from .geo.warp import AtomicOutputs, corrected_geotransform, write_aligned, write_no_resample
+
+    warnings: list[str] = []
+
+    def warn(msg):
+        warnings.append(msg)
+        log.warning(msg)
+        reporter.warning(msg)
+
+    # 1. inputs and outputs ---------------------------------------------------------------------
+    reporter.progress(0.0, "opening the rasters")
+    mov = open_raster(moving, "moving")
+    ref = open_raster(reference, "reference")
+    mov_bands = select_bands(mov, cfg.input.moving_band, cfg.input.moving_rgb, "--moving-band")
+    ref_bands = select_bands(ref, cfg.input.reference_band, cfg.input.reference_rgb, "--reference-band")
+    targets = _plan_outputs(cfg, output, [mov.path, ref.path])
+    if cfg.output.no_resample:
+        if not same_crs(mov.crs_wkt, ref.crs_wkt):
+            raise ConfigError(
+                "--no-resample needs the moving raster in the reference CRS; reproject it first or drop --no-resample"
+            )
+        if cfg.fit.transform not in ("shift", "affine") and cfg.fit.transform != "auto":
+            raise ConfigError(
+                f"--no-resample works only with --transform shift or affine, not {cfg.fit.transform}"
+            )
+    fit_cfg = cfg.fit
+    if cfg.output.no_resample and fit_cfg.transform == "auto":
+        # the corrected geotransform must be exact: only shift/affine are candidates
+        from dataclasses import replace as dc_replace
+
+        cands = tuple(c for c in fit_cfg.candidates if c in ("shift", "affine")) or ("shift", "affine")
+        fit_cfg = dc_replace(fit_cfg, candidates=cands)
+    timer.lap("open")
+
+    # 2. work grid and tiles --------------------------------------------------------------------
+    reporter.progress(0.01, "planning the work grid")
+    mov_grid, ref_grid = GridSpec.of_raster(mov), GridSpec.of_raster(ref)
+    grid, grid_info = plan_work_grid(mov_grid, ref_grid, cfg.input.work_resolution, mov.path, ref.path)
+    tcfg = cfg.tiling
+    tiles = lay_tiles(grid.width, grid.height, tcfg.tile_size, tcfg.tile_overlap)
+    coverage = read_coverage(mov.path, mov_bands, ref.path, ref_bands, grid)
+    if not coverage.valid.any():
+        raise NoOverlapError(
+            f"the overlap of {mov.name} and {ref.name} holds no pixel valid in both (moving valid "
+            f"{coverage.moving_fraction:.0%}, reference valid {coverage.reference_fraction:.0%} of the overlap); "
+            "check the nodata values and masks, or give rasters whose valid data overlap"
+        )
+    selected, statuses = select_tiles(tiles, coverage, tcfg.min_valid, tcfg.max_tiles)
+    if not selected:
+        best = max(f for _, f in statuses.values())
+        raise NoOverlapError(
+            f"no tile of {tcfg.tile_size} px has {tcfg.min_valid:.0%} valid data in both rasters (best {best:.0%}); "
+            "lower --min-valid or --tile-size"
+        )
+    reporter.info(f"work grid {grid.width}×{grid.height} px at {grid.res:g}; {len(selected)} of {len(tiles)} tiles to match")
+    timer.lap("plan")
+
+    # 3. modalities and matcher -----------------------------------------------------------------
+    centre = np.array([grid.width / 2.0, grid.height / 2.0])
+    probe = min(selected, key=lambda t: float(np.hypot(*(np.array(t.centre) - centre))))
+    probe_task = TileTask(probe, (mov.path, mov_bands.bands), (ref.path, ref_bands.bands), grid, ("optical", "optical"),
+                          MatcherSpec("none"), tcfg.min_valid, "bilinear", cfg.input.gdal_cache_mb)
+    m_img, m_valid, r_img, r_valid = read_tile_pair(probe_task)
+    m_sample = m_img[m_valid] if m_img.ndim == 2 else m_img[m_valid].reshape(-1)
+    r_sample = r_img[r_valid] if r_img.ndim == 2 else r_img[r_valid].reshape(-1)
+    del m_img, r_img
+    mod_m, src_m, why_m = resolve_modality(cfg.input.moving_modality, mov, mov_bands, m_sample)
+    mod_r, src_r, why_r = resolve_modality(cfg.input.reference_modality, ref, ref_bands, r_sample)
+    for side, src, why in (("moving", src_m, why_m), ("reference", src_r, why_r)):
+        if src == "guessed":
+            reporter.info(f"{side} modality guessed: {why}")
+    mcfg = cfg.matching
+    if isinstance(mcfg.matcher, str):
+        mname, mreason = resolve_matcher(mcfg)
+        options = dict(mcfg.matcher_options)
+        if mcfg.max_shift is not None:
+            options.setdefault("max_shift", float(mcfg.max_shift))
+        spec = MatcherSpec(mname, mcfg.weights, mcfg.device, tuple(sorted(options.items())))
+    else:  # a matcher object given through the Python API
+        mname, mreason = getattr(mcfg.matcher, "name", type(mcfg.matcher).__name__), "matcher object given"
+        spec = MatcherSpec(mname, instance=mcfg.matcher)
+    reporter.info(f"matcher: {mname} ({mreason})")
+    timer.lap("prepare")
+
+    # 4. match tiles through the executor ---------------------------------------------------------
+    tasks = [TileTask(t, (mov.path, mov_bands.bands), (ref.path, ref_bands.bands), grid, (mod_m, mod_r), spec,
+                      tcfg.min_valid, "bilinear", cfg.input.gdal_cache_mb) for t in selected]
+    own_executor = executor is None
+    ex = make_executor(tcfg.workers, cfg.input.gdal_cache_mb) if own_executor else executor
+    results = {}
+    match_stage = Stage(reporter, 0.03, 0.75)
+    try:
+        done = 0
+        for batch in _batches(tasks, tcfg.batch_size):
+            check_cancelled(reporter)
+            for res in ex.map(run_tile_task, batch):
+                results[res.tile_id] = res
+                done += 1
+            match_stage.progress(done / len(tasks), f"matched {done}/{len(tasks)} tiles")
+        check_cancelled(reporter)
+    finally:
+        if own_executor:
+            ex.close()
+        else:
+            from .execute.tasks import close_cached_readers
+
+            close_cached_readers()
+    timer.lap("match")
+
+    failed = [r for r in results.values() if r.status.startswith("failed")]
+    if failed:
+        warn(f"{len(failed)} of {len(results)} tiles failed in the matcher (first: {failed[0].status})")
+        if len(failed) == len(results):
+            raise CoregistrationError(
+                f"the {mname} matcher failed on every tile ({failed[0].status}); try another --matcher"
+            )
+
+    # 5. GCPs, filtering, fit -----------------------------------------------------------------------
+    reporter.progress(0.76, "filtering GCPs and fitting the transform")
+    by_id = {t.id: t for t in selected}
+    sets = [GCPSet.from_match(r.match_result(), (by_id[r.tile_id].col, by_id[r.tile_id].row), r.tile_id)
+            for r in results.values() if r.n_matches]
+    raw = GCPSet.concat(sets)
+    n_raw = len(raw)
+    if n_raw == 0:
+        raise TooFewGCPsError(
+            f"the {mname} matcher found no match in {len(results)} tiles; the images may not share content "
+            "(wrong files, clouds, very different sensors): try another --matcher or set the modalities"
+        )
+    kept, filt = filter_gcps(raw, cfg.filter)
+    stages = list(filt.get("stages", [])) if isinstance(filt, dict) else []
+    T, fit_rep = _fit(kept, fit_cfg, warnings)
+    final, rej_info = _reject(T, kept, fit_cfg.reject_k)
+    if 0 < len(final) < len(kept):
+        try:
+            T2, fit2 = _fit(final, fit_cfg, warnings)
+            T, fit_rep = T2, fit2
+        except TooFewGCPsError:
+            final = kept  # keep the fit on the filtered set
+    elif len(final) == 0:
+        final = kept
+    stages.append({"name": "model rejection", "k": fit_cfg.reject_k, "n_in": len(kept), "n_out": len(final),
+                   **{k: v for k, v in rej_info.items() if k not in ("name",)}})
+    timer.lap("fit")
+    accuracy = _accuracy(T, final, grid)
+    if accuracy["rmse_px"] is not None and accuracy["rmse_px"] > 1.0:
+        warn(f"the residual RMSE is {accuracy['rmse_px']:.2f} px: the fit may be poor; check the GCP export")
+    log.info("fitted %s on %d GCPs: RMSE %.3f px", T.kind, len(final), accuracy["rmse_px"] or float("nan"))
+
+    # 6. report dict --------------------------------------------------------------------------------
+    kept_per_tile = {}
+    for tid in final.tile_id.tolist():
+        kept_per_tile[tid] = kept_per_tile.get(tid, 0) + 1
+    tile_rows = []
+    for t in tiles:
+        status, est = statuses[t.id]
+        r = results.get(t.id)
+        row = {"id": t.id, "window": t.to_dict(), "valid_fraction_estimate": round(est, 4)}
+        if r is not None:
+            row.update(status=r.status, valid_fraction=round(r.valid_fraction, 4), n_matches=r.n_matches,
+                       n_kept=kept_per_tile.get(t.id, 0), seconds=round(r.seconds_read + r.seconds_match, 4))
+        else:
+            row.update(status=status, n_matches=0, n_kept=0)
+        tile_rows.append(row)
+    out_grid = ref_grid
+    solution = Solution(grid, T.to_dict(), mov_grid, out_grid)
+    report = {
+        "format": REPORT_FORMAT,
+        "version": REPORT_VERSION,
+        "status": "aligned",
+        "inputs": {"moving": {**mov.summary(), "bands": list(mov_bands.bands)},
+                   "reference": {**ref.summary(), "bands": list(ref_bands.bands)}},
+        "modalities": {"moving": {"modality": mod_m, "source": src_m, "reason": why_m},
+                       "reference": {"modality": mod_r, "source": src_r, "reason": why_r}},
+        "work_grid": {**grid.to_dict(), **{k: v for k, v in grid_info.items()}, "crs": _crs_str(grid.crs_wkt)},
+        "matcher": {"name": mname, "reason": mreason, "weights": mcfg.weights, "device": mcfg.device,
+                    "options": dict(spec.options), "executor": getattr(ex, "name", type(ex).__name__)},
+        "tiles": {"n_total": len(tiles), "n_selected": len(selected),
+                  "n_matched": sum(1 for r in results.values() if r.n_matches),
+                  "tile_size": tcfg.tile_size, "tile_overlap": tcfg.tile_overlap, "items": tile_rows},
+        "gcps": {"n_raw": n_raw, "n_after_filters": len(kept), "n_final": len(final), "stages": stages},
+        "fit": fit_rep,
+        "accuracy": accuracy,
+        "timings": {},
+        "outputs": {},
+        "verdict": {"status": "aligned", "warnings": warnings},
+        "config": cfg.to_dict() if isinstance(mcfg.matcher, str) else None,
+        "solution": solution.to_dict(),
+    }
+
+    # 7. outputs (atomic) -------------------------------------------------------------------------------
+    written: dict[str, str] = {}
+    write_stage = Stage(reporter, 0.8, 0.97)
+    with AtomicOutputs() as outs:
+        if "raster" in targets:
+            o = cfg.output
+            if o.no_resample:
+                corrected = corrected_geotransform(mov_grid, grid, T)
+                summary = write_no_resample(mov.path, corrected, targets["raster"], outs, o.format,
+                                            dict(o.creation_options), o.block_size, write_stage)
+            else:
+                summary = write_aligned(mov.path, out_grid, grid, T, targets["raster"], outs, o.resampling, o.format,
+                                        dict(o.creation_options), o.block_size, write_stage)
+            written["raster"] = str(targets["raster"])
+            report["outputs"]["raster"] = summary
+        timer.lap("write")
+        check_cancelled(reporter)
+        reporter.progress(0.97, "writing exports and the report")
+        _write_exports(targets, outs, final, T, grid, mov, written)
+        for k in ("points", "gcps", "gcp_csv", "vrt"):
+            if k in written:
+                report["outputs"][k] = written[k]
+        timer.lap("exports")
+        report["timings"] = timer.done()
+        if "report" in targets:
+            written["report"] = str(targets["report"])
+            report["outputs"]["report"] = written["report"]
+            write_json(outs.temp_for(targets["report"]), report)
+        check_cancelled(reporter)
+        outs.commit()
+    _check_inputs_untouched(mov, ref)
+    reporter.progress(1.0, "done")
+    return CoregResult("aligned", T, final, report, written)
+
+
+def _crs_str(wkt: str) -> str:
+    from pyproj import CRS
+
+    c = CRS.from_wkt(wkt)
+    epsg = c.to_epsg()
+    return f"EPSG:{epsg}" if epsg else c.name
+
+
+def _check_inputs_untouched(*infos) -> None:
+    for info in infos:
+        try:
+            if os.stat(info.path).st_mtime != info.mtime:
+                log.error("input %s changed during the run (another program wrote to it?)", info.path)
+        except OSError:
+            pass
+
+
+# --------------------------------------------------------------------------------------------------
+# apply_solution
+# --------------------------------------------------------------------------------------------------
+
+
+def apply_solution(solution, moving, output, config=None, progress=None, **overrides) -> CoregResult:
+    """Re-apply a saved solution (a report path or dict) to ``moving`` and write ``output``.
+
+    ``moving`` must be on the grid of the solution's moving raster (same CRS, geotransform and size:
+    another band or file of the same acquisition). Output options (``resampling``, ``format``,
+    ``creation_options``, ``no_resample``, ``overwrite``, ``block_size``) come from ``config``/
+    ``overrides``; the output grid is the solution's (the reference grid).
+    """
+    from .geo.grid import GridSpec
+    from .geo.raster import gdal_env, open_raster
+    from .geo.report import load_solution
+    from .geo.warp import AtomicOutputs, check_output_path, corrected_geotransform, write_aligned, write_no_resample
+
+    cfg = _make_config(config, overrides)
+    reporter = progress or NullReporter()
+    timer = _Timer()
+    sol = load_solution(solution)
+    with gdal_env(cfg.input.gdal_cache_mb):
+        mov = open_raster(moving, "moving")
+        grid = GridSpec.of_raster(mov)
+        if not grid.same_as(sol.moving_grid):
+            raise InputError(
+                f"{mov.path} is not on the grid of the solution's moving raster ({mov.width}×{mov.height} vs "
+                f"{sol.moving_grid.width}×{sol.moving_grid.height}, or another CRS/geotransform); apply a solution "
+                "only to bands or files of the same acquisition on the same grid"
+            )
+        target = check_output_path(output, [mov.path], cfg.output.overwrite, "output")
+        T = sol.T()
+        o = cfg.output
+        timer.lap("open")
+        with AtomicOutputs() as outs:
+            if o.no_resample:
+                corrected = corrected_geotransform(grid, sol.work_grid, T)
+                summary = write_no_resample(mov.path, corrected, target, outs, o.format, dict(o.creation_options),
+                                            o.block_size, reporter)
+            else:
+                summary = write_aligned(mov.path, sol.output_grid, sol.work_grid, T, target, outs, o.resampling,
+                                        o.format, dict(o.creation_options), o.block_size, reporter)
+            check_cancelled(reporter)
+            outs.commit()
+        timer.lap("write")
+    report = {"status": "aligned", "solution": sol.to_dict(), "outputs": {"raster": summary},
+              "timings": timer.done(), "verdict": {"status": "aligned", "warnings": []}}
+    reporter.progress(1.0, "done")
+    from .geo.gcps import GCPSet
+
+    return CoregResult("aligned", T, GCPSet.empty(), report, {"raster": str(target)})

@@ -1,0 +1,91 @@
+"""``ufm-coreg [coregister] MOVING REFERENCE -o OUTPUT``: arguments -> config -> one api call."""
+from __future__ import annotations
+
+import click
+
+from ..modalities import known_modalities
+from .options import (output_options, parse_creation_options, print_summary, progress_option, run_command,
+                      verbosity_options)
+
+_MODALITIES = ["auto", *known_modalities()]
+
+
+def _fmt_shift(s):
+    return "n/a" if not s else f"({s[0]:+.2f}, {s[1]:+.2f})"
+
+
+def human_summary(summary: dict) -> str:
+    rmse = summary.get("rmse_px")
+    rmse_s = "n/a" if rmse is None else f"{rmse:.3f}"
+    return (f"aligned: {summary.get('transform')} from {summary.get('n_gcps')} GCPs, residual RMSE {rmse_s} px, "
+            f"mean shift {_fmt_shift(summary.get('shift_px'))} px -> {summary.get('output')}"
+            f" (report: {summary.get('report')})")
+
+
+@click.command("coregister")
+@click.argument("moving", type=click.Path(dir_okay=True, path_type=str))
+@click.argument("reference", type=click.Path(dir_okay=True, path_type=str))
+@click.option("-o", "--output", required=True, type=click.Path(path_type=str), help="Aligned raster (on the reference grid).")
+@click.option("--moving-band", type=int, default=None, help="Moving band to match (1-based; default 1).")
+@click.option("--reference-band", type=int, default=None, help="Reference band to match (1-based; default 1).")
+@click.option("--moving-rgb", is_flag=True, default=None, help="Match the moving RGB composite (bands 1-3).")
+@click.option("--reference-rgb", is_flag=True, default=None, help="Match the reference RGB composite (bands 1-3).")
+@click.option("--moving-modality", type=click.Choice(_MODALITIES), default=None, help="Moving modality (default auto: guessed).")
+@click.option("--reference-modality", type=click.Choice(_MODALITIES), default=None, help="Reference modality (default auto).")
+@click.option("--matcher", type=click.Choice(["auto", "ufm", "classical", "sift", "orb", "akaze"]), default=None,
+              help="Tile matcher (default auto).")
+@click.option("--weights", default=None, help="UFM weights: a registered name or a file path.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Device for learned matchers.")
+@click.option("--transform", type=click.Choice(["auto", "shift", "affine", "poly2", "poly3", "tps"]), default=None,
+              help="Transform model (default auto: cross-validated choice).")
+@click.option("--fallback", type=click.Choice(["none", "shift"]), default=None,
+              help="With too few GCPs for the model: fail (none, default) or fit a shift.")
+@click.option("--work-resolution", type=float, default=None, help="Work-grid pixel size in reference CRS units "
+              "(default: the coarser of the two rasters).")
+@click.option("--max-shift", type=float, default=None, help="Largest displacement searched, in work pixels.")
+@click.option("--tile-size", type=int, default=None, help="Tile size in work pixels (default 512).")
+@click.option("--tile-overlap", type=int, default=None, help="Tile overlap in work pixels (default 0).")
+@click.option("--max-tiles", type=int, default=None, help="At most this many tiles, spread evenly (default 64).")
+@click.option("--min-valid", type=float, default=None, help="Fraction of valid pixels a tile needs (default 0.5).")
+@click.option("--workers", type=int, default=None, help="Processes matching tiles in parallel (default 1).")
+@output_options
+@click.option("--report", "report_path", type=click.Path(path_type=str), default=None,
+              help="JSON report (default: OUTPUT stem + .report.json).")
+@click.option("--points", type=click.Path(path_type=str), default=None, help="QGIS georeferencer .points file.")
+@click.option("--gcps", "gcps_path", type=click.Path(path_type=str), default=None, help="GCPs as .gpkg or .geojson.")
+@click.option("--gcp-csv", type=click.Path(path_type=str), default=None, help="GCP table as CSV.")
+@click.option("--vrt", type=click.Path(path_type=str), default=None, help="VRT of the moving raster with the GCPs.")
+@verbosity_options
+@progress_option
+def coregister(moving, reference, output, moving_band, reference_band, moving_rgb, reference_rgb, moving_modality,
+               reference_modality, matcher, weights, device, transform, fallback, work_resolution, max_shift,
+               tile_size, tile_overlap, max_tiles, min_valid, workers, overwrite, json_summary, creation_options,
+               output_format, resampling, no_resample, report_path, points, gcps_path, gcp_csv, vrt, verbose, quiet,
+               progress):
+    """Co-register MOVING onto REFERENCE and write the aligned raster to OUTPUT.
+
+    \b
+    Exit codes: 0 aligned, 1 co-registration failed, 2 bad usage or input, 130 interrupted.
+    """
+    co = parse_creation_options(creation_options)
+    overrides = dict(
+        moving_band=moving_band, reference_band=reference_band, moving_rgb=moving_rgb, reference_rgb=reference_rgb,
+        moving_modality=moving_modality, reference_modality=reference_modality, matcher=matcher, weights=weights,
+        device=device, transform=transform, fallback=fallback, work_resolution=work_resolution, max_shift=max_shift,
+        tile_size=tile_size, tile_overlap=tile_overlap, max_tiles=max_tiles, min_valid=min_valid, workers=workers,
+        overwrite=overwrite, resampling=resampling, no_resample=no_resample,
+        creation_options=co or None, report=report_path, points=points, gcps=gcps_path, gcp_csv=gcp_csv, vrt=vrt,
+    )
+    if output_format:
+        overrides["format"] = "COG" if output_format.upper() == "COG" else "GTiff"
+
+    def body(reporter):
+        from ..api import coregister as api_coregister
+
+        return api_coregister(moving, reference, output=output, progress=reporter, **overrides)
+
+    def done(result):
+        s = result.summary()
+        print_summary(s, json_summary, quiet, human_summary(s))
+
+    run_command(body, progress=progress, verbose=verbose, quiet=quiet, json_summary=json_summary, on_success=done)

@@ -1,0 +1,85 @@
+"""``ufm-coreg evaluate``: score matchers on the evaluation pair sets (MMA, homography AUC, RMSE, FPS)."""
+from __future__ import annotations
+
+import logging
+import sys
+
+import click
+
+from ..errors import UfmError
+
+
+@click.command("evaluate")
+@click.option("--set", "set_name", type=click.Choice(["srif-product", "srif-published", "same-grid", "all"]),
+              default="srif-product", show_default=True, help="Evaluation pair set.")
+@click.option("--matchers", default="ufm,classical,sift,orb,akaze", show_default=True,
+              help="Comma-separated matcher names (ufm, classical, sift, orb, akaze).")
+@click.option("--weights", default=None, help="UFM weights name or path (default: the shipped default weights).")
+@click.option("--device", default="auto", show_default=True, help="auto|cpu|cuda for UFM.")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for results.json, results.md and mma_*.png.")
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N pairs per category.")
+@click.option("--rotation-search", is_flag=True, help="Also match image1 rotated by 90/180/270° and keep the best.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic warps.")
+@click.option("--data", "data_root", default=None, type=click.Path(file_okay=False, exists=True),
+              help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")
+@click.option("--no-plots", is_flag=True, help="Skip the MMA-curve PNGs.")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+def evaluate(set_name, matchers, weights, device, out_dir, limit, rotation_search, seed, data_root, no_plots, verbose):
+    """Evaluate matchers on pairs with known ground truth and write results.json, results.md and
+    MMA-curve plots into OUT; the markdown table is printed.
+
+    \b
+    ufm-coreg evaluate --set srif-product --matchers classical,sift --out eval_out --limit 5
+    """
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(verbose, 2)],
+                        format="%(levelname)s %(name)s: %(message)s")
+    from ..datasets import data_root as find_root
+    from ..eval.matchers import build_matcher
+    from ..eval.pairs import make_pair_set
+    from ..eval.report import write_results
+    from ..eval.runner import evaluate as run_evaluation
+
+    try:
+        root = data_root or find_root()
+        if root is None:
+            raise UfmError("shared data folder not found; pass --data DIR or set UFM_COREG_DATA")
+        names = [n.strip().lower() for n in matchers.split(",") if n.strip()]
+        if not names:
+            raise UfmError("no matcher named; pass --matchers, e.g. --matchers classical,sift")
+        built = {}
+        for name in names:
+            try:
+                built[name] = build_matcher(name, weights=weights, device=device)
+            except (UfmError, ImportError, OSError) as exc:
+                if name != "ufm":
+                    raise
+                click.echo(f"skipping ufm: {exc}", err=True)
+        if not built:
+            raise UfmError("no matcher could be built; name at least one of classical, sift, orb, akaze")
+        specs = make_pair_set(set_name, root=root, limit=limit, seed=seed)
+        if not specs:
+            raise UfmError(f"no evaluation pairs found for --set {set_name} under {root}; check --data")
+        click.echo(f"evaluating {', '.join(built)} on {len(specs)} pairs ({set_name})", err=True)
+        results = run_evaluation(built, specs, rotation_search=rotation_search)
+        results["config"].update({"set": set_name, "limit": limit, "seed": seed,
+                                  "command": _command_line(set_name, names, weights, limit, rotation_search, seed)})
+        written = write_results(results, out_dir, plots=not no_plots)
+    except UfmError as exc:
+        click.echo(f"ufm-coreg: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    click.echo(written["markdown"].read_text())
+    click.echo("wrote " + ", ".join(str(p) for p in written.values()), err=True)
+
+
+def _command_line(set_name, names, weights, limit, rotation_search, seed) -> str:
+    parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
+    if weights:
+        parts.append(f"--weights {weights}")
+    if limit:
+        parts.append(f"--limit {limit}")
+    if rotation_search:
+        parts.append("--rotation-search")
+    if seed:
+        parts.append(f"--seed {seed}")
+    return " ".join(parts) + " --out OUT"

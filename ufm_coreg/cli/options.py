@@ -1,0 +1,222 @@
+"""Options and habits shared by every command: verbosity, progress, ``--co``, ``--json``, the error edge.
+
+The error edge (:func:`run_command`) is where library exceptions become exit codes: a
+:class:`~ufm_coreg.errors.UfmError` prints ``ufm-coreg: error: <message>`` (one line, a traceback
+only with ``-v``) and exits with its ``exit_code`` (1 failed, 2 bad input, 130 cancelled);
+``KeyboardInterrupt`` exits 130. With ``--progress json`` the error is also a JSON line on stderr;
+with ``--json`` a summary object (``status`` = ``failed``/``cancelled``) is printed on stdout.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import traceback
+from typing import Callable
+
+import click
+
+__all__ = [
+    "verbosity_options",
+    "output_options",
+    "progress_option",
+    "parse_creation_options",
+    "TqdmReporter",
+    "StderrReporter",
+    "make_reporter",
+    "setup_logging",
+    "run_command",
+    "print_summary",
+]
+
+
+def verbosity_options(f):
+    f = click.option("-q", "--quiet", count=True, help="Less output (warnings hidden with -q, errors only).")(f)
+    f = click.option("-v", "--verbose", count=True, help="More output (-v info, -vv debug and tracebacks).")(f)
+    return f
+
+
+def progress_option(f):
+    return click.option(
+        "--progress",
+        type=click.Choice(["bar", "json", "none"]),
+        default=None,
+        help="Progress on stderr: a bar (default when stderr is a terminal), JSON lines (for programs such "
+        "as the QGIS plugin) or none (default otherwise).",
+    )(f)
+
+
+def output_options(f):
+    f = click.option("--overwrite", is_flag=True, default=None, help="Replace existing output files.")(f)
+    f = click.option("--json", "json_summary", is_flag=True, help="Print a JSON summary on stdout.")(f)
+    f = click.option(
+        "--co", "creation_options", multiple=True, metavar="KEY=VAL",
+        help="GDAL creation option for the output raster (repeatable), e.g. --co COMPRESS=ZSTD.",
+    )(f)
+    f = click.option("--of", "output_format", type=click.Choice(["COG", "GTiff"], case_sensitive=False),
+                     default=None, help="Output raster format (default COG).")(f)
+    f = click.option("--resampling", type=click.Choice(["nearest", "bilinear", "cubic", "lanczos"]),
+                     default=None, help="Resampling of the output raster (default cubic).")(f)
+    f = click.option("--no-resample", is_flag=True, default=None,
+                     help="Shift/affine only: keep the original pixels and write a corrected geotransform.")(f)
+    return f
+
+
+def parse_creation_options(values) -> dict:
+    """``("COMPRESS=ZSTD", "BLOCKSIZE=256")`` -> ``{"COMPRESS": "ZSTD", "BLOCKSIZE": "256"}``."""
+    out = {}
+    for v in values or ():
+        if "=" not in v or not v.split("=", 1)[0].strip():
+            raise click.BadParameter(f"{v!r} is not KEY=VAL (e.g. --co COMPRESS=DEFLATE)", param_hint="--co")
+        k, val = v.split("=", 1)
+        out[k.strip().upper()] = val.strip()
+    return out
+
+
+def setup_logging(verbose: int, quiet: int) -> None:
+    level = logging.WARNING
+    if verbose >= 2:
+        level = logging.DEBUG
+    elif verbose == 1:
+        level = logging.INFO
+    elif quiet:
+        level = logging.ERROR
+    root = logging.getLogger("ufm_coreg")
+    root.setLevel(level)
+    if not any(getattr(h, "_ufm_cli", False) for h in root.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("ufm-coreg: %(levelname)s: %(message)s"))
+        h._ufm_cli = True
+        root.addHandler(h)
+    for h in root.handlers:
+        if getattr(h, "_ufm_cli", False):
+            h.setLevel(level)
+    # warnings reach the user through the reporter; keep the library logger from repeating them
+    root.propagate = False
+
+
+class StderrReporter:
+    """Reports warnings (and info with -v) as lines on stderr; no progress."""
+
+    def __init__(self, verbose: int = 0, quiet: int = 0):
+        self.verbose, self.quiet = verbose, quiet
+
+    def progress(self, fraction, message=None):
+        pass
+
+    def info(self, message):
+        if self.verbose:
+            click.echo(f"ufm-coreg: {message}", err=True)
+
+    def warning(self, message):
+        if not self.quiet:
+            click.echo(f"ufm-coreg: warning: {message}", err=True)
+
+    def is_cancelled(self):
+        return False
+
+    def close(self):
+        pass
+
+
+class TqdmReporter(StderrReporter):
+    """A tqdm progress bar on stderr (0-100 %); messages are written above the bar."""
+
+    def __init__(self, verbose: int = 0, quiet: int = 0, desc: str = "ufm-coreg"):
+        super().__init__(verbose, quiet)
+        from tqdm import tqdm
+
+        self._tqdm = tqdm
+        self.bar = tqdm(total=100, file=sys.stderr, desc=desc, unit="%", leave=False, dynamic_ncols=True,
+                        bar_format="{desc}: {percentage:3.0f}%|{bar}| {postfix}")
+        self._last = 0.0
+
+    def progress(self, fraction, message=None):
+        pct = max(self._last, min(100.0, 100.0 * float(fraction)))
+        self.bar.n = round(pct, 1)
+        self._last = pct
+        if message:
+            self.bar.set_postfix_str(message, refresh=False)
+        self.bar.refresh()
+
+    def info(self, message):
+        if self.verbose:
+            self._tqdm.write(f"ufm-coreg: {message}", file=sys.stderr)
+
+    def warning(self, message):
+        if not self.quiet:
+            self._tqdm.write(f"ufm-coreg: warning: {message}", file=sys.stderr)
+
+    def close(self):
+        self.bar.close()
+
+
+class _JsonReporter:
+    def __init__(self):
+        from ..progress import JsonLinesReporter
+
+        self.inner = JsonLinesReporter(sys.stderr)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def error(self, message: str, exit_code: int) -> None:
+        self.inner._emit({"event": "error", "message": message, "exit_code": exit_code})
+
+    def close(self):
+        pass
+
+
+def make_reporter(mode: str | None, verbose: int = 0, quiet: int = 0):
+    """``bar`` | ``json`` | ``none`` (None: a bar when stderr is a terminal and not ``-q``, else none)."""
+    if mode is None:
+        mode = "bar" if (sys.stderr.isatty() and not quiet) else "none"
+    if mode == "json":
+        return _JsonReporter()
+    if mode == "bar":
+        return TqdmReporter(verbose, quiet)
+    return StderrReporter(verbose, quiet)
+
+
+def _failure_summary(status: str, message: str, exit_code: int) -> dict:
+    return {"status": status, "output": None, "report": None, "transform": None, "n_gcps": 0, "rmse_px": None,
+            "shift_px": None, "verdict": None, "error": message, "exit_code": exit_code}
+
+
+def run_command(body: Callable[[object], object], *, progress: str | None, verbose: int, quiet: int,
+                json_summary: bool, on_success: Callable[[object], None]) -> None:
+    """Run ``body(reporter)`` at the error edge; ``on_success(result)`` prints the result."""
+    from ..errors import UfmError
+
+    setup_logging(verbose, quiet)
+    reporter = make_reporter(progress, verbose, quiet)
+    code, message, status = 0, None, None
+    try:
+        result = body(reporter)
+    except UfmError as exc:
+        code, message = exc.exit_code, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        status = "cancelled" if code == 130 else "failed"
+        tb = traceback.format_exc() if verbose >= 1 else None
+    except KeyboardInterrupt:
+        code, message, status, tb = 130, "interrupted; no output was written", "cancelled", None
+    finally:
+        reporter.close()
+    if code:
+        if tb:
+            click.echo(tb, err=True, nl=False)
+        click.echo(f"ufm-coreg: error: {message}", err=True)
+        if isinstance(reporter, _JsonReporter):
+            reporter.error(message, code)
+        if json_summary:
+            click.echo(json.dumps(_failure_summary(status, message, code)))
+        sys.exit(code)
+    on_success(result)
+
+
+def print_summary(summary: dict, json_summary: bool, quiet: int, human: str) -> None:
+    if json_summary:
+        from ..geo.report import to_jsonable
+
+        click.echo(json.dumps(to_jsonable(summary)))
+    elif not quiet:
+        click.echo(human)

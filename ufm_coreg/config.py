@@ -1,0 +1,329 @@
+"""Run configuration: one frozen dataclass per component and one merge point.
+
+``CoregConfig`` groups the sections ``input``, ``tiling``, ``matching``, ``filter``, ``fit`` and
+``output``. Every front end (CLI, QGIS, Python) builds one with :meth:`CoregConfig.from_dict` or
+:meth:`CoregConfig.replace`; both accept nested sections (``{"tiling": {"tile_size": 256}}``) or flat
+keys (``tile_size=256``: every field name is unique across sections). An unknown key raises
+:class:`~ufm_coreg.errors.ConfigError` naming the closest valid key.
+
+The ``filter`` section is passed to :func:`ufm_coreg.geo.filtering.filter_gcps` as its
+``FilterConfig``; its fields are whatever that class defines (checked when the config is built).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping
+
+from .errors import ConfigError
+
+__all__ = [
+    "InputConfig",
+    "TilingConfig",
+    "MatchingConfig",
+    "FitConfig",
+    "OutputConfig",
+    "CoregConfig",
+    "MATCHERS",
+    "TRANSFORMS",
+    "RESAMPLINGS",
+    "OUTPUT_FORMATS",
+]
+
+MATCHERS = ("auto", "ufm", "classical", "sift", "orb", "akaze")
+TRANSFORMS = ("auto", "shift", "affine", "poly2", "poly3", "tps")
+RESAMPLINGS = ("nearest", "bilinear", "cubic", "lanczos")
+OUTPUT_FORMATS = ("COG", "GTiff")
+FALLBACKS = ("none", "shift")
+
+
+def _check_choice(name: str, value, choices) -> None:
+    if value not in choices:
+        raise ConfigError(f"{name} must be one of {', '.join(map(str, choices))}, got {value!r}")
+
+
+def _check_positive(name: str, value, allow_none: bool = False, integer: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and value > 0
+    if integer:
+        ok = ok and float(value).is_integer()
+    if not ok:
+        kind = "a positive integer" if integer else "a positive number"
+        raise ConfigError(f"{name} must be {kind}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """How each raster is read.
+
+    Bands are 1-based; ``*_rgb`` uses bands 1-3 as a composite (averaged to one band by the matcher's
+    normalisation) instead of ``*_band``. Modalities are names from :mod:`ufm_coreg.modalities` or
+    ``"auto"`` (guessed; the guess and its reason go to the report). ``work_resolution`` is the
+    work-grid pixel size in reference CRS units (default: the coarser of the two rasters).
+    ``gdal_cache_mb`` bounds GDAL's block cache so that memory does not grow with the scene.
+    """
+
+    moving_band: int = 1
+    reference_band: int = 1
+    moving_rgb: bool = False
+    reference_rgb: bool = False
+    moving_modality: str = "auto"
+    reference_modality: str = "auto"
+    work_resolution: float | None = None
+    gdal_cache_mb: int = 64
+
+    def __post_init__(self):
+        _check_positive("moving_band", self.moving_band, integer=True)
+        _check_positive("reference_band", self.reference_band, integer=True)
+        _check_positive("work_resolution", self.work_resolution, allow_none=True)
+        _check_positive("gdal_cache_mb", self.gdal_cache_mb, integer=True)
+        from .modalities import get_modality
+
+        for key in ("moving_modality", "reference_modality"):
+            value = getattr(self, key)
+            if value != "auto":
+                get_modality(value)
+
+
+@dataclass(frozen=True)
+class TilingConfig:
+    """Tiles laid over the overlap on the work grid (sizes in work pixels).
+
+    ``min_valid``: the fraction of a tile that must be valid in both rasters for it to be matched;
+    ``max_tiles``: at most this many tiles, picked spread evenly over the overlap;
+    ``batch_size``: tiles handed to the executor at once (progress and cancellation between batches).
+    """
+
+    tile_size: int = 512
+    tile_overlap: int = 0
+    max_tiles: int = 64
+    min_valid: float = 0.5
+    batch_size: int = 8
+    workers: int = 1
+
+    def __post_init__(self):
+        _check_positive("tile_size", self.tile_size, integer=True)
+        if self.tile_size < 32:
+            raise ConfigError(f"tile_size must be at least 32 work pixels, got {self.tile_size}")
+        if not (isinstance(self.tile_overlap, int) and 0 <= self.tile_overlap < self.tile_size):
+            raise ConfigError(
+                f"tile_overlap must be an integer in [0, tile_size), got {self.tile_overlap!r}"
+            )
+        _check_positive("max_tiles", self.max_tiles, integer=True)
+        _check_positive("batch_size", self.batch_size, integer=True)
+        _check_positive("workers", self.workers, integer=True)
+        if not (isinstance(self.min_valid, (int, float)) and 0.0 < self.min_valid <= 1.0):
+            raise ConfigError(f"min_valid must be a fraction in (0, 1], got {self.min_valid!r}")
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Which matcher runs on every tile (``auto`` asks the matcher registry) and its options.
+
+    ``matcher`` is a registry name or, from Python, a matcher object (picklable for process pools).
+    ``max_shift`` (work px) is passed to matchers that search a bounded displacement.
+    """
+
+    matcher: Any = "auto"
+    weights: str | None = None
+    device: str = "auto"
+    max_shift: float | None = None
+    matcher_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if isinstance(self.matcher, str):
+            _check_choice("matcher", self.matcher, MATCHERS)
+        elif not callable(getattr(self.matcher, "match", None)):
+            raise ConfigError(f"matcher must be a name ({', '.join(MATCHERS)}) or an object with a match method")
+        _check_positive("max_shift", self.max_shift, allow_none=True)
+        _check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        if not isinstance(self.matcher_options, Mapping):
+            raise ConfigError(f"matcher_options must be a mapping, got {self.matcher_options!r}")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """The transform: a kind or ``auto`` (cross-validated choice among ``candidates``).
+
+    ``fallback="shift"``: when too few GCPs survive for the chosen kind, fit a shift instead of failing.
+    ``reject_k``: the final pass drops GCPs whose residual exceeds ``reject_k`` robust sigmas.
+    ``min_gcps``: fewer good GCPs than this is a failure (unless the shift fallback applies).
+    """
+
+    transform: str = "auto"
+    candidates: tuple = ("shift", "affine", "poly2", "poly3", "tps")
+    fallback: str = "none"
+    reject_k: float = 3.0
+    min_gcps: int = 3
+
+    def __post_init__(self):
+        _check_choice("transform", self.transform, TRANSFORMS)
+        _check_choice("fallback", self.fallback, FALLBACKS)
+        cands = tuple(self.candidates)
+        object.__setattr__(self, "candidates", cands)
+        for c in cands:
+            _check_choice("candidates", c, TRANSFORMS[1:])
+        if not cands:
+            raise ConfigError("candidates must name at least one transform kind")
+        _check_positive("reject_k", self.reject_k)
+        _check_positive("min_gcps", self.min_gcps, integer=True)
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """What is written. Paths of side outputs are optional; ``report="auto"`` means OUTPUT stem +
+    ``.report.json`` when an output raster is written (and no report otherwise).
+
+    The aligned raster is on the reference grid (reference CRS, pixel size, alignment and extent).
+    ``no_resample`` (shift/affine only): the moving pixels unchanged with a corrected geotransform.
+    """
+
+    format: str = "COG"
+    creation_options: Mapping[str, str] = field(default_factory=dict)
+    resampling: str = "cubic"
+    no_resample: bool = False
+    report: str | None = "auto"
+    points: str | None = None
+    gcps: str | None = None
+    gcp_csv: str | None = None
+    vrt: str | None = None
+    overwrite: bool = False
+    block_size: int = 512
+
+    def __post_init__(self):
+        _check_choice("format", self.format, OUTPUT_FORMATS)
+        _check_choice("resampling", self.resampling, RESAMPLINGS)
+        _check_positive("block_size", self.block_size, integer=True)
+        if self.block_size % 16:
+            raise ConfigError(f"block_size must be a multiple of 16, got {self.block_size}")
+        if not isinstance(self.creation_options, Mapping):
+            raise ConfigError(f"creation_options must be a mapping, got {self.creation_options!r}")
+
+
+def _filter_config_cls():
+    from .geo.filtering import FilterConfig
+
+    return FilterConfig
+
+
+_SECTIONS = {
+    "input": InputConfig,
+    "tiling": TilingConfig,
+    "matching": MatchingConfig,
+    "filter": None,  # ufm_coreg.geo.filtering.FilterConfig, imported on use
+    "fit": FitConfig,
+    "output": OutputConfig,
+}
+
+
+def _section_cls(name: str):
+    cls = _SECTIONS[name]
+    return _filter_config_cls() if cls is None else cls
+
+
+def _field_names(cls) -> list[str]:
+    return [f.name for f in fields(cls)]
+
+
+def _flat_index() -> dict[str, str]:
+    """Flat key -> section name (field names are unique across sections)."""
+    index: dict[str, str] = {}
+    for section in _SECTIONS:
+        for name in _field_names(_section_cls(section)):
+            index.setdefault(name, section)
+    return index
+
+
+def _unknown(key: str, valid: list[str], where: str) -> ConfigError:
+    close = difflib.get_close_matches(key, valid, n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(sorted(valid))}"
+    return ConfigError(f"unknown configuration key {key!r} in {where}{hint}")
+
+
+def _build(cls, values: Mapping[str, Any], where: str):
+    valid = _field_names(cls)
+    for key in values:
+        if key not in valid:
+            raise _unknown(key, valid, where)
+    try:
+        return cls(**values)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"invalid value in {where}: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class CoregConfig:
+    """Everything one co-registration run needs besides the file paths."""
+
+    input: InputConfig = field(default_factory=InputConfig)
+    tiling: TilingConfig = field(default_factory=TilingConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    filter: Any = None
+    fit: FitConfig = field(default_factory=FitConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self):
+        if self.filter is None:
+            object.__setattr__(self, "filter", _filter_config_cls()())
+
+    # -- the one merge point -------------------------------------------------------------------
+    def replace(self, overrides: Mapping[str, Any] | None = None, **kw) -> "CoregConfig":
+        """A copy with ``overrides`` applied (nested sections or flat keys; ``None`` values are
+        ignored so that front ends can pass unset options straight through)."""
+        merged: dict[str, Any] = dict(overrides or {})
+        merged.update(kw)
+        per_section: dict[str, dict] = {s: {} for s in _SECTIONS}
+        index = _flat_index()
+        for key, value in merged.items():
+            if key in _SECTIONS:
+                if value is None:
+                    continue
+                if dataclasses.is_dataclass(value) and isinstance(value, _section_cls(key)):
+                    value = {f.name: getattr(value, f.name) for f in fields(value)}
+                if not isinstance(value, Mapping):
+                    raise ConfigError(f"configuration section {key!r} must be a mapping, got {value!r}")
+                valid = _field_names(_section_cls(key))
+                for k, v in value.items():
+                    if k not in valid:
+                        raise _unknown(k, valid, f"section {key!r}")
+                    per_section[key][k] = v
+            elif key in index:
+                if value is not None:
+                    per_section[index[key]][key] = value
+            else:
+                raise _unknown(key, list(index) + list(_SECTIONS), "the configuration")
+        new = {}
+        for section, values in per_section.items():
+            current = getattr(self, section)
+            if values:
+                base = {f.name: getattr(current, f.name) for f in fields(current)}
+                base.update(values)
+                new[section] = _build(_section_cls(section), base, f"section {section!r}")
+            else:
+                new[section] = current
+        return CoregConfig(**new)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None = None, **kw) -> "CoregConfig":
+        """Defaults updated by ``d`` (nested or flat) and keyword overrides."""
+        return cls().replace(d, **kw)
+
+    def to_dict(self) -> dict:
+        """Nested plain dict (JSON-serialisable), the inverse of :meth:`from_dict`."""
+        out = {}
+        for section in _SECTIONS:
+            obj = getattr(self, section)
+            vals = {}
+            for f in fields(obj):
+                v = getattr(obj, f.name)
+                if isinstance(v, Mapping):
+                    v = dict(v)
+                elif isinstance(v, tuple):
+                    v = list(v)
+                vals[f.name] = v
+            out[section] = vals
+        return out

@@ -1,0 +1,65 @@
+"""Build the matchers the evaluation compares, by name.
+
+``sift``, ``orb``, ``akaze``: :mod:`ufm_coreg.matching.opencv`; ``classical``: the engine's matcher
+(:class:`ufm_coreg.matching.classical.ClassicalMatcher`) with a search range wide enough for the
+evaluation sets (``max_shift`` 64 px: the product regime leaves up to 30 px of shift plus the
+displacement of a 5° rotation at the image edges); ``ufm``: the learned matcher, through the matcher
+registry when it exists.
+"""
+from __future__ import annotations
+
+import logging
+
+from ..errors import ConfigError, UfmError
+
+__all__ = ["MATCHER_NAMES", "build_matcher"]
+
+log = logging.getLogger(__name__)
+
+MATCHER_NAMES = ("ufm", "classical", "sift", "orb", "akaze")
+
+
+def build_matcher(name: str, weights: str | None = None, device: str = "auto", classical_max_shift: float = 64.0):
+    """Return a matcher instance for ``name``.
+
+    Raises :class:`~ufm_coreg.errors.ConfigError` for an unknown name and lets the UFM loader's
+    :class:`~ufm_coreg.errors.WeightsError` through (the CLI turns it into a skip with a reason).
+    """
+    key = name.strip().lower()
+    if key == "sift":
+        from ..matching.opencv import SiftMatcher
+
+        return SiftMatcher()
+    if key == "orb":
+        from ..matching.opencv import OrbMatcher
+
+        return OrbMatcher()
+    if key == "akaze":
+        from ..matching.opencv import AkazeMatcher
+
+        return AkazeMatcher()
+    if key == "classical":
+        from ..matching.classical import ClassicalMatcher
+
+        return ClassicalMatcher(max_shift=classical_max_shift)
+    if key == "ufm":
+        return _build_ufm(weights, device)
+    raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES)}")
+
+
+def _build_ufm(weights: str | None, device: str):
+    weights = weights or "default"
+    try:
+        from ..matching.registry import get_matcher
+    except ImportError:
+        get_matcher = None
+    if get_matcher is not None:
+        try:
+            return get_matcher("ufm", weights=weights, device=device)
+        except TypeError:  # a registry without these keywords
+            pass
+    try:
+        from ..matching.ufm import Matcher
+    except ImportError as exc:
+        raise UfmError(f"the UFM matcher is not available ({exc}); evaluate the other matchers") from exc
+    return Matcher(weights=weights, device=device)

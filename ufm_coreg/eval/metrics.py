@@ -1,0 +1,206 @@
+"""Pair-level matching metrics: MMA, corner error, homography AUC, H/V/HV RMSE, robust homography fit.
+
+Conventions (DESIGN.md): keypoints are (N, 2) arrays of (x = column, y = row), 0-based, the centre of
+the top-left pixel is (0, 0). ``H_gt`` is a 3×3 homography mapping image0 pixels to image1 pixels, so
+the reprojection error of a match is ``H_gt(kpts0) - kpts1`` in image1 pixels.
+
+These functions are pure numpy (OpenCV only in :func:`estimate_homography`) so that training can call
+them for validation without loading anything heavy.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Iterable, Sequence
+
+import numpy as np
+
+__all__ = [
+    "apply_homography",
+    "reprojection_errors",
+    "mma",
+    "corner_error",
+    "homography_auc",
+    "hv_rmse",
+    "estimate_homography",
+    "image_corners",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MMA_THRESHOLDS = tuple(range(1, 11))
+
+
+def _as_points(kpts) -> np.ndarray:
+    return np.asarray(kpts, dtype=np.float64).reshape(-1, 2)
+
+
+def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Map (N, 2) points with a 3×3 homography (projective division included)."""
+    pts = _as_points(pts)
+    H = np.asarray(H, dtype=np.float64).reshape(3, 3)
+    ph = np.c_[pts, np.ones(len(pts))] @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return ph[:, :2] / ph[:, 2:3]
+
+
+def image_corners(shape: Sequence[int]) -> np.ndarray:
+    """The four corner pixel centres (x, y) of an image of shape ``(h, w, ...)``:
+    (0, 0), (w-1, 0), (w-1, h-1), (0, h-1)."""
+    h, w = int(shape[0]), int(shape[1])
+    return np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
+
+
+def reprojection_errors(kpts0, kpts1, H_gt) -> np.ndarray:
+    """Signed errors (dx, dy) = H_gt(kpts0) - kpts1, (N, 2) in image1 pixels."""
+    k0, k1 = _as_points(kpts0), _as_points(kpts1)
+    if len(k0) != len(k1):
+        raise ValueError(f"kpts0 and kpts1 differ in length ({len(k0)} vs {len(k1)})")
+    return apply_homography(H_gt, k0) - k1
+
+
+def mma(kpts0, kpts1, H_gt, thresholds: Iterable[float] = DEFAULT_MMA_THRESHOLDS) -> np.ndarray:
+    """Mean matching accuracy: for each threshold t, the fraction of the putative matches whose
+    reprojection distance ``|H_gt(kpts0) - kpts1|`` is <= t pixels. No matches gives zeros.
+
+    Returns a float64 array with one value per threshold, in [0, 1].
+    """
+    thr = np.asarray(list(thresholds), dtype=np.float64)
+    k0 = _as_points(kpts0)
+    if len(k0) == 0:
+        return np.zeros(len(thr))
+    d = np.linalg.norm(reprojection_errors(k0, kpts1, H_gt), axis=1)
+    d = np.where(np.isfinite(d), d, np.inf)
+    return (d[:, None] <= thr[None, :]).mean(axis=0)
+
+
+def corner_error(H_est, H_gt, shape0: Sequence[int]) -> float:
+    """Mean distance (image1 px) between the four image0 corners mapped by ``H_est`` and by ``H_gt``.
+
+    ``shape0`` is image0's ``(h, w)``; the corners are the corner pixel centres. ``H_est`` None (no
+    estimate) or degenerate gives ``inf``.
+    """
+    if H_est is None:
+        return float("inf")
+    c = image_corners(shape0)
+    d = np.linalg.norm(apply_homography(H_est, c) - apply_homography(H_gt, c), axis=1)
+    if not np.all(np.isfinite(d)):
+        return float("inf")
+    return float(d.mean())
+
+
+def homography_auc(errors, thresholds: Sequence[float] = (3, 5, 10)) -> list[float]:
+    """Area under the cumulative corner-error curve up to each threshold, normalised by the threshold,
+    in PERCENT (0-100). SuperGlue / LoFTR convention (``pose_auc`` / ``error_auc``): the recall curve
+    starts at (0, 0), steps up by 1/N at each sorted error and is integrated with the trapezoid rule
+    up to t. Failed pairs should be passed as ``inf`` (NaN counts as inf). Empty input gives zeros.
+    """
+    e = np.asarray(list(errors), dtype=np.float64).reshape(-1)
+    if e.size == 0:
+        return [0.0 for _ in thresholds]
+    e = np.sort(np.where(np.isnan(e), np.inf, e))
+    recall = (np.arange(len(e)) + 1) / len(e)
+    e = np.r_[0.0, e]
+    recall = np.r_[0.0, recall]
+    out = []
+    for t in thresholds:
+        t = float(t)
+        last = int(np.searchsorted(e, t))
+        r = np.r_[recall[:last], recall[last - 1]]
+        x = np.r_[e[:last], t]
+        out.append(float(np.trapezoid(r, x=x) / t * 100.0))
+    return out
+
+
+def hv_rmse(kpts0, kpts1, H_gt, max_error: float = 1.0) -> tuple[float, float, float]:
+    """(H_rmse, V_rmse, HV_rmse) in pixels over the matches whose horizontal and vertical errors are
+    both below ``max_error`` (1 px in §4.5 of the UFM paper):
+    H = sqrt(mean dx²), V = sqrt(mean dy²), HV = sqrt(mean(dx² + dy²)). NaN when no match qualifies.
+    """
+    if len(_as_points(kpts0)) == 0:
+        return (float("nan"),) * 3
+    err = reprojection_errors(kpts0, kpts1, H_gt)
+    ok = np.all(np.isfinite(err), axis=1) & (np.abs(err[:, 0]) < max_error) & (np.abs(err[:, 1]) < max_error)
+    if not ok.any():
+        return (float("nan"),) * 3
+    dx2, dy2 = err[ok, 0] ** 2, err[ok, 1] ** 2
+    return float(np.sqrt(dx2.mean())), float(np.sqrt(dy2.mean())), float(np.sqrt((dx2 + dy2).mean()))
+
+
+_MIN_POINTS = {"homography": 4, "affine": 3, "similarity": 2}
+
+
+def _cv2_method(method: str):
+    import cv2
+
+    methods = {
+        "magsac": cv2.USAC_MAGSAC,
+        "ransac": cv2.RANSAC,
+        "usac": cv2.USAC_DEFAULT,
+        "lmeds": cv2.LMEDS,
+        "lsq": 0,
+    }
+    key = str(method).lower()
+    if key not in methods:
+        raise ValueError(f"unknown robust method {method!r}; use one of {', '.join(methods)}")
+    return methods[key]
+
+
+def estimate_homography(
+    kpts0,
+    kpts1,
+    method: str = "magsac",
+    threshold: float = 3.0,
+    model: str = "homography",
+    confidence: float = 0.9999,
+    max_iters: int = 10000,
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """Robustly fit image0 -> image1 with OpenCV.
+
+    ``model``: ``homography`` (≥ 4 matches), ``affine`` (≥ 3) or ``similarity`` (rotation + uniform
+    scale + shift, ≥ 2). ``method``: ``magsac`` (cv2.USAC_MAGSAC, default), ``ransac``, ``usac``,
+    ``lmeds`` or ``lsq`` (plain least squares). ``threshold``: inlier reprojection threshold in image1
+    pixels.
+
+    Returns ``(H, inliers)``: H a 3×3 float64 matrix (None when too few matches or the fit fails) and
+    a boolean (N,) inlier mask (all False on failure).
+    """
+    import cv2
+
+    if model not in _MIN_POINTS:
+        raise ValueError(f"unknown model {model!r}; use homography, affine or similarity")
+    k0 = _as_points(kpts0).astype(np.float32)
+    k1 = _as_points(kpts1).astype(np.float32)
+    n = len(k0)
+    fail = (None, np.zeros(n, dtype=bool))
+    if n < _MIN_POINTS[model] or len(k1) != n:
+        return fail
+    flag = _cv2_method(method)
+    try:
+        if model == "homography":
+            H, mask = cv2.findHomography(
+                k0, k1, flag, float(threshold), maxIters=int(max_iters), confidence=float(confidence)
+            )
+        else:
+            fn = cv2.estimateAffine2D if model == "affine" else cv2.estimateAffinePartial2D
+            if model == "similarity" and flag not in (0, cv2.RANSAC, cv2.LMEDS):
+                # estimateAffinePartial2D has no USAC variants: fall back to RANSAC
+                flag = cv2.RANSAC
+            if flag == 0:
+                # least squares: RANSAC with a threshold so large that every match is an inlier
+                flag, threshold = cv2.RANSAC, 1e9
+            A, mask = fn(
+                k0, k1, method=flag, ransacReprojThreshold=float(threshold),
+                maxIters=int(max_iters), confidence=float(confidence),
+            )
+            H = None if A is None else np.vstack([A, [0.0, 0.0, 1.0]])
+    except cv2.error as exc:  # degenerate configurations
+        log.debug("robust fit failed: %s", exc)
+        return fail
+    if H is None or mask is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return fail
+    H = np.asarray(H, dtype=np.float64)
+    H = H / H[2, 2]
+    inliers = mask.reshape(-1).astype(bool)
+    if method == "lsq":
+        inliers = np.ones(n, dtype=bool)
+    return H, inliers

@@ -1,0 +1,228 @@
+"""The tile task every executor runs: read two windows onto the work grid, match them.
+
+A :class:`TileTask` is small and picklable (raster paths, band choice, the work grid, the window,
+the matcher spec); :func:`run_tile_task` is a module-level function so a process pool or a Dask
+cluster can call it. Workers keep their matcher and open rasters between tasks (per process).
+
+The result holds only matches (moving-tile and reference-tile pixels, x = column, y = row, 0-based
+pixel centres of the tile) and a status, never pixels.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError, UfmError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MatcherSpec", "TileTask", "TileResult", "run_tile_task", "build_matcher", "close_cached_readers"]
+
+
+@dataclass(frozen=True)
+class MatcherSpec:
+    """How a worker builds its matcher: a registry name (already resolved from ``auto``), weights,
+    device and keyword options; or ``instance``, a ready matcher object (must be picklable for
+    process pools)."""
+
+    name: str
+    weights: str | None = None
+    device: str = "auto"
+    options: tuple = ()
+    instance: Any = None
+
+    def key(self):
+        return (self.name, self.weights, self.device, self.options, id(self.instance))
+
+
+@dataclass(frozen=True)
+class TileTask:
+    """Match one tile. ``moving``/``reference``: (path, bands tuple); ``grid``: the work
+    :class:`~ufm_coreg.geo.grid.GridSpec`; ``tile``: a :class:`~ufm_coreg.geo.tiling.Tile`."""
+
+    tile: Any
+    moving: tuple
+    reference: tuple
+    grid: Any
+    modalities: tuple
+    matcher: MatcherSpec
+    min_valid: float = 0.5
+    resampling: str = "bilinear"
+    gdal_cache_mb: int = 64
+
+
+@dataclass
+class TileResult:
+    """What a worker returns for one tile.
+
+    status: ``"matched"``, ``"no matches"``, ``"skipped: ..."`` or ``"failed: ..."``.
+    keypoints0: (N, 2) moving-tile pixels; keypoints1: (N, 2) reference-tile pixels; confidence (N,);
+    sigma2 (N,) or None. valid_fraction: measured on the full-resolution window (both rasters).
+    """
+
+    tile_id: int
+    status: str
+    valid_fraction: float
+    keypoints0: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    keypoints1: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    sigma2: np.ndarray | None = None
+    seconds_read: float = 0.0
+    seconds_match: float = 0.0
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def n_matches(self) -> int:
+        return int(len(self.keypoints0))
+
+    def match_result(self):
+        from ..matching.base import MatchResult
+
+        return MatchResult(self.keypoints0, self.keypoints1, self.confidence, self.sigma2, dict(self.extras))
+
+
+# --------------------------------------------------------------------------------------------------
+# per-process caches (matcher, open rasters)
+# --------------------------------------------------------------------------------------------------
+
+_MATCHERS: dict = {}
+_READERS: "OrderedDict[tuple, tuple]" = OrderedDict()
+_MAX_READERS = 4
+
+
+def build_matcher(name: str, weights: str | None = None, device: str = "auto", **options):
+    """A matcher by registry name (``ufm``, ``classical``, ``sift``, ``orb``, ``akaze``).
+
+    Uses :func:`ufm_coreg.matching.registry.get_matcher` when the registry exists; without it only
+    the classical and OpenCV matchers can be built.
+    """
+    try:
+        from ..matching.registry import get_matcher
+    except ImportError:
+        get_matcher = None
+    if get_matcher is not None:
+        return get_matcher(name, weights=weights, device=device, **options)
+    if name == "classical":
+        from ..matching.classical import ClassicalMatcher
+
+        return ClassicalMatcher(**options)
+    if name in ("sift", "orb", "akaze"):
+        from ..matching import opencv
+
+        cls = {"sift": opencv.SiftMatcher, "orb": opencv.OrbMatcher, "akaze": opencv.AkazeMatcher}[name]
+        return cls(**options)
+    raise ConfigError(f"matcher {name!r} is not available in this installation; use --matcher classical")
+
+
+def _matcher(spec: MatcherSpec):
+    if spec.instance is not None:
+        return spec.instance
+    key = spec.key()
+    m = _MATCHERS.get(key)
+    if m is None:
+        try:
+            m = build_matcher(spec.name, spec.weights, spec.device, **dict(spec.options))
+        except TypeError as exc:
+            raise ConfigError(f"invalid option for the {spec.name} matcher: {exc}") from exc
+        _MATCHERS.clear()  # one matcher per process at a time (models can be large)
+        _MATCHERS[key] = m
+    return m
+
+
+def _reader(path: str, grid, resampling: str):
+    import rasterio
+
+    from ..geo.raster import warped_vrt
+
+    key = (path, grid, resampling)
+    hit = _READERS.get(key)
+    if hit is not None:
+        _READERS.move_to_end(key)
+        return hit[1]
+    src = rasterio.open(path)
+    vrt = warped_vrt(src, grid, resampling)
+    _READERS[key] = (src, vrt)
+    while len(_READERS) > _MAX_READERS:
+        _, (s, v) = _READERS.popitem(last=False)
+        v.close()
+        s.close()
+    return vrt
+
+
+def close_cached_readers() -> None:
+    """Close the rasters this process keeps open between tasks."""
+    while _READERS:
+        _, (s, v) = _READERS.popitem()
+        try:
+            v.close()
+            s.close()
+        except Exception:  # pragma: no cover - closing never matters more than the result
+            pass
+
+
+# --------------------------------------------------------------------------------------------------
+# the task
+# --------------------------------------------------------------------------------------------------
+
+
+def read_tile_pair(task: TileTask):
+    """``(moving image, moving valid, reference image, reference valid)`` of the task's window."""
+    from ..geo.raster import BandSelection, read_on_grid
+
+    win = task.tile.window
+    out = []
+    for path, bands in (task.moving, task.reference):
+        vrt = _reader(path, task.grid, task.resampling)
+        img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win)
+        out += [img, valid]
+    return tuple(out)
+
+
+def run_tile_task(task: TileTask) -> TileResult:
+    """Read the tile of both rasters on the work grid and match moving -> reference.
+
+    Errors that are the user's to fix (:class:`~ufm_coreg.errors.UfmError`) and interruptions
+    propagate; any other exception marks the tile ``failed`` and is logged.
+    """
+    from ..geo.raster import gdal_env
+    from ..matching.base import drop_invalid
+
+    tid = task.tile.id
+    t0 = time.perf_counter()
+    with gdal_env(task.gdal_cache_mb):
+        mov, mov_valid, ref, ref_valid = read_tile_pair(task)
+    t1 = time.perf_counter()
+    both = mov_valid & ref_valid
+    frac = float(both.mean()) if both.size else 0.0
+    if frac < task.min_valid:
+        return TileResult(tid, f"skipped: {frac:.0%} valid, below min_valid {task.min_valid:.0%}", frac,
+                          seconds_read=t1 - t0)
+    matcher = _matcher(task.matcher)
+    try:
+        res = matcher.match(mov, ref, modalities=task.modalities, mask0=mov_valid, mask1=ref_valid)
+        res = drop_invalid(res, mov_valid, ref_valid)
+    except UfmError:
+        raise
+    except Exception as exc:  # a bad tile must not sink the whole scene
+        log.warning("tile %d: the matcher failed: %s", tid, exc, exc_info=log.isEnabledFor(logging.DEBUG))
+        return TileResult(tid, f"failed: {type(exc).__name__}: {exc}", frac, seconds_read=t1 - t0,
+                          seconds_match=time.perf_counter() - t1)
+    t2 = time.perf_counter()
+    extras = {k: v for k, v in (res.extras or {}).items() if isinstance(v, (int, float, str, bool, list))}
+    return TileResult(
+        tid,
+        "matched" if len(res) else "no matches",
+        frac,
+        res.keypoints0,
+        res.keypoints1,
+        res.confidence,
+        res.sigma2,
+        t1 - t0,
+        t2 - t1,
+        extras,
+    )

@@ -1,0 +1,257 @@
+"""Raster input: open and validate, choose bands, read windows onto the work grid with their masks.
+
+Every read is windowed: a :class:`~rasterio.vrt.WarpedVRT` puts a raster onto the work grid and only
+the asked window is warped and returned. Validity combines the dataset masks (internal or external
+mask bands, alpha), the nodata value and non-finite pixels (NaN/inf).
+
+Pixel convention of the arrays returned: row-major ``(H, W)`` or ``(H, W, C)``; pixel (0, 0) is the
+window's top-left pixel, whose centre has work-grid coordinates ``(col_off, row_off)``.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "RasterInfo",
+    "BandSelection",
+    "open_raster",
+    "select_bands",
+    "warped_vrt",
+    "read_on_grid",
+    "valid_mask",
+    "MIN_RASTER_SIZE",
+    "gdal_env",
+]
+
+#: the smallest raster side (pixels) that can be co-registered
+MIN_RASTER_SIZE = 16
+
+
+def gdal_env(cache_mb: int = 64, **options):
+    """A ``rasterio.Env`` with GDAL's block cache bounded to ``cache_mb`` MiB (rasterio passes the
+    GDAL_CACHEMAX value to ``GDALSetCacheMax64``, i.e. in bytes) and GeoTIFF masks kept internal."""
+    import rasterio
+
+    return rasterio.Env(GDAL_CACHEMAX=int(cache_mb) * 1024 * 1024, GDAL_TIFF_INTERNAL_MASK=True, **options)
+
+
+@dataclass(frozen=True)
+class RasterInfo:
+    """What the engine needs to know about one input raster (picklable, no open handle).
+
+    transform: the rasterio (corner-convention) geotransform as an ``Affine``; crs_wkt: WKT of the
+    CRS; nodata: the first band's nodata value or None; descriptions: one entry per band (or None).
+    """
+
+    path: str
+    role: str
+    driver: str
+    width: int
+    height: int
+    count: int
+    dtypes: tuple
+    nodata: float | None
+    crs_wkt: str
+    transform: object
+    descriptions: tuple
+    colorinterp: tuple
+    has_alpha: bool
+    mtime: float
+
+    @property
+    def name(self) -> str:
+        return Path(self.path).name
+
+    @property
+    def crs(self):
+        from rasterio.crs import CRS
+
+        return CRS.from_wkt(self.crs_wkt)
+
+    @property
+    def res(self) -> tuple[float, float]:
+        t = self.transform
+        return (float(np.hypot(t.a, t.d)), float(np.hypot(t.b, t.e)))
+
+    def summary(self) -> dict:
+        """JSON-serialisable description for the report."""
+        return {
+            "path": self.path,
+            "driver": self.driver,
+            "width": self.width,
+            "height": self.height,
+            "count": self.count,
+            "dtypes": list(self.dtypes),
+            "nodata": _json_nodata(self.nodata),
+            "crs": self.crs.to_string() if self.crs_wkt else None,
+            "transform": list(self.transform)[:6],
+            "res": list(self.res),
+            "descriptions": list(self.descriptions),
+        }
+
+
+def _json_nodata(v):
+    if v is None:
+        return None
+    v = float(v)
+    return v if np.isfinite(v) else str(v)
+
+
+@dataclass(frozen=True)
+class BandSelection:
+    """The bands one side is matched on: 1-based indexes; several bands form a composite."""
+
+    bands: tuple = (1,)
+
+    @property
+    def label(self) -> str:
+        return "rgb(" + ",".join(map(str, self.bands)) + ")" if len(self.bands) > 1 else f"band {self.bands[0]}"
+
+
+def open_raster(path, role: str = "input") -> RasterInfo:
+    """Open ``path`` and check it can be co-registered; returns a :class:`RasterInfo`.
+
+    Raises :class:`~ufm_coreg.errors.InputError` (one line naming the file, the problem and the fix)
+    when the file is missing, not a raster, has no CRS or geotransform, or is too small.
+    """
+    import rasterio
+    from rasterio.errors import RasterioIOError
+
+    p = Path(os.fspath(path))
+    if not p.exists():
+        raise InputError(f"{role} raster not found: {p}; check the path")
+    if p.is_dir():
+        raise InputError(f"{role} raster {p} is a folder, not a raster file; give the path of a raster file")
+    try:
+        ds = rasterio.open(p)
+    except RasterioIOError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else "unreadable"
+        raise InputError(
+            f"{role} file {p} is not a raster GDAL can read ({first}); give a GeoTIFF, COG, JPEG 2000 or VRT"
+        ) from exc
+    with ds:
+        if ds.count < 1:
+            raise InputError(f"{role} raster {p} has no bands; give a raster with at least one band")
+        if ds.crs is None:
+            raise InputError(
+                f"{role} raster {p} has no CRS; assign one (e.g. gdal_edit.py -a_srs EPSG:32633 {p.name}) and retry"
+            )
+        if ds.transform.is_identity or ds.transform.determinant == 0:
+            hint = (
+                "it only has GCPs: georeference it first (gdalwarp -tps)"
+                if ds.gcps and ds.gcps[0]
+                else "georeference it first (gdal_edit.py -a_ullr or gdalwarp)"
+            )
+            raise InputError(f"{role} raster {p} has no geotransform; {hint}")
+        if ds.width < MIN_RASTER_SIZE or ds.height < MIN_RASTER_SIZE:
+            raise InputError(
+                f"{role} raster {p} is {ds.width}×{ds.height} pixels, too small to co-register; "
+                f"give a raster of at least {MIN_RASTER_SIZE}×{MIN_RASTER_SIZE} pixels"
+            )
+        from rasterio.enums import ColorInterp
+
+        ci = tuple(c.name for c in ds.colorinterp)
+        has_alpha = any(c == ColorInterp.alpha for c in ds.colorinterp)
+        for dt in ds.dtypes:
+            if "complex" in dt:
+                raise InputError(
+                    f"{role} raster {p} has complex pixels ({dt}); convert to amplitude or intensity first"
+                )
+        return RasterInfo(
+            path=str(p.resolve()),
+            role=role,
+            driver=ds.driver,
+            width=ds.width,
+            height=ds.height,
+            count=ds.count,
+            dtypes=tuple(ds.dtypes),
+            nodata=ds.nodata,
+            crs_wkt=ds.crs.to_wkt(),
+            transform=ds.transform,
+            descriptions=tuple(ds.descriptions),
+            colorinterp=ci,
+            has_alpha=has_alpha,
+            mtime=p.stat().st_mtime,
+        )
+
+
+def select_bands(info: RasterInfo, band: int = 1, rgb: bool = False, option: str = "--band") -> BandSelection:
+    """Validate a band choice: ``band`` (1-based) or bands 1-3 for ``rgb``."""
+    if rgb:
+        if info.count < 3:
+            raise InputError(
+                f"{info.role} raster {info.path} has {info.count} band(s), an RGB composite needs 3; "
+                f"drop the RGB option or choose a band with {option}"
+            )
+        return BandSelection((1, 2, 3))
+    if not (1 <= int(band) <= info.count):
+        raise InputError(
+            f"{info.role} raster {info.path} has {info.count} band(s), there is no band {band}; "
+            f"choose {option} between 1 and {info.count}"
+        )
+    return BandSelection((int(band),))
+
+
+def _resampling(name: str):
+    from rasterio.enums import Resampling
+
+    return {"nearest": Resampling.nearest, "bilinear": Resampling.bilinear, "cubic": Resampling.cubic,
+            "lanczos": Resampling.lanczos, "average": Resampling.average}[name]
+
+
+def warped_vrt(src, grid, resampling: str = "bilinear"):
+    """A :class:`~rasterio.vrt.WarpedVRT` of open dataset ``src`` on ``grid`` (a
+    :class:`ufm_coreg.geo.grid.GridSpec`). Pixels outside the source are masked: through the source
+    nodata when it has one, through an added alpha band otherwise."""
+    from rasterio.crs import CRS
+    from rasterio.vrt import WarpedVRT
+
+    kw = dict(
+        crs=CRS.from_wkt(grid.crs_wkt),
+        transform=grid.affine,
+        width=grid.width,
+        height=grid.height,
+        resampling=_resampling(resampling),
+    )
+    has_alpha = any(c.name == "alpha" for c in src.colorinterp)
+    if src.nodata is not None:
+        kw.update(src_nodata=src.nodata, nodata=src.nodata)
+    elif not has_alpha:
+        kw.update(add_alpha=True)
+    return WarpedVRT(src, **kw)
+
+
+def valid_mask(data: np.ndarray, masks: np.ndarray | None) -> np.ndarray:
+    """(H, W) bool: valid in every band's mask and finite in every band.
+
+    data: (C, H, W); masks: (C, H, W) GDAL masks (0 = invalid) or None.
+    """
+    valid = np.ones(data.shape[1:], bool)
+    if masks is not None:
+        valid &= np.all(masks > 0, axis=0)
+    if np.issubdtype(data.dtype, np.floating):
+        valid &= np.all(np.isfinite(data), axis=0)
+    return valid
+
+
+def read_on_grid(vrt, bands: BandSelection, window) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``window`` (a rasterio ``Window`` on the work grid) of ``bands`` from a warped VRT.
+
+    Returns ``(image, valid)``: image (H, W) for one band or (H, W, C) for a composite, in the
+    raster's dtype (invalid pixels hold arbitrary values); valid (H, W) bool.
+    """
+    idx = list(bands.bands)
+    data = vrt.read(idx, window=window)
+    masks = vrt.read_masks(idx, window=window)
+    valid = valid_mask(data, masks)
+    image = data[0] if len(idx) == 1 else np.moveaxis(data, 0, -1)
+    return image, valid
