@@ -3,9 +3,11 @@
 QGIS's Python bindings live in the system Python (Debian: ``/usr/bin/python3`` with the packages
 python3-qgis and python3-pytest), not in the project venv, so this test starts
 
-    QT_QPA_PLATFORM=offscreen /usr/bin/python3 -m pytest tests/qgis -q -p no:cacheprovider
+    QT_QPA_PLATFORM=offscreen /usr/bin/python3 -m pytest tests/qgis -q -p no:cacheprovider \
+        --confcutdir=tests/qgis
 
-with ``UFM_COREG_EXECUTABLE`` pointing at this venv's ``ufm-coreg`` (the real engine) and asserts
+(``--confcutdir`` keeps the venv-side tests/conftest.py, which imports the engine, out of QGIS's
+Python) with ``UFM_COREG_EXECUTABLE`` pointing at this venv's ``ufm-coreg`` (the real engine) and asserts
 that it passed. It skips, with the reason, when that Python has no qgis module. Set
 ``UFM_QGIS_PYTHON`` to use another QGIS Python.
 """
@@ -62,7 +64,8 @@ def test_qgis_plugin_suite():
     env = _clean_env()
     env["UFM_COREG_EXECUTABLE"] = str(engine)
     proc = subprocess.run(
-        [QGIS_PYTHON, "-m", "pytest", "tests/qgis", "-q", "-p", "no:cacheprovider", "-rs"],
+        [QGIS_PYTHON, "-m", "pytest", "tests/qgis", "-q", "-p", "no:cacheprovider",
+         "--confcutdir=tests/qgis", "-rs"],
         cwd=str(REPO), env=env, capture_output=True, text=True, timeout=900)
     output = proc.stdout + proc.stderr
     tail = output[-6000:]

@@ -16,6 +16,7 @@ rasterio = pytest.importorskip("rasterio")
 from rasterio.transform import from_origin  # noqa: E402
 
 from ufm_coreg import viz  # noqa: E402
+from ufm_coreg.viz._base import _stretch  # noqa: E402
 from ufm_coreg.errors import InputError  # noqa: E402
 from ufm_coreg.geo.gcps import GCPSet  # noqa: E402
 from ufm_coreg.matching.base import MatchResult  # noqa: E402
@@ -93,12 +94,24 @@ def test_overlay_before_after_all_modes(pair, tmp_path):
     _assert_png(tmp_path / "o.png")
 
 
+def test_overlay_window_zooms_at_full_resolution(pair):
+    ref_p, mov_p, _, ref, _ = pair
+    fig = viz.plot_overlay(ref_p, mov_p, mode="blend", window=(10, 5, 30, 20))
+    im = fig.axes[0].images[0]
+    assert np.asarray(im.get_array()).shape == (20, 30, 3)
+    assert im.get_extent() == pytest.approx((9.5, 39.5, 24.5, 4.5))  # axes in the full grid's pixels
+    g = np.asarray(im.get_array())[..., 1]  # green = the reference, stretched within the window
+    np.testing.assert_allclose(g, _stretch(ref[5:25, 10:40]), atol=1e-6)
+    with pytest.raises(InputError, match="outside"):
+        viz.plot_overlay(ref_p, mov_p, window=(500, 500, 10, 10))
+
+
 def test_checkerboard_alternates_sources():
     ramp = np.tile(np.arange(40, dtype=float), (40, 1))
     ref, mov = ramp, ramp[:, ::-1].copy()  # opposite gradients: each square shows its source
     fig = viz.plot_overlay(ref, mov, mode="checkerboard", n_checks=4)
     g = np.asarray(fig.axes[0].images[0].get_array())[..., 2]  # blue: untinted in both sources
-    sr, sm = viz._stretch(ref), viz._stretch(mov)
+    sr, sm = _stretch(ref), _stretch(mov)
     # squares of 10 px: (row 5, col 5) and (15, 15) from the reference, (5, 15) and (15, 5) moving
     assert g[5, 5] == pytest.approx(sr[5, 5]) and g[15, 15] == pytest.approx(sr[15, 15])
     assert g[5, 15] == pytest.approx(sm[5, 15]) and g[15, 5] == pytest.approx(sm[15, 5])
@@ -335,3 +348,25 @@ def test_summary_figure_missing_inputs_says_so():
     assert "status failed" in fig.get_suptitle()
     with pytest.raises(InputError):
         viz.summary_figure(42)
+
+
+def test_training_log(tmp_path):
+    """Records as ufm-coreg train/finetune write them into OUT/log.jsonl."""
+    recs = [{"event": "val", "step": 0, "n_pairs": 3, "mma@1": 0.0, "mma@3": 0.1, "mma@5": 0.2}]
+    recs += [{"event": "train", "step": s, "loss": 10 - s, "loss_c": 8 - s, "loss_f": 2.0} for s in (1, 5, 10)]
+    recs += [{"event": "val", "step": 10, "n_pairs": 3, "mma@1": 0.2, "mma@3": 0.4, "mma@5": 0.5},
+             {"event": "export", "path": "x.pt", "sha256": "0"}]
+    (tmp_path / "log.jsonl").write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    fig = viz.plot_training_log(tmp_path, path=tmp_path / "log.png")  # the run folder works too
+    ax_l, ax_v = fig.axes[:2]
+    assert [ln.get_label() for ln in ax_l.lines] == ["total", "coarse", "fine"]
+    np.testing.assert_allclose(ax_l.lines[0].get_xdata(), [1, 5, 10])
+    np.testing.assert_allclose(ax_l.lines[1].get_ydata(), [7, 3, -2])
+    assert [ln.get_label() for ln in ax_v.lines] == ["mma@1", "mma@3", "mma@5"]
+    np.testing.assert_allclose(ax_v.lines[2].get_ydata(), [0.2, 0.5])
+    assert "3 pairs" in ax_v.get_title() and ax_l.get_xlabel() == "optimiser step"
+    _assert_png(tmp_path / "log.png")
+    with pytest.raises(InputError, match="not found"):
+        viz.plot_training_log(tmp_path / "nope.jsonl")
+    with pytest.raises(ValueError, match="no 'train'"):
+        viz.plot_training_log([{"event": "export"}])

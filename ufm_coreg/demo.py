@@ -11,7 +11,7 @@ scale about the image centre, in pixels): moving pixel ``q`` shows the content o
 ``S(q)``. The true transform of the engine (reference px -> moving px) is therefore ``T = S⁻¹``; the
 error of an estimate ``T̂`` at a check point ``q`` is ``S(T̂(q)) - q`` (before alignment, with
 ``T̂ = identity``: ``S(q) - q``). The moving image also gets a different radiometry (a gamma curve
-and gain, as another band would) and independent noise.
+and gain, as another band would) and independent Gaussian noise (std 0.3 % of the texture range by default).
 """
 from __future__ import annotations
 
@@ -145,16 +145,17 @@ def write_synthetic(path, width: int, height: int, S: np.ndarray | None = None, 
 
 
 def make_demo_pair(outdir, size: int = 1024, seed: int = 0, shift=(3.3, -2.6), rotation_deg: float = 0.2,
-                   scale: float = 1.001, dtype: str = "uint16") -> DemoPair:
+                   scale: float = 1.001, dtype: str = "uint16", noise: float = 0.003) -> DemoPair:
     """Write ``reference.tif`` and ``moving.tif`` (``size``² pixels, 10 m, UTM 33N) into ``outdir``."""
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     S = warp_matrix((size, size), shift, rotation_deg, scale)
     ref = outdir / "reference.tif"
     mov = outdir / "moving.tif"
-    write_synthetic(ref, size, size, None, seed, dtype=dtype, noise_seed=1)
-    write_synthetic(mov, size, size, S, seed, radiometry=(1.6, 0.9, 0.05), dtype=dtype, noise_seed=2)
+    write_synthetic(ref, size, size, None, seed, dtype=dtype, noise=noise, noise_seed=1)
+    write_synthetic(mov, size, size, S, seed, radiometry=(1.6, 0.9, 0.05), dtype=dtype, noise=noise, noise_seed=2)
     meta = {"size": size, "seed": seed, "shift_px": list(shift), "rotation_deg": rotation_deg, "scale": scale,
+            "noise": noise,
             "crs": DEMO_CRS, "res": DEMO_RES, "synthetic": True}
     return DemoPair(str(ref), str(mov), S, meta)
 

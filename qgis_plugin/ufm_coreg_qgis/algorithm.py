@@ -286,6 +286,7 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         try:
             run = engine.run_engine(command + args, _Adapter(feedback))
         except engine.EngineCancelled as exc:
+            feedback.pushInfo(tr("The ufm-coreg engine stopped (exit status {0}).").format(exc.exit_code))
             removed = guard.cleanup()
             if removed:
                 feedback.pushInfo(tr("Removed partial outputs: {0}").format(", ".join(removed)))
@@ -301,6 +302,10 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         results = {self.OUTPUT: output}
         if gcps:
             results[self.GCPS] = gcps
+            if context.willLoadLayerOnCompletion(gcps):  # dialog/model "open output file"
+                from .styling import GcpLayerStyler
+
+                context.layerToLoadOnCompletionDetails(gcps).setPostProcessor(GcpLayerStyler.create())
         if points:
             results[self.POINTS] = points
         results[self.REPORT] = report or summary.get("report") or (
@@ -326,7 +331,16 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         return layer.source()
 
     @staticmethod
-    def _summary_outputs(summary):
+    def _verdict(summary):
+        """(status, warnings) from the summary's verdict (a dict ``{"status", "warnings"}`` or a word)."""
+        verdict = summary.get("verdict")
+        if isinstance(verdict, dict):
+            warnings = verdict.get("warnings") or []
+            return verdict.get("status"), [str(w) for w in warnings]
+        return verdict, []
+
+    @classmethod
+    def _summary_outputs(cls, summary):
         shift = summary.get("shift_px")
         sx = sy = None
         if isinstance(shift, (list, tuple)) and len(shift) == 2:
@@ -335,7 +349,7 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             sx, sy = shift.get("x"), shift.get("y")
         return {
             "STATUS": summary.get("status"),
-            "VERDICT": summary.get("verdict"),
+            "VERDICT": cls._verdict(summary)[0],
             "TRANSFORM": summary.get("transform"),
             "N_GCPS": summary.get("n_gcps"),
             "RMSE_PX": summary.get("rmse_px"),
@@ -343,23 +357,22 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             "SHIFT_Y_PX": sy,
         }
 
-    @staticmethod
-    def _log_summary(summary, feedback):
+    @classmethod
+    def _log_summary(cls, summary, feedback):
         if not summary:
             feedback.pushWarning(tr("The engine printed no summary (--json); see the report."))
             return
-        parts = [f"verdict {summary.get('verdict')}", f"transform {summary.get('transform')}",
+        status, warnings = cls._verdict(summary)
+        parts = [f"verdict {status}", f"transform {summary.get('transform')}",
                  f"{summary.get('n_gcps')} GCPs"]
         if summary.get("rmse_px") is not None:
             parts.append(f"RMSE {float(summary['rmse_px']):.3f} px")
         shift = summary.get("shift_px")
         if isinstance(shift, (list, tuple)) and len(shift) == 2 and None not in shift:
             parts.append(f"shift ({float(shift[0]):+.3f}, {float(shift[1]):+.3f}) px")
-        line = "ufm-coreg: " + ", ".join(parts)
-        if str(summary.get("verdict", "")).lower() in ("good", "ok", "accepted", "aligned", "none"):
-            feedback.pushInfo(line)
-        else:
-            feedback.pushWarning(line)
+        feedback.pushInfo("ufm-coreg: " + ", ".join(parts))
+        for warning in warnings:
+            feedback.pushWarning("ufm-coreg: " + warning)
 
 
 _SHORT_HELP = """

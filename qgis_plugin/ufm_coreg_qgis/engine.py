@@ -345,6 +345,8 @@ def run_engine(command: Sequence[str], feedback: Feedback, *, poll_s: float = 0.
                 stdout_lines.append(line)
                 continue
             event = _parse_event(line)
+            if run.cancelled and event is not None:
+                continue  # the user has cancelled: the bar and the log stay where they were
             if event is None:
                 if line.strip():
                     run.stderr_tail = (run.stderr_tail + [line])[-20:]
@@ -442,9 +444,12 @@ class OutputGuard:
 
     Built before the run with the files the bridge asks the engine to write; remembers which of
     them already existed. ``cleanup()`` deletes every requested file that did not exist before, and
-    any new file in the same folders whose name starts with a requested file's stem (the engine's
-    temporary files: it writes to a temporary name in the target folder and renames at the end).
+    any new file in the same folders named like the engine's temporary files for one of them: the
+    engine writes ``.<stem>.ufm-tmp-<id><suffix>`` (and ``.ufm-scratch-``) next to the target and
+    renames at the end, and removes them itself unless it is killed.
     """
+
+    TEMP_MARKERS = (".ufm-tmp-", ".ufm-scratch-")
 
     def __init__(self, paths: Iterable[str]):
         self.paths = [os.path.abspath(p) for p in paths if p]
@@ -458,8 +463,14 @@ class OutputGuard:
                 except OSError:
                     self.folders[folder] = set()
 
-    def _stems(self, folder: str) -> list[str]:
-        return [os.path.splitext(os.path.basename(p))[0] for p in self.paths if os.path.dirname(p) == folder]
+    def _is_temp_of_ours(self, folder: str, name: str) -> bool:
+        for p in self.paths:
+            if os.path.dirname(p) != folder:
+                continue
+            stem = os.path.splitext(os.path.basename(p))[0]
+            if name.startswith("." + stem + ".") and any(m in name for m in self.TEMP_MARKERS):
+                return True
+        return False
 
     def cleanup(self) -> list[str]:
         """Delete what the run created; returns the paths removed."""
@@ -476,15 +487,12 @@ class OutputGuard:
                 now = set(os.listdir(folder))
             except OSError:
                 continue
-            stems = self._stems(folder)
             for name in sorted(now - before):
-                # the engine's temporary names contain the target's stem (e.g. ".aligned.tif.tmp1a2b")
-                if any(stem and stem in name for stem in stems):
-                    full = os.path.join(folder, name)
-                    if os.path.isfile(full):
-                        try:
-                            os.remove(full)
-                            removed.append(full)
-                        except OSError:
-                            pass
+                full = os.path.join(folder, name)
+                if self._is_temp_of_ours(folder, name) and os.path.isfile(full):
+                    try:
+                        os.remove(full)
+                        removed.append(full)
+                    except OSError:
+                        pass
         return removed

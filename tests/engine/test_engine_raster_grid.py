@@ -71,7 +71,7 @@ def _read(path, grid, window, bands=(1,)):
     import rasterio
 
     with rasterio.open(path) as src, warped_vrt(src, grid, "nearest") as vrt:
-        return read_on_grid(vrt, BandSelection(bands), window)
+        return read_on_grid(vrt, BandSelection(bands), window, src, grid)
 
 
 def test_read_on_grid_masks_nodata_internal_masks_nan_and_outside(array_raster):

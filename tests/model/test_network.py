@@ -71,7 +71,7 @@ def test_fine_outputs_are_differentiable(model):
         loss.backward()
         grads = {n: p.grad for n, p in model.named_parameters()}
         assert grads["backbone.stem.0.weight"] is not None
-        assert grads["coarse_mia.layers.0.attn_self.q.weight"] is not None
+        assert grads["coarse_mia.layers.0.attn.q.weight"] is not None
         assert grads["fine_mia.layers.1.pair_assistants.sar__nir.fc2.weight"] is not None
         assert grads["fine_merge.weight"] is not None
     finally:
@@ -83,8 +83,9 @@ def test_empty_fine_and_masks(model):
     img = torch.rand(1, 1, 32, 32)
     mask = torch.ones(1, 4, 4, dtype=torch.bool)
     mask[0, :, 2:] = False
-    feats = model.extract(img, img, ("optical", "optical"), mask, mask)
-    conf = model.coarse_confidence(feats)
+    with torch.no_grad():
+        feats = model.extract(img, img, ("optical", "optical"), mask, mask)
+        conf = model.coarse_confidence(feats)
     invalid = ~mask.view(1, -1)
     assert float(conf[0][invalid[0]].abs().max()) == 0.0
     assert float(conf[0][:, invalid[0]].abs().max()) == 0.0
@@ -214,11 +215,12 @@ class _Add(torch.nn.Module):
         return x + self.k
 
 
-class _Src(torch.nn.Module):
-    """Cross 'attention' that returns 0.5 * source mean over tokens (uses the other image)."""
+class _FakeMSCA(torch.nn.Module):
+    """'Attention' with a known map: a0 = 2 z0 + 0.5 mean(z1), a1 = 2 z1 + 0.5 mean(z0)."""
 
-    def forward(self, x, source, mask=None):
-        return 0.5 * source.mean(dim=1, keepdim=True).expand_as(x)
+    def forward(self, z0, z1, mask0=None, mask1=None):
+        return (2 * z0 + 0.5 * z1.mean(dim=1, keepdim=True).expand_as(z0),
+                2 * z1 + 0.5 * z0.mean(dim=1, keepdim=True).expand_as(z1))
 
 
 def test_layer_equations_ln_and_residuals():
@@ -226,8 +228,7 @@ def test_layer_equations_ln_and_residuals():
     layer = MIALayer(4, 2, 8, 8, "linear", ["optical", "sar"], ["optical-sar"], pair_layer=True)
     layer.norm1 = _Mul(3.0)
     layer.norm2 = _Add(1.0)
-    layer.attn_self = _Mul(2.0)
-    layer.attn_cross = _Src()
+    layer.attn = _FakeMSCA()
     layer.ffn_generic = _Mul(5.0)
     layer.assistants["optical"] = _Mul(7.0)
     layer.assistants["sar"] = _Mul(11.0)
@@ -259,16 +260,26 @@ def test_real_layer_matches_equations_by_hand():
     r0, r1 = [("assistants", "optical", None)], [("assistants", "sar", None)]
     out0, out1 = layer(x0, x1, r0, r1)
     ln1, ln2 = layer.norm1, layer.norm2
-    v1 = layer.attn_self(ln1(x1), ln1(x1)) + layer.attn_cross(ln1(x1), ln1(x0)) + x1
+    a0, a1 = layer.attn(ln1(x0), ln1(x1))
+    v1 = a1 + x1
     e1 = layer.ffn_generic(ln2(v1)) + layer.assistants["sar"](ln2(v1)) + v1
     torch.testing.assert_close(out1, e1)
+    # the MSCA message itself: self-attention on image 1 plus cross-attention to image 0
+    from ufm_coreg.model.attention import softmax_attention
+    att = layer.attn
+    z0, z1 = ln1(x0), ln1(x1)
+    q1, k1, v1_ = att._qkv(z1)
+    _, k0, v0_ = att._qkv(z0)
+    msg = att.out_self(softmax_attention(q1, k1, v1_).reshape(2, 6, 8)) + att.out_cross(
+        softmax_attention(q1, k0, v0_).reshape(2, 6, 8))
+    torch.testing.assert_close(a1, msg)
 
 
 def test_fresh_assistants_are_zero_perturbations(model):
     for name, p in model.named_parameters():
         if ".assistants." in name or ".pair_assistants." in name:
             if ".fc2." in name:
-                assert float(p.abs().max()) == 0.0, name
+                assert float(p.detach().abs().max()) == 0.0, name
 
 
 def test_unknown_modality_lists_known_names(model):
@@ -331,5 +342,24 @@ def test_paper_preset_constructible():
     with torch.device("meta"):
         m = UFM(UFMConfig.preset("paper"))
     assert len(m.coarse_mia.layers) == 9
-    assert m.coarse_mia.layers[0].attn_self.q.weight.shape == (768, 768)
+    assert m.coarse_mia.layers[0].attn.q.weight.shape == (768, 768)
     assert sum(p.numel() for p in m.parameters()) > 50_000_000
+
+
+@pytest.mark.parametrize("kind", ["linear", "sdpa"])
+def test_msca_batched_path_equals_separate_path(kind):
+    """The fused path (both images in one batch, swapped K/V) equals the per-image path."""
+    from ufm_coreg.model.attention import MSCA
+
+    torch.manual_seed(4)
+    att = MSCA(8, 2, kind)
+    z0, z1 = torch.randn(2, 10, 8), torch.randn(2, 10, 8)
+    m0 = torch.rand(2, 10) > 0.3
+    m1 = torch.rand(2, 10) > 0.3
+    fused = att(z0, z1, m0, m1)
+    # the separate path runs when the token counts differ: pad image 1 with one masked token
+    z1p = torch.cat([z1, torch.randn(2, 1, 8)], 1)
+    m1p = torch.cat([m1, torch.zeros(2, 1, dtype=torch.bool)], 1)
+    sep = att(z0, z1p, m0, m1p)
+    torch.testing.assert_close(fused[0], sep[0])
+    torch.testing.assert_close(fused[1], sep[1][:, :10])

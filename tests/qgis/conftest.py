@@ -3,7 +3,11 @@
 These tests run under the Python QGIS is built for (Debian: ``/usr/bin/python3``), not the project
 venv; ``tests/test_qgis_suite.py`` runs them from the venv in a subprocess:
 
-    QT_QPA_PLATFORM=offscreen /usr/bin/python3 -m pytest tests/qgis -q -p no:cacheprovider
+    QT_QPA_PLATFORM=offscreen /usr/bin/python3 -m pytest tests/qgis -q -p no:cacheprovider \
+        --confcutdir=tests/qgis
+
+(``--confcutdir`` keeps tests/conftest.py, which imports the engine package, out of QGIS's Python;
+the tests also pass without it.)
 
 The engine is found through ``UFM_COREG_EXECUTABLE`` (else the repository's ``.venv/bin/ufm-coreg``,
 else ``ufm-coreg`` on PATH). Under a Python without QGIS every test module skips itself.

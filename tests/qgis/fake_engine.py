@@ -41,7 +41,8 @@ def main(argv):
     tmp = None
     if output:
         folder, base = os.path.split(os.path.abspath(output))
-        tmp = os.path.join(folder, "." + base + ".tmp-fake")
+        stem, suffix = os.path.splitext(base)
+        tmp = os.path.join(folder, f".{stem}.ufm-tmp-fake{suffix}")  # the engine's naming
 
     if mode == "ok":
         for pct, msg in ((0, "opening rasters"), (20, "matching tiles"), (10, "late line"),
@@ -60,7 +61,8 @@ def main(argv):
                     f.write("{}" if name == "--report" else "x")
         print(json.dumps({"status": "aligned", "output": output, "report": opt(argv, "--report"),
                           "transform": "shift", "n_gcps": 12, "rmse_px": 0.25,
-                          "shift_px": [2.5, -1.5], "verdict": "good"}))
+                          "shift_px": [2.5, -1.5],
+                          "verdict": {"status": "aligned", "warnings": ["fake: uneven residuals"]}}))
         return 0
     if mode == "error":
         msg = ("the rasters do not overlap: moving.tif and reference.tif share no area; "

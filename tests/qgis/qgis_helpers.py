@@ -8,8 +8,36 @@ from __future__ import annotations
 
 import numpy as np
 from osgeo import gdal, osr
+from qgis.core import QgsProcessingFeedback
 
 gdal.UseExceptions()
+
+
+class RecordingFeedback(QgsProcessingFeedback):
+    """Keeps every progress value and message; cancels after ``cancel_after`` progress updates."""
+
+    def __init__(self, cancel_after=None):
+        super().__init__()
+        self.values, self.infos, self.warnings, self.errors, self.texts = [], [], [], [], []
+        self.cancel_after = cancel_after
+
+    def setProgress(self, value):  # noqa: N802
+        self.values.append(value)
+        super().setProgress(value)
+        if self.cancel_after is not None and len(self.values) >= self.cancel_after:
+            self.cancel()
+
+    def setProgressText(self, text):  # noqa: N802
+        self.texts.append(text)
+
+    def pushInfo(self, info):  # noqa: N802
+        self.infos.append(info)
+
+    def pushWarning(self, warning):  # noqa: N802
+        self.warnings.append(warning)
+
+    def reportError(self, error, fatalError=False):  # noqa: N802
+        self.errors.append(error)
 
 
 def write_tif(path, array, geotransform, epsg=32616, nodata=None):
@@ -64,8 +92,14 @@ def _upsampled_dft(data, region, upsample, offsets):
     return row_k @ data @ col_k
 
 
-def estimate_shift(first, second, upsample=100):
-    """Sub-pixel (dx, dy) such that content at p in ``first`` is at p + d in ``second``."""
+def estimate_shift(first, second, upsample=100, lowpass_px=None):
+    """Sub-pixel (dx, dy) such that content at p in ``first`` is at p + d in ``second``.
+
+    Phase correlation, refined by an upsampled DFT. ``lowpass_px`` weights the whitened
+    cross-power spectrum with a Gaussian of that spatial sigma, so that the estimate measures the
+    geometric (low-frequency) displacement: plain phase correlation weights every frequency
+    alike and so also sees the phase error a resampling kernel makes near Nyquist.
+    """
     a = np.asarray(first, np.float64)
     b = np.asarray(second, np.float64)
     win = np.outer(np.hanning(a.shape[0]), np.hanning(a.shape[1]))
@@ -73,6 +107,10 @@ def estimate_shift(first, second, upsample=100):
     fb = np.fft.fft2((b - b.mean()) * win)
     cross = fb * np.conj(fa)
     cross /= np.maximum(np.abs(cross), 1e-12)
+    if lowpass_px:
+        ky = np.fft.fftfreq(a.shape[0])[:, None]
+        kx = np.fft.fftfreq(a.shape[1])[None, :]
+        cross *= np.exp(-2.0 * np.pi ** 2 * lowpass_px ** 2 * (kx ** 2 + ky ** 2))
     corr = np.abs(np.fft.ifft2(cross))
     peak = np.array(np.unravel_index(np.argmax(corr), corr.shape), dtype=np.float64)
     shape = np.array(a.shape)

@@ -14,38 +14,11 @@ import pytest
 
 pytest.importorskip("qgis.core", reason="qgis is not importable; tests/qgis run under /usr/bin/python3")
 
-from qgis.core import QgsProcessingException, QgsProcessingFeedback  # noqa: E402
+from qgis.core import QgsProcessingException  # noqa: E402
 
-from qgis_helpers import write_tif  # noqa: E402
+from qgis_helpers import RecordingFeedback, write_tif  # noqa: E402
 
 pytestmark = pytest.mark.qgis
-
-
-class RecordingFeedback(QgsProcessingFeedback):
-    """Keeps every progress value and message; cancels after ``cancel_after`` progress updates."""
-
-    def __init__(self, cancel_after=None):
-        super().__init__()
-        self.values, self.infos, self.warnings, self.errors, self.texts = [], [], [], [], []
-        self.cancel_after = cancel_after
-
-    def setProgress(self, value):  # noqa: N802
-        self.values.append(value)
-        super().setProgress(value)
-        if self.cancel_after is not None and len(self.values) >= self.cancel_after:
-            self.cancel()
-
-    def setProgressText(self, text):  # noqa: N802
-        self.texts.append(text)
-
-    def pushInfo(self, info):  # noqa: N802
-        self.infos.append(info)
-
-    def pushWarning(self, warning):  # noqa: N802
-        self.warnings.append(warning)
-
-    def reportError(self, error, fatalError=False):  # noqa: N802
-        self.errors.append(error)
 
 
 @pytest.fixture
@@ -89,7 +62,8 @@ def test_command_line_mapping_and_summary(fake_engine, pair, tmp_path):
     assert res["OUTPUT"] == str(out) and out.read_text() == "raster"
     assert res["GCPS"] == str(tmp_path / "g.gpkg") and res["POINTS"] == str(tmp_path / "g.points")
     assert res["REPORT"] == str(tmp_path / "r.json")
-    assert (res["VERDICT"], res["TRANSFORM"], res["N_GCPS"], res["RMSE_PX"]) == ("good", "shift", 12, 0.25)
+    assert (res["VERDICT"], res["TRANSFORM"], res["N_GCPS"], res["RMSE_PX"]) == ("aligned", "shift", 12, 0.25)
+    assert res["STATUS"] == "aligned"
     assert (res["SHIFT_X_PX"], res["SHIFT_Y_PX"]) == (2.5, -1.5)
     # progress: every value relayed, never decreasing (the fake sends 20 then 10), ends at 100
     assert fb.values[0] == 0 and fb.values[-1] == 100
@@ -97,7 +71,9 @@ def test_command_line_mapping_and_summary(fake_engine, pair, tmp_path):
     assert "matching tiles" in fb.texts
     assert "fake: 12 GCPs kept" in fb.infos
     assert "fake: low texture in 2 tiles" in fb.warnings
-    assert any("verdict good" in i and "RMSE 0.250 px" in i for i in fb.infos), fb.infos
+    assert any("verdict aligned" in i and "RMSE 0.250 px" in i and "shift (+2.500, -1.500) px" in i
+               for i in fb.infos), fb.infos
+    assert "ufm-coreg: fake: uneven residuals" in fb.warnings
     assert not [p for p in os.listdir(out.parent) if p.startswith(".")], "temporary file left"
 
 
@@ -112,6 +88,20 @@ def test_defaults_leave_optional_outputs_off(fake_engine, pair, tmp_path):
     assert argv[argv.index("--resampling") + 1] == "cubic"
     assert argv[argv.index("--matcher") + 1] == "auto"
     assert "GCPS" not in res and "POINTS" not in res
+
+
+def test_temporary_outputs_get_engine_formats(fake_engine, pair):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    tmp = "TEMPORARY_OUTPUT"
+    res = _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": tmp, "GCPS": tmp, "POINTS": tmp,
+                "REPORT": tmp})
+    argv = fake_engine.calls()[-1]["argv"]
+    paths = {flag: argv[argv.index(flag) + 1] for flag in ("-o", "--gcps", "--points", "--report")}
+    assert paths["-o"].endswith(".tif") and paths["--gcps"].endswith(".gpkg"), paths
+    assert paths["--points"].endswith(".points") and paths["--report"].endswith(".json"), paths
+    assert not paths["--gcps"].startswith("memory:")
+    assert res["OUTPUT"] == paths["-o"] and os.path.exists(res["OUTPUT"])
 
 
 @pytest.mark.parametrize("mode,expected", [
@@ -258,3 +248,87 @@ def test_strip_error_prefix():
     assert strip_error_prefix("ufm-coreg: error: no overlap; fix it\n") == "no overlap; fix it"
     assert strip_error_prefix("Error: bad option") == "bad option"
     assert strip_error_prefix("plain") == "plain"
+
+
+# ---------------------------------------------------------------- modeler and loading outputs
+
+
+def test_runs_inside_a_processing_model(fake_engine, pair, tmp_path):
+    import processing
+    from qgis.core import (
+        QgsProcessingModelAlgorithm,
+        QgsProcessingModelChildAlgorithm,
+        QgsProcessingModelChildParameterSource,
+        QgsProcessingModelOutput,
+        QgsProcessingModelParameter,
+        QgsProcessingParameterRasterLayer,
+    )
+
+    fake_engine.mode("ok")
+    moving, reference = pair
+    model = QgsProcessingModelAlgorithm("align", "tests")
+    for name in ("mov", "ref"):
+        model.addModelParameter(QgsProcessingParameterRasterLayer(name, name), QgsProcessingModelParameter(name))
+    child = QgsProcessingModelChildAlgorithm("ufm:coregister")
+    child.setChildId("co")
+    static = QgsProcessingModelChildParameterSource.fromStaticValue
+    child.addParameterSources("MOVING", [QgsProcessingModelChildParameterSource.fromModelParameter("mov")])
+    child.addParameterSources("REFERENCE", [QgsProcessingModelChildParameterSource.fromModelParameter("ref")])
+    child.addParameterSources("TRANSFORM", [static(2)])  # affine
+    child.addParameterSources("MATCHER", [static(2)])  # classical
+    output = QgsProcessingModelOutput("aligned")
+    output.setChildId("co")
+    output.setChildOutputName("OUTPUT")
+    child.setModelOutputs({"aligned": output})
+    model.addChildAlgorithm(child)
+    # the model survives a save/load round trip (what the modeler does with .model3 files)
+    restored = QgsProcessingModelAlgorithm()
+    assert restored.loadVariant(model.toVariant())
+    out = tmp_path / "model_aligned.tif"
+    res = processing.run(restored, {"mov": moving, "ref": reference, "co:aligned": str(out)})
+    argv = fake_engine.calls()[-1]["argv"]
+    assert argv[argv.index("--transform") + 1] == "affine"
+    assert argv[argv.index("--matcher") + 1] == "classical"
+    assert res["co:aligned"] == str(out) and out.read_text() == "raster"
+
+
+def test_gcp_layer_gets_the_residual_style_when_loaded(fake_engine, pair, tmp_path):
+    import processing
+    from qgis.core import QgsProcessingContext, QgsProject
+
+    fake_engine.mode("ok")
+    moving, reference = pair
+    gcps = str(tmp_path / "g.gpkg")
+    context = QgsProcessingContext()
+    context.setProject(QgsProject.instance())
+    details = QgsProcessingContext.LayerDetails("gcps", QgsProject.instance(), "GCPS")
+    context.addLayerToLoadOnCompletion(gcps, details)  # as the dialog does with "open output file"
+    processing.run("ufm:coregister", {"MOVING": moving, "REFERENCE": reference,
+                                      "OUTPUT": str(tmp_path / "a.tif"), "GCPS": gcps},
+                   feedback=RecordingFeedback(), context=context)
+    assert context.layerToLoadOnCompletionDetails(gcps).postProcessor() is not None
+
+
+def test_style_gcp_layer_grades_by_residual():
+    from qgis.core import QgsFeature, QgsField, QgsGeometry, QgsGraduatedSymbolRenderer, QgsPointXY, QgsVectorLayer
+    from qgis.PyQt.QtCore import QVariant
+
+    from ufm_coreg_qgis.styling import style_gcp_layer
+
+    layer = QgsVectorLayer("Point?crs=EPSG:32616", "gcps", "memory")
+    layer.dataProvider().addAttributes([QgsField("residual_px", QVariant.Double)])
+    layer.updateFields()
+    feats = []
+    for i, r in enumerate([0.05, 0.1, 0.2, 0.4, 0.8, 1.6]):
+        f = QgsFeature(layer.fields())
+        f.setGeometry(QgsGeometry.fromPointXY(QgsPointXY(i, i)))
+        f["residual_px"] = r
+        feats.append(f)
+    layer.dataProvider().addFeatures(feats)
+    assert style_gcp_layer(layer)
+    renderer = layer.renderer()
+    assert isinstance(renderer, QgsGraduatedSymbolRenderer) and renderer.classAttribute() == "residual_px"
+    assert len(renderer.ranges()) >= 3
+    assert renderer.ranges()[0].lowerValue() <= 0.05 and renderer.ranges()[-1].upperValue() >= 1.6
+    plain = QgsVectorLayer("Point?crs=EPSG:32616", "no residuals", "memory")
+    assert not style_gcp_layer(plain)

@@ -143,7 +143,7 @@ def _reader(path: str, grid, resampling: str):
     hit = _READERS.get(key)
     if hit is not None:
         _READERS.move_to_end(key)
-        return hit[1]
+        return hit
     src = rasterio.open(path)
     vrt = warped_vrt(src, grid, resampling)
     _READERS[key] = (src, vrt)
@@ -151,7 +151,7 @@ def _reader(path: str, grid, resampling: str):
         _, (s, v) = _READERS.popitem(last=False)
         v.close()
         s.close()
-    return vrt
+    return src, vrt
 
 
 def close_cached_readers() -> None:
@@ -177,8 +177,8 @@ def read_tile_pair(task: TileTask):
     win = task.tile.window
     out = []
     for path, bands in (task.moving, task.reference):
-        vrt = _reader(path, task.grid, task.resampling)
-        img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win)
+        src, vrt = _reader(path, task.grid, task.resampling)
+        img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win, src, task.grid)
         out += [img, valid]
     return tuple(out)
 

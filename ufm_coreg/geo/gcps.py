@@ -12,10 +12,12 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["GCPSet", "DEFAULT_SIGMA2"]
+__all__ = ["GCPSet", "DEFAULT_SIGMA2", "SIGMA2_FLOOR"]
 
 #: positional variance (px²) used when a matcher gives none
 DEFAULT_SIGMA2 = 0.25
+#: smallest variance used for weighting (px²)
+SIGMA2_FLOOR = 0.0025
 
 
 @dataclass
@@ -124,8 +126,12 @@ class GCPSet:
         return self.mov_xy - self.ref_xy
 
     def weights(self) -> np.ndarray:
-        """(N,) least-squares weights ``confidence / sigma2`` (sigma2 floored at 1e-3 px²)."""
-        return self.confidence / np.maximum(self.sigma2, 1e-3)
+        """(N,) least-squares weights ``confidence / sigma2``.
+
+        sigma2 is floored at ``SIGMA2_FLOOR`` = (0.05 px)²: below that, model error rather than
+        measurement noise dominates, and a few very sharp points would otherwise outweigh the rest.
+        """
+        return self.confidence / np.maximum(self.sigma2, SIGMA2_FLOOR)
 
     def to_dict(self) -> dict:
         """Plain lists, JSON-serialisable."""

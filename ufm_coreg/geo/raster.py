@@ -243,9 +243,46 @@ def valid_mask(data: np.ndarray, masks: np.ndarray | None) -> np.ndarray:
     return valid
 
 
-def read_on_grid(vrt, bands: BandSelection, window) -> tuple[np.ndarray, np.ndarray]:
+def needs_mask_lookup(src) -> bool:
+    """True when ``src`` has a per-dataset mask band (internal/external mask, not nodata or alpha).
+
+    GDAL's warper ignores such masks for floating-point sources, so :func:`read_on_grid` then looks
+    the mask up itself (nearest neighbour)."""
+    flags = src.mask_flag_enums[0] if src.mask_flag_enums else ()
+    names = {f.name for f in flags}
+    return "per_dataset" in names and "alpha" not in names and "nodata" not in names
+
+
+def mask_on_grid(src, grid, window) -> np.ndarray:
+    """(H, W) bool: ``src``'s dataset mask sampled (nearest) at the pixel centres of ``window`` of
+    ``grid``; False outside the source."""
+    import math
+
+    from rasterio.windows import Window
+
+    from .grid import GridSpec
+    from .warp import output_coordinates
+
+    native = GridSpec(src.crs.to_wkt(), tuple(src.transform)[:6], src.width, src.height)
+    mx, my = output_coordinates(grid, window, grid, None, native)
+    ci = np.floor(mx + 0.5)
+    ri = np.floor(my + 0.5)
+    inside = np.isfinite(ci) & np.isfinite(ri) & (ci >= 0) & (ri >= 0) & (ci < src.width) & (ri < src.height)
+    out = np.zeros(ci.shape, bool)
+    if not inside.any():
+        return out
+    c0, c1 = int(ci[inside].min()), int(ci[inside].max()) + 1
+    r0, r1 = int(ri[inside].min()), int(ri[inside].max()) + 1
+    m = src.dataset_mask(window=Window(c0, r0, c1 - c0, r1 - r0)) > 0
+    out[inside] = m[(ri[inside] - r0).astype(int), (ci[inside] - c0).astype(int)]
+    return out
+
+
+def read_on_grid(vrt, bands: BandSelection, window, src=None, grid=None) -> tuple[np.ndarray, np.ndarray]:
     """Read ``window`` (a rasterio ``Window`` on the work grid) of ``bands`` from a warped VRT.
 
+    Pass the open source ``src`` and the ``grid`` of the VRT so that a per-dataset mask band is
+    honoured for every dtype (see :func:`needs_mask_lookup`).
     Returns ``(image, valid)``: image (H, W) for one band or (H, W, C) for a composite, in the
     raster's dtype (invalid pixels hold arbitrary values); valid (H, W) bool.
     """
@@ -253,5 +290,7 @@ def read_on_grid(vrt, bands: BandSelection, window) -> tuple[np.ndarray, np.ndar
     data = vrt.read(idx, window=window)
     masks = vrt.read_masks(idx, window=window)
     valid = valid_mask(data, masks)
+    if src is not None and grid is not None and needs_mask_lookup(src):
+        valid &= mask_on_grid(src, grid, window)
     image = data[0] if len(idx) == 1 else np.moveaxis(data, 0, -1)
     return image, valid

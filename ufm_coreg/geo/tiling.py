@@ -112,7 +112,7 @@ def read_coverage(moving_path: str, moving_bands, reference_path: str, reference
     valids = []
     for path, bands in ((moving_path, moving_bands), (reference_path, reference_bands)):
         with rasterio.open(path) as src, warped_vrt(src, coarse, "nearest") as vrt:
-            _, valid = read_on_grid(vrt, bands, win)
+            _, valid = read_on_grid(vrt, bands, win, src, coarse)
         valids.append(valid)
     both = valids[0] & valids[1]
     return Coverage(both, factor, float(valids[0].mean()), float(valids[1].mean()))

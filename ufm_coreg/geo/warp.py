@@ -205,11 +205,11 @@ def corrected_geotransform(moving_grid: GridSpec, work_grid: GridSpec, T):
             "or affine, or drop --no-resample"
         )
     half = Affine.translation(0.5, 0.5)
-    G = Affine(*moving_grid.transform[:6]) * half  # centre px -> map
-    W = Affine(*work_grid.transform[:6]) * half
+    G = Affine(*moving_grid.transform[:6]) @ half  # centre px -> map
+    W = Affine(*work_grid.transform[:6]) @ half
     Tm = Affine(mat[0, 0], mat[0, 1], mat[0, 2], mat[1, 0], mat[1, 1], mat[1, 2])
-    corrected_centre = W * ~Tm * ~W * G
-    return corrected_centre * ~half
+    corrected_centre = W @ ~Tm @ ~W @ G
+    return corrected_centre @ ~half
 
 
 # --------------------------------------------------------------------------------------------------
@@ -489,6 +489,27 @@ def check_output_path(path, inputs: list[str], overwrite: bool, what: str = "out
     folder = resolved.parent
     if not folder.is_dir():
         raise OutputError(f"the folder of the {what} {p} does not exist; create {folder} first")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise OutputError(f"the folder {folder} is not writable, so the {what} cannot be written there; choose a writable folder")
+    if not _writable(folder):
+        raise OutputError(
+            f"the folder {folder} is not writable, so the {what} cannot be written there; choose a writable folder"
+        )
     return resolved
+
+
+def _writable(folder: Path) -> bool:
+    """True when a file can really be created in ``folder`` (``os.access`` is not enough for root or
+    read-only mounts)."""
+    import tempfile
+
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return False
+    try:
+        fd, name = tempfile.mkstemp(prefix=".ufm-probe-", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    try:
+        os.unlink(name)
+    except OSError:  # pragma: no cover
+        pass
+    return True

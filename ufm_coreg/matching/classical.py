@@ -13,13 +13,20 @@ Algorithm for one pair of tiles of the same size on the same work grid (``image0
 3. **Coarse global shift**: phase correlation of the whole Tukey-windowed tiles, the peak searched
    within ``max_shift`` px, so shifts larger than a patch can see are handled.
 4. **Local patches** on a regular grid (``patch_size`` 64, ``step`` 32): the moving patch is cut at
-   the patch + the global integer shift; both are mean-removed and Hann-windowed; the integer peak of
-   their phase correlation (``whiten`` = 1; 0 = plain correlation) within ``search_radius`` of the
-   global shift, plus a parabolic vertex, gives a start.
+   the patch + the global integer shift; both are mean-removed and Hann-windowed. Stage 1: the
+   integer peak of their phase correlation within ``search_radius`` (plus a parabolic vertex).
+   Stage 2 (``weighting="coherence"``): the magnitude-squared coherence γ²(k) of the stage-1-aligned
+   cross spectra, pooled over the tile's patches, gives the maximum-likelihood frequency weighting
+   γ²/(1-γ²) of generalised cross-correlation (Hannan-Thomson): phase-only where the two images
+   agree, silent at frequencies that noise, blur or the band difference dominate; the integer peak
+   is searched again with it. Plain phase correlation (``weighting="phase"``) failed on noisy,
+   slightly blurred tiles (per-patch errors ~1 px at 3 % noise) where this stays at ~0.1 px.
 5. **Sub-pixel**: the moving patch is re-cut at the sub-pixel position by a *Fourier* shift (a
    bicubic re-cut adds its own ~0.04 px phase error), windowed again (removing the window's pull
-   towards zero shift), and the residual is the maximum of the band-limited (Fourier-interpolated)
-   correlation surface, found by Newton steps on its analytic gradient and Hessian.
+   towards zero shift), and the residual is the maximum of the weighted band-limited
+   (Fourier-interpolated) correlation surface, found by Newton steps on its analytic gradient and
+   Hessian. Whitening is regularised (``whiten_floor`` = 0.1 × the mean spectral magnitude), which
+   keeps smooth, nearly band-limited tiles at ~0.002 px instead of ~0.03 px.
 6. **Confidence** = windowed NCC of the aligned representations × peak distinctiveness
    (1 - second peak / first peak); unrelated or featureless tiles score ≤ 0.08 in our runs, good
    same-band matches ~0.9, band-to-band ~0.6. **sigma2** = the translation variance of a
@@ -27,11 +34,11 @@ Algorithm for one pair of tiles of the same size on the same work grid (``image0
    correlation area of the smoothed representation), clipped to [1e-4, 100] px²; on same-band tiles
    with added noise its mean tracks the observed squared error within a factor of ~2.
 
-Measured on real 512² tiles (Landsat-8 B4/B5, Sentinel-2 B05/B8A/B11, Landsat-7 RGB) with an exact
-(Fourier) sub-pixel shift: same-band per-patch error 0.001–0.005 px (robust std), band-to-band
-0.01–0.1 px; phase-only correlation of gradients beat plain correlation, half whitening,
-intensity and orientation images on every band-to-band pair. tests/geo/test_classical.py holds the
-acceptance checks.
+Measured on real 512² tiles (Landsat-8 B4/B5/B6, Sentinel-2 B05/B8A/B11, Landsat-7 RGB) with an
+exact (Fourier) sub-pixel shift: same-band per-patch error ≤ 0.005 px (robust std), band-to-band
+0.02–0.2 px; fitted shift/affine/poly2 transforms ≤ 0.04 px RMSE at independent check points.
+Phase correlation of gradients beat plain correlation, half whitening, intensity and orientation
+images on the band-to-band pairs. tests/geo/test_classical.py holds the acceptance checks.
 
 Output: one match per retained patch; ``keypoints1`` = patch centre in the reference tile,
 ``keypoints0`` = centre + estimated displacement in the moving tile (x = column, y = row, 0-based
@@ -56,6 +63,8 @@ __all__ = ["ClassicalMatcher", "global_shift", "REPRESENTATIONS"]
 
 REPRESENTATIONS = ("orientation", "gradient", "gradmag", "intensity")
 _RECUT_MARGIN = 8
+#: fewest patches for a coherence estimate (fewer: plain phase correlation)
+_MIN_COHERENCE_PATCHES = 12
 
 
 # --------------------------------------------------------------------------------------------------
@@ -155,26 +164,67 @@ def _prep(patches: np.ndarray, win: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cross_power(fm: np.ndarray, fr: np.ndarray, whiten: float) -> tuple[np.ndarray, np.ndarray]:
-    """Raw cross spectrum ``FM·conj(FR)`` and its whitened version ``X / |X|^whiten``."""
-    x = fm * np.conj(fr)
+def _cross_power(
+    fm: np.ndarray, fr: np.ndarray | None, whiten: float, floor: float = 1e-6, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Raw cross spectrum ``X = FM·conj(FR)`` and its weighted version ``W · X / (|X| + f)^whiten``.
+
+    ``f = floor × mean|X|`` per patch: a small floor gives phase-only correlation, a larger one
+    (regularised whitening) stops weak frequencies from being amplified. ``weights`` (H, W) are real
+    frequency weights (see :func:`_coherence_weights`). With ``fr`` None, ``fm`` already is ``X``.
+    """
+    x = fm if fr is None else fm * np.conj(fr)
     if whiten > 0:
         mag = np.abs(x)
-        floor = 1e-6 * mag.mean(axis=(-2, -1), keepdims=True) + 1e-30
+        floor = max(floor, 1e-6) * mag.mean(axis=(-2, -1), keepdims=True) + 1e-30
         mag += floor
-        if whiten == 1:
-            pass
-        elif whiten == 0.5:
+        if whiten == 0.5:
             np.sqrt(mag, out=mag)
-        else:
+        elif whiten != 1:
             mag **= whiten
-        xw = x / mag
+        scale = np.reciprocal(mag, out=mag)
+        if weights is not None:
+            scale *= weights
+        xw = x * scale
     else:
-        xw = x
+        xw = x if weights is None else x * weights
     return x, xw
 
 
+def _ramp(d: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(N, H, W) phase ramps ``exp(2πi k·d)`` (separable) that shift correlation surfaces by ``-d``."""
+    h, w = shape
+    ey = np.exp(2j * np.pi * np.fft.fftfreq(h)[None, :] * d[:, 1, None]).astype(np.complex64)
+    ex = np.exp(2j * np.pi * np.fft.fftfreq(w)[None, :] * d[:, 0, None]).astype(np.complex64)
+    return ey[:, :, None] * ex[:, None, :]
+
+
+def _coherence_weights(x_aligned: np.ndarray, fm: np.ndarray, fr: np.ndarray) -> np.ndarray:
+    """ML frequency weights ``γ²/(1-γ²)`` from the magnitude-squared coherence of aligned patches.
+
+    x_aligned: (N, H, W) cross spectra with each patch's displacement removed; fm, fr: the patches'
+    spectra. γ²(k) = |Σ X|² / (Σ|FM|² Σ|FR|²), pooled over the patches and smoothed over 3×3
+    neighbouring frequencies; the weights are normalised to a maximum of 1.
+    """
+    def box(a):
+        out = a.copy()
+        for ax in (0, 1):
+            out = out + np.roll(out, 1, axis=ax) + np.roll(out, -1, axis=ax)
+        return out
+
+    cross = x_aligned.sum(axis=0)
+    pm = (np.abs(fm) ** 2).sum(axis=0).astype(np.float64)
+    pr = (np.abs(fr) ** 2).sum(axis=0).astype(np.float64)
+    cr = box(cross.real.astype(np.float64))
+    ci = box(cross.imag.astype(np.float64))
+    g2 = (cr * cr + ci * ci) / np.maximum(box(pm) * box(pr), 1e-30)
+    g2 = np.clip(g2, 0.0, 0.98)
+    w = g2 / (1.0 - g2)
+    return (w / max(float(w.max()), 1e-30)).astype(np.float32)
+
+
 def _zero_nyquist(x: np.ndarray) -> np.ndarray:
+    """Zero the Nyquist row/column (even sizes): their phase is ambiguous for a sub-pixel shift."""
     h, w = x.shape[-2:]
     if h % 2 == 0:
         x[..., h // 2, :] = 0
@@ -320,6 +370,8 @@ class ClassicalMatcher:
     representation: ``gradient`` (default), ``intensity``, ``gradmag`` or ``orientation``.
     sigma: Gaussian pre-smoothing (px) before the gradients.
     whiten: exponent of the cross-power whitening (1 = phase-only correlation, 0 = plain correlation).
+    whiten_floor: regularisation of the sub-pixel whitening, × the mean spectral magnitude.
+    weighting: ``coherence`` (ML weights from the pooled coherence, default) or ``phase``.
     resample_iterations: Fourier re-cut rounds (0 = surface peak only, biased towards zero shift
         by ~0.005 px; 2 measured no better than 1).
     min_confidence: matches below it are dropped (the engine's filter has its own threshold too).
@@ -346,6 +398,8 @@ class ClassicalMatcher:
         sigma2_scale: float = 1.0,
         allow_inversion: bool = True,
         global_whiten: float = 1.0,
+        whiten_floor: float = 0.1,
+        weighting: str = "coherence",
     ):
         if representation not in REPRESENTATIONS:
             raise ConfigError(
@@ -371,6 +425,10 @@ class ClassicalMatcher:
         self.sigma2_scale = float(sigma2_scale)
         self.allow_inversion = bool(allow_inversion)
         self.global_whiten = float(global_whiten)
+        self.whiten_floor = float(whiten_floor)
+        if weighting not in ("coherence", "phase"):
+            raise ConfigError(f"unknown classical weighting {weighting!r}; use 'coherence' or 'phase'")
+        self.weighting = weighting
         # linear representations flip sign under contrast inversion: accept negative peaks
         self._signed = self.allow_inversion and representation in ("gradient", "intensity")
         p = patch_size
@@ -525,29 +583,41 @@ class ClassicalMatcher:
         rep0 = np.pad(rep0, pad, mode="edge")
         rep1 = np.pad(rep1, pad, mode="edge")
         ys, xs = ys + pad, xs + pad
+        ym, xm = ys + off[1], xs + off[0]
+        n = len(ys)
         rw = _prep(self._cut(rep1, ys, xs), win)
         fr = _fft2(rw)
-        mw = _prep(self._cut(rep0, ys + off[1], xs + off[0]), win)
-        fm = _fft2(mw)
-        _, xw = _cross_power(fm, fr, self.whiten)
+        fm0 = _fft2(_prep(self._cut(rep0, ym, xm), win))
+        x0, xw = _cross_power(fm0, fr, self.whiten)
+        # stage 1: phase correlation, integer peak + parabolic vertex
         d, best, second, sign = _integer_peak(xw, self.search_radius, self._signed, refine=True)
+        weights = None
+        if self.weighting == "coherence" and n >= _MIN_COHERENCE_PATCHES:
+            # stage 2: coherence of the aligned cross spectra, pooled over the tile's patches, gives the
+            # maximum-likelihood frequency weighting γ²/(1-γ²) (generalised cross-correlation):
+            # phase-only where the bands agree, silent where noise or the modality difference rules.
+            # Aligning = removing each patch's stage-1 phase ramp (no re-cut needed for an estimate).
+            dist1 = np.where(best > 0, 1.0 - second / np.where(best > 0, best, 1.0), 0.0)
+            use = dist1 >= np.median(dist1)
+            weights = _coherence_weights(x0[use] * _ramp(-d[use], x0.shape[-2:]) * sign[use, None, None],
+                                         fm0[use], fr[use])
+            _, xw = _cross_power(x0, None, self.whiten, self.whiten_floor, weights)
+            d, best, second, sign = _integer_peak(xw, self.search_radius, self._signed, refine=True)
         dist = np.where(best > 0, 1.0 - second / np.where(best > 0, best, 1.0), 0.0)
         sgn = sign.astype(np.float32)[:, None, None]
         if self.resample_iterations == 0:
-            xw *= sgn
-            _zero_nyquist(xw)
+            xw = _zero_nyquist(xw * sgn)
             d, _, _ = _surface_newton(xw, np.rint(d))
+            mw = _prep(self._recut(rep0, ym, xm, d), win) * sgn
+            fm = _fft2(mw)
         # re-cut at the sub-pixel position (Fourier shift), estimate the small residual, repeat
         for _ in range(self.resample_iterations):
-            mw = _prep(self._recut(rep0, ys + off[1], xs + off[0], d), win) * sgn
+            mw = _prep(self._recut(rep0, ym, xm, d), win) * sgn
             fm = _fft2(mw)
-            _, xw = _cross_power(fm, fr, self.whiten)
+            _, xw = _cross_power(fm, fr, self.whiten, self.whiten_floor, weights)
             _zero_nyquist(xw)
-            delta, _, _ = _surface_newton(xw, np.zeros((len(d), 2)), iterations=3, max_dev=0.75)
+            delta, _, _ = _surface_newton(xw, np.zeros((n, 2)), iterations=3, max_dev=0.75)
             d = d + delta
-        if self.resample_iterations == 0:
-            mw = mw * sgn
-            fm = fm * sgn
         # NCC of the aligned windowed representations
         num = (mw * np.conj(rw)).real.sum(axis=(1, 2), dtype=np.float64)
         e_r = (np.abs(rw) ** 2).sum(axis=(1, 2), dtype=np.float64)

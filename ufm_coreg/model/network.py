@@ -37,7 +37,7 @@ from .config import UFMConfig
 from .fine import expectation, gather_windows
 from .mia import MIATransformer
 
-__all__ = ["UFM", "normalise_pairs"]
+__all__ = ["UFM", "normalise_pairs", "top_per_item"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,20 @@ def normalise_pairs(modalities, batch: int) -> list[tuple[str, str]]:
     if len(pairs) != batch:
         raise ValueError(f"got {len(pairs)} modality pairs for a batch of {batch}")
     return pairs
+
+
+def top_per_item(b_ids: torch.Tensor, conf: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (ascending) of the ``k`` most confident entries of every batch item (stable ties)."""
+    if len(b_ids) == 0 or k <= 0:
+        return torch.zeros(0, dtype=torch.long, device=b_ids.device)
+    keep = []
+    for b in torch.unique(b_ids).tolist():
+        idx = torch.nonzero(b_ids == b).flatten()
+        if len(idx) > k:
+            order = torch.sort(conf[idx], descending=True, stable=True).indices[:k]
+            idx = idx[order]
+        keep.append(idx)
+    return torch.sort(torch.cat(keep)).values
 
 
 class UFM(nn.Module):
@@ -168,7 +182,9 @@ class UFM(nn.Module):
     # ------------------------------------------------------------------ 4. inference
     @torch.no_grad()
     def match(self, img0, img1, modalities=("optical", "optical"), mask0=None, mask1=None,
-              threshold: float | None = None) -> dict:
+              threshold: float | None = None, max_matches: int | None = None) -> dict:
+        """Inference; ``threshold`` overrides ``cfg.match_threshold``; ``max_matches`` keeps, per
+        batch item, the most confident coarse matches before fine refinement (None = all)."""
         feats = self.extract(img0, img1, modalities, mask0, mask1)
         thr = self.cfg.match_threshold if threshold is None else threshold
         c = feats["feat_c0"].shape[-1]
@@ -177,6 +193,9 @@ class UFM(nn.Module):
             feats["feat_c0"], feats["feat_c1"], 1.0 / (c * self.cfg.coarse_temperature), thr,
             feats["hw0_c"], feats["hw1_c"], self.cfg.border_rm, feats["mask0"], feats["mask1"],
         )
+        if max_matches is not None:
+            keep = top_per_item(b_ids, mconf, int(max_matches))
+            b_ids, i_ids, j_ids, mconf = b_ids[keep], i_ids[keep], j_ids[keep], mconf[keep]
         fine = self.fine_predict(feats, b_ids, i_ids, j_ids)
         return {
             "kpts0": fine["kpts0"].float(), "kpts1": fine["kpts1"].float(), "conf": mconf.float(),

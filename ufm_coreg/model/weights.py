@@ -143,8 +143,6 @@ def resolve_weights(name_or_path="default", sha256: str | None = None) -> tuple[
 
 def read_weights_file(path, sha256: str | None = None) -> dict:
     """Check the hash (when given), load safely and validate the payload; returns it."""
-    import pickle
-
     import torch
 
     path = Path(path)
@@ -157,7 +155,7 @@ def read_weights_file(path, sha256: str | None = None) -> dict:
             )
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - anything torch.load raises means: not a usable file
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise WeightsError(
             f"{path} is not a safe ufm-coreg weights file ({first[:200]}); use a file written by save_weights"

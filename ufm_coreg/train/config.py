@@ -101,6 +101,8 @@ class ValidationSection:
     seed: int = 0
     mma_thresholds: tuple = (1, 3, 5)
     auc_thresholds: tuple = (3, 5, 10)
+    #: coarse match threshold for validation (None: the model's own, i.e. the inference default)
+    threshold: float | None = None
 
 
 @dataclass(frozen=True)
@@ -184,7 +186,8 @@ def from_dict(d: dict, source: str = "") -> TrainConfig:
                           f"known: {sorted(_SECTIONS)} and 'stage'")
     if "data" not in d:
         raise ConfigError(f"training config {source}: the 'data' section (with sources) is required")
-    kw = {name: _section(cls, d.get(name), f"{source}: {name}") for name, cls in _SECTIONS.items() if name in d}
+    where = f"training config {source}" if source else "training config"
+    kw = {name: _section(cls, d.get(name), f"{where}: {name}") for name, cls in _SECTIONS.items() if name in d}
     cfg = TrainConfig(**kw, source=str(source))
     if stage is not None:
         name = {"1": "stage1", "2": "stage2", "3": "stage3"}.get(str(stage), str(stage))

@@ -12,6 +12,7 @@ modalities of A and B, and the exact pixel map ``H_ab`` (3×3, A px -> B px, x =
 (c) ``srif`` / ``pair_folder``  pairs with a known affine / homography (SRIF layout:
                     ``pair<i>_1.*``, ``pair<i>_2.*``, ``gt_<i>.txt`` = 2×3 or 3×3, image1 px -> image2 px);
                     ``use: a`` / ``use: b`` turns one side into single images instead;
+    ``file_pairs``  two globs of registered images paired by file name (``H_ab = I``);
 (d) ``landmarks``   pairs with landmark lists (a CSV ``image_a,image_b,x_a,y_a,x_b,y_b``; a homography,
                     affine or shift is fitted) and ``name_offsets`` (files ``<pa>_<k>_<x>_<y>.png`` and
                     ``<pb>_<k>_<x>_<y>.png`` where B's top-left pixel lies at column x, row y of A, as in
@@ -47,7 +48,7 @@ __all__ = ["BandReader", "ArrayReader", "PairView", "Source", "build_source", "b
            "subset_indices", "SOURCE_KINDS"]
 
 #: files whose pixels (all bands) are at most this many are read once and kept in memory
-CACHE_MAX_PIXELS = 4_000_000
+CACHE_MAX_PIXELS = 10_000_000
 
 
 def border_valid(img: np.ndarray, threshold: float = 10.0, grow: int = 2) -> np.ndarray:
@@ -232,7 +233,7 @@ class BandReader:
         from rasterio.transform import Affine
 
         r0, c0 = self.region[:2]
-        return self.transform * Affine.translation(c0, r0)
+        return self.transform @ Affine.translation(c0, r0)
 
     def close(self):
         if self._ds is not None:
@@ -496,14 +497,26 @@ def _src_srif(spec, root):
 
 
 def _src_pair_folder(spec, root):
-    _check_keys(spec, {"path", "modalities", "use", "exclude", "black_border"})
+    """SRIF layout. ``geometry: homography`` (default): gt_<i>.txt is a 2×3 affine or 3×3 homography
+    image1 px -> image2 px; ``geometry: fundamental``: gt_<i>.txt is a 3×3 fundamental matrix F with
+    x2ᵀ F x1 = 0 (relative geometry only: such pairs train with the epipolar + cycle fine loss)."""
+    _check_keys(spec, {"path", "modalities", "use", "exclude", "black_border", "geometry"})
     folder = _resolve(root, spec["path"])
     mods = _mods(spec)
     exclude = set(int(i) for i in spec.get("exclude", []))
-    items = [(f"{folder.name}/{i}", p1, p2, _load_matrix(gt)) for i, p1, p2, gt in _pair_files(folder)
-             if i not in exclude]
-    if not items:
+    geometry = spec.get("geometry", "homography")
+    if geometry not in ("homography", "fundamental"):
+        raise ConfigError(f"pair_folder {folder}: geometry must be homography or fundamental")
+    files = [(i, p1, p2, gt) for i, p1, p2, gt in _pair_files(folder) if i not in exclude]
+    if not files:
         raise ConfigError(f"{folder}: no pair<i>_1.*, pair<i>_2.*, gt_<i>.txt triplets found")
+    if geometry == "fundamental":
+        views = []
+        for i, p1, p2, gt in files:
+            F = np.loadtxt(gt).reshape(3, 3)
+            views.append(PairView(f"{folder.name}/{i}", BandReader(p1), BandReader(p2), mods, None, F))
+        return mods[0], mods[1], views
+    items = [(f"{folder.name}/{i}", p1, p2, _load_matrix(gt)) for i, p1, p2, gt in files]
     use = spec.get("use", "pair")
     views = _views_from_pair_list(folder.name, items, mods, use, spec.get("black_border", True))
     ma, mb = views[0].modalities
@@ -558,6 +571,23 @@ def _src_name_offsets(spec, root):
     return mods[0], mods[1], views
 
 
+def _src_file_pairs(spec, root):
+    """Two globs of registered images paired by file name (``H_ab = I``, e.g. RoadScene ir/ vis/)."""
+    _check_keys(spec, {"a", "b", "modalities", "black_border"})
+    mods = _mods(spec)
+    fa = {p.name: p for p in _expand(root, spec["a"])}
+    fb = {p.name: p for p in _expand(root, spec["b"])}
+    views = []
+    for name in sorted(set(fa) & set(fb)):
+        ra = BandReader(fa[name], black_border=spec.get("black_border", False))
+        rb = BandReader(fb[name], black_border=spec.get("black_border", False))
+        if ra.shape != rb.shape:
+            log.warning("file pair %s: sizes %s and %s differ; skipped", name, ra.shape, rb.shape)
+            continue
+        views.append(PairView(name, ra, rb, mods, np.eye(3)))
+    return mods[0], mods[1], views
+
+
 SOURCE_KINDS = {
     "images": _src_images,
     "same_grid": _src_same_grid,
@@ -566,6 +596,7 @@ SOURCE_KINDS = {
     "pair_folder": _src_pair_folder,
     "landmarks": _src_landmarks,
     "name_offsets": _src_name_offsets,
+    "file_pairs": _src_file_pairs,
 }
 
 

@@ -98,6 +98,12 @@ class Trainer:
         self.elapsed = 0.0
         self.last_val: dict | None = None
         self._validator = None
+        # seed before the model is built: its initialisation draws from torch's global generator
+        import random
+
+        torch.manual_seed(int(run.seed))
+        np.random.seed(int(run.seed) % 2**32)
+        random.seed(int(run.seed))
         state = None
         if resume and self.resume_path.exists():
             state = load_resume(self.resume_path)
@@ -110,13 +116,7 @@ class Trainer:
         o = cfg.optim
         self.optimizer = torch.optim.AdamW(self.params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(o))
-        if state is None:
-            torch.manual_seed(int(run.seed))
-            np.random.seed(int(run.seed) % 2**32)
-            import random
-
-            random.seed(int(run.seed))
-        else:
+        if state is not None:
             self._restore(state)
 
     # ------------------------------------------------------------------------------ building
@@ -131,7 +131,10 @@ class Trainer:
         if mc.init:
             model = load_weights(mc.init)
             if mc.overrides:
-                fields = {k: v for k, v in mc.overrides.items() if getattr(model.cfg, k, None) != v}
+                def norm(v):
+                    return tuple(v) if isinstance(v, (list, tuple)) else v
+
+                fields = {k: v for k, v in mc.overrides.items() if norm(getattr(model.cfg, k, None)) != norm(v)}
                 if fields:
                     # numbers that do not change the architecture may still be overridden
                     safe = {"match_threshold", "border_rm", "coarse_temperature"}

@@ -87,14 +87,16 @@ def load_val_pairs(vcfg, root=None) -> list[ValPair]:
 class Validator:
     """Runs the validation pairs through ``model.match`` and aggregates the metrics."""
 
-    def __init__(self, pairs: list[ValPair], mma_thresholds=(1, 3, 5), auc_thresholds=(3, 5, 10)):
+    def __init__(self, pairs: list[ValPair], mma_thresholds=(1, 3, 5), auc_thresholds=(3, 5, 10),
+                 threshold: float | None = None):
         self.pairs = pairs
+        self.threshold = threshold
         self.mma_thresholds = tuple(mma_thresholds)
         self.auc_thresholds = tuple(auc_thresholds)
 
     @classmethod
     def from_config(cls, vcfg, root=None) -> "Validator":
-        return cls(load_val_pairs(vcfg, root), vcfg.mma_thresholds, vcfg.auc_thresholds)
+        return cls(load_val_pairs(vcfg, root), vcfg.mma_thresholds, vcfg.auc_thresholds, vcfg.threshold)
 
     def run(self, model, device="cpu") -> dict:
         """Metrics: ``mma@t`` and ``auc@t`` (percent) overall and per set (``<set>/mma@1`` ...),
@@ -113,7 +115,7 @@ class Validator:
                 img1 = torch.from_numpy(p.image1)[None, None].to(device)
                 m0 = None if p.mask0 is None else torch.from_numpy(p.mask0)[None].to(device)
                 m1 = None if p.mask1 is None else torch.from_numpy(p.mask1)[None].to(device)
-                out = model.match(img0, img1, p.modalities, m0, m1)
+                out = model.match(img0, img1, p.modalities, m0, m1, threshold=self.threshold)
                 k0 = out["kpts0"].detach().cpu().numpy().astype(np.float64)
                 k1 = out["kpts1"].detach().cpu().numpy().astype(np.float64)
                 m = np.asarray(mma(k0, k1, p.H_gt, self.mma_thresholds), dtype=np.float64) if len(k0) else \

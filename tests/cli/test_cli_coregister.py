@@ -1,0 +1,82 @@
+"""``ufm-coreg [coregister]``, ``apply`` and ``demo`` through click: success paths, --json, --progress json."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import rasterio
+
+from ufm_coreg.cli.main import cli
+
+
+def _json_lines(text):
+    return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+
+
+def test_default_command_with_json_summary_and_json_progress(runner, pair, tmp_path):
+    out = tmp_path / "aligned.tif"
+    r = runner.invoke(cli, [pair.moving, pair.reference, "-o", str(out), "--matcher", "classical", "--json",
+                            "--progress", "json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert set(summary) >= {"status", "output", "report", "transform", "n_gcps", "rmse_px", "shift_px", "verdict"}
+    assert summary["status"] == "aligned" and summary["output"] == str(out)
+    assert summary["report"] == str(tmp_path / "aligned.report.json")
+    assert summary["n_gcps"] > 10 and summary["rmse_px"] < 1.0
+    np.testing.assert_allclose(summary["shift_px"], [-3.3, 2.6], atol=0.15)
+    events = _json_lines(r.stderr)
+    prog = [e["progress"] for e in events if e["event"] == "progress"]
+    assert prog[-1] == 100.0 and all(b >= a for a, b in zip(prog, prog[1:]))
+    assert any(e["event"] == "info" for e in events)
+    assert sorted(os.listdir(tmp_path)) == ["aligned.report.json", "aligned.tif"]
+
+
+def test_options_reach_the_engine(runner, pair, tmp_path):
+    out = tmp_path / "o.tif"
+    r = runner.invoke(cli, ["coregister", pair.moving, pair.reference, "-o", str(out), "--matcher", "classical",
+                            "--transform", "shift", "--tile-size", "128", "--max-tiles", "3", "--of", "GTiff",
+                            "--co", "COMPRESS=LZW", "--resampling", "bilinear", "--moving-modality", "nir",
+                            "--report", str(tmp_path / "r.json"), "-q"])
+    assert r.exit_code == 0, r.output
+    assert r.stdout == ""  # -q: nothing on stdout
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["fit"]["chosen"] == "shift" and rep["tiles"]["n_selected"] == 3
+    assert rep["tiles"]["tile_size"] == 128 and rep["modalities"]["moving"]["modality"] == "nir"
+    with rasterio.open(out) as o:
+        assert o.tags(ns="IMAGE_STRUCTURE").get("COMPRESSION") == "LZW"
+        assert o.tags(ns="IMAGE_STRUCTURE").get("LAYOUT") != "COG"
+    assert rep["outputs"]["raster"]["resampling"] == "bilinear"
+
+
+def test_apply_command(runner, pair, tmp_path):
+    out = tmp_path / "aligned.tif"
+    r = runner.invoke(cli, [pair.moving, pair.reference, "-o", str(out), "--matcher", "classical", "-q"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(cli, ["apply", str(tmp_path / "aligned.report.json"), pair.moving, "-o", str(tmp_path / "b.tif"),
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["status"] == "aligned"
+    with rasterio.open(out) as a, rasterio.open(tmp_path / "b.tif") as b:
+        np.testing.assert_array_equal(a.read(), b.read())
+    # a file on another grid is refused, nothing written
+    r = runner.invoke(cli, ["apply", str(tmp_path / "aligned.report.json"), pair.reference + "x", "-o",
+                            str(tmp_path / "c.tif")])
+    assert r.exit_code == 2 and "not found" in r.stderr
+    assert not (tmp_path / "c.tif").exists()
+
+
+def test_demo_command_is_honest_about_synthetic_data(runner, tmp_path):
+    r = runner.invoke(cli, ["demo", str(tmp_path / "demo"), "--size", "256"])
+    assert r.exit_code == 0, r.output
+    assert "SYNTHETIC" in r.stdout
+    before = float(r.stdout.split("before: RMSE ")[1].split()[0])
+    after = float(r.stdout.split("after:  RMSE ")[1].split()[0])
+    assert before > 3.0 and after < 0.1
+    assert sorted(os.listdir(tmp_path / "demo")) == ["aligned.report.json", "aligned.tif", "moving.tif",
+                                                      "reference.tif"]
+    r = runner.invoke(cli, ["demo", str(tmp_path / "demo"), "--size", "256", "--json"])
+    assert r.exit_code == 0, r.output
+    s = json.loads(r.stdout)
+    assert s["synthetic"] is True and s["error_after"]["rmse_px"] < 0.1

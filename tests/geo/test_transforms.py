@@ -1,0 +1,230 @@
+"""Transform fitting, serialisation, model choice and residual statistics."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ufm_coreg.errors import ConfigError, TooFewGCPsError
+from ufm_coreg.geo.gcps import GCPSet
+from ufm_coreg.geo.transforms import (
+    KINDS,
+    MIN_POINTS,
+    PolyTransform,
+    ShiftTransform,
+    Transform,
+    affine_from_matrix,
+    ce90,
+    fit_transform,
+    invert_points,
+    residuals,
+    rmse,
+    select_transform,
+)
+
+W = H = 1000.0
+
+
+def _pts(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0, W, (n, 2))
+
+
+def _affine_truth(p):
+    a, s = np.deg2rad(0.3), 1.002
+    c, sn = np.cos(a) * s, np.sin(a) * s
+    x, y = p[:, 0] - 500, p[:, 1] - 500
+    return np.column_stack([500 + c * x - sn * y + 2.5, 500 + sn * x + c * y - 1.25])
+
+
+def _poly2_truth(p):
+    u, v = (p[:, 0] - 500) / 500, (p[:, 1] - 500) / 500
+    return p + np.column_stack([1.0 + 3 * u * u - 1.5 * u * v + 0.5 * v, -2.0 + 2.5 * v * v + u])
+
+
+def _poly3_truth(p):
+    u, v = (p[:, 0] - 500) / 500, (p[:, 1] - 500) / 500
+    return _poly2_truth(p) + np.column_stack([1.5 * u**3 - v**2 * u, 1.2 * v**3 + 0.5 * u * u * v])
+
+
+def test_each_kind_recovers_its_own_family_exactly():
+    p, q = _pts(), _pts(500, seed=1)
+    cases = {
+        "shift": lambda x: x + np.array([3.25, -1.5]),
+        "affine": _affine_truth,
+        "poly2": _poly2_truth,
+        "poly3": _poly3_truth,
+    }
+    for kind, truth in cases.items():
+        T = fit_transform(kind, p, truth(p))
+        assert T.kind == kind
+        assert np.abs(T(q) - truth(q)).max() < 1e-6, kind
+    # the TPS interpolates a smooth field closely between the points
+    T = fit_transform("tps", p, _poly3_truth(p), smoothing=0.0)
+    inner = q[(q > 100).all(1) & (q < 900).all(1)]
+    assert rmse(T(inner) - _poly3_truth(inner)) < 0.01
+
+
+def test_weighted_least_squares_and_direction():
+    p = _pts(100)
+    mov = p + np.array([2.0, 1.0])  # moving content displaced by +(2, 1): T(p) = p + d
+    mov_bad = mov.copy()
+    mov_bad[0] += 50.0
+    w = np.ones(100)
+    w[0] = 1e-9
+    T = fit_transform("shift", p, mov_bad, w)
+    assert np.allclose(T.shift, [2.0, 1.0], atol=1e-6)
+    assert np.allclose(T(np.array([[10.0, 20.0]])), [[12.0, 21.0]])
+    Tu = fit_transform("shift", p, mov_bad)  # unweighted: pulled by the outlier
+    assert np.abs(Tu.shift - [2.0, 1.0]).max() > 0.4
+
+
+def test_serialisation_round_trip_all_kinds():
+    p = _pts(120)
+    mov = _poly2_truth(p) + np.random.default_rng(3).normal(0, 0.05, p.shape)
+    q = _pts(200, seed=4)
+    for kind in KINDS:
+        T = fit_transform(kind, p, mov)
+        d = json.loads(json.dumps(T.to_dict()))
+        assert d["kind"] == kind
+        T2 = Transform.from_dict(d)
+        assert np.allclose(T2(q), T(q), atol=1e-9), kind
+        assert T2.n_params == T.n_params
+    with pytest.raises(ConfigError, match="unknown transform kind"):
+        Transform.from_dict({"kind": "spline9"})
+
+
+def test_too_few_and_degenerate_points_raise():
+    p = _pts(5)
+    with pytest.raises(TooFewGCPsError, match="poly2"):
+        fit_transform("poly2", p, p)
+    line = np.column_stack([np.arange(10.0), 2 * np.arange(10.0)])
+    with pytest.raises(TooFewGCPsError, match="degenerate"):
+        fit_transform("affine", line, line + 1)
+    with pytest.raises(TooFewGCPsError):
+        fit_transform("shift", np.zeros((0, 2)), np.zeros((0, 2)))
+    with pytest.raises(ConfigError, match="unknown transform"):
+        fit_transform("poly9", p, p)
+    assert MIN_POINTS["shift"] == 1 and MIN_POINTS["affine"] == 3 and MIN_POINTS["poly2"] == 6
+    # non-finite points are ignored, not propagated
+    p2 = _pts(20)
+    mov = p2 + 1.0
+    mov[3] = np.nan
+    assert np.allclose(fit_transform("shift", p2, mov).shift, [1.0, 1.0])
+
+
+def test_affine_matrix_inverse_and_point_inversion():
+    p = _pts(50)
+    T = fit_transform("affine", p, _affine_truth(p))
+    m = T.matrix()
+    assert m.shape == (2, 3)
+    assert np.allclose((m[:, :2] @ p.T).T + m[:, 2], T(p))
+    Ti = T.inverse()
+    assert np.allclose(Ti(T(p)), p, atol=1e-9)
+    A = affine_from_matrix(m, centre=(10.0, 20.0), scale=300.0)
+    assert np.allclose(A(p), T(p))
+    S = ShiftTransform([1.5, -2.0])
+    assert np.allclose(S.inverse()(S(p)), p)
+    P3 = fit_transform("poly3", p, _poly3_truth(p))
+    q = _pts(100, seed=9)
+    assert np.abs(P3(invert_points(P3, q)) - q).max() < 1e-6
+    assert isinstance(T, PolyTransform) and T.inverse().kind == "affine"
+
+
+def test_vectorised_on_a_million_points_in_chunks():
+    p = _pts(60)
+    for kind in ("poly3", "tps"):
+        T = fit_transform(kind, p, _poly2_truth(p))
+        big = np.random.default_rng(5).uniform(0, W, (1_000_000 if kind == "poly3" else 300_000, 2))
+        out = T(big)
+        assert out.shape == big.shape and np.isfinite(out).all()
+        idx = np.array([0, 262143, 262144, len(big) - 1])  # chunk boundaries
+        assert np.allclose(out[idx], T(big[idx]))
+    # (H, W, 2) grids keep their shape
+    g = np.stack(np.meshgrid(np.arange(4.0), np.arange(3.0)), -1)
+    assert fit_transform("affine", p, _affine_truth(p))(g).shape == (3, 4, 2)
+
+
+def test_tps_smoothing_auto_is_chosen_and_explicit_works():
+    rng = np.random.default_rng(6)
+    p = _pts(200)
+    mov = _poly2_truth(p) + rng.normal(0, 0.2, p.shape)
+    q = _pts(500, seed=7)
+    T_auto = fit_transform("tps", p, mov)
+    T_interp = fit_transform("tps", p, mov, smoothing=1e-9)
+    assert T_auto.smoothing > 1e-6
+    assert 3 < T_auto.effective_dof < 200
+    # GCV smoothing generalises better than exact interpolation of noisy points
+    assert rmse(T_auto(q) - _poly2_truth(q)) < rmse(T_interp(q) - _poly2_truth(q))
+    assert rmse(T_auto(q) - _poly2_truth(q)) < 0.12
+    with pytest.raises(ConfigError):
+        fit_transform("tps", p, mov, smoothing="lots")
+    with pytest.raises(ConfigError, match="unknown options"):
+        fit_transform("affine", p, mov, smoothing=1.0)
+
+
+def test_select_transform_prefers_simple_models():
+    rng = np.random.default_rng(8)
+    p = _pts(300)
+    noise = rng.normal(0, 0.1, p.shape)
+    picks = {}
+    for name, truth in (
+        ("shift", lambda x: x + np.array([4.0, -3.0])),
+        ("affine", _affine_truth),
+        ("poly2", _poly2_truth),
+    ):
+        T, rep = select_transform(p, truth(p) + noise)
+        picks[name] = rep["chosen"]
+        assert set(rep) >= {"chosen", "reason", "cv_rmse_px", "n_points"}
+        assert rep["n_points"] == 300 and isinstance(rep["reason"], str) and rep["reason"]
+        assert T.kind == rep["chosen"]
+        assert all(v is None or v > 0 for v in rep["cv_rmse_px"].values())
+    assert picks == {"shift": "shift", "affine": "affine", "poly2": "poly2"}
+    # deterministic
+    _, r1 = select_transform(p, _poly2_truth(p) + noise, seed=0)
+    _, r2 = select_transform(p, _poly2_truth(p) + noise, seed=0)
+    assert r1 == r2
+
+
+def test_select_transform_skips_kinds_without_enough_points():
+    p = _pts(20)
+    T, rep = select_transform(p, _affine_truth(p))
+    assert rep["cv_rmse_px"]["poly3"] is None and "poly3" in rep["skipped"]
+    assert rep["cv_rmse_px"]["tps"] is None
+    assert rep["chosen"] == "affine"
+    T, rep = select_transform(p[:2], p[:2] + 1.0)
+    assert rep["chosen"] == "shift" and "too few" in rep["reason"]
+    with pytest.raises(TooFewGCPsError):
+        select_transform(np.zeros((0, 2)), np.zeros((0, 2)))
+    with pytest.raises(ConfigError):
+        select_transform(p, p, candidates=("shift", "spline"))
+
+
+def test_residuals_rmse_ce90():
+    g = GCPSet(np.zeros((4, 2)), np.array([[3.0, 4.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]))
+    T = ShiftTransform([0.0, 0.0])
+    res = residuals(T, g)
+    assert np.allclose(res, -g.mov_xy)  # T(ref) - mov
+    assert rmse(res) == pytest.approx(np.sqrt((25 + 0 + 1 + 1) / 4))
+    r = np.hypot(res[:, 0], res[:, 1])
+    assert ce90(res) == pytest.approx(np.percentile(r, 90))
+    assert np.isnan(rmse(np.zeros((0, 2)))) and np.isnan(ce90(np.zeros((0, 2))))
+    assert np.allclose(residuals(T, (g.ref_xy, g.mov_xy)), res)
+
+
+def test_gcpset_basics():
+    g = GCPSet(np.arange(10.0).reshape(5, 2), np.arange(10.0).reshape(5, 2) + 1, tile_id=3)
+    assert len(g) == 5 and (g.tile_id == 3).all() and (g.sigma2 == 0.25).all()
+    assert np.allclose(g.displacement(), 1.0)
+    s = g.subset(np.array([True, False, True, False, False]))
+    assert len(s) == 2 and np.allclose(s.ref_xy[1], [4.0, 5.0])
+    assert len(g.subset([4, 0])) == 2
+    c = GCPSet.concat([g, s, GCPSet.empty()])
+    assert len(c) == 7 and c.tile_id.dtype == np.int64
+    assert len(GCPSet.concat([])) == 0
+    assert np.allclose(GCPSet.from_dict(json.loads(json.dumps(g.to_dict()))).mov_xy, g.mov_xy)
+    w = GCPSet(np.zeros((2, 2)), np.zeros((2, 2)), [1.0, 0.5], [1e-6, 1.0]).weights()
+    assert w[0] == pytest.approx(1.0 / 0.0025) and w[1] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="N rows"):
+        GCPSet(np.zeros((3, 2)), np.zeros((2, 2)))

@@ -1,0 +1,141 @@
+"""The public Matcher: preprocessing, coordinate mapping back to input pixels, masks, batching."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from ufm_coreg import Matcher  # noqa: E402
+from ufm_coreg.matching.base import BaseMatcher, MatchResult  # noqa: E402
+from ufm_coreg.matching.ufm import prepare_image, to_input_pixels  # noqa: E402
+from ufm_coreg.model import UFM, UFMConfig  # noqa: E402
+
+
+def test_to_input_pixels_known_scales():
+    # identity
+    k = np.array([[0.0, 0.0], [10.25, 3.5]])
+    np.testing.assert_allclose(to_input_pixels(k, (1.0, 1.0)), k)
+    # half size: network pixel 0 covers input pixels 0 and 1 (centre 0.5); pixel 2 covers 4, 5
+    np.testing.assert_allclose(to_input_pixels([[0.0, 2.0]], (0.5, 0.5)), [[0.5, 4.5]])
+    # anisotropic scale (x 0.25, y 0.5)
+    np.testing.assert_allclose(to_input_pixels([[1.0, 1.0]], (0.25, 0.5)), [[5.5, 2.5]])
+
+
+def test_prepare_image_pad_resize_masks():
+    img = np.arange(100 * 60, dtype=np.uint16).reshape(100, 60)
+    p = prepare_image(img, "optical")
+    assert p.image.shape == (104, 64) and p.scale == (1.0, 1.0) and p.size == (100, 60)
+    assert p.image.dtype == np.float32 and 0.0 <= p.image.min() and p.image.max() <= 1.0
+    assert np.all(p.image[100:] == 0) and np.all(p.image[:, 60:] == 0)
+    # 100 rows = 12.5 cells: the last cell row is half padding -> still valid (>= half valid); so is the
+    # last cell column (60 - 56 = 4 of 8); the corner cell is only a quarter valid -> invalid
+    assert p.cells.shape == (13, 8) and p.cells.sum() == 13 * 8 - 1 and not p.cells[12, 7]
+    p3 = prepare_image(img[:99], "optical")  # 99 = 12*8 + 3
+    assert p3.cells.shape == (13, 8) and not p3.cells[12].any() and p3.cells[:12, :7].all()
+    # resize to max side 50 -> 50 x 30, scale 0.5
+    pr = prepare_image(img, "optical", max_side=50)
+    assert pr.scale == (0.5, 0.5) and pr.image.shape == (56, 32)
+    # NaN and masks -> invalid pixels and cells
+    f = np.random.default_rng(0).random((64, 64)).astype(np.float32)
+    f[:16, :16] = np.nan
+    mask = np.ones((64, 64), bool)
+    mask[:, 48:] = False
+    pm = prepare_image(f, "sar", mask)
+    assert not pm.valid[:16, :16].any() and not pm.valid[:, 48:].any() and pm.valid[20:, 20:40].all()
+    assert not pm.cells[:2, :2].any() and not pm.cells[:, 6:].any() and pm.cells[3:, 2:6].all()
+    assert np.isfinite(pm.image).all()
+
+
+class FakeUFM(torch.nn.Module):
+    """Returns fixed network-pixel keypoints, to check the Matcher's plumbing exactly."""
+
+    modalities = ["optical", "sar"]
+
+    def __init__(self):
+        super().__init__()
+        self.calls = []
+
+    def match(self, img0, img1, modalities, mask0, mask1, threshold=None, max_matches=None):
+        self.calls.append((tuple(img0.shape), tuple(img1.shape), list(modalities)))
+        b = img0.shape[0]
+        k0 = torch.tensor([[3.5, 3.5], [11.5, 19.5], [0.0, 0.0]]).repeat(b, 1)
+        k1 = k0 + torch.tensor([1.0, -2.0])
+        ids = torch.arange(b).repeat_interleave(3)
+        return {"kpts0": k0, "kpts1": k1, "conf": torch.full((3 * b,), 0.5), "sigma2": torch.ones(3 * b), "b_ids": ids}
+
+
+def test_matcher_maps_network_pixels_back_with_resize():
+    fake = FakeUFM()
+    m = Matcher(fake, device="cpu", max_side=32)
+    img0 = np.random.default_rng(1).random((64, 48))  # -> 32 x 24 (scale 0.5)
+    img1 = np.random.default_rng(2).random((32, 32))  # unchanged
+    r = m.match(img0, img1, ("optical", "sar"))
+    assert fake.calls[0][:2] == ((1, 1, 32, 24), (1, 1, 32, 32))
+    # network (3.5, 3.5) at scale 0.5 -> input (7.5, 7.5); (11.5, 19.5) -> (23.5, 39.5)
+    # image1 is not resized, but (1, -2) from (0, 0) is outside image 1 and is dropped
+    assert len(r) == 2
+    np.testing.assert_allclose(r.keypoints0, [[7.5, 7.5], [23.5, 39.5]])
+    np.testing.assert_allclose(r.keypoints1, [[4.5, 1.5], [12.5, 17.5]])
+    np.testing.assert_allclose(r.sigma2, [1.0, 1.0])
+    assert isinstance(r, MatchResult) and isinstance(m, BaseMatcher) and m.name == "ufm"
+
+
+def test_matcher_drops_keypoints_on_invalid_pixels_and_large_shifts():
+    fake = FakeUFM()
+    img = np.ones((32, 32), np.float32)
+    img[3, 3] = np.nan  # keypoint0 (3.5, 3.5) rounds to pixel (4, 4); make that one invalid instead
+    mask0 = np.ones((32, 32), bool)
+    mask0[4, 4] = False
+    r = Matcher(fake, device="cpu").match(img, np.ones((32, 32)), ("optical", "sar"), mask0=mask0)
+    np.testing.assert_allclose(r.keypoints0, [[11.5, 19.5]])
+    r = Matcher(fake, device="cpu", max_shift=2.0).match(np.ones((32, 32)), np.ones((32, 32)), ("optical", "sar"))
+    assert len(r) == 0  # every displacement is sqrt(5) > 2
+
+
+def test_match_batch_groups_by_size():
+    fake = FakeUFM()
+    m = Matcher(fake, device="cpu", batch_size=8)
+    a, b = np.ones((32, 32)), np.ones((40, 40))
+    out = m.match_batch([(a, a), (b, b), (a, a)], ("optical", "sar"))
+    assert [c[:2] for c in fake.calls] == [((2, 1, 32, 32), (2, 1, 32, 32)), ((1, 1, 40, 40), (1, 1, 40, 40))]
+    assert len(out) == 3 and all(len(r) == 2 for r in out)
+    empty = m.match(np.full((32, 32), np.nan), a, ("optical", "sar"))
+    assert len(empty) == 0 and empty.extras["reason"] == "no valid pixels"
+
+
+def test_real_tiny_model_end_to_end_deterministic():
+    torch.manual_seed(0)
+    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0)
+    rng = np.random.default_rng(0)
+    img0 = (rng.random((70, 90, 3)) * 255).astype(np.uint8)
+    img1 = rng.normal(-12, 3, (64, 64)).astype(np.float32)
+    img1[:, 40:] = np.nan
+    r1 = m.match(img0, img1, ("optical", "sar"))
+    r2 = m.match(img0, img1, ("optical", "sar"))
+    assert len(r1) > 0
+    np.testing.assert_array_equal(r1.keypoints1, r2.keypoints1)
+    assert np.all(r1.keypoints0 >= -0.5) and np.all(r1.keypoints0[:, 0] <= 89.5) and np.all(r1.keypoints0[:, 1] <= 69.5)
+    assert np.all(np.rint(r1.keypoints1[:, 0]) < 40)  # never on the NaN half
+    assert np.all((r1.confidence >= 0) & (r1.confidence <= 1)) and np.all(r1.sigma2 > 0)
+    rb = m.match_batch([(img0, img1), (img0, img1)], ("optical", "sar"))
+    np.testing.assert_allclose(rb[1].keypoints1, r1.keypoints1, atol=1e-4)
+
+
+def test_max_matches_keeps_the_most_confident():
+    from ufm_coreg.model.network import top_per_item
+
+    b = torch.tensor([0, 0, 0, 1, 1, 0])
+    c = torch.tensor([0.1, 0.9, 0.5, 0.3, 0.2, 0.5])
+    assert top_per_item(b, c, 2).tolist() == [1, 2, 3, 4]  # tie 0.5: the first one wins
+    assert top_per_item(b, c, 1).tolist() == [1, 3]
+    torch.manual_seed(0)
+    model = UFM(UFMConfig.preset("tiny", modalities=("optical",))).eval()
+    x = torch.rand(2, 1, 48, 48)
+    full = model.match(x, x.flip(-1), ("optical", "optical"), threshold=0.0)
+    cut = model.match(x, x.flip(-1), ("optical", "optical"), threshold=0.0, max_matches=3)
+    for bi in (0, 1):
+        conf_all = full["conf"][full["b_ids"] == bi]
+        conf_cut = cut["conf"][cut["b_ids"] == bi]
+        assert len(conf_cut) == 3 and len(conf_all) > 3
+        torch.testing.assert_close(torch.sort(conf_cut).values, torch.sort(conf_all).values[-3:])

@@ -1,0 +1,227 @@
+"""Acceptance: ``processing.run("ufm:coregister", ...)`` with the REAL engine on real imagery.
+
+The pair is built here from the Landsat-8 red band in ../shared/data: the reference is a 384 x 384
+crop, the moving image the same crop with its content displaced by a known sub-pixel shift
+(2.4, -1.7) px (Fourier shift, same georeferencing). The engine (classical matcher, shift model)
+must recover the shift, write an aligned raster that an independent phase correlation finds
+aligned, a GCP layer and a .points file QGIS's georeferencer reads correctly. Cancelling stops the
+engine; a pair that does not overlap gives the engine's one-line message.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("qgis.core", reason="qgis is not importable; tests/qgis run under /usr/bin/python3")
+
+from qgis.core import (  # noqa: E402
+    QgsCoordinateReferenceSystem,
+    QgsProcessingException,
+    QgsVectorLayer,
+    QgsWkbTypes,
+)
+
+from qgis_helpers import RecordingFeedback, estimate_shift, fourier_shift, read_band, write_tif  # noqa: E402
+
+pytestmark = pytest.mark.qgis
+
+TRUE_SHIFT = (2.4, -1.7)  # content at reference pixel p appears at p + TRUE_SHIFT in the moving image
+LANDSAT_B4 = "landsat8_sentinel2/landsat8/small_full_data_cloudy/l8_B4.tif"
+QGIS_POINTS_HEADER = "mapX,mapY,sourceX,sourceY,enable,dX,dY,residual"
+
+
+@pytest.fixture(scope="module")
+def pair(shared_data, tmp_path_factory):
+    src = shared_data / LANDSAT_B4
+    if not src.exists():
+        pytest.skip(f"{src} is absent from the shared data")
+    image, gt, _ = read_band(src)
+    y0, x0, size, margin = 40, 60, 448, 32
+    block = image[y0:y0 + size, x0:x0 + size]
+    ref = block[margin:-margin, margin:-margin]
+    mov = fourier_shift(block, *TRUE_SHIFT)[margin:-margin, margin:-margin]
+    grid = (gt[0] + (x0 + margin) * gt[1], gt[1], 0.0, gt[3] + (y0 + margin) * gt[5], 0.0, gt[5])
+    folder = tmp_path_factory.mktemp("pair")
+    far = (grid[0] + 1_000_000.0,) + grid[1:]  # 1000 km east: no overlap
+    return {
+        "reference": write_tif(folder / "l8_b4_reference.tif", ref.astype(np.float32), grid),
+        "moving": write_tif(folder / "l8_b4_moving.tif", mov.astype(np.float32), grid),
+        "far": write_tif(folder / "l8_b4_far.tif", mov.astype(np.float32), far),
+        "grid": grid,
+        "ref": ref,
+        "mov": mov,
+    }
+
+
+def _run(params, feedback):
+    import processing
+
+    return processing.run("ufm:coregister", params, feedback=feedback)
+
+
+def read_qgis_points(path):
+    """Parse a .points file the way QGIS's georeferencer does (QgsGCPList::loadGcps): an optional
+    ``#CRS: <wkt>`` line, a header line, then rows ``mapX,mapY,sourceX,sourceY[,enable,...]``
+    (comma separated; tab in the old format). Returns (crs_text, header, rows as float arrays)."""
+    with open(path, encoding="utf-8") as f:
+        lines = f.read().splitlines()
+    crs = None
+    first = lines.pop(0)
+    if "#CRS: " in first:
+        crs = first.replace("#CRS: ", "")
+        header = lines.pop(0)
+    else:
+        header = first
+    rows = []
+    for number, line in enumerate(lines, start=3):
+        if not line.strip():
+            continue
+        cols = line.split(",") if "," in line else line.split("\t")
+        assert len(cols) >= 4, f"QGIS rejects line {number}: malformed content ({line!r})"
+        values = [float(c) for c in cols]
+        enable = int(values[4]) if len(values) >= 5 else 1
+        rows.append((values[0], values[1], values[2], values[3], enable))
+    return crs, header, np.array(rows, dtype=np.float64)
+
+
+def test_coregister_recovers_known_shift(plugin, use_engine, real_engine, pair, tmp_path):
+    use_engine(real_engine)
+    fb = RecordingFeedback()
+    out = {k: str(tmp_path / f"aligned{ext}") for k, ext in
+           (("OUTPUT", ".tif"), ("GCPS", "_gcps.gpkg"), ("POINTS", ".points"), ("REPORT", ".report.json"))}
+    started = time.monotonic()
+    res = _run({"MOVING": pair["moving"], "REFERENCE": pair["reference"], "MATCHER": "classical",
+                "TRANSFORM": "shift", "RESAMPLING": "cubic", "TILE_SIZE": 128, "MAX_TILES": 16,
+                "DEVICE": "cpu", **out}, fb)
+    wall = time.monotonic() - started
+
+    # --- the engine's summary and the report
+    assert res["STATUS"] == "aligned", (res, fb.errors)
+    assert res["TRANSFORM"] == "shift"
+    assert res["N_GCPS"] >= 3
+    assert res["RMSE_PX"] is not None and res["RMSE_PX"] < 0.25
+    assert abs(res["SHIFT_X_PX"] - TRUE_SHIFT[0]) < 0.1 and abs(res["SHIFT_Y_PX"] - TRUE_SHIFT[1]) < 0.1, res
+    for key in ("OUTPUT", "GCPS", "POINTS", "REPORT"):
+        assert res[key] == out[key] and os.path.exists(out[key]), key
+    with open(out["REPORT"], encoding="utf-8") as f:
+        report = json.load(f)
+    solution = report["solution"]["transform"]
+    assert solution["kind"] == "shift"
+    dx, dy = solution["shift"]
+    assert abs(dx - TRUE_SHIFT[0]) < 0.1 and abs(dy - TRUE_SHIFT[1]) < 0.1, solution
+    assert any(f"{res['N_GCPS']} GCPs" in i for i in fb.infos), fb.infos
+
+    # --- progress arrived, never decreased, finished
+    assert len(fb.values) >= 3 and fb.values[-1] == 100, fb.values
+    assert all(b >= a for a, b in zip(fb.values, fb.values[1:])), fb.values
+
+    # --- the aligned raster is aligned (independent phase correlation, not the engine's numbers)
+    aligned, agt, _ = read_band(out["OUTPUT"])
+    assert aligned.shape == pair["ref"].shape
+    assert np.allclose(agt, pair["grid"]), "the output is on the reference grid"
+    inner = (slice(16, -16), slice(16, -16))
+    # phase correlation weighted to the geometric (low-frequency) shift: unweighted, it also sees
+    # the cubic kernel's phase error near Nyquist (~0.1 px here though the fitted shift is exact)
+    before = estimate_shift(pair["ref"][inner], pair["mov"][inner], lowpass_px=1.0)
+    assert abs(before[0] - TRUE_SHIFT[0]) < 0.05 and abs(before[1] - TRUE_SHIFT[1]) < 0.05, before
+    after = estimate_shift(pair["ref"][inner], aligned[inner], lowpass_px=1.0)
+    assert np.hypot(*after) < 0.1, f"residual misalignment {after} px"
+    assert np.isfinite(aligned[inner]).all()
+
+    # --- the GCP layer
+    layer = QgsVectorLayer(out["GCPS"], "gcps", "ogr")
+    try:
+        assert layer.isValid()
+        assert QgsWkbTypes.geometryType(layer.wkbType()) == QgsWkbTypes.PointGeometry
+        assert layer.featureCount() == res["N_GCPS"]
+        names = set(layer.fields().names())
+        assert {"residual_px", "confidence"} <= names, names
+        assert layer.crs().authid() == "EPSG:32616", layer.crs().authid()
+        residuals = [f["residual_px"] for f in layer.getFeatures()]
+        assert max(residuals) < 0.5, residuals
+        extent = layer.extent()
+        gx, gy = pair["grid"][0], pair["grid"][3]
+        assert gx <= extent.xMinimum() and extent.xMaximum() <= gx + 384 * 30
+        assert gy - 384 * 30 <= extent.yMinimum() and extent.yMaximum() <= gy
+    finally:
+        del layer
+
+    # --- the .points file, read as QGIS's georeferencer reads it
+    crs_text, header, rows = read_qgis_points(out["POINTS"])
+    assert header == QGIS_POINTS_HEADER
+    assert crs_text is not None and QgsCoordinateReferenceSystem(crs_text).authid() == "EPSG:32616"
+    assert len(rows) == res["N_GCPS"] and (rows[:, 4] == 1).all()
+    # the moving raster is georeferenced, so the georeferencer takes sourceX/sourceY in the moving
+    # layer's coordinates and turns them into pixels with its geotransform (QgsRasterChangeCoords);
+    # mapX/mapY are the true positions (reference CRS). Both through the same grid ->
+    # source pixel - map pixel must be the true displacement.
+    g = pair["grid"]
+    src_px = np.c_[(rows[:, 2] - g[0]) / g[1], (rows[:, 3] - g[3]) / g[5]]
+    map_px = np.c_[(rows[:, 0] - g[0]) / g[1], (rows[:, 1] - g[3]) / g[5]]
+    err = (src_px - map_px) - np.array(TRUE_SHIFT)
+    if np.median(np.hypot(err[:, 0], err[:, 1])) >= 0.15:
+        pixel_form = np.c_[rows[:, 2], -rows[:, 3]] - map_px - np.array(TRUE_SHIFT)
+        hint = ""
+        if np.median(np.hypot(pixel_form[:, 0], pixel_form[:, 1])) < 0.15:
+            hint = ("the file holds pixel coordinates (col + 0.5, -(row + 0.5)), which QGIS's "
+                    "georeferencer takes as map coordinates of a georeferenced raster: write "
+                    "sourceX/sourceY in the moving raster's CRS (exports.write_points(..., "
+                    "source_transform=<moving geotransform>)). ")
+        pytest.fail(f"{hint}.points source - map pixel offsets {(src_px - map_px)[:3].tolist()}, "
+                    f"expected {TRUE_SHIFT}")
+    print(f"real engine run: {wall:.2f} s wall, {res['N_GCPS']} GCPs, RMSE {res['RMSE_PX']:.3f} px, "
+          f"shift ({res['SHIFT_X_PX']:.3f}, {res['SHIFT_Y_PX']:.3f}), residual after {after}")
+
+
+def test_no_overlap_is_a_processing_exception_with_the_engine_message(plugin, use_engine, real_engine,
+                                                                      pair, tmp_path):
+    use_engine(real_engine)
+    fb = RecordingFeedback()
+    with pytest.raises(QgsProcessingException) as info:
+        _run({"MOVING": pair["far"], "REFERENCE": pair["reference"], "MATCHER": "classical",
+              "OUTPUT": str(tmp_path / "a.tif"), "POINTS": str(tmp_path / "a.points")}, fb)
+    message = str(info.value)
+    assert "overlap" in message.lower(), message
+    assert "ufm-coreg: error:" not in message and "Traceback" not in message, message
+    assert "\n" not in message.strip(), message
+    assert os.listdir(tmp_path) == [], os.listdir(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def big_pair(shared_data, tmp_path_factory):
+    """A larger pair (the Landsat band upsampled 3x: ~1900 x 1800 px) so that a run lasts long
+    enough to be cancelled in the middle."""
+    src = shared_data / LANDSAT_B4
+    if not src.exists():
+        pytest.skip(f"{src} is absent from the shared data")
+    image, gt, _ = read_band(src)
+    big = np.kron(image, np.ones((3, 3))).astype(np.float32)
+    grid = (gt[0], gt[1] / 3, 0.0, gt[3], 0.0, gt[5] / 3)
+    folder = tmp_path_factory.mktemp("big")
+    return (write_tif(folder / "big_moving.tif", np.roll(big, (2, 3), axis=(0, 1)), grid),
+            write_tif(folder / "big_reference.tif", big, grid))
+
+
+def test_cancel_stops_the_real_engine_and_leaves_no_output(plugin, use_engine, real_engine, big_pair,
+                                                          tmp_path):
+    use_engine(real_engine)
+    moving, reference = big_pair
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    fb = RecordingFeedback(cancel_after=1)
+    started = time.monotonic()
+    with pytest.raises(QgsProcessingException, match="Cancelled by the user"):
+        _run({"MOVING": moving, "REFERENCE": reference, "MATCHER": "classical", "TRANSFORM": "shift",
+              "TILE_SIZE": 64, "MAX_TILES": 400, "OUTPUT": str(out_dir / "aligned.tif"),
+              "GCPS": str(out_dir / "gcps.gpkg"), "POINTS": str(out_dir / "gcps.points"),
+              "REPORT": str(out_dir / "report.json")}, fb)
+    elapsed = time.monotonic() - started
+    assert len(fb.values) == 1, fb.values  # nothing relayed after the cancel
+    # the engine was interrupted (exit 130), not left to finish
+    assert "The ufm-coreg engine stopped (exit status 130)." in fb.infos, fb.infos
+    assert os.listdir(out_dir) == [], os.listdir(out_dir)
+    assert elapsed < 30, elapsed

@@ -1,0 +1,76 @@
+"""Kill and resume reproduce the same loss curve as an uninterrupted run."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import torch
+
+from ufm_coreg.train.checkpoint import load_resume
+from ufm_coreg.train.trainer import Trainer
+
+from _ufm_train_helpers import make_cfg
+
+N, K = 8, 3
+
+
+def _losses(log_path):
+    out = {}
+    for line in log_path.read_text().splitlines():
+        r = json.loads(line)
+        if r["event"] == "train":
+            out[r["step"]] = (r["loss"], r["loss_c"], r["loss_f"])
+    return out
+
+
+def test_kill_and_resume_same_curve(synth_root, tmp_path):
+    run = {"max_steps": N, "log_every": 1, "checkpoint_every_steps": K, "seed": 7}
+    straight = make_cfg(synth_root, "stage1", run={**run, "out": str(tmp_path / "a")})
+    tr = Trainer(straight, resume=False)
+    tr.fit(export=False)
+    ref = _losses(tmp_path / "a" / "log.jsonl")
+    assert sorted(ref) == list(range(1, N + 1))
+
+    # second run: stopped after K steps ("killed" right after its checkpoint), then a fresh trainer
+    cfg_b = make_cfg(synth_root, "stage1", run={**run, "out": str(tmp_path / "b")})
+    tr = Trainer(cfg_b, resume=False)
+    def stop():
+        return tr.step >= K
+
+    s = tr.fit(should_stop=stop, export=False)
+    assert s["reason"] == "stopped" and s["step"] == K
+    # simulate work lost after the checkpoint: a few extra steps that the kill throws away
+    tr.train_step()
+    tr._log({"event": "train", "step": K + 1, "loss": -1.0, "loss_c": -1.0, "loss_f": -1.0})
+    del tr
+    state = load_resume(tmp_path / "b" / "resume.pt")
+    assert state["step"] == K
+    tr2 = Trainer(cfg_b, resume=True)
+    assert tr2.step == K
+    s2 = tr2.fit(export=False)
+    assert s2["step"] == N
+    got = _losses(tmp_path / "b" / "log.jsonl")
+    assert sorted(got) == list(range(1, N + 1))  # the lost step's line was dropped on resume
+    for step in range(1, N + 1):
+        np.testing.assert_allclose(got[step], ref[step], rtol=0, atol=1e-6)
+    # and the final models agree
+    sa = load_resume(tmp_path / "a" / "resume.pt")["model"]
+    sb = load_resume(tmp_path / "b" / "resume.pt")["model"]
+    for k in sa:
+        assert torch.allclose(sa[k].float(), sb[k].float(), atol=1e-6), k
+
+
+def test_checkpoint_contents(synth_root, tmp_path):
+    cfg = make_cfg(synth_root, "stage1", run={"max_steps": 2, "out": str(tmp_path / "c")})
+    tr = Trainer(cfg, resume=False)
+    s = tr.fit()
+    st = load_resume(tmp_path / "c" / "resume.pt")
+    for key in ("model", "optimizer", "scheduler", "rng", "step", "elapsed", "model_config", "train_config"):
+        assert key in st
+    assert set(st["rng"]) >= {"python", "numpy", "torch"}
+    assert (tmp_path / "c" / "resume.pt").stat().st_size < 30 * 2**20
+    # the export is a weights file the model package loads
+    from ufm_coreg.model import load_weights
+
+    m = load_weights(s["export"])
+    assert m.weights_meta["stage"] == "stage1" and m.weights_meta["steps"] == 2

@@ -1,0 +1,57 @@
+"""Matchers by name: ``ufm``, ``classical``, ``sift``, ``orb``, ``akaze`` and ``auto``.
+
+Every implementation is imported only when asked for, so this module is light (no torch, no cv2).
+``auto`` means UFM when trained default weights are shipped, else the classical matcher; the choice
+and its reason come from :func:`resolve_auto_matcher` so the engine can report it.
+"""
+from __future__ import annotations
+
+import logging
+
+from ..errors import ConfigError
+
+__all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
+
+log = logging.getLogger(__name__)
+
+MATCHER_NAMES = ("auto", "ufm", "classical", "sift", "orb", "akaze")
+
+
+def resolve_auto_matcher() -> tuple[str, str]:
+    """``(name, reason)`` for ``--matcher auto``: ``ufm`` when default weights are shipped, else
+    ``classical``. Reads only ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
+    from ..model.weights import REGISTRY_PATH, default_weights_available
+
+    if default_weights_available():
+        return "ufm", "trained UFM default weights are installed"
+    return "classical", (
+        f"no trained UFM default weights are shipped ({REGISTRY_PATH.name} 'default' is empty); "
+        f"using the classical matcher (pass --matcher ufm --weights PATH to use your own UFM weights)"
+    )
+
+
+def get_matcher(name: str, weights: str | None = None, device: str = "auto", **kw):
+    """A matcher object by name. ``weights``/``device`` apply to ``ufm`` (``weights`` None = the
+    registered ``default``); other keyword options go to the matcher's constructor. ``max_shift`` is
+    accepted by ``ufm`` and ``classical`` and ignored (with a debug log) by the OpenCV baselines."""
+    key = str(name).strip().lower()
+    if key == "auto":
+        key, reason = resolve_auto_matcher()
+        log.info("matcher auto -> %s: %s", key, reason)
+    if key == "ufm":
+        from .ufm import Matcher
+
+        return Matcher.from_pretrained(weights or "default", device=device, **kw)
+    if key == "classical":
+        from .classical import ClassicalMatcher
+
+        return ClassicalMatcher(**kw)
+    if key in ("sift", "orb", "akaze"):
+        from . import opencv
+
+        cls = {"sift": opencv.SiftMatcher, "orb": opencv.OrbMatcher, "akaze": opencv.AkazeMatcher}[key]
+        if "max_shift" in kw:
+            log.debug("%s ignores max_shift", key)
+            kw = {k: v for k, v in kw.items() if k != "max_shift"}
+        return cls(**kw)
+    raise ConfigError(f"unknown matcher {name!r}; use one of: {', '.join(MATCHER_NAMES)}")

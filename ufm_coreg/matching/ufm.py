@@ -1,0 +1,232 @@
+"""The public UFM matcher: numpy images in, :class:`~ufm_coreg.matching.base.MatchResult` out.
+
+::
+
+    from ufm_coreg import Matcher
+    matcher = Matcher.from_pretrained()                  # "default", a registered name or a file
+    matcher = Matcher(model)                             # from a UFM instance (training, tests)
+    result = matcher.match(image0, image1, modalities=("optical", "sar"), mask0=None, mask1=None)
+
+Pre-processing per image: validity = finite pixels (all bands) & the caller's mask; per-modality
+normalisation to [0, 1] (:func:`ufm_coreg.modalities.normalize`); optional down-scaling so that the
+longer side is at most ``max_side``; zero padding at the bottom/right to multiples of 8 (padding and
+coarse cells that are less than half valid are masked). Keypoints are mapped back to input pixels
+(x = column, y = row, 0-based pixel centres) and any keypoint on an invalid or outside pixel is
+dropped. Inference runs under ``torch.inference_mode``, deterministically (no randomness); mixed
+precision only on CUDA.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..modalities import get_modality, normalize
+from .base import MatchResult, drop_invalid
+
+__all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Prepared:
+    """One image ready for the network: ``image`` [Hp, Wp] float32 in [0, 1] (padded), ``cells``
+    [Hp/8, Wp/8] bool valid coarse cells, ``valid`` [H, W] bool validity in input pixels, ``scale``
+    (sx, sy) = network pixels per input pixel along x and y, ``size`` (H, W) of the input."""
+
+    image: np.ndarray
+    cells: np.ndarray
+    valid: np.ndarray
+    scale: tuple[float, float]
+    size: tuple[int, int]
+
+
+def to_input_pixels(kpts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
+    """Network pixel coordinates (x, y) -> input pixel coordinates, for pixel-centre conventions.
+
+    The network image is the input resized by ``scale`` = (sx, sy) (then padded at the bottom/right,
+    which does not move coordinates): network pixel centre x' covers input ``(x' + 0.5) / sx - 0.5``.
+    """
+    kpts = np.asarray(kpts, dtype=np.float64).reshape(-1, 2)
+    sx, sy = scale
+    out = np.empty_like(kpts)
+    out[:, 0] = (kpts[:, 0] + 0.5) / sx - 0.5
+    out[:, 1] = (kpts[:, 1] + 0.5) / sy - 0.5
+    return out
+
+
+def prepare_image(image: np.ndarray, modality: str, mask: np.ndarray | None = None,
+                  max_side: int | None = None, multiple: int = 8) -> Prepared:
+    """Validity, normalisation, optional resize and padding (see :class:`Prepared`)."""
+    img = np.asarray(image)
+    if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ConfigError(f"expected an H×W or H×W×C image, got shape {img.shape}; pass a 2-D or 3-D array")
+    h, w = img.shape[:2]
+    finite = np.isfinite(img) if np.issubdtype(img.dtype, np.floating) else np.ones(img.shape, bool)
+    valid = finite.all(axis=2) if img.ndim == 3 else finite
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape[:2] != (h, w):
+            raise ConfigError(f"mask shape {mask.shape} does not match the image {img.shape[:2]}; pass an H×W mask")
+        valid = valid & (mask if mask.ndim == 2 else mask.all(axis=2))
+    norm = normalize(img, modality, valid)
+    vf = valid.astype(np.float32)
+    sx = sy = 1.0
+    if max_side is not None and max(h, w) > max_side:
+        import cv2
+
+        s = max_side / float(max(h, w))
+        nw, nh = max(1, int(round(w * s))), max(1, int(round(h * s)))
+        norm = cv2.resize(norm, (nw, nh), interpolation=cv2.INTER_AREA)
+        vf = cv2.resize(vf, (nw, nh), interpolation=cv2.INTER_AREA)
+        sx, sy = nw / w, nh / h
+    hh, ww = norm.shape
+    hp, wp = -(-hh // multiple) * multiple, -(-ww // multiple) * multiple
+    pad = np.zeros((hp, wp), np.float32)
+    pad[:hh, :ww] = norm
+    vpad = np.zeros((hp, wp), np.float32)
+    vpad[:hh, :ww] = vf
+    cells = vpad.reshape(hp // 8, 8, wp // 8, 8).mean(axis=(1, 3)) >= 0.5
+    return Prepared(pad, cells, valid, (sx, sy), (h, w))
+
+
+def pick_device(device: str = "auto") -> str:
+    import torch
+
+    if device in (None, "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device 'cuda' asked for but torch sees no CUDA GPU; use --device cpu or auto")
+    if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
+        raise ConfigError(f"unknown device {device!r}; use auto, cpu or cuda")
+    return str(device)
+
+
+def _available_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class Matcher:
+    """The learned UFM matcher (``name = "ufm"``); implements :class:`~ufm_coreg.matching.base.BaseMatcher`.
+
+    model: a :class:`ufm_coreg.model.UFM`; device: "auto" | "cpu" | "cuda"; max_side: down-scale
+    images whose longer side exceeds it (None = never); threshold: coarse confidence threshold
+    (None = the model's); max_matches: most confident coarse matches refined per pair (bounds the
+    fine-stage cost; None = all); max_shift: drop matches displaced by more than this many input
+    pixels (both images on one grid, as the engine's tiles are); batch_size: pairs per network call
+    in :meth:`match_batch`; amp: mixed precision on CUDA; threads: CPU threads (default: all cores
+    available to this process).
+    """
+
+    name = "ufm"
+
+    def __init__(self, model, device: str = "auto", max_side: int | None = None, threshold: float | None = None,
+                 max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int = 4,
+                 amp: bool = True, threads: int | None = None):
+        import torch
+
+        self.device = pick_device(device)
+        self.model = model.to(self.device).eval()
+        self.max_side = None if max_side is None else int(max_side)
+        if self.max_side is not None and self.max_side < 16:
+            raise ConfigError(f"max_side must be >= 16 px, got {max_side}")
+        self.threshold = threshold
+        self.max_matches = None if max_matches is None else int(max_matches)
+        self.max_shift = max_shift
+        self.batch_size = max(1, int(batch_size))
+        self.amp = bool(amp) and self.device.startswith("cuda")
+        if self.device == "cpu":
+            n = threads or _available_cores()
+            if torch.get_num_threads() != n:
+                torch.set_num_threads(n)
+
+    @classmethod
+    def from_pretrained(cls, name_or_path: str = "default", device: str = "auto", sha256: str | None = None,
+                        **kw) -> "Matcher":
+        """Load registered or file weights (the hash is checked; ``default`` without shipped weights
+        raises :class:`~ufm_coreg.errors.WeightsError`)."""
+        from ..model.weights import load_weights
+
+        dev = pick_device(device)
+        return cls(load_weights(name_or_path, sha256=sha256, device=dev), device=dev, **kw)
+
+    def __repr__(self) -> str:
+        return f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side})"
+
+    # ------------------------------------------------------------------ matching
+    def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
+              mask0=None, mask1=None) -> MatchResult:
+        return self.match_batch([(image0, image1)], modalities, [(mask0, mask1)])[0]
+
+    def match_batch(self, pairs, modalities: Sequence[str] = ("optical", "optical"), masks=None) -> list[MatchResult]:
+        """Match several pairs; pairs whose prepared sizes agree go through the network together.
+
+        ``modalities`` is one (m0, m1) pair for all, or one pair per image pair."""
+        pairs = list(pairs)
+        if masks is None:
+            masks = [(None, None)] * len(pairs)
+        if len(masks) != len(pairs):
+            raise ConfigError(f"got {len(masks)} mask pairs for {len(pairs)} image pairs; pass one per pair")
+        if len(modalities) == 2 and all(isinstance(m, str) for m in modalities):
+            mods = [tuple(modalities)] * len(pairs)
+        else:
+            mods = [tuple(m) for m in modalities]
+            if len(mods) != len(pairs):
+                raise ConfigError(f"got {len(mods)} modality pairs for {len(pairs)} image pairs")
+        mods = [(get_modality(a).name, get_modality(b).name) for a, b in mods]
+        prepared = [
+            (prepare_image(i0, mods[k][0], m0, self.max_side), prepare_image(i1, mods[k][1], m1, self.max_side))
+            for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks))
+        ]
+        results: list[MatchResult | None] = [None] * len(pairs)
+        groups: dict = {}
+        for k, (p0, p1) in enumerate(prepared):
+            if not p0.cells.any() or not p1.cells.any():
+                results[k] = MatchResult.empty(reason="no valid pixels", n_coarse=0)
+                continue
+            groups.setdefault((p0.image.shape, p1.image.shape), []).append(k)
+        for idx in groups.values():
+            for s in range(0, len(idx), self.batch_size):
+                chunk = idx[s : s + self.batch_size]
+                for k, res in zip(chunk, self._run([prepared[k] for k in chunk], [mods[k] for k in chunk])):
+                    results[k] = res
+        return results
+
+    def _run(self, items, mods) -> list[MatchResult]:
+        import torch
+
+        dev = self.device
+        with torch.inference_mode():
+            img0 = torch.from_numpy(np.stack([p0.image for p0, _ in items]))[:, None].to(dev)
+            img1 = torch.from_numpy(np.stack([p1.image for _, p1 in items]))[:, None].to(dev)
+            m0 = torch.from_numpy(np.stack([p0.cells for p0, _ in items])).to(dev)
+            m1 = torch.from_numpy(np.stack([p1.cells for _, p1 in items])).to(dev)
+            if self.amp:
+                dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+                with torch.autocast("cuda", dtype=dtype):
+                    out = self.model.match(img0, img1, mods, m0, m1, threshold=self.threshold,
+                                           max_matches=self.max_matches)
+            else:
+                out = self.model.match(img0, img1, mods, m0, m1, threshold=self.threshold,
+                                           max_matches=self.max_matches)
+            out = {k: v.float().cpu().numpy() if v.is_floating_point() else v.cpu().numpy() for k, v in out.items()}
+        results = []
+        for b, (p0, p1) in enumerate(items):
+            sel = out["b_ids"] == b
+            k0 = to_input_pixels(out["kpts0"][sel], p0.scale)
+            k1 = to_input_pixels(out["kpts1"][sel], p1.scale)
+            s2 = out["sigma2"][sel] / (p1.scale[0] * p1.scale[1])
+            res = MatchResult(k0, k1, np.clip(out["conf"][sel], 0.0, 1.0), s2,
+                              {"n_coarse": int(sel.sum()), "scale0": list(p0.scale), "scale1": list(p1.scale)})
+            if self.max_shift is not None:
+                res = res.subset(np.linalg.norm(res.keypoints1 - res.keypoints0, axis=1) <= self.max_shift)
+            results.append(drop_invalid(res, p0.valid, p1.valid))
+        return results
