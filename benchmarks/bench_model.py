@@ -30,6 +30,15 @@ def timed(fn, repeat: int):
     return statistics.median(ts), min(ts)
 
 
+def flops(fn) -> int:
+    """Floating-point operations of one call (matmuls/convolutions, as torch's FlopCounterMode counts)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        fn()
+    return fc.get_total_flops()
+
+
 def load() -> str:
     try:
         return "load average %.2f %.2f %.2f" % os.getloadavg()
@@ -81,10 +90,11 @@ def bench_preset(name, args, **overrides):
             model.fine_predict(f, b_ids, i_ids, j_ids)
 
         tt = timed(full, args.repeat)
+        gflop = flops(full) / 1e9
     print(f"  inference {s}x{s} pair, {m} fine matches, {torch.get_num_threads()} threads: total median "
           f"{tt[0]*1e3:.0f} ms (min {tt[1]*1e3:.0f}) = {1/tt[0]:.2f} pairs/s (best {1/tt[1]:.2f}); "
           f"extract {te[0]*1e3:.0f}/{te[1]*1e3:.0f}, coarse {tc[0]*1e3:.0f}/{tc[1]*1e3:.0f}, "
-          f"fine {tf[0]*1e3:.0f}/{tf[1]*1e3:.0f} ms (median/min)")
+          f"fine {tf[0]*1e3:.0f}/{tf[1]*1e3:.0f} ms (median/min); {gflop:.1f} GFLOP per pair (load-independent)")
     if args.train and name != "paper":
         mt = UFM(cfg).train()
         opt = torch.optim.AdamW(mt.parameters(), 1e-4)
@@ -108,8 +118,9 @@ def bench_preset(name, args, **overrides):
             opt.zero_grad(set_to_none=True)
 
         tr = timed(step, max(3, args.repeat // 2))
+        gflop = flops(step) / 1e9
         print(f"  training step fwd+bwd+AdamW, batch {bsz} at {ts}x{ts}, {k} fine matches per image: median "
-              f"{tr[0]*1e3:.0f} ms (min {tr[1]*1e3:.0f})")
+              f"{tr[0]*1e3:.0f} ms (min {tr[1]*1e3:.0f}); {gflop:.1f} GFLOP per step")
 
 
 def bench_cuda(name, args):

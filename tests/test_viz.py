@@ -265,19 +265,21 @@ def test_mma_from_evaluate_results():
     results = {
         "config": {"mma_thresholds_px": [1, 5, 10]},
         "summary": {
-            "ufm": {"srif": {"Optical-SAR": agg(0.2, 4), "overall": agg(0.25, 4)}},
+            "ufm": {"srif": {"Optical-SAR": agg(0.2, 4), "Nighttime": agg(0.3, 2), "overall": agg(0.25, 6)}},
             "sift": {"srif": {"Optical-SAR": agg(0.1, 4), "overall": agg(0.1, 4)},
                      "other": {"x": agg(0.3, 1), "overall": agg(0.3, 1)}},
         },
     }
     fig = viz.plot_mma(results)
     vis = [a for a in fig.axes if a.get_visible()]
-    assert [a.get_title() for a in vis] == ["Optical-SAR", "overall"]
+    assert [a.get_title() for a in vis] == ["Optical-SAR", "Nighttime", "overall"]
     assert [ln.get_label() for ln in vis[0].lines] == ["ufm (n=4)", "sift (n=4)"]
+    assert [ln.get_label() for ln in vis[1].lines] == ["ufm (n=2)"]
     np.testing.assert_allclose(vis[0].lines[0].get_xdata(), [1, 5, 10])
-    np.testing.assert_allclose(vis[1].lines[0].get_ydata(), [0.25, 0.5, 0.75])
+    np.testing.assert_allclose(vis[2].lines[0].get_ydata(), [0.25, 0.5, 0.75])
     assert "srif" in fig.get_suptitle()
-    assert len(viz.plot_mma(results, set_name="other").axes[0].lines) == 1
+    one = [a for a in viz.plot_mma(results, set_name="other").axes if a.get_visible()]
+    assert [a.get_title() for a in one] == ["x"] and len(one[0].lines) == 1  # no duplicate "overall"
     with pytest.raises(ValueError, match="no evaluation set"):
         viz.plot_mma(results, set_name="nope")
 

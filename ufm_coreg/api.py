@@ -252,7 +252,9 @@ def _write_exports(targets, outs, gcps, T, grid, mov_info, written: dict) -> Non
     crs_wkt = grid.crs_wkt
     if "points" in targets:
         tmp = outs.temp_for(targets["points"])
-        exports.write_points(tmp, mov_pixel, map_xy, crs_wkt=crs_wkt, residuals=res, fields=fields)
+        # sourceX/Y in the moving raster's own (current) map coordinates: QGIS >= 3.24 with a georeferenced raster
+        exports.write_points(tmp, mov_pixel, map_xy, crs_wkt=crs_wkt, residuals=res, fields=fields,
+                             source_transform=mov_info.transform)
         written["points"] = str(targets["points"])
     if "gcps" in targets:
         tmp = outs.temp_for(targets["gcps"])
@@ -440,9 +442,12 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     T, fit_rep = _fit(kept, fit_cfg, warnings)
     final, rej_info = _reject(T, kept, fit_cfg.reject_k)
     if 0 < len(final) < len(kept):
+        # refit the chosen kind on the survivors (the model choice stands: no second cross-validation)
+        from .geo.transforms import fit_transform
+
         try:
-            T2, fit2 = _fit(final, fit_cfg, warnings)
-            T, fit_rep = T2, fit2
+            T = fit_transform(T.kind, final.ref_xy, final.mov_xy, final.weights())
+            fit_rep["refit_after_rejection"] = {"n_points": len(final)}
         except TooFewGCPsError:
             final = kept  # keep the fit on the filtered set
     elif len(final) == 0:

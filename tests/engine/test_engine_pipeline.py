@@ -237,3 +237,42 @@ def test_given_modalities_and_band_choice_are_reported(demo_pair, tmp_path):
     assert mods["moving"] == {"modality": "nir", "source": "given", "reason": "set by the user"}
     assert res.report["inputs"]["moving"]["bands"] == [1]
     assert res.report["tiles"]["n_selected"] == 1  # a 512 grid holds one 512 tile
+
+
+def test_exports_carry_moving_native_pixels_and_true_map_positions(demo_pair, tmp_path):
+    """GCP moving pixel = native pixel of the apparent position of mov_xy; map = true position of ref_xy.
+    Check through the VRT's GDAL GCPs: an affine fitted to them equals the corrected geotransform."""
+    from affine import Affine
+
+    from ufm_coreg.geo import exports
+    from ufm_coreg.geo.grid import pixel_to_map
+
+    paths = {k: tmp_path / n for k, n in (("points", "g.points"), ("gcps", "g.gpkg"), ("gcp_csv", "g.csv"),
+                                          ("vrt", "g.vrt"))}
+    res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "a.tif", transform="affine",
+                     **{k: str(v) for k, v in paths.items()}, **FAST)
+    assert _listing(tmp_path) == sorted(["a.tif", "a.report.json", "g.points", "g.gpkg", "g.csv", "g.vrt"])
+    n = len(res.gcps)
+    with rasterio.open(paths["vrt"]) as v:
+        gcps, crs = v.gcps
+        assert len(gcps) == n and crs is not None
+        px = np.array([[g.col, g.row] for g in gcps])  # GDAL corner convention (col + 0.5)
+        xy = np.array([[g.x, g.y] for g in gcps])
+    with rasterio.open(demo_pair.reference) as r:
+        ref_t = r.transform
+    # truth: moving pixel centre q shows the content of reference pixel S(q)
+    truth = pixel_to_map(tuple(ref_t)[:6], demo_pair.apply_S(px - 0.5))
+    err_px = np.hypot(*(xy - truth).T) / 10.0
+    assert np.median(err_px) < 0.5 and np.percentile(err_px, 90) < 1.0  # single GCPs: matcher noise
+    # and the points fitted together give the truth to a small fraction of a pixel
+    A = np.linalg.lstsq(np.c_[px, np.ones(n)], xy, rcond=None)[0]
+    q = np.array([[50.5, 50.5], [450.5, 300.5]])
+    fitted = np.c_[q, np.ones(2)] @ A
+    assert np.abs(fitted - pixel_to_map(tuple(ref_t)[:6], demo_pair.apply_S(q - 0.5))).max() < 0.5  # < 0.05 px
+    mov_pixel, map_xy, enabled, _ = exports.read_points(paths["points"], source_transform=ref_t)
+    np.testing.assert_allclose(map_xy, xy, atol=1e-6)
+    np.testing.assert_allclose(mov_pixel, px - 0.5, atol=1e-6)
+    header = paths["gcp_csv"].read_text().splitlines()[0].split(",")
+    assert {"mov_col", "mov_row", "map_x", "map_y", "confidence", "tile_id"} <= set(header)
+    assert len(paths["gcp_csv"].read_text().splitlines()) == n + 1
+    assert res.report["outputs"]["vrt"] == str(paths["vrt"])

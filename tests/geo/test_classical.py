@@ -60,6 +60,26 @@ def test_subpixel_shift_recovered_on_synthetic_texture():
     assert (r.keypoints1 >= 0).all() and (r.keypoints1[:, 0] < ref.shape[1]).all()
 
 
+@pytest.mark.parametrize(
+    "opts",
+    [
+        {"representation": "intensity"},
+        {"representation": "gradmag"},
+        {"representation": "orientation"},
+        {"weighting": "phase", "whiten_floor": 0.0},
+        {"resample_iterations": 0},
+        {"resample_iterations": 2, "whiten": 0.5},
+        {"patch_size": 32, "step": 24},
+    ],
+)
+def test_options_all_work(opts):
+    ref = _texture(seed=11, sigma=1.0)
+    d = np.array([1.3, -0.45])
+    r = ClassicalMatcher(**opts).match(fourier_shift(ref, d), ref)
+    assert len(r) >= 9
+    assert np.median(np.hypot(*(r.keypoints0 - r.keypoints1 - d).T)) < 0.05
+
+
 def test_contrast_inversion_and_dtype_and_channels():
     ref = _texture(seed=1)
     d = np.array([-3.25, 4.5])

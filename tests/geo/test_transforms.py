@@ -158,6 +158,11 @@ def test_tps_smoothing_auto_is_chosen_and_explicit_works():
     # GCV smoothing generalises better than exact interpolation of noisy points
     assert rmse(T_auto(q) - _poly2_truth(q)) < rmse(T_interp(q) - _poly2_truth(q))
     assert rmse(T_auto(q) - _poly2_truth(q)) < 0.12
+    # many GCPs are merged into weighted cell means before the O(N³) fit
+    big = _pts(3000, seed=10)
+    Tb = fit_transform("tps", big, _poly2_truth(big) + rng.normal(0, 0.2, big.shape), max_points=400)
+    assert 100 < len(Tb.centres) <= 400
+    assert rmse(Tb(q) - _poly2_truth(q)) < 0.05
     with pytest.raises(ConfigError):
         fit_transform("tps", p, mov, smoothing="lots")
     with pytest.raises(ConfigError, match="unknown options"):

@@ -139,3 +139,30 @@ def test_max_matches_keeps_the_most_confident():
         conf_cut = cut["conf"][cut["b_ids"] == bi]
         assert len(conf_cut) == 3 and len(conf_all) > 3
         torch.testing.assert_close(torch.sort(conf_cut).values, torch.sort(conf_all).values[-3:])
+
+
+def test_inference_under_deterministic_algorithms():
+    torch.manual_seed(0)
+    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0)
+    img = np.random.default_rng(3).random((40, 48)).astype(np.float32)
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        r1 = m.match(img, img, ("optical", "sar"))
+        r2 = m.match(img, img, ("optical", "sar"))
+    finally:
+        torch.use_deterministic_algorithms(before)
+    assert len(r1) > 0
+    np.testing.assert_array_equal(r1.keypoints1, r2.keypoints1)
+    np.testing.assert_array_equal(r1.confidence, r2.confidence)
+
+
+def test_registry_and_config_import_without_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import ufm_coreg; from ufm_coreg.matching.registry import resolve_auto_matcher; "
+            "from ufm_coreg.model.config import UFMConfig; resolve_auto_matcher(); UFMConfig.preset('paper'); "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -74,3 +74,16 @@ def test_checkpoint_contents(synth_root, tmp_path):
 
     m = load_weights(s["export"])
     assert m.weights_meta["stage"] == "stage1" and m.weights_meta["steps"] == 2
+
+
+def test_resume_from_another_stage_refused(synth_root, tmp_path):
+    import pytest
+
+    from ufm_coreg.errors import ConfigError
+
+    out = str(tmp_path / "s")
+    tr = Trainer(make_cfg(synth_root, "stage1", run={"max_steps": 1, "out": out}), resume=False)
+    tr.fit(export=False)
+    sar = [{"kind": "images", "paths": ["sar.png"], "modality": "sar"}]
+    with pytest.raises(ConfigError, match="belongs to stage1"):
+        Trainer(make_cfg(synth_root, "stage2", sources=sar, run={"out": out}), resume=True)

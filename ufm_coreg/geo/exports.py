@@ -369,7 +369,7 @@ def write_gcp_geojson(path, map_xy, crs_wkt, fields=None, *, mov_pixel=None, res
         )
     doc = {
         "type": "FeatureCollection",
-        "name": Path(path).stem,
+        "name": "gcps",
         "ufm_crs_wkt": crs_wkt,
         "ufm_note": "geometry in WGS 84 lon/lat (RFC 7946); map_x/map_y in the CRS of ufm_crs_wkt",
         "features": feats,

@@ -330,7 +330,8 @@ def fit_transform(kind: str, ref_xy, mov_xy, weights=None, **opts) -> Transform:
     kind: ``shift``, ``affine``, ``poly2``, ``poly3`` or ``tps``.
     ref_xy, mov_xy: (N, 2) reference / moving work pixels; weights: (N,) ≥ 0 or None (all 1).
     opts (tps only): ``smoothing`` = ``"auto"`` (default, GCV) or a float λ ≥ 0 in normalised units
-    (``(K + λ W⁻¹) c + P a = d``); ``max_gcv_points`` (default 1500) caps the points used to choose λ.
+    (``(K + λ W⁻¹) c + P a = d``); ``max_points`` (default 1500): more GCPs are merged into weighted
+    cell means first (the fit is O(N³)); ``max_gcv_points`` caps the points used to choose λ.
     Raises :class:`~ufm_coreg.errors.TooFewGCPsError` when there are too few (or degenerate) points.
     """
     if kind not in KINDS:
@@ -358,8 +359,35 @@ def fit_transform(kind: str, ref_xy, mov_xy, weights=None, **opts) -> Transform:
     return _fit_tps(uv, disp, w, centre, scale, **opts)
 
 
-def _fit_tps(uv, disp, w, centre, scale, smoothing="auto", max_gcv_points: int = 1500) -> TPSTransform:
+def _aggregate(uv, disp, w, max_points: int):
+    """Weighted cell means on the coarsest-needed square grid so that at most ``max_points`` remain.
+
+    A thin-plate spline on N points costs O(N³) to fit and O(N) per evaluated point; GCPs closer
+    than the cell size carry little extra shape information for a smooth warp, so they are merged
+    (position and displacement averaged with their weights, weights summed).
+    """
+    extent = float(max(np.ptp(uv[:, 0]), np.ptp(uv[:, 1]), 1e-9))
+    cell = extent / np.sqrt(max_points)
+    while True:
+        key = np.floor(uv / cell).astype(np.int64)
+        _, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        m = int(inv.max()) + 1
+        if m <= max_points:
+            break
+        cell *= 1.2
+    ws = np.bincount(inv, weights=w, minlength=m)
+    uv_c = np.column_stack([np.bincount(inv, weights=w * uv[:, k], minlength=m) for k in range(2)]) / ws[:, None]
+    d_c = np.column_stack([np.bincount(inv, weights=w * disp[:, k], minlength=m) for k in range(2)]) / ws[:, None]
+    return uv_c, d_c, ws / ws.mean()
+
+
+def _fit_tps(uv, disp, w, centre, scale, smoothing="auto", max_points: int = 1500,
+             max_gcv_points: int = 1500) -> TPSTransform:
     n = len(uv)
+    if n > max_points:
+        uv, disp, w = _aggregate(uv, disp, w, int(max_points))
+        n = len(uv)
     p = _design(uv, 1)
     if np.linalg.matrix_rank(p) < 3:
         raise _too_few("tps", n, "the points are degenerate, e.g. on one line")
@@ -369,13 +397,16 @@ def _fit_tps(uv, disp, w, centre, scale, smoothing="auto", max_gcv_points: int =
     if isinstance(smoothing, str):
         if smoothing != "auto":
             raise ConfigError(f"tps smoothing must be 'auto' or a number ≥ 0, got {smoothing!r}")
+        eig = None
         if n > max_gcv_points:
             idx = np.random.default_rng(0).choice(n, max_gcv_points, replace=False)
             lam, _ = _tps_gcv(uv[idx], disp[idx], w[idx])
             lam *= n / max_gcv_points  # the data term grows with N, the roughness term does not
         else:
-            lam, _ = _tps_gcv(uv, disp, w)
+            lam, info = _tps_gcv(uv, disp, w)
+            eig = info["eigenvalues"]
     else:
+        eig = None
         lam = float(smoothing)
         if not lam >= 0:
             raise ConfigError(f"tps smoothing must be ≥ 0, got {smoothing!r}")
@@ -393,7 +424,7 @@ def _fit_tps(uv, disp, w, centre, scale, smoothing="auto", max_gcv_points: int =
         sol = np.linalg.lstsq(sys, rhs, rcond=None)[0]
     c, a = sol[:n], sol[n:]
     # effective degrees of freedom per axis: trace of the smoother matrix
-    dof = _tps_dof(k, p, w, lam)
+    dof = float(3 + (eig / (eig + lam)).sum()) if eig is not None else _tps_dof(k, p, w, lam)
     return TPSTransform(uv, c, a, centre, scale, lam, dof)
 
 
@@ -423,7 +454,7 @@ def _tps_gcv(uv, disp, w) -> tuple[float, dict]:
         tr = f.sum()  # trace(I - H) (the affine part contributes 0)
         scores.append(n * rss / max(tr, 1e-12) ** 2)
     i = int(np.argmin(scores))
-    return float(grid[i]), {"grid": grid.tolist(), "gcv": [float(s) for s in scores]}
+    return float(grid[i]), {"grid": grid.tolist(), "gcv": [float(s) for s in scores], "eigenvalues": lam_k}
 
 
 def _tps_dof(k, p, w, lam) -> float:

@@ -28,8 +28,9 @@ Algorithm for one pair of tiles of the same size on the same work grid (``image0
    Hessian. Whitening is regularised (``whiten_floor`` = 0.1 × the mean spectral magnitude), which
    keeps smooth, nearly band-limited tiles at ~0.002 px instead of ~0.03 px.
 6. **Confidence** = windowed NCC of the aligned representations × peak distinctiveness
-   (1 - second peak / first peak); unrelated or featureless tiles score ≤ 0.08 in our runs, good
-   same-band matches ~0.9, band-to-band ~0.6. **sigma2** = the translation variance of a
+   (1 - second peak / first peak); unrelated or featureless tiles score ≤ 0.11 in our runs, good
+   same-band matches ~0.9, band-to-band ~0.6-0.9. Both use the aligned, interpolated surface, so they
+   do not depend on the sub-pixel phase of the displacement. **sigma2** = the translation variance of a
    least-squares fit of the aligned patches (residual variance × inverse structure tensor × the
    correlation area of the smoothed representation), clipped to [1e-4, 100] px²; on same-band tiles
    with added noise its mean tracks the observed squared error within a factor of ~2.
@@ -156,11 +157,10 @@ def _freqs(n: int) -> np.ndarray:
 def _prep(patches: np.ndarray, win: np.ndarray) -> np.ndarray:
     """Remove the windowed mean, apply the window."""
     win = win.astype(np.float32, copy=False)
-    shape = patches.shape
-    flat = patches.reshape(-1, shape[-2] * shape[-1])
-    mean = (flat @ win.reshape(-1)) / win.sum()  # one pass, no temporary
+    # one pass, no temporary; einsum (not BLAS gemv, which upcasts and threads badly here)
+    mean = np.einsum("...ij,ij->...", patches, win) / win.sum()
     out = patches * win
-    out -= mean.reshape(shape[:-2] + (1, 1)) * win
+    out -= mean[..., None, None] * win
     return out
 
 
@@ -516,22 +516,23 @@ class ClassicalMatcher:
         import cv2
 
         p, s = self.patch_size, self.step
-        pad = 2  # sub-pixel re-cut needs a little room
 
-        def starts(n, o):
-            lo = max(pad, pad - o)
-            hi = min(n - p - pad, n - p - pad - o)
-            if hi < lo:
-                return np.zeros(0, int)
-            k = (hi - lo) // s
-            first = lo + ((hi - lo) - k * s) // 2  # centre the grid
+        def starts(n):
+            # a fixed lattice in the reference tile, centred, independent of the global shift, so
+            # repeated runs and overlapping tiles measure at the same places
+            k = (n - p) // s
+            first = ((n - p) - k * s) // 2
             return first + s * np.arange(k + 1)
 
-        sy, sx = starts(h, off[1]), starts(w, off[0])
-        if not len(sy) or not len(sx):
+        sy, sx = starts(h), starts(w)
+        if h < p or w < p:
             return np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int)
         ys, xs = np.meshgrid(sy, sx, indexing="ij")
         ys, xs = ys.ravel(), xs.ravel()
+        inside = (ys + off[1] >= 0) & (ys + off[1] + p <= h) & (xs + off[0] >= 0) & (xs + off[0] + p <= w)
+        ys, xs = ys[inside], xs[inside]
+        if not len(ys):
+            return np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int)
         # valid fraction in both patches via integral images
         keep = np.ones(len(ys), bool)
         for v, oy, ox in ((v1, 0, 0), (v0, off[1], off[0])):
@@ -603,23 +604,32 @@ class ClassicalMatcher:
                                          fm0[use], fr[use])
             _, xw = _cross_power(x0, None, self.whiten, self.whiten_floor, weights)
             d, best, second, sign = _integer_peak(xw, self.search_radius, self._signed, refine=True)
-        dist = np.where(best > 0, 1.0 - second / np.where(best > 0, best, 1.0), 0.0)
         sgn = sign.astype(np.float32)[:, None, None]
+        peak = best
+        delta = np.zeros((n, 2))
         if self.resample_iterations == 0:
             xw = _zero_nyquist(xw * sgn)
-            d, _, _ = _surface_newton(xw, np.rint(d))
+            d, peak, _ = _surface_newton(xw, np.rint(d))
             mw = _prep(self._recut(rep0, ym, xm, d), win) * sgn
             fm = _fft2(mw)
+            x = fm * np.conj(fr)
         # re-cut at the sub-pixel position (Fourier shift), estimate the small residual, repeat
         for _ in range(self.resample_iterations):
             mw = _prep(self._recut(rep0, ym, xm, d), win) * sgn
             fm = _fft2(mw)
-            _, xw = _cross_power(fm, fr, self.whiten, self.whiten_floor, weights)
+            x, xw = _cross_power(fm, fr, self.whiten, self.whiten_floor, weights)
             _zero_nyquist(xw)
-            delta, _, _ = _surface_newton(xw, np.zeros((n, 2)), iterations=3, max_dev=0.75)
+            delta, peak, _ = _surface_newton(xw, np.zeros((n, 2)), iterations=3, max_dev=0.75)
             d = d + delta
-        # NCC of the aligned windowed representations
-        num = (mw * np.conj(rw)).real.sum(axis=(1, 2), dtype=np.float64)
+        # distinctiveness on the aligned surface (peak at zero) with the interpolated peak height, so
+        # the confidence does not depend on the sub-pixel phase of the displacement
+        if self.resample_iterations > 0:
+            _, best, second, _ = _integer_peak(xw, self.search_radius)
+        peak = np.maximum(peak, best)
+        dist = np.where(peak > 0, 1.0 - second / np.where(peak > 0, peak, 1.0), 0.0)
+        # NCC of the aligned windowed representations, at the final sub-pixel position (Parseval)
+        hw = x.shape[-1] * x.shape[-2]
+        num = (x * _ramp(delta, x.shape[-2:])).real.sum(axis=(1, 2), dtype=np.float64) / hw
         e_r = (np.abs(rw) ** 2).sum(axis=(1, 2), dtype=np.float64)
         e_m = (np.abs(mw) ** 2).sum(axis=(1, 2), dtype=np.float64)
         ncc = num / np.sqrt(np.maximum(e_r * e_m, 1e-30))

@@ -18,8 +18,17 @@ from torch import nn
 __all__ = ["MSCA", "MultiHeadAttention", "linear_attention", "softmax_attention"]
 
 
+def _fp32_if_half(*ts):
+    """float16 sums over thousands of tokens can overflow: linear attention runs those in float32."""
+    return tuple(t.float() if t.dtype == torch.float16 else t for t in ts)
+
+
 def linear_attention(q, k, v, kv_mask=None, eps: float = 1e-6):
     """q [B, L, H, D], k/v [B, S, H, D], kv_mask [B, S] bool -> [B, L, H, D]."""
+    dtype = q.dtype
+    q, k, v = _fp32_if_half(q, k, v)
+    if dtype != q.dtype:
+        return linear_attention(q, k, v, kv_mask, eps).to(dtype)
     q = F.elu(q) + 1.0
     k = F.elu(k) + 1.0
     if kv_mask is not None:
@@ -107,6 +116,7 @@ class MSCA(nn.Module):
             q, k, v = self._qkv(torch.cat([z0, z1], 0))
             m = None if mask0 is None else torch.cat([mask0, mask1], 0)
             if self.kind == "linear":
+                q, k, v = _fp32_if_half(q, k, v)
                 kv, ksum = _linear_kv(k, v, m)
                 qf = F.elu(q) + 1.0
                 swap = lambda t: torch.cat([t[b:], t[:b]], 0)  # noqa: E731
@@ -116,6 +126,7 @@ class MSCA(nn.Module):
                 swap = lambda t: torch.cat([t[b:], t[:b]], 0)  # noqa: E731
                 s_msg = softmax_attention(q, k, v, m)
                 c_msg = softmax_attention(q, swap(k), swap(v), None if m is None else swap(m))
+            s_msg, c_msg = s_msg.to(z0.dtype), c_msg.to(z0.dtype)
             out = self.out_self(s_msg.reshape(2 * b, n0, c)) + self.out_cross(c_msg.reshape(2 * b, n0, c))
             return out[:b], out[b:]
         q0, k0, v0 = self._qkv(z0)

@@ -171,7 +171,12 @@ def read_weights_file(path, sha256: str | None = None) -> dict:
 
 
 def load_weights(name_or_path="default", sha256: str | None = None, device="cpu"):
-    """A registered name or a file -> an evaluated :class:`~ufm_coreg.model.UFM` on ``device``."""
+    """A registered name or a file -> an evaluated :class:`~ufm_coreg.model.UFM` on ``device``
+    ("cpu", "cuda", or "auto"). Raises :class:`~ufm_coreg.errors.WeightsError` for a missing or
+    unregistered name, ``default`` without shipped weights, a hash mismatch, an unsafe or foreign
+    file, or tensors that do not fit the stored config."""
+    import torch
+
     from .config import UFMConfig
     from .network import UFM
 
@@ -195,6 +200,8 @@ def load_weights(name_or_path="default", sha256: str | None = None, device="cpu"
             f"{path}: its tensors do not fit the model its config describes ({str(exc).splitlines()[0][:200]}); "
             f"the file is corrupt or from an incompatible version"
         ) from exc
+    if device in (None, "auto"):
+        device = "cuda" if torch.cuda.is_available() else "cpu"
     model.weights_meta = dict(payload["meta"])
     model.weights_path = str(path)
     return model.to(device).eval()

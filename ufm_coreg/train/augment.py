@@ -275,13 +275,16 @@ class Augmenter:
         _, (T_a, R, T_b, img0, val0, img1, val1, cv0, cv1, gt_j, pts1) = best
         mods = tuple(modalities or view.modalities)
         raw = view.modalities
+        # the SAR simulation draws from its own generator (one seed always taken), so that switching it
+        # on or off leaves every other augmentation of the pair unchanged
+        sim_rng = np.random.default_rng(int(rng.integers(2**62)))
         if c.normalize:
             img0 = normalize(img0, raw[0], val0)
             img1 = normalize(img1, raw[1], val1)
             if "a" in simulate:
-                img0 = simulate_sar(img0, val0, rng, c.sar_looks)
+                img0 = simulate_sar(img0, val0, sim_rng, c.sar_looks)
             if "b" in simulate:
-                img1 = simulate_sar(img1, val1, rng, c.sar_looks)
+                img1 = simulate_sar(img1, val1, sim_rng, c.sar_looks)
             img0 = self._intensity(img0, val0, rng)
             img1 = self._intensity(img1, val1, rng)
         m0 = self._mask_cells(n, rng)

@@ -107,6 +107,10 @@ class Trainer:
         state = None
         if resume and self.resume_path.exists():
             state = load_resume(self.resume_path)
+            old_stage = json.loads(state.get("train_config") or "{}").get("schedule", {}).get("name")
+            if old_stage and old_stage != cfg.schedule.name:
+                raise ConfigError(f"resume checkpoint {self.resume_path} belongs to {old_stage}, not "
+                                  f"{cfg.schedule.name}; give this stage its own run.resume or use --no-resume")
             log.info("resuming from %s at step %d", self.resume_path, int(state["step"]))
         self.model = self._build_model(state)
         self.model.to(self.device)

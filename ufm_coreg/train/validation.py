@@ -1,9 +1,10 @@
-"""Periodic validation during training on the held-out split, through the model's inference path.
+"""Periodic validation during training on the held-out split, through the matcher's inference path.
 
 Pairs come from :mod:`ufm_coreg.eval.pairs` (never trained on: SRIF 141-160 re-warped to the product
 regime, and the same-grid validation regions warped by known synthetic homographies with a fixed
-seed). Each pair is centre-cropped to at most ``max_size`` (the crop keeps ``H_gt`` exact), normalised
-per modality (:func:`ufm_coreg.modalities.normalize`) and matched with ``model.match``. Metrics
+seed). Each pair is centre-cropped to at most ``max_size`` (the crop keeps ``H_gt`` exact) and matched
+by the public :class:`ufm_coreg.matching.ufm.Matcher` wrapped around the model being trained (its
+per-modality normalisation, padding, masks and keypoint mapping, as in production). Metrics
 (:mod:`ufm_coreg.eval.metrics`): MMA at 1/3/5 px (mean over pairs, percent), homography AUC at
 3/5/10 px of the mean corner error (percent; a failed fit counts as an infinite error), matches per pair.
 """
@@ -15,8 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..modalities import normalize
-
 log = logging.getLogger(__name__)
 
 __all__ = ["ValPair", "Validator", "load_val_pairs"]
@@ -27,19 +26,12 @@ class ValPair:
     set_name: str
     category: str
     id: str
-    image0: np.ndarray  #: float32 [h, w] in [0, 1]
+    image0: np.ndarray  #: the raw image (any dtype), cropped
     image1: np.ndarray
-    mask0: np.ndarray | None  #: bool [h/8, w/8] valid coarse cells
+    mask0: np.ndarray | None  #: bool [h, w] valid pixels
     mask1: np.ndarray | None
     H_gt: np.ndarray
     modalities: tuple[str, str]
-
-
-def _cells(valid: np.ndarray | None, h: int, w: int) -> np.ndarray | None:
-    if valid is None:
-        return None
-    v = np.asarray(valid, bool)[:h, :w].reshape(h // 8, 8, w // 8, 8).mean(axis=(1, 3)) >= 0.5
-    return None if v.all() else v
 
 
 def _centre_crop(pair, max_size: int):
@@ -47,7 +39,7 @@ def _centre_crop(pair, max_size: int):
 
     h0, w0 = pair.image0.shape[:2]
     h1, w1 = pair.image1.shape[:2]
-    h, w = min(h0, h1, max_size) // 8 * 8, min(w0, w1, max_size) // 8 * 8
+    h, w = min(h0, h1, max_size), min(w0, w1, max_size)
     y0, x0 = (h0 - h) // 2, (w0 - w) // 2
     if (h0, w0) == (h1, w1):
         return crop_pair(pair, (x0, y0, x0 + w, y0 + h))
@@ -64,7 +56,7 @@ def _centre_crop(pair, max_size: int):
 
 
 def load_val_pairs(vcfg, root=None) -> list[ValPair]:
-    """The validation pairs of a ``ValidationSection``, loaded, cropped and normalised."""
+    """The validation pairs of a ``ValidationSection``, loaded and cropped."""
     from ..eval.pairs import make_pair_set
 
     out: list[ValPair] = []
@@ -77,9 +69,7 @@ def load_val_pairs(vcfg, root=None) -> list[ValPair]:
                 continue
             m0 = None if p.mask0 is None else np.asarray(p.mask0, bool)
             m1 = None if p.mask1 is None else np.asarray(p.mask1, bool)
-            i0 = normalize(p.image0, p.modalities[0], m0)
-            i1 = normalize(p.image1, p.modalities[1], m1)
-            out.append(ValPair(p.set_name, p.category, p.id, i0, i1, _cells(m0, h, w), _cells(m1, h, w),
+            out.append(ValPair(p.set_name, p.category, p.id, p.image0, p.image1, m0, m1,
                                np.asarray(p.H_gt, np.float64), tuple(p.modalities)))
     return out
 
@@ -107,22 +97,19 @@ class Validator:
 
         t0 = time.time()
         was_training = model.training
-        model.eval()
+        from ..matching.ufm import Matcher
+
+        matcher = Matcher(model, device=device, threshold=self.threshold, threads=torch.get_num_threads())
         rows = []
-        with torch.no_grad():
-            for p in self.pairs:
-                img0 = torch.from_numpy(p.image0)[None, None].to(device)
-                img1 = torch.from_numpy(p.image1)[None, None].to(device)
-                m0 = None if p.mask0 is None else torch.from_numpy(p.mask0)[None].to(device)
-                m1 = None if p.mask1 is None else torch.from_numpy(p.mask1)[None].to(device)
-                out = model.match(img0, img1, p.modalities, m0, m1, threshold=self.threshold)
-                k0 = out["kpts0"].detach().cpu().numpy().astype(np.float64)
-                k1 = out["kpts1"].detach().cpu().numpy().astype(np.float64)
-                m = np.asarray(mma(k0, k1, p.H_gt, self.mma_thresholds), dtype=np.float64) if len(k0) else \
-                    np.zeros(len(self.mma_thresholds))
-                H, _ = estimate_homography(k0, k1) if len(k0) >= 4 else (None, None)
-                err = corner_error(H, p.H_gt, p.image0.shape) if H is not None else float("inf")
-                rows.append((p.set_name, m, err, len(k0)))
+        for p in self.pairs:
+            res = matcher.match(p.image0, p.image1, p.modalities, p.mask0, p.mask1)
+            k0 = np.asarray(res.keypoints0, np.float64)
+            k1 = np.asarray(res.keypoints1, np.float64)
+            m = np.asarray(mma(k0, k1, p.H_gt, self.mma_thresholds), dtype=np.float64) if len(k0) else \
+                np.zeros(len(self.mma_thresholds))
+            H, _ = estimate_homography(k0, k1) if len(k0) >= 4 else (None, None)
+            err = corner_error(H, p.H_gt, p.image0.shape[:2]) if H is not None else float("inf")
+            rows.append((p.set_name, m, err, len(k0)))
         if was_training:
             model.train()
         res: dict = {"n_pairs": len(rows), "seconds": round(time.time() - t0, 2)}

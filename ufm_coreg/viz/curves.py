@@ -38,7 +38,7 @@ def _from_evaluation(results: Mapping, set_name: str | None):
         raise ValueError(f"no evaluation set {set_name!r} in the results; use one of {', '.join(sets)}")
     cats = [c for c in dict.fromkeys(c for ps in summary.values() for c in ps.get(set_name, {})) if c != "overall"]
     groups: dict = {}
-    for cat in cats + ["overall"]:
+    for cat in cats + (["overall"] if len(cats) != 1 else []):  # one category: "overall" is the same
         for name, per_set in summary.items():
             agg = per_set.get(set_name, {}).get(cat)
             if agg and agg.get("n_pairs") and agg.get("mma") is not None:
@@ -59,7 +59,7 @@ def plot_mma(
 
     ``results``: ``{method: values}`` (one panel), ``{group: {method: values}}`` (one panel per group,
     e.g. per SRIF category), or the dict returned by :func:`ufm_coreg.eval.runner.evaluate` (one panel
-    per category of ``set_name``, default its first set, plus "overall"). ``values``: a sequence of MMA
+    per category of ``set_name``, default its first set, plus "overall" when there are several). ``values``: a sequence of MMA
     in [0, 1] at ``thresholds`` (default 1..N px), or a dict with ``mma`` (and optionally
     ``thresholds``), as :func:`ufm_coreg.eval.metrics.mma` computes. One Line2D per method per panel.
     """
@@ -91,7 +91,7 @@ def plot_mma(
         ax.set_ylabel("MMA (fraction of matches)")
         if gname:
             ax.set_title(str(gname), fontsize=10)
-        ax.legend(fontsize=8, loc="lower right")
+        ax.legend(fontsize=8, loc="upper left")  # MMA rises with the threshold: this corner is free
     for ax in axes[n:]:
         ax.set_visible(False)
     fig.suptitle(title or "mean matching accuracy", fontsize=11)
