@@ -8,7 +8,8 @@ with the cell's source and traceback. Environment for the kernel:
 - ``UFM_COREG_NOTEBOOK_FAST=1``: the notebooks pick small inputs (small demo scene, few steps);
 - ``UFM_COREG_NOTEBOOK_OUT``: a temporary folder for everything they write (nothing lands in the repo).
 
-Notebook 02 needs the shared data folder (``shared_data`` fixture: skipped with a reason when absent).
+Notebooks 02 and 03 need the shared data folder (``shared_data`` fixture: skipped with a reason when
+absent); 01 needs nothing.
 """
 from __future__ import annotations
 
@@ -28,8 +29,8 @@ pytest.importorskip("matplotlib")
 ROOT = Path(__file__).resolve().parent.parent
 NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
-#: notebooks that read the shared data folder (skipped without it)
-NEEDS_DATA = {"02-sar-to-optical.ipynb"}
+#: notebooks that read the shared data folder (skipped without it): Sentinel-1/2 chips, SRIF
+NEEDS_DATA = {"02-sar-to-optical.ipynb", "03-finetune-new-sensor.ipynb"}
 CELL_TIMEOUT_S = int(os.environ.get("UFM_COREG_NOTEBOOK_CELL_TIMEOUT", "420"))
 
 

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("matplotlib")
 rasterio = pytest.importorskip("rasterio")
-from rasterio.transform import from_origin  # noqa: E402
+from affine import Affine  # noqa: E402
 
 from ufm_coreg import viz  # noqa: E402
 from ufm_coreg.viz._base import _stretch  # noqa: E402
@@ -22,6 +22,10 @@ from ufm_coreg.geo.gcps import GCPSet  # noqa: E402
 from ufm_coreg.matching.base import MatchResult  # noqa: E402
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def from_origin(west, north, xsize, ysize):
+    return Affine(xsize, 0.0, west, 0.0, -ysize, north)
 
 
 def _write(path, arr, transform=None, crs="EPSG:32633", nodata=None):
@@ -96,7 +100,7 @@ def test_overlay_before_after_all_modes(pair, tmp_path):
 
 def test_overlay_window_zooms_at_full_resolution(pair):
     ref_p, mov_p, _, ref, _ = pair
-    fig = viz.plot_overlay(ref_p, mov_p, mode="blend", window=(10, 5, 30, 20))
+    fig = viz.plot_overlay(ref_p, mov_p, mode="blend", window=(10, 5, 30, 20), stretch="linear")
     im = fig.axes[0].images[0]
     assert np.asarray(im.get_array()).shape == (20, 30, 3)
     assert im.get_extent() == pytest.approx((9.5, 39.5, 24.5, 4.5))  # axes in the full grid's pixels
@@ -109,13 +113,26 @@ def test_overlay_window_zooms_at_full_resolution(pair):
 def test_checkerboard_alternates_sources():
     ramp = np.tile(np.arange(40, dtype=float), (40, 1))
     ref, mov = ramp, ramp[:, ::-1].copy()  # opposite gradients: each square shows its source
-    fig = viz.plot_overlay(ref, mov, mode="checkerboard", n_checks=4)
+    fig = viz.plot_overlay(ref, mov, mode="checkerboard", n_checks=4, stretch="linear")
     g = np.asarray(fig.axes[0].images[0].get_array())[..., 2]  # blue: untinted in both sources
     sr, sm = _stretch(ref), _stretch(mov)
     # squares of 10 px: (row 5, col 5) and (15, 15) from the reference, (5, 15) and (15, 5) moving
     assert g[5, 5] == pytest.approx(sr[5, 5]) and g[15, 15] == pytest.approx(sr[15, 15])
     assert g[5, 15] == pytest.approx(sm[5, 15]) and g[15, 5] == pytest.approx(sm[15, 5])
     assert g[5, 5] < 0.2 and g[5, 15] > 0.5
+
+
+def test_equalize_removes_radiometric_differences():
+    """Another gamma/gain of the same scene: after rank equalisation the blend is grey (R == G)."""
+    ref = _texture(40, 50, seed=5)
+    other = 3.0 * (ref - ref.min()) ** 1.6 + 7.0  # monotonic: same ranks
+    fig = viz.plot_overlay(ref, other, mode="blend")
+    rgb = np.asarray(fig.axes[0].images[0].get_array())
+    np.testing.assert_allclose(rgb[..., 0], rgb[..., 1], atol=1e-12)
+    lin = np.asarray(viz.plot_overlay(ref, other, mode="blend", stretch="linear").axes[0].images[0].get_array())
+    assert np.abs(lin[..., 0] - lin[..., 1]).max() > 0.05  # the linear stretch keeps the difference
+    with pytest.raises(ValueError, match="stretch"):
+        viz.plot_overlay(ref, other, stretch="log")
 
 
 def test_read_display_decimates_and_warps(tmp_path):

@@ -168,6 +168,31 @@ def _reject(T, gcps, k):
     return out, (info if isinstance(info, dict) else {"info": info})
 
 
+def _cap_gcps(gcps, max_points: int, grid) -> tuple[Any, dict | None]:
+    """At most ``max_points`` GCPs: the best (``confidence / sigma2``) per cell of a grid whose cell
+    grows until few enough cells are occupied, so the subset stays spread over the overlap."""
+    n = len(gcps)
+    if n <= max_points:
+        return gcps, None
+    score = gcps.weights()
+    cell = max(1.0, float(np.sqrt(grid.width * grid.height / max_points)))
+    while True:
+        cx = np.floor(gcps.ref_xy[:, 0] / cell).astype(np.int64)
+        cy = np.floor(gcps.ref_xy[:, 1] / cell).astype(np.int64)
+        order = np.lexsort((np.arange(n), -score, cx, cy))
+        key = cy[order] * (1 << 32) + cx[order]
+        first = np.ones(n, bool)
+        first[1:] = key[1:] != key[:-1]
+        keep = order[first]
+        if len(keep) <= max_points:
+            break
+        cell *= 1.25
+    mask = np.zeros(n, bool)
+    mask[keep] = True
+    return gcps.subset(mask), {"name": "fit cap", "n_in": n, "n_out": int(mask.sum()), "cell_px": cell,
+                               "max_points": max_points}
+
+
 def _fit(gcps, fit_cfg, warnings: list) -> tuple[Any, dict]:
     """Fit ``T`` on the kept GCPs; returns ``(T, fit report)``."""
     from .geo.transforms import MIN_POINTS, fit_transform, select_transform
@@ -439,6 +464,9 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
         )
     kept, filt = filter_gcps(raw, cfg.filter)
     stages = list(filt.get("stages", [])) if isinstance(filt, dict) else []
+    kept, cap = _cap_gcps(kept, fit_cfg.max_points, grid)
+    if cap:
+        stages.append(cap)
     T, fit_rep = _fit(kept, fit_cfg, warnings)
     final, rej_info = _reject(T, kept, fit_cfg.reject_k)
     if 0 < len(final) < len(kept):
@@ -504,7 +532,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     # 7. outputs (atomic) -------------------------------------------------------------------------------
     written: dict[str, str] = {}
     write_stage = Stage(reporter, 0.8, 0.97)
-    with AtomicOutputs() as outs:
+    with AtomicOutputs() as outs, _write_errors():
         if "raster" in targets:
             o = cfg.output
             if o.no_resample:
@@ -534,6 +562,25 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     _check_inputs_untouched(mov, ref)
     reporter.progress(1.0, "done")
     return CoregResult("aligned", T, final, report, written)
+
+
+class _write_errors:
+    """Turn OS/GDAL write failures (disk full, permissions) into one-line OutputErrors."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        from rasterio.errors import RasterioError
+
+        from .errors import OutputError, UfmError
+
+        if exc_type is not None and issubclass(exc_type, (OSError, RasterioError)) and not issubclass(exc_type, UfmError):
+            raise OutputError(
+                f"could not write the outputs ({str(exc).splitlines()[0] if str(exc) else exc_type.__name__}); "
+                "check the free disk space and the permissions of the output folder"
+            ) from exc
+        return False
 
 
 def _crs_str(wkt: str) -> str:
@@ -588,7 +635,7 @@ def apply_solution(solution, moving, output, config=None, progress=None, **overr
         T = sol.T()
         o = cfg.output
         timer.lap("open")
-        with AtomicOutputs() as outs:
+        with AtomicOutputs() as outs, _write_errors():
             if o.no_resample:
                 corrected = corrected_geotransform(grid, sol.work_grid, T)
                 summary = write_no_resample(mov.path, corrected, target, outs, o.format, dict(o.creation_options),

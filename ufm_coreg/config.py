@@ -150,6 +150,8 @@ class FitConfig:
     ``fallback="shift"``: when too few GCPs survive for the chosen kind, fit a shift instead of failing.
     ``reject_k``: the final pass drops GCPs whose residual exceeds ``reject_k`` robust sigmas.
     ``min_gcps``: fewer good GCPs than this is a failure (unless the shift fallback applies).
+    ``max_points``: the fit uses at most this many GCPs, the best of a coarse grid so they stay spread
+    evenly (model selection by cross-validation costs O(N³) for the TPS).
     """
 
     transform: str = "auto"
@@ -157,6 +159,7 @@ class FitConfig:
     fallback: str = "none"
     reject_k: float = 3.0
     min_gcps: int = 3
+    max_points: int = 1000
 
     def __post_init__(self):
         _check_choice("transform", self.transform, TRANSFORMS)
@@ -169,6 +172,7 @@ class FitConfig:
             raise ConfigError("candidates must name at least one transform kind")
         _check_positive("reject_k", self.reject_k)
         _check_positive("min_gcps", self.min_gcps, integer=True)
+        _check_positive("max_points", self.max_points, integer=True)
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ def demo_figures(work: Path) -> None:
     grid = viz.DisplayGrid.from_dict(res.report["work_grid"])
     viz.summary_figure(res, HERE / "summary-demo.png")
     viz.plot_overlay(ref, mov, res.output, mode=["checkerboard", "swipe"], n_checks=4,
-                     window=(400, 300, 128, 128), path=HERE / "overlay-demo.png")
+                     window=(560, 420, 160, 160), path=HERE / "overlay-demo.png")
     viz.plot_residuals(res.gcps, res.transform, background=ref, grid=grid, path=HERE / "residuals-demo.png")
     viz.plot_tile_map(res.report, background=ref, grid=grid, path=HERE / "tiles-demo.png")
 

@@ -192,3 +192,32 @@ def test_console_script_exit_code(pair, tmp_path):
     assert p.returncode == 2
     assert p.stderr.strip().splitlines()[-1].startswith("ufm-coreg: error: moving raster not found")
     assert os.listdir(tmp_path) == []
+
+
+def test_sigterm_mid_run_exits_130_and_leaves_nothing(tmp_path):
+    """How QGIS stops the engine (terminate = SIGTERM): the temporary files must go too."""
+    import signal
+
+    from ufm_coreg.demo import make_demo_pair
+
+    if not hasattr(signal, "SIGTERM") or sys.platform.startswith("win"):
+        pytest.skip("POSIX signals only")
+    pair = make_demo_pair(tmp_path / "pair", size=1024)
+    out = tmp_path / "out"
+    out.mkdir()
+    p = subprocess.Popen([sys.executable, "-m", "ufm_coreg", pair.moving, pair.reference, "-o", str(out / "a.tif"),
+                          "--matcher", "classical", "--progress", "json", "--tile-size", "256", "--transform",
+                          "affine"], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:
+            if '"writing block' in line:
+                p.send_signal(signal.SIGTERM)
+                break
+        rest = p.stderr.read()
+        p.wait(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, rest
+    assert "ufm-coreg: error: interrupted" in rest
+    assert os.listdir(out) == []

@@ -363,3 +363,14 @@ def test_msca_batched_path_equals_separate_path(kind):
     sep = att(z0, z1p, m0, m1p)
     torch.testing.assert_close(fused[0], sep[0])
     torch.testing.assert_close(fused[1], sep[1][:, :10])
+
+
+def test_linear_attention_half_precision_does_not_overflow():
+    from ufm_coreg.model.attention import linear_attention
+
+    torch.manual_seed(5)
+    q, k, v = (torch.randn(1, 4096, 2, 16) * 3 for _ in range(3))
+    ref = linear_attention(q, k, v)
+    half = linear_attention(q.half(), k.half(), v.half())
+    assert half.dtype == torch.float16 and torch.isfinite(half).all()
+    torch.testing.assert_close(half.float(), ref, atol=2e-2, rtol=2e-2)

@@ -87,3 +87,29 @@ def test_resume_from_another_stage_refused(synth_root, tmp_path):
     sar = [{"kind": "images", "paths": ["sar.png"], "modality": "sar"}]
     with pytest.raises(ConfigError, match="belongs to stage1"):
         Trainer(make_cfg(synth_root, "stage2", sources=sar, run={"out": out}), resume=True)
+
+
+def test_lr_schedule_and_auto_horizon(synth_root, tmp_path):
+    from ufm_coreg.train.config import OptimSection
+    from ufm_coreg.train.trainer import lr_lambda
+
+    f = lr_lambda(OptimSection(warmup_steps=10, total_steps=110, min_lr_ratio=0.1))
+    assert f(0) == 0.1 and f(9) == 1.0
+    assert abs(f(60) - 0.55) < 1e-9 and abs(f(110) - 0.1) < 1e-9 and abs(f(500) - 0.1) < 1e-9
+    h = {"v": None}
+    g = lr_lambda(OptimSection(warmup_steps=0, total_steps="auto"), lambda: h["v"])
+    assert g(50) == 1.0  # horizon unknown: constant
+    h["v"] = 100
+    assert abs(g(100) - 0.1) < 1e-9
+    # with a time budget the horizon is fixed after warm-up from the measured rate, and kept on resume
+    cfg = make_cfg(synth_root, "stage1", optim={"total_steps": "auto", "warmup_steps": 0},
+                   run={"max_minutes": 10.0, "out": str(tmp_path / "h")})
+    tr = Trainer(cfg, resume=False)
+    for _ in range(20):
+        tr.train_step()
+    tr._step_times = [2.0] * 20
+    tr.elapsed = 60.0  # 9 of the 10 minutes left at 2 s/step -> 270 more steps
+    tr._maybe_fix_horizon()
+    assert tr.horizon == 20 + 270
+    tr.save_checkpoint()
+    assert Trainer(cfg, resume=True).horizon == 290

@@ -178,6 +178,34 @@ def make_reporter(mode: str | None, verbose: int = 0, quiet: int = 0):
     return StderrReporter(verbose, quiet)
 
 
+def _terminate_as_interrupt():
+    """Make SIGTERM (how QGIS and other front ends stop a subprocess) raise KeyboardInterrupt, so the
+    engine removes its temporary files exactly as for Ctrl-C. Returns the previous handler."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "SIGTERM"):
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except (ValueError, OSError):  # pragma: no cover - not in the main thread of the interpreter
+        return None
+
+
+def _restore_signal(previous) -> None:
+    import signal
+
+    if previous is not None:
+        try:
+            signal.signal(signal.SIGTERM, previous)
+        except (ValueError, OSError):  # pragma: no cover
+            pass
+
+
 def _failure_summary(status: str, message: str, exit_code: int) -> dict:
     return {"status": status, "output": None, "report": None, "transform": None, "n_gcps": 0, "rmse_px": None,
             "shift_px": None, "verdict": None, "error": message, "exit_code": exit_code}
@@ -190,7 +218,8 @@ def run_command(body: Callable[[object], object], *, progress: str | None, verbo
 
     setup_logging(verbose, quiet)
     reporter = make_reporter(progress, verbose, quiet)
-    code, message, status = 0, None, None
+    code, message, status, tb = 0, None, None, None
+    previous = _terminate_as_interrupt()
     try:
         result = body(reporter)
     except UfmError as exc:
@@ -198,9 +227,15 @@ def run_command(body: Callable[[object], object], *, progress: str | None, verbo
         status = "cancelled" if code == 130 else "failed"
         tb = traceback.format_exc() if verbose >= 1 else None
     except KeyboardInterrupt:
-        code, message, status, tb = 130, "interrupted; no output was written", "cancelled", None
+        code, message, status = 130, "interrupted; no output was written", "cancelled"
+    except Exception as exc:  # a bug: still one line (the traceback with -v), never a partial output
+        code, status = 1, "failed"
+        message = (f"unexpected {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}; "
+                   "no output was written (run with -v for the traceback and please report it)")
+        tb = traceback.format_exc() if verbose >= 1 else None
     finally:
         reporter.close()
+        _restore_signal(previous)
     if code:
         if tb:
             click.echo(tb, err=True, nl=False)

@@ -20,7 +20,7 @@ loss: {max_fine_per_pair: 128}
 optim:
   lr: 3.0e-4
   warmup_steps: 50
-  total_steps: 1000
+  total_steps: auto
 run:
   max_minutes: 15
   log_every: 10

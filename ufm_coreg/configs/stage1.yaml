@@ -75,7 +75,7 @@ optim:
   warmup_steps: 200
   schedule: cosine
   min_lr_ratio: 0.1
-  total_steps: 4000
+  total_steps: auto       # cosine horizon from the measured step rate and max_minutes
   grad_clip: 1.0
 run:
   seed: 0
@@ -85,7 +85,7 @@ run:
   log_every: 10
   checkpoint_every_steps: 100
   checkpoint_every_minutes: 5
-  out: runs/stage1
+  out: ufm_coreg/weights/training/stage1   # JSONL log (kept next to the resume file)
   resume: ufm_coreg/weights/training/stage1.resume.pt
   export: ufm_coreg/weights/training/stage1.pt
 validation:

@@ -86,7 +86,7 @@ optim:
   weight_decay: 0.01
   warmup_steps: 100
   schedule: cosine
-  total_steps: 2500
+  total_steps: auto       # cosine horizon from the measured step rate and max_minutes
   grad_clip: 1.0
 run:
   seed: 1
@@ -95,7 +95,7 @@ run:
   log_every: 10
   checkpoint_every_steps: 100
   checkpoint_every_minutes: 5
-  out: runs/stage2
+  out: ufm_coreg/weights/training/stage2   # JSONL log (kept next to the resume file)
   resume: ufm_coreg/weights/training/stage2.resume.pt
   export: ufm_coreg/weights/training/stage2.pt
 validation:

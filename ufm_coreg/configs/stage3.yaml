@@ -100,7 +100,7 @@ optim:
   weight_decay: 0.01
   warmup_steps: 100
   schedule: cosine
-  total_steps: 4000
+  total_steps: auto       # cosine horizon from the measured step rate and max_minutes
   grad_clip: 1.0
 run:
   seed: 2
@@ -109,7 +109,7 @@ run:
   log_every: 10
   checkpoint_every_steps: 100
   checkpoint_every_minutes: 5
-  out: runs/stage3
+  out: ufm_coreg/weights/training/stage3   # JSONL log (kept next to the resume file)
   resume: ufm_coreg/weights/training/stage3.resume.pt
   export: ufm_coreg/weights/ufm-tiny-default.pt
 validation:

@@ -48,11 +48,20 @@ class LocalPoolExecutor:
         return self._pool
 
     def map(self, fn: Callable[[Any], Any], tasks: Sequence[Any]) -> Iterator[Any]:
+        from concurrent.futures.process import BrokenProcessPool
+
+        from ..errors import CoregistrationError
+
         pool = self._ensure()
         futures = [pool.submit(fn, t) for t in tasks]
         try:
             for f in futures:
                 yield f.result()
+        except BrokenProcessPool as exc:
+            self.close()
+            raise CoregistrationError(
+                f"a worker process died ({exc}); it may have run out of memory: use fewer --workers"
+            ) from exc
         except BaseException:
             for f in futures:
                 f.cancel()

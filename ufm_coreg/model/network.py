@@ -15,7 +15,7 @@ Forward contract (all tensors on the model's device):
     ``kpts1`` [M, 2] softmax expectation in the fine window around cell j, image1 input pixels;
     ``sigma2`` [M] total variance (var_x + var_y) of that softmax, image1 input pixels²;
     ``heatmap`` [M, W, W] the softmax itself. All differentiable.
-``match(img0, img1, modalities, mask0=None, mask1=None) -> dict`` (no grad)
+``match(img0, img1, modalities, mask0=None, mask1=None, threshold=None, max_matches=None) -> dict`` (no grad)
     ``kpts0``, ``kpts1`` [M, 2], ``conf`` [M], ``sigma2`` [M], ``b_ids`` [M] (plus ``i_ids``, ``j_ids``).
 
 Pixel convention: x = column, y = row, 0-based pixel centres, in the (padded) network input.
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Sequence
 
 import torch
 from torch import nn

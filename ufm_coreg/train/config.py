@@ -66,12 +66,17 @@ class OptimSection:
     warmup_steps: int = 100
     schedule: str = "cosine"  #: cosine (to min_lr_ratio·lr at total_steps) | constant
     min_lr_ratio: float = 0.1
-    total_steps: int = 3000  #: horizon of the cosine schedule
+    #: horizon of the cosine schedule: a number of steps, or "auto": run.max_steps when given, else
+    #: fixed once after warm-up from the measured step rate and the remaining run.max_minutes (stored in
+    #: the resume checkpoint, so a resumed run keeps it)
+    total_steps: int | str = "auto"
     grad_clip: float = 1.0  #: max gradient norm (0: off)
 
     def __post_init__(self):
         if self.schedule not in ("cosine", "constant"):
             raise ConfigError("optim.schedule must be cosine or constant")
+        if self.total_steps != "auto" and (not isinstance(self.total_steps, int) or self.total_steps < 1):
+            raise ConfigError(f"optim.total_steps must be a positive number of steps or 'auto', got {self.total_steps!r}")
         object.__setattr__(self, "betas", tuple(float(b) for b in self.betas))
 
 

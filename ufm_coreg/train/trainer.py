@@ -49,18 +49,21 @@ def resolve_device(name: str = "auto") -> str:
     return name
 
 
-def lr_lambda(optim_cfg) -> Callable[[int], float]:
-    """Multiplier of the base lr at a step: linear warm-up, then cosine to ``min_lr_ratio`` (or constant)."""
+def lr_lambda(optim_cfg, horizon: Callable[[], int | None] | None = None) -> Callable[[int], float]:
+    """Multiplier of the base lr at a step: linear warm-up, then cosine to ``min_lr_ratio`` at the
+    horizon (``optim.total_steps``, or ``horizon()`` for "auto"; constant while it is unknown)."""
     warm = max(int(optim_cfg.warmup_steps), 0)
-    total = max(int(optim_cfg.total_steps), warm + 1)
     lo = float(optim_cfg.min_lr_ratio)
     cosine = optim_cfg.schedule == "cosine"
+    fixed = None if optim_cfg.total_steps == "auto" else int(optim_cfg.total_steps)
 
     def f(step: int) -> float:
         if warm and step < warm:
             return (step + 1) / warm
-        if not cosine:
+        total = fixed if fixed is not None else (horizon() if horizon is not None else None)
+        if not cosine or total is None:
             return 1.0
+        total = max(int(total), warm + 1)
         t = min(1.0, (step - warm) / max(total - warm, 1))
         return lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * t))
 
@@ -97,6 +100,7 @@ class Trainer:
         self.step = 0
         self.elapsed = 0.0
         self.last_val: dict | None = None
+        self.last_val_step: int | None = None
         self._validator = None
         # seed before the model is built: its initialisation draws from torch's global generator
         import random
@@ -119,7 +123,10 @@ class Trainer:
                                      self.schedule_pairs, cfg.schedule.extra)
         o = cfg.optim
         self.optimizer = torch.optim.AdamW(self.params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(o))
+        #: cosine horizon for total_steps "auto" (None until known; see _maybe_fix_horizon)
+        self.horizon: int | None = run.max_steps if o.total_steps == "auto" and run.max_steps else None
+        self._step_times: list[float] = []
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, lr_lambda(o, lambda: self.horizon))
         if state is not None:
             self._restore(state)
 
@@ -180,6 +187,8 @@ class Trainer:
             "rng": capture_rng(),
             "train_config": json.dumps(self.cfg.to_dict()),
             "last_val": json.dumps(self.last_val),
+            "last_val_step": self.last_val_step,
+            "horizon": -1 if self.horizon is None else int(self.horizon),
         }
 
     def _restore(self, state: dict) -> None:
@@ -189,6 +198,10 @@ class Trainer:
         self.step = int(state["step"])
         self.elapsed = float(state["elapsed"])
         self.last_val = json.loads(state.get("last_val") or "null")
+        self.last_val_step = state.get("last_val_step")
+        h = int(state.get("horizon", -1))
+        if h > 0:
+            self.horizon = h
         old = json.loads(state.get("train_config") or "{}")
         for sec in ("data", "augment", "loss", "optim", "schedule"):
             if old.get(sec) != self.cfg.to_dict().get(sec):
@@ -342,8 +355,21 @@ class Trainer:
         rng = torch.get_rng_state()
         res = self.validator.run(self.model, self.device)
         torch.set_rng_state(rng)
-        self.last_val = res
+        self.last_val, self.last_val_step = res, self.step
         return res
+
+    def _maybe_fix_horizon(self) -> None:
+        """For total_steps "auto" with a time budget: once warm-up is over, horizon = the step reached
+        when the remaining minutes are spent at the median step time measured so far (fixed once)."""
+        o, r = self.cfg.optim, self.cfg.run
+        if o.total_steps != "auto" or self.horizon is not None or not r.max_minutes:
+            return
+        if self.step < max(int(o.warmup_steps), 20) or len(self._step_times) < 10:
+            return
+        per = float(np.median(self._step_times))
+        remaining = max(60.0 * r.max_minutes - self.elapsed, 0.0)
+        self.horizon = int(self.step + remaining / max(per, 1e-3))
+        log.info("cosine horizon fixed at step %d (%.2f s/step, %.1f min left)", self.horizon, per, remaining / 60)
 
     def export(self, path: str | Path | None = None) -> tuple[Path, str]:
         """Write the weights file (save_weights format); returns (path, SHA-256)."""
@@ -395,8 +421,11 @@ class Trainer:
                 if should_stop is not None and should_stop():
                     reason = "stopped"
                     break
+                t_step = time.time()
                 stats = self.train_step()
                 self.elapsed = base + (time.time() - t_start)
+                self._step_times.append(time.time() - t_step)
+                self._maybe_fix_horizon()
                 stats["elapsed_min"] = round(self.elapsed / 60.0, 3)
                 if self.step % max(1, r.log_every) == 0 or self.step == 1:
                     self._log({"event": "train", **stats})
@@ -420,7 +449,7 @@ class Trainer:
         summary: dict = {"reason": reason, "step": self.step, "minutes": round(self.elapsed / 60.0, 2),
                          "resume": str(self.resume_path)}
         if reason != "stopped" and export:
-            if not (v.every_steps and self.step % v.every_steps == 0 and self.last_val is not None):
+            if self.last_val is None or self.last_val_step != self.step:
                 res = self.validate()
                 emit({"event": "val", "step": self.step, **res})
             path, sha = self.export()

@@ -75,7 +75,7 @@ def load_val_pairs(vcfg, root=None) -> list[ValPair]:
 
 
 class Validator:
-    """Runs the validation pairs through ``model.match`` and aggregates the metrics."""
+    """Runs the validation pairs through the public Matcher (around ``model``) and aggregates the metrics."""
 
     def __init__(self, pairs: list[ValPair], mma_thresholds=(1, 3, 5), auc_thresholds=(3, 5, 10),
                  threshold: float | None = None):

@@ -89,6 +89,27 @@ def _stretch(a: np.ndarray, lo: float = 2.0, hi: float = 98.0) -> np.ndarray:
     return out
 
 
+def _equalize(a: np.ndarray) -> np.ndarray:
+    """Rank (histogram) equalisation of the finite values to [0, 1]; NaN where invalid. Two images
+    of the same scene with different radiometry (another band, gamma, sensor) get the same brightness
+    distribution, so an overlay shows their geometric differences rather than their radiometric ones."""
+    a = np.asarray(a, dtype=np.float64)
+    out = np.full(a.shape, np.nan)
+    ok = np.isfinite(a)
+    n = int(ok.sum())
+    if n == 0:
+        return out
+    v = a[ok]
+    order = np.argsort(v, kind="stable")
+    ranks = np.empty(n)
+    ranks[order] = np.arange(n)
+    # ties share their mean rank, so a constant image stays constant
+    _, inv, counts = np.unique(v, return_inverse=True, return_counts=True)
+    sums = np.bincount(inv, weights=ranks)
+    out[ok] = (sums / counts)[inv] / max(n - 1, 1)
+    return out
+
+
 def _extent(shape, scale: float = 1.0) -> tuple[float, float, float, float]:
     """imshow extent (left, right, bottom, top) of an array of ``shape`` whose pixels are ``scale``
     full-resolution pixels wide, in 0-based pixel-centre coordinates of the full resolution."""

@@ -7,7 +7,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import InputError
-from ._base import DisplayGrid, _extent, _finish, _new_figure, _stretch, read_display
+from ._base import DisplayGrid, _equalize, _extent, _finish, _new_figure, _stretch, read_display
 
 
 def _composite(ref: np.ndarray, mov: np.ndarray, mode: str, n_checks: int, swipe_at: float) -> np.ndarray:
@@ -24,13 +24,13 @@ def _composite(ref: np.ndarray, mov: np.ndarray, mode: str, n_checks: int, swipe
         g = np.where(use_mov, m, r)
         rgb = np.stack([g, g, g], axis=-1)
         # tint the moving squares slightly so the two sources stay apart
-        rgb[use_mov] *= np.array([0.80, 0.92, 1.0])
+        rgb[use_mov] *= np.array([0.84, 0.94, 1.0])
     elif mode == "swipe":
         cut = int(round(np.clip(swipe_at, 0.0, 1.0) * w))
         g = r.copy()
         g[:, cut:] = m[:, cut:]
         rgb = np.stack([g, g, g], axis=-1)
-        rgb[:, cut:] *= np.array([0.80, 0.92, 1.0])
+        rgb[:, cut:] *= np.array([0.84, 0.94, 1.0])
     elif mode == "blend":
         rgb = np.stack([m, r, m], axis=-1)
     else:
@@ -38,8 +38,11 @@ def _composite(ref: np.ndarray, mov: np.ndarray, mode: str, n_checks: int, swipe
     return np.clip(rgb, 0.0, 1.0)
 
 
-def _draw_overlay(ax, ref, mov, mode, n_checks, swipe_at, scale, title, offset=(0.0, 0.0)):
-    rgb = _composite(_stretch(ref), _stretch(mov), mode, n_checks, swipe_at)
+def _draw_overlay(ax, ref, mov, mode, n_checks, swipe_at, scale, title, offset=(0.0, 0.0), stretch="equalize"):
+    if stretch not in ("equalize", "linear"):
+        raise ValueError(f"unknown stretch {stretch!r}; use 'equalize' or 'linear'")
+    f = _equalize if stretch == "equalize" else _stretch
+    rgb = _composite(f(ref), f(mov), mode, n_checks, swipe_at)
     l, r, b, t = _extent(rgb.shape, scale)
     ox, oy = offset
     ax.imshow(rgb, extent=(l + ox, r + ox, b + oy, t + oy), interpolation="nearest")
@@ -75,6 +78,7 @@ def plot_overlay(
     aligned_band: int | None = None,
     grid: DisplayGrid | None = None,
     window: Sequence[float] | None = None,
+    stretch: str = "equalize",
     max_size: int = 800,
     title: str | None = None,
     path=None,
@@ -86,7 +90,9 @@ def plot_overlay(
     wrong, georeferencing) at most ``max_size`` px per side. Arrays must already share a grid.
     ``mode``: ``"checkerboard"`` (``n_checks`` squares along the longer side), ``"swipe"`` (left of
     ``swipe_at`` × width = reference), ``"blend"`` (green/magenta false colour) or a sequence of them
-    (one row each). ``window`` = (col, row, width, height) zooms on part of the grid (paths only):
+    (one row each). ``stretch``: ``"equalize"`` (default: each image rank-equalised, so that two
+    radiometries look alike and only geometry differs) or ``"linear"`` (2-98 % percentile stretch).
+    ``window`` = (col, row, width, height) zooms on part of the grid (paths only):
     a misregistration of a few pixels is easier to see at full resolution. Axes are in pixels of
     the grid (of the window's top-left corner when zoomed). Returns the Figure (one column for
     before, one for after).
@@ -114,7 +120,7 @@ def plot_overlay(
     axes = fig.subplots(len(modes), len(cols), squeeze=False)
     for i, md in enumerate(modes):
         for j, (ttl, other, name) in enumerate(cols):
-            _draw_overlay(axes[i][j], ref, other, md, n_checks, swipe_at, scale, f"{ttl} ({md})", offset)
+            _draw_overlay(axes[i][j], ref, other, md, n_checks, swipe_at, scale, f"{ttl} ({md})", offset, stretch)
     fig.supxlabel("\n".join(_MODE_HELP[md].format(b="moving/aligned") for md in dict.fromkeys(modes)),
                   fontsize=8)
     if title:

@@ -246,8 +246,9 @@ def plot_tile_map(
                      label=f"{TILE_STATUS_LABELS.get(s, s.replace('_', ' '))} ({k})")
                for s, k in sorted(counts.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else 99)]
     if handles:
-        ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8,
-                  title="tile status", title_fontsize=8, borderaxespad=0)
+        # below the map: beside it, the legend of a right-hand panel could leave the figure
+        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14), fontsize=8,
+                  ncol=min(2, len(handles)), title="tile status", title_fontsize=8, borderaxespad=0)
     ax.set_xlim(-0.5, xmax - 0.5)
     ax.set_ylim(ymax - 0.5, -0.5)
     ax.set_aspect("equal")

@@ -96,7 +96,7 @@ def summary_figure(
     def _exists(p):
         return isinstance(p, (str, Path)) and Path(p).exists()
 
-    fig = _new_figure((12.5, 10.5))
+    fig = _new_figure((12.0, 10.0))
     fig.get_layout_engine().set(w_pad=0.1, wspace=0.08)
     axes = fig.subplots(2, 2)
     text = _summary_text(rep)
