@@ -80,3 +80,15 @@ def test_demo_command_is_honest_about_synthetic_data(runner, tmp_path):
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
     assert s["synthetic"] is True and s["error_after"]["rmse_px"] < 0.1
+
+
+def test_batch_goes_on_after_a_failure(runner, pair, tmp_path):
+    bad = tmp_path / "bad.tif"
+    bad.write_text("not a raster")
+    r = runner.invoke(cli, ["batch", pair.reference, pair.moving, str(bad), "-d", str(tmp_path / "out"),
+                            "--matcher", "classical", "--json"])
+    assert r.exit_code == 1, r.output
+    rows = json.loads(r.stdout)
+    assert [row["status"] for row in rows] == ["aligned", "failed"]
+    assert "not a raster" in rows[1]["error"]
+    assert sorted(os.listdir(tmp_path / "out")) == ["moving_aligned.report.json", "moving_aligned.tif"]

@@ -202,7 +202,7 @@ def test_sigterm_mid_run_exits_130_and_leaves_nothing(tmp_path):
 
     if not hasattr(signal, "SIGTERM") or sys.platform.startswith("win"):
         pytest.skip("POSIX signals only")
-    pair = make_demo_pair(tmp_path / "pair", size=1024)
+    pair = make_demo_pair(tmp_path / "pair", size=768)
     out = tmp_path / "out"
     out.mkdir()
     p = subprocess.Popen([sys.executable, "-m", "ufm_coreg", pair.moving, pair.reference, "-o", str(out / "a.tif"),
