@@ -320,8 +320,13 @@ def coregister(moving, reference, output=None, config=None, progress=None, execu
     cfg = _make_config(config, overrides)
     reporter = progress or NullReporter()
     timer = _Timer()
+    from .execute.tasks import close_cached_readers
+
     with gdal_env(cfg.input.gdal_cache_mb):
-        return _coregister(moving, reference, output, cfg, reporter, executor, timer)
+        try:
+            return _coregister(moving, reference, output, cfg, reporter, executor, timer)
+        finally:
+            close_cached_readers()  # the rasters this process opened for reading windows
 
 
 def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> CoregResult:
@@ -420,6 +425,13 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     # 4. match tiles through the executor ---------------------------------------------------------
     tasks = [TileTask(t, (mov.path, mov_bands.bands), (ref.path, ref_bands.bands), grid, (mod_m, mod_r), spec,
                       tcfg.min_valid, "bilinear", cfg.input.gdal_cache_mb) for t in selected]
+    if executor is not None:
+        try:  # a bare dask.distributed.Client becomes a DaskExecutor (ufm_coreg.execute.dask)
+            from .execute.dask import coerce_executor
+        except ImportError:  # pragma: no cover - the Dask executor module is optional
+            coerce_executor = None
+        if coerce_executor is not None:
+            executor = coerce_executor(executor)
     own_executor = executor is None
     ex = make_executor(tcfg.workers, cfg.input.gdal_cache_mb) if own_executor else executor
     results = {}
@@ -436,10 +448,6 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     finally:
         if own_executor:
             ex.close()
-        else:
-            from .execute.tasks import close_cached_readers
-
-            close_cached_readers()
     timer.lap("match")
 
     failed = [r for r in results.values() if r.status.startswith("failed")]

@@ -276,3 +276,33 @@ def test_exports_carry_moving_native_pixels_and_true_map_positions(demo_pair, tm
     assert {"mov_col", "mov_row", "map_x", "map_y", "confidence", "tile_id"} <= set(header)
     assert len(paths["gcp_csv"].read_text().splitlines()) == n + 1
     assert res.report["outputs"]["vrt"] == str(paths["vrt"])
+
+
+def test_moving_in_geographic_coordinates(demo_pair, tmp_path):
+    """The moving raster reprojected to EPSG:4326 (another CRS, pixel size and grid): the work grid is
+    then not the reference grid, so T is converted to reference pixels before the check."""
+    from rasterio.warp import Resampling, calculate_default_transform, reproject
+
+    from ufm_coreg.geo.grid import map_to_pixel, pixel_to_map
+
+    mov = tmp_path / "mov4326.tif"
+    with rasterio.open(demo_pair.moving) as src:
+        t, w, h = calculate_default_transform(src.crs, "EPSG:4326", src.width, src.height, *src.bounds)
+        prof = src.profile
+        prof.update(crs="EPSG:4326", transform=t, width=w, height=h, nodata=0)
+        with rasterio.open(mov, "w", **prof) as dst:
+            reproject(rasterio.band(src, 1), rasterio.band(dst, 1), resampling=Resampling.cubic, dst_nodata=0)
+    res = coregister(str(mov), demo_pair.reference, output=tmp_path / "a.tif", **FAST)
+    wg = res.report["solution"]["work_grid"]
+    assert wg["res"] > 10.0 and "moving" in res.report["work_grid"]["resolution_source"]
+    with rasterio.open(demo_pair.reference) as r:
+        rt = tuple(r.transform)[:6]
+    wt = wg["transform"]
+
+    def in_reference_pixels(q):
+        return map_to_pixel(rt, pixel_to_map(wt, res.transform(map_to_pixel(wt, pixel_to_map(rt, q)))))
+
+    after = check_point_errors(demo_pair, in_reference_pixels)
+    assert after["rmse_px"] < 0.05, after
+    with rasterio.open(tmp_path / "a.tif") as o:
+        assert o.crs.to_epsg() == 32633 and tuple(o.transform)[:6] == rt

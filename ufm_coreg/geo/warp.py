@@ -14,6 +14,11 @@ the scene size. Pixels whose sample touches invalid moving data (nodata, mask, N
 become nodata, or are masked in an internal mask band when the moving raster has no nodata value.
 All bands, dtype, nodata, band descriptions, colour interpretation, scales/offsets and units are kept.
 
+Resampling kernels are OpenCV's (coordinates quantised to 1/32 px). Measured on real Sentinel-2
+data, the sub-pixel position of fine detail moves by up to ~0.09 px (bilinear), ~0.06 px (cubic,
+OpenCV's a = -0.75) and ~0.025 px (lanczos) at quarter-pixel offsets: pick ``lanczos`` when the
+aligned raster is itself measured at that level.
+
 **No-resample output** (shift/affine, same CRS): the moving pixels, copied block by block, with the
 geotransform corrected exactly from ``T`` (:func:`corrected_geotransform`).
 

@@ -28,7 +28,15 @@ from ..errors import ConfigError
 from ..modalities import get_modality, normalize
 from .base import MatchResult, drop_invalid
 
-__all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device"]
+__all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
+           "cuda_free_bytes"]
+
+#: pairs per network call with ``batch_size="auto"`` on a CPU
+CPU_BATCH_SIZE = 4
+#: with ``batch_size="auto"`` on CUDA a batch may use this fraction of the free GPU memory
+GPU_MEMORY_FRACTION = 0.6
+#: the largest automatic batch
+MAX_AUTO_BATCH = 64
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +115,32 @@ def pick_device(device: str = "auto") -> str:
     return str(device)
 
 
+def auto_batch_size(free_bytes: float, per_pair_bytes: float, fraction: float = GPU_MEMORY_FRACTION,
+                    max_batch: int = MAX_AUTO_BATCH) -> int:
+    """Pairs per network call that fit in ``fraction`` of ``free_bytes`` of GPU memory when one pair
+    needs ``per_pair_bytes`` (its measured peak); at least 1, at most ``max_batch``."""
+    if per_pair_bytes <= 0:
+        return int(max_batch)
+    return int(max(1, min(int(max_batch), (float(free_bytes) * fraction) // float(per_pair_bytes))))
+
+
+def cuda_free_bytes(device) -> int:
+    """Free memory of a CUDA device: the driver's free figure (``torch.cuda.mem_get_info``) plus what
+    torch's caching allocator holds without using it."""
+    import torch
+
+    free, _total = torch.cuda.mem_get_info(device)
+    cached = torch.cuda.memory_reserved(device) - torch.cuda.memory_allocated(device)
+    return int(free + max(0, cached))
+
+
+def _is_oom(exc: BaseException) -> bool:
+    import torch
+
+    return isinstance(exc, torch.cuda.OutOfMemoryError) or (
+        isinstance(exc, RuntimeError) and "out of memory" in str(exc).lower())
+
+
 def _available_cores() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -122,14 +156,17 @@ class Matcher:
     (None = the model's); max_matches: most confident coarse matches refined per pair (bounds the
     fine-stage cost; None = all); max_shift: drop matches displaced by more than this many input
     pixels (both images on one grid, as the engine's tiles are); batch_size: pairs per network call
-    in :meth:`match_batch`; amp: mixed precision on CUDA; threads: CPU threads (default: all cores
-    available to this process).
+    in :meth:`match_batch`, or ``"auto"``: 4 on a CPU; on CUDA the first call of each image size runs
+    one pair and measures its peak memory, later calls take as many pairs as fit in 60 % of the free
+    GPU memory (:func:`auto_batch_size`); a batch that runs out of GPU memory is halved and retried;
+    amp: mixed precision on CUDA (the model computes its similarity and fine softmax in float32);
+    threads: CPU threads (default: all cores available to this process).
     """
 
     name = "ufm"
 
     def __init__(self, model, device: str = "auto", max_side: int | None = None, threshold: float | None = None,
-                 max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int = 4,
+                 max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
                  amp: bool = True, threads: int | None = None):
         import torch
 
@@ -141,7 +178,10 @@ class Matcher:
         self.threshold = threshold
         self.max_matches = None if max_matches is None else int(max_matches)
         self.max_shift = max_shift
-        self.batch_size = max(1, int(batch_size))
+        self.auto_batch = batch_size == "auto" and self.device.startswith("cuda")
+        self.batch_size = CPU_BATCH_SIZE if batch_size == "auto" else max(1, int(batch_size))
+        self._pair_bytes: dict = {}  # image shapes -> measured peak GPU bytes per pair (auto batch)
+        self._sizes: dict = {}  # image shapes -> pairs per call (auto batch, or halved after OOM)
         self.amp = bool(amp) and self.device.startswith("cuda")
         if self.device == "cpu":
             n = threads or _available_cores()
@@ -193,17 +233,53 @@ class Matcher:
                 results[k] = MatchResult.empty(reason="no valid pixels", n_coarse=0)
                 continue
             groups.setdefault((p0.image.shape, p1.image.shape), []).append(k)
-        for idx in groups.values():
-            for s in range(0, len(idx), self.batch_size):
-                chunk = idx[s : s + self.batch_size]
-                for k, res in zip(chunk, self._run([prepared[k] for k in chunk], [mods[k] for k in chunk])):
+        for key, idx in groups.items():
+            s = 0
+            while s < len(idx):
+                chunk = idx[s : s + self._batch_for(key)]
+                try:
+                    outs = self._run([prepared[k] for k in chunk], [mods[k] for k in chunk], key)
+                except Exception as exc:
+                    if len(chunk) == 1 or not _is_oom(exc):
+                        raise
+                    self._sizes[key] = max(1, len(chunk) // 2)
+                    log.warning("out of GPU memory with %d pairs per call; retrying with %d", len(chunk),
+                                self._sizes[key])
+                    self._empty_cache()
+                    continue
+                for k, res in zip(chunk, outs):
                     results[k] = res
+                s += len(chunk)
         return results
 
-    def _run(self, items, mods) -> list[MatchResult]:
+    def _batch_for(self, key) -> int:
+        """Pairs per network call for images of shapes ``key``."""
+        if key in self._sizes:
+            return self._sizes[key]
+        if not self.auto_batch:
+            return self.batch_size
+        if key not in self._pair_bytes:
+            return 1  # the probe: one pair, its peak memory is measured
+        n = auto_batch_size(cuda_free_bytes(self.device), self._pair_bytes[key])
+        log.info("automatic batch size for %s images: %d pairs per call (%.0f MB per pair measured)", key, n,
+                 self._pair_bytes[key] / 2**20)
+        self._sizes[key] = n
+        return n
+
+    def _empty_cache(self) -> None:
+        import torch
+
+        if self.device.startswith("cuda"):
+            torch.cuda.empty_cache()
+
+    def _run(self, items, mods, key=None) -> list[MatchResult]:
         import torch
 
         dev = self.device
+        probe = self.auto_batch and key is not None and key not in self._pair_bytes
+        if probe:
+            torch.cuda.reset_peak_memory_stats(dev)
+            base = torch.cuda.memory_allocated(dev)
         with torch.inference_mode():
             img0 = torch.from_numpy(np.stack([p0.image for p0, _ in items]))[:, None].to(dev)
             img1 = torch.from_numpy(np.stack([p1.image for _, p1 in items]))[:, None].to(dev)
@@ -218,6 +294,8 @@ class Matcher:
                 out = self.model.match(img0, img1, mods, m0, m1, threshold=self.threshold,
                                            max_matches=self.max_matches)
             out = {k: v.float().cpu().numpy() if v.is_floating_point() else v.cpu().numpy() for k, v in out.items()}
+        if probe:
+            self._pair_bytes[key] = max(1, torch.cuda.max_memory_allocated(dev) - base) / len(items)
         results = []
         for b, (p0, p1) in enumerate(items):
             sel = out["b_ids"] == b

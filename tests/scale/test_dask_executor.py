@@ -1,0 +1,139 @@
+"""The Dask executor on a real two-process LocalCluster: same GCPs and transform as in-process,
+worker-side reads and matcher caches, errors, version check, lifecycle."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+
+from ufm_coreg.api import coregister  # noqa: E402
+from ufm_coreg.errors import ConfigError  # noqa: E402
+from ufm_coreg.execute.dask import DaskExecutor, coerce_executor, is_dask_client  # noqa: E402
+from ufm_coreg.execute.tasks import MatcherSpec, TileTask, run_tile_task  # noqa: E402
+
+RUN = dict(matcher="classical", tile_size=128)
+
+
+def _worker_cache_state():
+    import os
+
+    from ufm_coreg.execute import tasks
+
+    return {"pid": os.getpid(), "matchers": [id(m) for m in tasks._MATCHERS.values()],
+            "readers": len(tasks._READERS)}
+
+
+def _assert_same_solution(a, b):
+    assert len(a.gcps) == len(b.gcps) > 10
+    for name in ("ref_xy", "mov_xy", "confidence", "tile_id"):
+        np.testing.assert_array_equal(getattr(a.gcps, name), getattr(b.gcps, name))
+    assert a.transform.kind == b.transform.kind
+    assert a.transform.to_dict() == b.transform.to_dict()
+    q = np.array([[0.0, 0.0], [191.5, 191.5], [383.0, 17.0]])
+    np.testing.assert_array_equal(a.transform(q), b.transform(q))
+
+
+def test_dask_cluster_gives_the_same_gcps_and_transform_as_in_process(pair, dask_client, tmp_path):
+    local = coregister(pair.moving, pair.reference, output=tmp_path / "local.tif", **RUN)
+    ex = DaskExecutor(dask_client)
+    dist = coregister(pair.moving, pair.reference, output=tmp_path / "dask.tif", executor=ex, **RUN)
+    _assert_same_solution(local, dist)
+    assert local.report["matcher"]["executor"] == "in-process"
+    assert dist.report["matcher"]["executor"] == "dask"
+    # the recovered warp is the true one (so "the same" is not "the same nonsense")
+    q = np.array([[60.0, 60.0], [320.0, 300.0]])
+    assert np.abs(dist.transform(q) - pair.true_T(q)).max() < 0.2
+    # both worker processes (not this one) built the matcher; the executor was not closed by the run
+    states = dask_client.run(_worker_cache_state)
+    assert len(states) == 2
+    assert all(s["pid"] != os.getpid() for s in states.values())
+    assert sum(len(s["matchers"]) for s in states.values()) >= 1
+    assert ex.client is dask_client and dask_client.status == "running"
+    # the aligned rasters are identical too (the write happens once, in this process)
+    import rasterio
+
+    with rasterio.open(tmp_path / "local.tif") as a, rasterio.open(tmp_path / "dask.tif") as b:
+        np.testing.assert_array_equal(a.read(), b.read())
+
+
+def test_a_bare_client_is_accepted_as_executor_and_matchers_are_built_once_per_worker(pair, dask_client):
+    first = coregister(pair.moving, pair.reference, executor=dask_client, **RUN)
+    before = dask_client.run(_worker_cache_state)
+    second = coregister(pair.moving, pair.reference, executor=dask_client, **RUN)
+    after = dask_client.run(_worker_cache_state)
+    _assert_same_solution(first, second)
+    assert second.report["matcher"]["executor"] == "dask"
+    for addr, state in after.items():  # the cached matcher object survived between runs
+        if before[addr]["matchers"]:
+            assert state["matchers"] == before[addr]["matchers"]
+    # the workers closed the rasters they kept open during the run
+    assert all(s["readers"] == 0 for s in after.values())
+
+
+def test_map_keeps_task_order_and_reraises_worker_errors(pair, dask_client):
+    from ufm_coreg.geo.grid import GridSpec
+    from ufm_coreg.geo.raster import open_raster
+    from ufm_coreg.geo.tiling import lay_tiles
+
+    ref = open_raster(pair.reference)
+    grid = GridSpec.of_raster(ref)
+    tiles = lay_tiles(grid.width, grid.height, 128)
+    tasks = [TileTask(t, (pair.moving, (1,)), (pair.reference, (1,)), grid, ("optical", "optical"),
+                      MatcherSpec("classical"), 0.5) for t in tiles]
+    ex = DaskExecutor(dask_client)
+    results = list(ex.map(run_tile_task, tasks[::-1]))
+    assert [r.tile_id for r in results] == [t.id for t in tiles[::-1]]
+    local = run_tile_task(tasks[4])
+    np.testing.assert_array_equal(results[len(tiles) - 1 - 4].keypoints0, local.keypoints0)
+    # a user error raised in a worker comes back as the same exception type, with its exit code
+    bad = [TileTask(tiles[0], (pair.moving, (1,)), (pair.reference, (1,)), grid, ("optical", "optical"),
+                    MatcherSpec("nonexistent"), 0.5)]
+    with pytest.raises(ConfigError, match="nonexistent") as info:
+        list(ex.map(run_tile_task, bad))
+    assert info.value.exit_code == 2
+    assert list(ex.map(run_tile_task, [])) == []
+
+
+def test_workers_on_another_version_are_refused(dask_client, monkeypatch):
+    import ufm_coreg
+
+    monkeypatch.setattr(ufm_coreg, "__version__", "99.0.0")
+    with pytest.raises(ConfigError, match="runs ufm-coreg 0.1.0, this process 99.0.0"):
+        DaskExecutor(dask_client)
+    assert dask_client.status == "running"  # a client passed in is never closed
+
+
+def test_coerce_executor():
+    from ufm_coreg.execute import InProcessExecutor
+
+    assert coerce_executor(None) is None
+    ex = InProcessExecutor()
+    assert coerce_executor(ex) is ex
+    with pytest.raises(ConfigError, match="executor must be"):
+        coerce_executor("tcp://127.0.0.1:8786")
+    assert not is_dask_client(ex)
+    with pytest.raises(ConfigError, match="one of client, scheduler or n_workers"):
+        DaskExecutor(object(), n_workers=2)
+
+
+def test_an_own_local_cluster_is_started_and_closed(pair):
+    ex = DaskExecutor(n_workers=1)
+    try:
+        assert ex.n_workers == 1
+        cluster, client = ex._cluster, ex.client
+        envs = ex.check_workers()
+        assert [e["ufm_coreg"] for e in envs.values()] == ["0.1.0"]
+        r = coregister(pair.moving, pair.reference, executor=ex, **RUN)
+        assert r.report["matcher"]["executor"] == "dask" and len(r.gcps) > 10
+    finally:
+        ex.close()
+    assert client.status == "closed" and cluster.status.name == "closed"
+    assert ex.client is None and ex._cluster is None
+
+
+def test_an_unreachable_scheduler_is_a_one_line_config_error():
+    with pytest.raises(ConfigError, match="could not reach the Dask scheduler at tcp://127.0.0.1:9"):
+        DaskExecutor(scheduler="tcp://127.0.0.1:9", wait_for_workers_s=2)

@@ -1,0 +1,284 @@
+"""A Dask distributed tile executor: the engine's tile tasks on a Dask cluster.
+
+Three ways to get one::
+
+    DaskExecutor(client)                       # wrap a dask.distributed.Client you own (not closed here)
+    DaskExecutor(scheduler="tcp://host:8786")  # connect to a running scheduler (closed by close())
+    DaskExecutor(n_workers=2)                  # start a LocalCluster: processes, 1 thread per worker
+
+``ufm_coreg.coregister(..., executor=client)`` accepts a bare ``Client`` too (see
+:func:`coerce_executor`). Tile tasks (:class:`~ufm_coreg.execute.tasks.TileTask`) carry raster
+*paths* and windows: every worker opens the rasters itself (so it needs read access to the same
+paths, e.g. a shared file system or URLs GDAL reads such as ``/vsis3/...``), builds its matcher once
+per process (the per-process cache of :mod:`ufm_coreg.execute.tasks`, keyed by the matcher spec)
+and returns only matches. The fit and the write happen once, in the calling process.
+
+Worker processes run one task at a time: a process-wide lock guards the per-process matcher and
+raster caches, so a worker started with several threads is still correct (just not faster; start
+workers with ``--nthreads 1`` and more processes instead).
+
+``dask[distributed]`` is an optional extra (``pip install 'ufm-coreg[distributed]'``); it is imported
+only when a Dask executor is made.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any, Callable, Iterator, Sequence
+
+from ..errors import ConfigError, CoregistrationError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DaskExecutor", "coerce_executor", "is_dask_client", "worker_environment", "require_distributed"]
+
+#: how long to wait for the first worker of a cluster we connect to
+WAIT_FOR_WORKERS_S = 60.0
+
+_TASK_LOCK = threading.Lock()
+
+
+def require_distributed():
+    """The ``distributed`` module, or a :class:`~ufm_coreg.errors.ConfigError` saying how to install it."""
+    try:
+        import distributed
+    except ImportError as exc:
+        raise ConfigError(
+            "the Dask executor needs dask[distributed], which is not installed; "
+            "install it with: pip install 'ufm-coreg[distributed]' (or drop --dask-scheduler/--executor dask)"
+        ) from exc
+    return distributed
+
+
+def is_dask_client(obj) -> bool:
+    """True for a ``distributed.Client`` (checked without importing distributed)."""
+    mod = type(obj).__module__ or ""
+    return mod.split(".")[0] == "distributed" and type(obj).__name__ == "Client"
+
+
+def coerce_executor(executor):
+    """``None`` -> ``None``; a ``distributed.Client`` -> a :class:`DaskExecutor` wrapping it (the
+    client is not closed by it); an executor (``map`` + ``close``) as it is; anything else raises."""
+    if executor is None:
+        return None
+    if is_dask_client(executor):
+        return DaskExecutor(executor)
+    if callable(getattr(executor, "map", None)) and callable(getattr(executor, "close", None)):
+        return executor
+    raise ConfigError(
+        f"executor must be an executor (map + close), a dask.distributed.Client or None, got "
+        f"{type(executor).__name__}; see ufm_coreg.execute"
+    )
+
+
+def worker_environment() -> dict:
+    """What a worker runs (checked against the client's): package versions and the process id."""
+    import os
+
+    import numpy
+    import rasterio
+
+    import ufm_coreg
+
+    return {"ufm_coreg": ufm_coreg.__version__, "rasterio": rasterio.__version__,
+            "gdal": rasterio.__gdal_version__, "numpy": numpy.__version__, "pid": os.getpid()}
+
+
+def _worker_has_cuda() -> bool:
+    try:
+        import torch
+    except ImportError:
+        return False
+    return bool(torch.cuda.is_available())
+
+
+def _close_readers() -> int:
+    from .tasks import close_cached_readers
+
+    close_cached_readers()
+    return 0
+
+
+def _run_locked(task, fn: Callable[[Any], Any]):
+    """Run ``fn(task)`` on a worker, one task per process at a time (see the module docstring)."""
+    with _TASK_LOCK:
+        return fn(task)
+
+
+class DaskExecutor:
+    """Runs tile tasks on a Dask cluster; ``map`` yields the results in task order.
+
+    client: a ``distributed.Client`` (yours: ``close()`` leaves it open); or scheduler: the address
+    of a running scheduler (``tcp://host:8786``); or n_workers: start a ``LocalCluster`` with that
+    many worker processes of ``threads_per_worker`` threads (default 1) and ``memory_limit`` each.
+    check_versions: refuse workers that run another ufm-coreg version than this process.
+    retries: how often Dask re-runs a task whose worker died.
+    """
+
+    name = "dask"
+
+    def __init__(self, client=None, *, scheduler: str | None = None, n_workers: int | None = None,
+                 threads_per_worker: int = 1, memory_limit: str | int = "auto", check_versions: bool = True,
+                 retries: int = 0, wait_for_workers_s: float = WAIT_FOR_WORKERS_S, **cluster_kwargs):
+        given = sum(x is not None for x in (client, scheduler, n_workers))
+        if given > 1:
+            raise ConfigError("give one of client, scheduler or n_workers to DaskExecutor, not several")
+        self._own_client = client is None
+        self._cluster = None
+        self.retries = int(retries)
+        self._cuda: bool | None = None
+        if client is None:
+            distributed = require_distributed()
+            if scheduler is not None:
+                try:
+                    client = distributed.Client(scheduler, timeout=wait_for_workers_s)
+                except (OSError, TimeoutError) as exc:
+                    raise ConfigError(
+                        f"could not reach the Dask scheduler at {scheduler} ({exc}); check the address "
+                        "(tcp://host:port) and that 'dask scheduler' is running there"
+                    ) from exc
+            else:
+                n = int(n_workers) if n_workers is not None else _default_workers()
+                if n < 1:
+                    raise ConfigError(f"n_workers must be at least 1, got {n_workers}")
+                cluster_kwargs.setdefault("dashboard_address", None)
+                cluster_kwargs.setdefault("silence_logs", logging.WARNING)
+                self._cluster = distributed.LocalCluster(
+                    n_workers=n, threads_per_worker=int(threads_per_worker), processes=True,
+                    memory_limit=memory_limit, **cluster_kwargs)
+                client = distributed.Client(self._cluster)
+        self.client = client
+        try:
+            if scheduler is not None and wait_for_workers_s:
+                self._wait_for_workers(wait_for_workers_s)
+            if check_versions:
+                self.check_workers()
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ cluster facts
+    @property
+    def address(self) -> str:
+        return str(getattr(self.client.scheduler, "address", "?"))
+
+    @property
+    def n_workers(self) -> int:
+        """Worker processes known to the scheduler now."""
+        return len(self.client.scheduler_info().get("workers", {}))
+
+    def __repr__(self) -> str:
+        return f"DaskExecutor({self.address}, workers={self.n_workers})"
+
+    def _wait_for_workers(self, timeout: float) -> None:
+        try:
+            self.client.wait_for_workers(1, timeout=timeout)
+        except TimeoutError as exc:
+            raise ConfigError(
+                f"the Dask scheduler at {self.address} has no worker after {timeout:.0f} s; start workers with "
+                f"'dask worker {self.address} --nthreads 1'"
+            ) from exc
+
+    def check_workers(self) -> dict:
+        """``{worker address: environment}``; raises when a worker cannot import ufm_coreg or runs
+        another version than this process."""
+        import ufm_coreg
+
+        try:
+            envs = self.client.run(worker_environment)
+        except Exception as exc:  # a worker without ufm-coreg fails to unpickle the function
+            raise ConfigError(
+                f"a Dask worker of {self.address} cannot run ufm-coreg ({type(exc).__name__}: {exc}); install "
+                f"ufm-coreg {ufm_coreg.__version__} (and its weights) in every worker environment"
+            ) from exc
+        bad = {a: e["ufm_coreg"] for a, e in envs.items() if e.get("ufm_coreg") != ufm_coreg.__version__}
+        if bad:
+            addr, ver = next(iter(bad.items()))
+            raise ConfigError(
+                f"Dask worker {addr} runs ufm-coreg {ver}, this process {ufm_coreg.__version__}; install the same "
+                "ufm-coreg version on every worker"
+            )
+        return envs
+
+    def has_cuda(self) -> bool:
+        """Whether the workers see a CUDA GPU (asked once; imports torch on the workers)."""
+        if self._cuda is None:
+            try:
+                self._cuda = any(self.client.run(_worker_has_cuda).values())
+            except Exception as exc:  # pragma: no cover - a worker that cannot import torch
+                log.debug("could not ask the Dask workers for CUDA: %s", exc)
+                self._cuda = False
+        return self._cuda
+
+    # ------------------------------------------------------------------ the executor protocol
+    def map(self, fn: Callable[[Any], Any], tasks: Sequence[Any]) -> Iterator[Any]:
+        """Submit every task now, yield the results in task order.
+
+        On an error or an interruption the tasks not yet finished are cancelled. Errors raised by
+        ``fn`` on a worker are re-raised here as they are; a worker that died becomes a
+        :class:`~ufm_coreg.errors.CoregistrationError`.
+        """
+        tasks = list(tasks)
+        if not tasks:
+            return
+        futures = self.client.map(_run_locked, tasks, fn=fn, pure=False, retries=self.retries, key="ufm-tile")
+        try:
+            for i in range(len(futures)):
+                try:
+                    result = futures[i].result()
+                except Exception as exc:
+                    if type(exc).__name__ in ("KilledWorker", "CommClosedError", "FutureCancelledError",
+                                              "CancelledError"):
+                        raise CoregistrationError(
+                            f"a Dask worker died or the cluster went away while matching tiles ({type(exc).__name__}: "
+                            f"{exc}); it may have run out of memory: give the workers more memory or use fewer "
+                            "threads per worker"
+                        ) from exc
+                    raise
+                futures[i] = None  # let the scheduler forget the result
+                yield result
+        finally:
+            pending = [f for f in futures if f is not None and not f.done()]
+            if pending:
+                try:
+                    self.client.cancel(pending)
+                except Exception:  # pragma: no cover - best effort while unwinding
+                    pass
+
+    def release_readers(self) -> None:
+        """Close the rasters every worker keeps open between tasks (end of a run)."""
+        try:
+            self.client.run(_close_readers)
+        except Exception as exc:  # pragma: no cover - best effort
+            log.debug("could not close the workers' rasters: %s", exc)
+
+    def close(self) -> None:
+        """Close the client and cluster this executor started (a client passed in stays open)."""
+        if self._own_client and self.client is not None:
+            try:
+                self.client.close()
+            except Exception:  # pragma: no cover
+                pass
+            self.client = None
+        if self._cluster is not None:
+            try:
+                self._cluster.close()
+            except Exception:  # pragma: no cover
+                pass
+            self._cluster = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _default_workers() -> int:
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
