@@ -150,11 +150,6 @@ def _plan_outputs(cfg, output, inputs: list[str]) -> dict:
     return targets
 
 
-def _batches(items, n):
-    for i in range(0, len(items), n):
-        yield items[i: i + n]
-
-
 def _reject(T, gcps, k):
     """Adapter over :func:`ufm_coreg.geo.filtering.reject_by_model` (GCPSet or (set, info) or a mask)."""
     from .geo.filtering import reject_by_model
@@ -331,7 +326,7 @@ def coregister(moving, reference, output=None, config=None, progress=None, execu
 
 def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> CoregResult:
     from .execute import make_executor
-    from .execute.tasks import MatcherSpec, TileTask, read_tile_pair, run_tile_task
+    from .execute.tasks import MatcherSpec, TileTask, read_tile_pair
     from .geo.filtering import filter_gcps
     from .geo.gcps import GCPSet
     from .geo.grid import GridSpec, plan_work_grid, same_crs
@@ -437,10 +432,14 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     results = {}
     match_stage = Stage(reporter, 0.03, 0.75)
     try:
+        from .execute.groups import flatten_results, plan_rounds
+
+        # one task per tile, or groups of tiles for one batched GPU call (ufm_coreg.execute.groups)
+        tile_fn, rounds = plan_rounds(tasks, spec, ex, tcfg.batch_size)
         done = 0
-        for batch in _batches(tasks, tcfg.batch_size):
+        for batch in rounds:
             check_cancelled(reporter)
-            for res in ex.map(run_tile_task, batch):
+            for res in flatten_results(ex.map(tile_fn, batch)):
                 results[res.tile_id] = res
                 done += 1
             match_stage.progress(done / len(tasks), f"matched {done}/{len(tasks)} tiles")
@@ -448,6 +447,8 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     finally:
         if own_executor:
             ex.close()
+        elif callable(getattr(ex, "release_readers", None)):
+            ex.release_readers()  # rasters a cluster's workers kept open for this run
     timer.lap("match")
 
     failed = [r for r in results.values() if r.status.startswith("failed")]

@@ -1,8 +1,9 @@
 """Run configuration: one frozen dataclass per component and one merge point.
 
-``CoregConfig`` groups the sections ``input``, ``tiling``, ``matching``, ``filter``, ``fit`` and
-``output``. Every front end (CLI, QGIS, Python) builds one with :meth:`CoregConfig.from_dict` or
-:meth:`CoregConfig.replace`; both accept nested sections (``{"tiling": {"tile_size": 256}}``) or flat
+``CoregConfig`` groups the sections ``input``, ``tiling``, ``matching``, ``filter``, ``fit``,
+``output``, ``masks`` (:class:`ufm_coreg.geo.masks.MaskConfig`) and ``quality``
+(:class:`ufm_coreg.geo.quality.QualityConfig`, the thresholds of the verdict). Every front end (CLI,
+QGIS, Python) builds one with :meth:`CoregConfig.from_dict` or :meth:`CoregConfig.replace`; both accept nested sections (``{"tiling": {"tile_size": 256}}``) or flat
 keys (``tile_size=256``: every field name is unique across sections). An unknown key raises
 :class:`~ufm_coreg.errors.ConfigError` naming the closest valid key.
 
@@ -182,6 +183,9 @@ class OutputConfig:
 
     The aligned raster is on the reference grid (reference CRS, pixel size, alignment and extent).
     ``no_resample`` (shift/affine only): the moving pixels unchanged with a corrected geotransform.
+    ``tile_map``: GeoJSON of where matching worked, one polygon per tile; ``"auto"`` = REPORT stem +
+    ``.tiles.geojson`` next to a written report when the verdict is not a plain ``aligned``; None = never.
+    A report given explicitly (not ``"auto"``) is written even when the run is refused.
     """
 
     format: str = "COG"
@@ -195,6 +199,7 @@ class OutputConfig:
     vrt: str | None = None
     overwrite: bool = False
     block_size: int = 512
+    tile_map: str | None = "auto"
 
     def __post_init__(self):
         _check_choice("format", self.format, OUTPUT_FORMATS)
@@ -212,6 +217,21 @@ def _filter_config_cls():
     return FilterConfig
 
 
+def _quality_config_cls():
+    from .geo.quality import QualityConfig
+
+    return QualityConfig
+
+
+def _mask_config_cls():
+    from .geo.masks import MaskConfig
+
+    return MaskConfig
+
+
+#: sections defined in their own modules, imported on use (``ufm_coreg`` stays light)
+_LAZY = {"filter": _filter_config_cls, "masks": _mask_config_cls, "quality": _quality_config_cls}
+
 _SECTIONS = {
     "input": InputConfig,
     "tiling": TilingConfig,
@@ -219,12 +239,14 @@ _SECTIONS = {
     "filter": None,  # ufm_coreg.geo.filtering.FilterConfig, imported on use
     "fit": FitConfig,
     "output": OutputConfig,
+    "masks": None,  # ufm_coreg.geo.masks.MaskConfig
+    "quality": None,  # ufm_coreg.geo.quality.QualityConfig
 }
 
 
 def _section_cls(name: str):
     cls = _SECTIONS[name]
-    return _filter_config_cls() if cls is None else cls
+    return _LAZY[name]() if cls is None else cls
 
 
 def _field_names(cls) -> list[str]:
@@ -269,10 +291,13 @@ class CoregConfig:
     filter: Any = None
     fit: FitConfig = field(default_factory=FitConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    masks: Any = None
+    quality: Any = None
 
     def __post_init__(self):
-        if self.filter is None:
-            object.__setattr__(self, "filter", _filter_config_cls()())
+        for name in ("filter", "masks", "quality"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, _LAZY[name]())
 
     # -- the one merge point -------------------------------------------------------------------
     def replace(self, overrides: Mapping[str, Any] | None = None, **kw) -> "CoregConfig":

@@ -91,4 +91,5 @@ def test_batch_goes_on_after_a_failure(runner, pair, tmp_path):
     rows = json.loads(r.stdout)
     assert [row["status"] for row in rows] == ["aligned", "failed"]
     assert "not a raster" in rows[1]["error"]
-    assert sorted(os.listdir(tmp_path / "out")) == ["moving_aligned.report.json", "moving_aligned.tif"]
+    assert sorted(os.listdir(tmp_path / "out")) == ["moving_aligned.report.json", "moving_aligned.tif", "summary.csv",
+                                                     "summary.md"]

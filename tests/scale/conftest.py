@@ -18,7 +18,7 @@ def pair(tmp_path_factory):
 def dask_cluster():
     """``(cluster, client)``: a LocalCluster of two worker processes, one thread each; closed at the end."""
     distributed = pytest.importorskip("distributed")
-    cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
+    cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address="127.0.0.1:0",
                                        silence_logs=logging.ERROR)
     client = distributed.Client(cluster)
     try:

@@ -95,6 +95,13 @@ def test_map_keeps_task_order_and_reraises_worker_errors(pair, dask_client):
         list(ex.map(run_tile_task, bad))
     assert info.value.exit_code == 2
     assert list(ex.map(run_tile_task, [])) == []
+    # a raster a worker cannot open: a one-line input error that says what the workers need
+    from ufm_coreg.errors import InputError
+
+    gone = [TileTask(tiles[0], ("/nonexistent/moving.tif", (1,)), (pair.reference, (1,)), grid,
+                     ("optical", "optical"), MatcherSpec("classical"), 0.5)]
+    with pytest.raises(InputError, match="every worker needs read access to the same paths"):
+        list(ex.map(run_tile_task, gone))
 
 
 def test_workers_on_another_version_are_refused(dask_client, monkeypatch):

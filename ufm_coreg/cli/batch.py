@@ -1,76 +1,114 @@
 """``ufm-coreg batch REFERENCE MOVING... -d OUTDIR``: align many rasters onto one reference.
 
-Each MOVING is co-registered on its own (``OUTDIR/<stem>_aligned.tif`` + its report); a failure is
-recorded and the batch goes on. Exit code: 0 when every raster was aligned, 1 when at least one
-failed, 2 for bad usage, 130 when interrupted (the raster being written is removed; finished ones stay).
+``ufm-coreg batch --time-series FIRST LATER... -d OUTDIR`` aligns a time series onto its first image.
+Each raster is co-registered on its own (``OUTDIR/<stem>_aligned.tif`` + its report), all on one
+executor (``--workers``, ``--executor dask``, ``--dask-scheduler``); a failure is recorded and the
+batch goes on. ``OUTDIR/summary.csv`` and ``OUTDIR/summary.md`` list every raster (status, verdict,
+transform, GCPs, RMSE, shift, seconds). Exit code: 0 when every raster was aligned, 1 when at least
+one failed, 2 for bad usage (or an unreadable reference), 130 when interrupted (the raster being
+written is removed; finished ones and the summary so far stay). A thin layer over
+:func:`ufm_coreg.batch.coregister_many`.
 """
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import click
 
-from .options import progress_option, run_command, verbosity_options
+from ..modalities import known_modalities
+from .options import (cli_executor, executor_options, parse_creation_options, progress_option, run_command,
+                      verbosity_options)
+
+_MODALITIES = ["auto", *known_modalities()]
+
+
+def _fmt_row(r: dict) -> str:
+    if r["status"] == "reference":
+        return f"reference {r['file']}"
+    if r["status"] == "failed":
+        return f"FAILED    {r['file']}: {r['error']}"
+    rmse = "n/a" if r.get("rmse_px") is None else f"{r['rmse_px']:.3f}"
+    verdict = f", {r['verdict']}" if r.get("verdict") else ""
+    return f"{r['status']:<9} {r['file']} -> {r['output']} ({r['transform']}, {r['n_gcps']} GCPs, RMSE {rmse} px" \
+           f"{verdict}, {r['seconds']:.1f} s)"
 
 
 @click.command("batch")
 @click.argument("reference", type=click.Path(path_type=str))
 @click.argument("moving", nargs=-1, required=True, type=click.Path(path_type=str))
 @click.option("-d", "--outdir", required=True, type=click.Path(file_okay=False, path_type=str),
-              help="Folder for the aligned rasters and their reports.")
+              help="Folder for the aligned rasters, their reports and the summary (summary.csv, summary.md).")
+@click.option("--time-series", is_flag=True, help="The rasters are a time series: align every later image onto the "
+              "first (REFERENCE), which is listed in the summary as the reference.")
+@click.option("--moving-band", type=int, default=None, help="Moving band to match (1-based; default 1).")
+@click.option("--reference-band", type=int, default=None, help="Reference band to match (1-based; default 1).")
+@click.option("--moving-modality", type=click.Choice(_MODALITIES), default=None, help="Moving modality (default auto).")
+@click.option("--reference-modality", type=click.Choice(_MODALITIES), default=None,
+              help="Reference modality (default auto).")
 @click.option("--matcher", type=click.Choice(["auto", "ufm", "classical", "sift", "orb", "akaze"]), default=None)
+@click.option("--weights", default=None, help="UFM weights: a registered name or a file path.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
 @click.option("--transform", type=click.Choice(["auto", "shift", "affine", "poly2", "poly3", "tps"]), default=None)
 @click.option("--fallback", type=click.Choice(["none", "shift"]), default=None)
-@click.option("--overwrite", is_flag=True, default=None, help="Replace existing outputs.")
-@click.option("--json", "json_summary", is_flag=True, help="Print a JSON list of per-file summaries on stdout.")
+@click.option("--work-resolution", type=float, default=None, help="Work-grid pixel size in reference CRS units.")
+@click.option("--max-shift", type=float, default=None, help="Largest displacement searched, in work pixels.")
+@click.option("--tile-size", type=int, default=None, help="Tile size in work pixels (default 512).")
+@click.option("--max-tiles", type=int, default=None, help="At most this many tiles per raster (default 64).")
+@click.option("--min-valid", type=float, default=None, help="Fraction of valid pixels a tile needs (default 0.5).")
+@click.option("--workers", type=int, default=None, help="Processes matching tiles in parallel (default 1).")
+@executor_options
+@click.option("--resampling", type=click.Choice(["nearest", "bilinear", "cubic", "lanczos"]), default=None)
+@click.option("--of", "output_format", type=click.Choice(["COG", "GTiff"], case_sensitive=False), default=None)
+@click.option("--co", "creation_options", multiple=True, metavar="KEY=VAL", help="GDAL creation option (repeatable).")
+@click.option("--overwrite", is_flag=True, default=None, help="Replace existing outputs and summary.")
+@click.option("--json", "json_summary", is_flag=True, help="Print a JSON list of per-file rows on stdout.")
 @verbosity_options
 @progress_option
-def batch(reference, moving, outdir, matcher, transform, fallback, overwrite, json_summary, verbose, quiet, progress):
-    """Co-register every MOVING raster onto REFERENCE, writing into OUTDIR."""
-    from ..errors import UfmError
-    from ..progress import Stage
+def batch(reference, moving, outdir, time_series, moving_band, reference_band, moving_modality, reference_modality,
+          matcher, weights, device, transform, fallback, work_resolution, max_shift, tile_size, max_tiles, min_valid,
+          workers, executor_kind, dask_scheduler, resampling, output_format, creation_options, overwrite, json_summary,
+          verbose, quiet, progress):
+    """Co-register every MOVING raster onto REFERENCE (or, with --time-series, every later image onto the
+    first), writing into OUTDIR.
 
-    overrides = dict(matcher=matcher, transform=transform, fallback=fallback, overwrite=overwrite)
+    \b
+    Exit codes: 0 all aligned, 1 at least one failed, 2 bad usage or input, 130 interrupted.
+    """
+    co = parse_creation_options(creation_options)
+    overrides = dict(
+        moving_band=moving_band, reference_band=reference_band, moving_modality=moving_modality,
+        reference_modality=reference_modality, matcher=matcher, weights=weights, device=device, transform=transform,
+        fallback=fallback, work_resolution=work_resolution, max_shift=max_shift, tile_size=tile_size,
+        max_tiles=max_tiles, min_valid=min_valid, workers=workers, resampling=resampling,
+        creation_options=co or None, overwrite=overwrite,
+    )
+    if output_format:
+        overrides["format"] = "COG" if output_format.upper() == "COG" else "GTiff"
 
     def body(reporter):
-        from ..api import coregister
-        from ..errors import OutputError
+        from ..batch import coregister_many
 
-        out = Path(outdir)
-        if out.exists() and not out.is_dir():
-            raise OutputError(f"{out} exists and is not a folder; give a folder with -d")
-        out.mkdir(parents=True, exist_ok=True)
-        rows = []
-        for i, m in enumerate(moving):
-            stage = Stage(reporter, i / len(moving), (i + 1) / len(moving))
-            target = out / f"{Path(m).stem}_aligned.tif"
-            try:
-                res = coregister(m, reference, output=target, progress=stage, **overrides)
-                rows.append({"moving": m, **res.summary()})
-            except UfmError as exc:
-                if exc.exit_code == 130:
-                    raise
-                rows.append({"moving": m, "status": "failed", "output": None, "error": str(exc).splitlines()[0],
-                             "exit_code": exc.exit_code})
-                reporter.warning(f"{m}: {str(exc).splitlines()[0]}")
-        return rows
+        with cli_executor(executor_kind, dask_scheduler, workers) as ex:
+            if time_series:
+                return coregister_many([reference, *moving], time_series=True, out_dir=outdir, executor=ex,
+                                       progress=reporter, **overrides)
+            return coregister_many(list(moving), reference=reference, out_dir=outdir, executor=ex,
+                                   progress=reporter, **overrides)
 
-    def done(rows):
+    def done(result):
+        rows = result.to_dicts()
         if json_summary:
             from ..geo.report import to_jsonable
 
             click.echo(json.dumps(to_jsonable(rows)))
         elif not quiet:
             for r in rows:
-                if r["status"] == "aligned":
-                    click.echo(f"aligned  {r['moving']} -> {r['output']} ({r['transform']}, RMSE "
-                               f"{r['rmse_px']:.3f} px)")
-                else:
-                    click.echo(f"FAILED   {r['moving']}: {r['error']}")
-        n_bad = sum(r["status"] != "aligned" for r in rows)
+                click.echo(_fmt_row(r))
+            click.echo(f"summary: {result.summary_csv}, {result.summary_md}")
+        n_bad = len(result.failed)
         if n_bad:
-            click.echo(f"ufm-coreg: error: {n_bad} of {len(rows)} rasters could not be aligned", err=True)
+            n = sum(r["status"] != "reference" for r in rows)
+            click.echo(f"ufm-coreg: error: {n_bad} of {n} rasters could not be aligned", err=True)
             raise SystemExit(1)
 
     run_command(body, progress=progress, verbose=verbose, quiet=quiet, json_summary=json_summary, on_success=done)

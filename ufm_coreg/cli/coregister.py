@@ -4,8 +4,8 @@ from __future__ import annotations
 import click
 
 from ..modalities import known_modalities
-from .options import (output_options, parse_creation_options, print_summary, progress_option, run_command,
-                      verbosity_options)
+from .options import (cli_executor, executor_options, output_options, parse_creation_options, print_summary,
+                      progress_option, run_command, verbosity_options)
 
 _MODALITIES = ["auto", *known_modalities()]
 
@@ -48,6 +48,7 @@ def human_summary(summary: dict) -> str:
 @click.option("--max-tiles", type=int, default=None, help="At most this many tiles, spread evenly (default 64).")
 @click.option("--min-valid", type=float, default=None, help="Fraction of valid pixels a tile needs (default 0.5).")
 @click.option("--workers", type=int, default=None, help="Processes matching tiles in parallel (default 1).")
+@executor_options
 @output_options
 @click.option("--report", "report_path", type=click.Path(path_type=str), default=None,
               help="JSON report (default: OUTPUT stem + .report.json).")
@@ -59,9 +60,9 @@ def human_summary(summary: dict) -> str:
 @progress_option
 def coregister(moving, reference, output, moving_band, reference_band, moving_rgb, reference_rgb, moving_modality,
                reference_modality, matcher, weights, device, transform, fallback, work_resolution, max_shift,
-               tile_size, tile_overlap, max_tiles, min_valid, workers, overwrite, json_summary, creation_options,
-               output_format, resampling, no_resample, report_path, points, gcps_path, gcp_csv, vrt, verbose, quiet,
-               progress):
+               tile_size, tile_overlap, max_tiles, min_valid, workers, executor_kind, dask_scheduler, overwrite,
+               json_summary, creation_options, output_format, resampling, no_resample, report_path, points, gcps_path,
+               gcp_csv, vrt, verbose, quiet, progress):
     """Co-register MOVING onto REFERENCE and write the aligned raster to OUTPUT.
 
     \b
@@ -82,7 +83,8 @@ def coregister(moving, reference, output, moving_band, reference_band, moving_rg
     def body(reporter):
         from ..api import coregister as api_coregister
 
-        return api_coregister(moving, reference, output=output, progress=reporter, **overrides)
+        with cli_executor(executor_kind, dask_scheduler, workers) as ex:
+            return api_coregister(moving, reference, output=output, progress=reporter, executor=ex, **overrides)
 
     def done(result):
         s = result.summary()

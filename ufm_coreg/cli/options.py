@@ -8,6 +8,7 @@ with ``--json`` a summary object (``status`` = ``failed``/``cancelled``) is prin
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import sys
@@ -27,6 +28,8 @@ __all__ = [
     "setup_logging",
     "run_command",
     "print_summary",
+    "executor_options",
+    "cli_executor",
 ]
 
 
@@ -60,6 +63,34 @@ def output_options(f):
     f = click.option("--no-resample", is_flag=True, default=None,
                      help="Shift/affine only: keep the original pixels and write a corrected geotransform.")(f)
     return f
+
+
+def executor_options(f):
+    """``--executor`` and ``--dask-scheduler`` (used with ``--workers``); see :func:`cli_executor`."""
+    f = click.option("--dask-scheduler", default=None, metavar="ADDRESS",
+                     help="Match tiles on a running Dask cluster (tcp://host:8786); its workers need the same "
+                     "ufm-coreg version, the weights, and read access to the raster paths.")(f)
+    f = click.option("--executor", "executor_kind", type=click.Choice(["auto", "in-process", "pool", "dask"]),
+                     default=None, help="Where tiles are matched: auto (in-process; a local process pool with "
+                     "--workers N > 1), in-process, pool, or dask (a local Dask cluster of --workers processes, "
+                     "or the cluster at --dask-scheduler).")(f)
+    return f
+
+
+@contextlib.contextmanager
+def cli_executor(kind: str | None, scheduler: str | None, workers: int | None, gdal_cache_mb: int = 64):
+    """The executor the options ask for, closed on exit; ``None`` when the engine makes its own
+    (``--executor auto`` without a scheduler: in-process, or a pool from ``workers``)."""
+    if (kind in (None, "auto")) and not scheduler:
+        yield None
+        return
+    from ..execute import make_executor
+
+    ex = make_executor(workers or 1, gdal_cache_mb, kind or "auto", scheduler)
+    try:
+        yield ex
+    finally:
+        ex.close()
 
 
 def parse_creation_options(values) -> dict:

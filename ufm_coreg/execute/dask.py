@@ -100,9 +100,30 @@ def _close_readers() -> int:
 
 
 def _run_locked(task, fn: Callable[[Any], Any]):
-    """Run ``fn(task)`` on a worker, one task per process at a time (see the module docstring)."""
+    """Run ``fn(task)`` on a worker, one task per process at a time (see the module docstring).
+
+    A raster the worker cannot open becomes an :class:`~ufm_coreg.errors.InputError` here, on the
+    worker (GDAL's exceptions do not always survive the trip back to the client)."""
+    from ..errors import UfmError
+
     with _TASK_LOCK:
-        return fn(task)
+        try:
+            return fn(task)
+        except UfmError:
+            raise
+        except Exception as exc:
+            from rasterio.errors import RasterioIOError
+
+            if not isinstance(exc, (RasterioIOError, OSError)):
+                raise
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    from ..errors import InputError
+
+    # raised outside the except block: no __context__ chain to a GDAL error that may not pickle
+    raise InputError(
+        f"a Dask worker could not read a raster ({msg}); every worker needs read access to the same "
+        "paths: use a shared file system or URLs GDAL reads (e.g. /vsis3/bucket/scene.tif)"
+    )
 
 
 class DaskExecutor:
@@ -141,7 +162,7 @@ class DaskExecutor:
                 n = int(n_workers) if n_workers is not None else _default_workers()
                 if n < 1:
                     raise ConfigError(f"n_workers must be at least 1, got {n_workers}")
-                cluster_kwargs.setdefault("dashboard_address", None)
+                cluster_kwargs.setdefault("dashboard_address", "127.0.0.1:0")  # a free port, never 8787
                 cluster_kwargs.setdefault("silence_logs", logging.WARNING)
                 self._cluster = distributed.LocalCluster(
                     n_workers=n, threads_per_worker=int(threads_per_worker), processes=True,

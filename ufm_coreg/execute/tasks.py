@@ -43,7 +43,9 @@ class MatcherSpec:
 @dataclass(frozen=True)
 class TileTask:
     """Match one tile. ``moving``/``reference``: (path, bands tuple); ``grid``: the work
-    :class:`~ufm_coreg.geo.grid.GridSpec`; ``tile``: a :class:`~ufm_coreg.geo.tiling.Tile`."""
+    :class:`~ufm_coreg.geo.grid.GridSpec`; ``tile``: a :class:`~ufm_coreg.geo.tiling.Tile`;
+    ``masks``: (moving, reference) paths of work-grid mask rasters (:mod:`ufm_coreg.geo.masks`,
+    0 = masked) or None: masked pixels are invalid for the matcher."""
 
     tile: Any
     moving: tuple
@@ -54,6 +56,7 @@ class TileTask:
     min_valid: float = 0.5
     resampling: str = "bilinear"
     gdal_cache_mb: int = 64
+    masks: tuple = (None, None)
 
 
 @dataclass
@@ -176,9 +179,14 @@ def read_tile_pair(task: TileTask):
 
     win = task.tile.window
     out = []
-    for path, bands in (task.moving, task.reference):
+    masks = tuple(task.masks or (None, None)) + (None, None)
+    for (path, bands), mask in zip((task.moving, task.reference), masks):
         src, vrt = _reader(path, task.grid, task.resampling)
         img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win, src, task.grid)
+        if mask:
+            from ..geo.masks import read_mask_window
+
+            valid &= read_mask_window(mask, win)
         out += [img, valid]
     return tuple(out)
 

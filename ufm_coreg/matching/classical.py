@@ -64,6 +64,16 @@ __all__ = ["ClassicalMatcher", "global_shift", "REPRESENTATIONS"]
 
 REPRESENTATIONS = ("orientation", "gradient", "gradmag", "intensity")
 _RECUT_MARGIN = 8
+#: width (px) of the raised-cosine ramps at mask boundaries (representation and common windows)
+_TAPER_PX = 2.0
+_COMMON_TAPER_PX = 2.0
+#: erosion (px) of the moving full-weight mask before it is cut at the rounded displacement
+_COMMON_ERODE = 1
+#: the representation depends on the invalid pixels' fill within ``_MARGIN_SIGMAS × sigma`` px of them
+_MARGIN_SIGMAS = 3.0
+_MARGIN_PX = 0
+#: a masked patch is dropped when its common window keeps less than this share of the Hann energy
+_MIN_WINDOW_ENERGY = 0.1
 #: fewest patches for a coherence estimate (fewer: plain phase correlation)
 _MIN_COHERENCE_PATCHES = 12
 
@@ -86,8 +96,15 @@ def _valid_mask(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
     return ok
 
 
-def _represent(img: np.ndarray, valid: np.ndarray, kind: str, sigma: float) -> np.ndarray:
-    """Representation image (float32, or complex64 for gradient kinds), zero on invalid pixels."""
+def _represent(img: np.ndarray, valid: np.ndarray, kind: str, sigma: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """Representation image (float32, or complex64 for gradient kinds) and its full-weight mask.
+
+    Invalid pixels are filled with the valid mean before filtering. Where the filtered values depend
+    on that fill (within ``margin`` = 3σ + 2 px of an invalid pixel) the representation is zero, and
+    it rises to full weight over a raised-cosine ramp of ``_TAPER_PX`` (a hard zero edge would ring
+    when the patch is re-cut by a Fourier shift). Returns ``(rep, full)``: ``full`` (H, W) bool marks
+    the pixels at full weight, None when the whole tile is valid.
+    """
     import cv2
 
     img = img.astype(np.float32, copy=True)
@@ -108,13 +125,27 @@ def _represent(img: np.ndarray, valid: np.ndarray, kind: str, sigma: float) -> n
                 mag = np.abs(z)
                 z = z * z / (mag + 1e-3 * float(mag.mean()) + 1e-12)
             rep = z.astype(np.complex64)
-    if not all_valid:
-        margin = int(np.ceil(3 * sigma)) + 2
-        k = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
-        eroded = cv2.erode(valid.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=1) > 0
-        rep = rep.copy()
-        rep[~eroded] = 0
-    return rep
+    if all_valid:
+        return rep, None
+    margin = int(np.ceil(_MARGIN_SIGMAS * sigma)) + _MARGIN_PX
+    k = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
+    core = cv2.erode(valid.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=1)
+    ramp = _ramp_weight(core, _TAPER_PX)
+    return (rep * ramp).astype(rep.dtype, copy=False), ramp >= 1.0
+
+
+def _ramp_weight(support: np.ndarray, width: float) -> np.ndarray:
+    """(H, W) float32 weight: 0 outside ``support`` (uint8/bool), rising as a raised cosine to 1 over
+    ``_TAPER_PX`` px inside it (Euclidean distance to the nearest pixel outside; image edges are not
+    boundaries)."""
+    import cv2
+
+    sup = np.ascontiguousarray(support, dtype=np.uint8)
+    if sup.all():
+        return np.ones(sup.shape, np.float32)
+    dist = cv2.distanceTransform(sup, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    x = np.clip((dist - 0.5) / max(width, 1e-6), 0.0, 1.0)
+    return (0.5 - 0.5 * np.cos(np.pi * x)).astype(np.float32)
 
 
 def _hann(n: int) -> np.ndarray:
@@ -155,10 +186,13 @@ def _freqs(n: int) -> np.ndarray:
 
 
 def _prep(patches: np.ndarray, win: np.ndarray) -> np.ndarray:
-    """Remove the windowed mean, apply the window."""
+    """Remove the windowed mean, apply the window: ``win`` (H, W) for all patches or (N, H, W)."""
     win = win.astype(np.float32, copy=False)
-    # one pass, no temporary; einsum (not BLAS gemv, which upcasts and threads badly here)
-    mean = np.einsum("...ij,ij->...", patches, win) / win.sum()
+    if win.ndim == 2:
+        # one pass, no temporary; einsum (not BLAS gemv, which upcasts and threads badly here)
+        mean = np.einsum("...ij,ij->...", patches, win) / win.sum()
+    else:
+        mean = np.einsum("nij,nij->n", patches, win) / np.maximum(win.sum(axis=(1, 2)), 1e-12)
     out = patches * win
     out -= mean[..., None, None] * win
     return out
@@ -400,6 +434,7 @@ class ClassicalMatcher:
         global_whiten: float = 1.0,
         whiten_floor: float = 0.1,
         weighting: str = "coherence",
+        masked_iterations: int = 4,
     ):
         if representation not in REPRESENTATIONS:
             raise ConfigError(
@@ -429,6 +464,7 @@ class ClassicalMatcher:
         if weighting not in ("coherence", "phase"):
             raise ConfigError(f"unknown classical weighting {weighting!r}; use 'coherence' or 'phase'")
         self.weighting = weighting
+        self.masked_iterations = int(masked_iterations)
         # linear representations flip sign under contrast inversion: accept negative peaks
         self._signed = self.allow_inversion and representation in ("gradient", "intensity")
         p = patch_size
@@ -466,8 +502,8 @@ class ClassicalMatcher:
             return MatchResult.empty(reason="tile too small or mostly invalid", seconds=time.perf_counter() - t0)
         n0 = normalize(image0, m0, v0)
         n1 = normalize(image1, m1, v1)
-        rep0 = _represent(n0, v0, self.representation, self.sigma)
-        rep1 = _represent(n1, v1, self.representation, self.sigma)
+        rep0, full0 = _represent(n0, v0, self.representation, self.sigma)
+        rep1, full1 = _represent(n1, v1, self.representation, self.sigma)
 
         d_glob, g_dist = global_shift(
             rep0, rep1, min(self.max_shift, min(h, w) / 2 - 2), self.global_whiten, self._signed
@@ -480,7 +516,7 @@ class ClassicalMatcher:
                 reason="no patch with enough valid pixels", global_shift=d_glob.tolist(),
                 seconds=time.perf_counter() - t0,
             )
-        disp, ncc, dist, sig2 = self._local(rep0, rep1, ys, xs, off)
+        disp, ncc, dist, sig2 = self._local(rep0, rep1, ys, xs, off, full0, full1)
         conf = np.clip(ncc, 0.0, 1.0) * np.clip(dist, 0.0, 1.0)
         kp1 = centres
         kp0 = centres + disp
@@ -576,13 +612,22 @@ class ClassicalMatcher:
         out = _ifft2(f)[:, m : m + p, m : m + p]
         return out if np.iscomplexobj(rep) else out.real
 
-    def _local(self, rep0, rep1, ys, xs, off):
-        """Per-patch displacement (N, 2), NCC (N,), distinctiveness (N,) and sigma2 (N,)."""
+    def _local(self, rep0, rep1, ys, xs, off, full0=None, full1=None):
+        """Per-patch displacement (N, 2), NCC (N,), distinctiveness (N,) and sigma2 (N,).
+
+        ``full0``/``full1``: the representations' full-weight masks (None: all valid). Patches that
+        touch a mask are refined with a common window (see :meth:`_common_windows`); those whose
+        common window is too small get NaN displacements.
+        """
         win = self._win
         # pad once so every cut (search radius + re-cut margin) stays inside: block copies, no clipping
         pad = self.search_radius + _RECUT_MARGIN + 2
         rep0 = np.pad(rep0, pad, mode="edge")
         rep1 = np.pad(rep1, pad, mode="edge")
+        if full0 is not None:
+            full0 = np.pad(full0, pad, mode="edge")
+        if full1 is not None:
+            full1 = np.pad(full1, pad, mode="edge")
         ys, xs = ys + pad, xs + pad
         ym, xm = ys + off[1], xs + off[0]
         n = len(ys)
@@ -606,6 +651,13 @@ class ClassicalMatcher:
             d, best, second, sign = _integer_peak(xw, self.search_radius, self._signed, refine=True)
         sgn = sign.astype(np.float32)[:, None, None]
         peak = best
+        w2 = self._w2
+        masked = np.zeros(n, bool)
+        if full0 is not None or full1 is not None:
+            # sub-pixel stage on patches that touch a mask: one window common to both patches
+            win, masked, w2 = self._common_windows(full0, full1, ys, xs, ym, xm, d)
+            rw = _prep(self._cut(rep1, ys, xs), win)
+            fr = _fft2(rw)
         delta = np.zeros((n, 2))
         if self.resample_iterations == 0:
             xw = _zero_nyquist(xw * sgn)
@@ -615,12 +667,19 @@ class ClassicalMatcher:
             x = fm * np.conj(fr)
         # re-cut at the sub-pixel position (Fourier shift), estimate the small residual, repeat
         for _ in range(self.resample_iterations):
-            mw = _prep(self._recut(rep0, ym, xm, d), win) * sgn
-            fm = _fft2(mw)
-            x, xw = _cross_power(fm, fr, self.whiten, self.whiten_floor, weights)
-            _zero_nyquist(xw)
-            delta, peak, _ = _surface_newton(xw, np.zeros((n, 2)), iterations=3, max_dev=0.75)
+            mw, fm, x, xw, delta, peak = self._refine(rep0, ym, xm, d, win, sgn, fr, weights)
             d = d + delta
+        if masked.any() and self.resample_iterations > 0:
+            # the common window pulls each residual towards the current estimate (by ~20 % of it on
+            # masked real tiles), so the masked patches iterate further, until the residuals vanish
+            idx = np.flatnonzero(masked)
+            for _ in range(self.masked_iterations):
+                part = self._refine(rep0, ym[idx], xm[idx], d[idx], win[idx], sgn[idx], fr[idx], weights)
+                for whole, p_ in zip((mw, fm, x, xw, delta, peak), part):
+                    whole[idx] = p_
+                d[idx] += part[4]
+                if np.abs(part[4]).max() < 1e-3:
+                    break
         # distinctiveness on the aligned surface (peak at zero) with the interpolated peak height, so
         # the confidence does not depend on the sub-pixel phase of the displacement
         if self.resample_iterations > 0:
@@ -633,11 +692,56 @@ class ClassicalMatcher:
         e_r = (np.abs(rw) ** 2).sum(axis=(1, 2), dtype=np.float64)
         e_m = (np.abs(mw) ** 2).sum(axis=(1, 2), dtype=np.float64)
         ncc = num / np.sqrt(np.maximum(e_r * e_m, 1e-30))
-        sig2 = self._sigma2(fm, num, e_r, e_m)
+        sig2 = self._sigma2(fm, num, e_r, e_m, w2)
         disp = d + off[None, :].astype(np.float64)
+        # a common window that keeps too little of the Hann window's energy measures too little content
+        small = masked & (w2 < _MIN_WINDOW_ENERGY * self._w2)
+        disp[small] = np.nan
         return disp, ncc, dist, sig2
 
-    def _sigma2(self, fm, num, e_r, e_m):
+    def _refine(self, rep0, ym, xm, d, win, sgn, fr, weights):
+        """One Fourier re-cut round at displacement ``d``: ``(mw, fm, x, xw, delta, peak)``, the
+        windowed moving patches, their spectra, the raw and weighted cross spectra, the residual
+        displacement (N, 2) and the surface peak (N,)."""
+        mw = _prep(self._recut(rep0, ym, xm, d), win) * sgn
+        fm = _fft2(mw)
+        x, xw = _cross_power(fm, fr, self.whiten, self.whiten_floor, weights)
+        _zero_nyquist(xw)
+        delta, peak, _ = _surface_newton(xw, np.zeros((len(d), 2)), iterations=3, max_dev=0.75)
+        return mw, fm, x, xw, delta, peak
+
+    def _common_windows(self, full0, full1, ys, xs, ym, xm, d):
+        """Per-patch windows ``(N, P, P)`` for the sub-pixel stage, a bool (N,) of the patches that
+        touch a mask, and the windows' energies ``Σ w²`` (N,).
+
+        Masks sit on each image's own pixel grid: their edges move by whole pixels when the content
+        moves by a fraction, so a patch whose support ends at a mask edge is pulled towards the
+        integer displacement (0.2 px per patch on a sub-pixel shift with 15 % masked, before this).
+        Here both patches get the *same* window, the Hann window times a raised-cosine ramp inside
+        the intersection of the reference patch's full-weight pixels and the moving patch's (cut at
+        the rounded current displacement, eroded by 1 px for the rounding). Like the Hann window it
+        then only pulls the residual towards the current estimate, so the Fourier re-cut iterations
+        converge to the displacement of the content alone. ``full0``/``full1`` are padded like the
+        representations; ``d`` (N, 2) is the current displacement relative to ``(xm, ym)``.
+        """
+        import cv2
+
+        p, n = self.patch_size, len(ys)
+        common = np.ones((n, p, p), bool)
+        if full1 is not None:
+            common &= self._cut(full1, ys, xs)
+        if full0 is not None:
+            f0 = cv2.erode(full0.astype(np.uint8), np.ones((2 * _COMMON_ERODE + 1,) * 2, np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
+            di = np.rint(d).astype(int)
+            common &= self._cut(f0, ym + di[:, 1], xm + di[:, 0])
+        masked = ~common.reshape(n, -1).all(axis=1)
+        wins = np.broadcast_to(self._win.astype(np.float32), (n, p, p)).copy()
+        for i in np.flatnonzero(masked):
+            wins[i] *= _ramp_weight(common[i], _COMMON_TAPER_PX)
+        w2 = (wins.astype(np.float64) ** 2).sum(axis=(1, 2))
+        return wins, masked, w2
+
+    def _sigma2(self, fm, num, e_r, e_m, w2=None):
         """Translation variance (px², mean of both axes) of a least-squares fit ``r ≈ a·m(p + δ)``.
 
         ``Cov(δ) = s² (a² Σ ∇m ∇mᵀ)⁻¹ · c``: ``s²`` the residual variance after the best gain ``a``
@@ -652,7 +756,7 @@ class ClassicalMatcher:
         syy = (pw * (f[None, :, None] ** 2)).sum(axis=(1, 2))
         sxy = (pw * (f[None, :, None] * f[None, None, :])).sum(axis=(1, 2))
         gain = num / np.maximum(e_m, 1e-30)
-        s2 = np.maximum(e_r - gain * num, 0.0) / self._w2
+        s2 = np.maximum(e_r - gain * num, 0.0) / np.maximum(self._w2 if w2 is None else w2, 1e-30)
         det = sxx * syy - sxy * sxy
         tr_inv = (sxx + syy) / np.maximum(det, 1e-30)
         corr_area = max(1.0, 4 * np.pi * self.sigma**2)

@@ -1,0 +1,552 @@
+"""Masks: areas that must never produce GCPs (clouds, cloud shadows, water, user masks).
+
+Sources, per side (moving / reference), all optional and combined (a pixel is usable only when every
+source says so):
+
+- **mask file** (``moving_mask`` / ``reference_mask``): any raster GDAL reads, in any CRS; pixel value
+  **0 = masked (invalid), any other value = valid**. It is read onto the work grid with nearest
+  neighbour. Pixels outside the file's footprint, and its nodata pixels, are *not* masked (the file
+  only removes what it marks).
+- **QA band** (``moving_qa`` + ``moving_qa_type``): the quality band a product carries, decoded
+  into the classes of :data:`QA_CLASSES`; the classes listed in ``qa_classes`` are masked, and
+  ``fill`` always is. See :data:`QA_TYPES` for the layouts (with their sources).
+- **built-in cloud/water screen** (``cloud_screen``): for optical data without a QA band. It works on
+  the band being matched: clouds = pixels brighter than the scene median + ``cloud_screen_k`` robust
+  sigmas (1.4826·MAD of a decimated read of the whole overlap) after a σ = 1.5 px Gaussian; water (NIR
+  and SWIR bands only) = pixels darker than the median − ``water_screen_k`` robust sigmas with a low
+  local texture. Limits (measured on the Landsat-8 scene of the shared data against its BQA): on
+  red/blue bands it finds ~91–97 % of the BQA cloud pixels with ~9–10 % false alarms; on NIR/SWIR
+  bands only ~60 %, because vegetation and bare soil are as bright as thin clouds there. It flags
+  the brightest ~15 % of a cloud-free scene too (fewer GCPs, no harm), ignores cloud shadows, and
+  cannot tell snow, sand or roofs from clouds. Use a QA band when the product has one.
+
+Every invalid area is grown by ``mask_buffer_px`` work pixels (cloud edges carry the strongest
+gradients, and their parallax is what biases a fit).
+
+:func:`build_work_masks` writes one uint8 GeoTIFF per masked side **on the work grid** (1 = valid,
+0 = masked), block by block; tile workers read their window of it (:func:`read_mask_window`) and the
+engine drops any GCP that falls on a masked pixel (:func:`valid_at`).
+"""
+from __future__ import annotations
+
+import logging
+import math
+import os
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from ..errors import ConfigError, InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "QA_TYPES",
+    "QA_CLASSES",
+    "MaskConfig",
+    "decode_qa",
+    "guess_qa_type",
+    "landsat_bqa_collection",
+    "cloud_screen",
+    "screen_stats",
+    "WorkMasks",
+    "build_work_masks",
+    "read_mask_window",
+    "valid_at",
+]
+
+#: the classes a QA band is decoded into (``fill`` is always masked)
+QA_CLASSES = ("fill", "cloud", "cloud_shadow", "cirrus", "snow", "water")
+
+#: QA layouts understood by :func:`decode_qa`, with the document each layout follows
+QA_TYPES = {
+    "landsat-bqa": "Landsat-8 Level-1 BQA, pre-collection or Collection 1: told apart by the MTL file "
+                   "next to it (COLLECTION_NUMBER) or, without one, by the bits in use (pre-collection "
+                   "always sets the cloud/cirrus confidence bits 12-15; Collection 1 never uses bits 13-15)",
+    "landsat-bqa-pre": "Landsat-8 pre-collection BQA (USGS 'Landsat 8 Quality Assessment Band', 2013-2017; "
+                       "Landsat QA Tools user guide v1.4, 2017): bit 0 designated fill, 1 dropped frame, "
+                       "2 terrain occlusion, 4-5 water, 6-7 reserved (cloud shadow, never populated), 8-9 "
+                       "vegetation, 10-11 snow/ice, 12-13 cirrus, 14-15 cloud; two-bit fields 00 not "
+                       "determined, 01 no (0-33 %), 10 maybe (34-66 %), 11 yes (67-100 %)",
+    "landsat-bqa-c1": "Landsat-8 Collection 1 BQA (USGS Landsat Collection 1 Level-1 QA band): bit 0 "
+                      "designated fill, 1 terrain occlusion, 2-3 radiometric saturation, 4 cloud, 5-6 cloud "
+                      "confidence, 7-8 cloud shadow confidence, 9-10 snow/ice confidence, 11-12 cirrus "
+                      "confidence; two-bit fields 00 not determined, 01 low, 10 medium, 11 high",
+    "landsat-qa-pixel": "Landsat 8/9 Collection 2 QA_PIXEL (LSDS-1619 Collection 2 product guide): bit 0 "
+                        "fill, 1 dilated cloud, 2 cirrus, 3 cloud, 4 cloud shadow, 5 snow, 6 clear, 7 water, "
+                        "8-9 cloud confidence, 10-11 cloud shadow confidence, 12-13 snow/ice confidence, "
+                        "14-15 cirrus confidence",
+    "s2-scl": "Sentinel-2 L2A scene classification (Sen2Cor): 0 no data, 1 saturated or defective, 2 dark "
+              "area / topographic shadow, 3 cloud shadow, 4 vegetation, 5 not vegetated, 6 water, "
+              "7 unclassified, 8 cloud medium probability, 9 cloud high probability, 10 thin cirrus, 11 snow",
+    "s2-qa60": "Sentinel-2 QA60 bit mask: bit 10 opaque clouds, bit 11 cirrus",
+}
+
+_CONFIDENCES = ("medium", "high")
+_SCREEN_SIDES = ("none", "moving", "reference", "both")
+_SCREEN_MODALITIES = ("optical", "nir", "swir", "infrared", "night")
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """Masks of either side (see the module docstring for the sources and their meaning).
+
+    moving_mask / reference_mask: path of a mask raster (0 = masked, nonzero = valid) or None.
+    moving_qa / reference_qa: path of a QA band or None; ``*_qa_type``: a key of :data:`QA_TYPES`
+        (None: guessed from the file name: ``BQA``, ``QA_PIXEL``, ``SCL``, ``QA60``).
+    qa_classes: QA classes masked (``fill`` always is); default clouds, shadows, cirrus, snow.
+    qa_confidence: for two-bit confidences, mask from ``medium`` (Landsat "maybe"/medium and up, S2
+        SCL classes 8 and 9) or only ``high``.
+    cloud_screen: the built-in screen on ``none``, ``moving``, ``reference`` or ``both`` optical sides
+        (True = both, False = none).
+    cloud_screen_k / water_screen_k: thresholds of the screen in robust sigmas.
+    mask_buffer_px: masked areas grow by this many work pixels.
+    """
+
+    moving_mask: str | None = None
+    reference_mask: str | None = None
+    moving_qa: str | None = None
+    moving_qa_type: str | None = None
+    reference_qa: str | None = None
+    reference_qa_type: str | None = None
+    qa_classes: tuple = ("cloud", "cloud_shadow", "cirrus", "snow")
+    qa_confidence: str = "medium"
+    cloud_screen: str = "none"
+    cloud_screen_k: float = 1.0
+    water_screen_k: float = 2.0
+    mask_buffer_px: int = 2
+
+    def __post_init__(self):
+        for name in ("moving_mask", "reference_mask", "moving_qa", "reference_qa"):
+            v = getattr(self, name)
+            if v is not None:
+                object.__setattr__(self, name, os.fspath(v))
+        for name in ("moving_qa_type", "reference_qa_type"):
+            v = getattr(self, name)
+            if v is not None and v not in QA_TYPES:
+                raise ConfigError(f"{name} must be one of {', '.join(QA_TYPES)}, got {v!r}")
+        classes = (self.qa_classes,) if isinstance(self.qa_classes, str) else tuple(self.qa_classes)
+        for c in classes:
+            if c not in QA_CLASSES:
+                raise ConfigError(f"qa_classes must name classes among {', '.join(QA_CLASSES)}, got {c!r}")
+        object.__setattr__(self, "qa_classes", classes)
+        if self.qa_confidence not in _CONFIDENCES:
+            raise ConfigError(f"qa_confidence must be 'medium' or 'high', got {self.qa_confidence!r}")
+        cs = self.cloud_screen
+        if cs is True:
+            cs = "both"
+        elif cs is False or cs is None:
+            cs = "none"
+        if cs not in _SCREEN_SIDES:
+            raise ConfigError(f"cloud_screen must be one of {', '.join(_SCREEN_SIDES)} (or a boolean), got {cs!r}")
+        object.__setattr__(self, "cloud_screen", cs)
+        for name in ("cloud_screen_k", "water_screen_k"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
+                raise ConfigError(f"{name} must be a positive number, got {v!r}")
+        b = self.mask_buffer_px
+        if not isinstance(b, (int, np.integer)) or isinstance(b, bool) or b < 0:
+            raise ConfigError(f"mask_buffer_px must be an integer ≥ 0, got {b!r}")
+
+    def side(self, role: str) -> dict:
+        """The sources of one side: ``{"mask", "qa", "qa_type", "screen"}``."""
+        screen = self.cloud_screen in ("both", role)
+        return {"mask": getattr(self, f"{role}_mask"), "qa": getattr(self, f"{role}_qa"),
+                "qa_type": getattr(self, f"{role}_qa_type"), "screen": screen}
+
+    def any(self) -> bool:
+        return any(self.side(r)["mask"] or self.side(r)["qa"] or self.side(r)["screen"]
+                   for r in ("moving", "reference"))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["qa_classes"] = list(self.qa_classes)
+        return d
+
+
+# --------------------------------------------------------------------------------------------------
+# QA decoding
+# --------------------------------------------------------------------------------------------------
+
+
+def _bits(a: np.ndarray, first: int, n: int = 1) -> np.ndarray:
+    return (a >> first) & ((1 << n) - 1)
+
+
+def guess_qa_type(path) -> str:
+    """The QA type from a file name (``..._BQA.TIF`` -> ``landsat-bqa``, ``QA_PIXEL``, ``SCL``, ``QA60``)."""
+    name = Path(os.fspath(path)).name.upper()
+    if "QA_PIXEL" in name:
+        return "landsat-qa-pixel"
+    if "BQA" in name:
+        return "landsat-bqa"
+    if re.search(r"(^|[_.\-])SCL([_.\-]|$)", name):
+        return "s2-scl"
+    if "QA60" in name:
+        return "s2-qa60"
+    raise ConfigError(
+        f"cannot tell the QA layout of {Path(os.fspath(path)).name} from its name; give the type "
+        f"(--moving-qa-type / --reference-qa-type: {', '.join(QA_TYPES)})"
+    )
+
+
+def landsat_bqa_collection(path=None, values: np.ndarray | None = None) -> tuple[str, str]:
+    """``("pre" | "c1" | "c2", how)``: which Landsat-8 BQA layout a file uses.
+
+    First the MTL metadata next to the file (``*MTL.txt`` in the same folder): ``COLLECTION_NUMBER =
+    01``/``02`` means Collection 1/2, a ``LANDSAT_SCENE_ID`` without it (``...LGN00``) pre-collection.
+    Without MTL, the values: the pre-collection layout always fills the cirrus/cloud confidence bits
+    (12-15) of non-fill pixels, Collection 1 never uses bits 13-15.
+    """
+    if path is not None:
+        folder = Path(os.fspath(path)).parent
+        for mtl in sorted(folder.glob("*MTL.txt")) + sorted(folder.glob("*MTL.TXT")):
+            try:
+                text = mtl.read_text(errors="replace")
+            except OSError:
+                continue
+            m = re.search(r"COLLECTION_NUMBER\s*=\s*\"?0*(\d+)", text)
+            if m:
+                return ("c1" if m.group(1) == "1" else "c2"), f"{mtl.name}: COLLECTION_NUMBER = {m.group(1)}"
+            if re.search(r"LANDSAT_SCENE_ID\s*=", text):
+                return "pre", f"{mtl.name}: LANDSAT_SCENE_ID without COLLECTION_NUMBER (pre-collection)"
+    if values is not None:
+        v = np.asarray(values).astype(np.int64)
+        v = v[(v & 1) == 0]
+        if v.size and ((v >> 13) > 0).any():
+            return "pre", "bits 13-15 in use (pre-collection cloud/cirrus confidence)"
+        return "c1", "bits 13-15 unused (Collection 1 layout)"
+    return "c1", "no MTL file and no values; assumed Collection 1"
+
+
+def decode_qa(values: np.ndarray, qa_type: str, confidence: str = "medium", source=None) -> dict:
+    """Decode QA ``values`` (integer array) into boolean arrays, one per class of :data:`QA_CLASSES`.
+
+    qa_type: a key of :data:`QA_TYPES`; ``landsat-bqa`` picks pre-collection or Collection 1 with
+    :func:`landsat_bqa_collection` (``source`` = the QA file path, for its MTL).
+    confidence: ``medium`` masks two-bit confidences ≥ 2 (maybe/medium), ``high`` only 3 (yes/high).
+    Returns ``{class: bool array}`` with the shape of ``values`` plus ``"layout"`` (the layout used).
+    """
+    if qa_type not in QA_TYPES:
+        raise ConfigError(f"unknown QA type {qa_type!r}; use one of {', '.join(QA_TYPES)}")
+    if confidence not in _CONFIDENCES:
+        raise ConfigError(f"confidence must be 'medium' or 'high', got {confidence!r}")
+    a = np.asarray(values).astype(np.int64)
+    level = 2 if confidence == "medium" else 3
+    layout = qa_type
+    if qa_type == "landsat-bqa":
+        coll, how = landsat_bqa_collection(source, a)
+        layout = {"pre": "landsat-bqa-pre", "c1": "landsat-bqa-c1", "c2": "landsat-qa-pixel"}[coll]
+        log.info("QA band %s: %s layout (%s)", source or "", layout, how)
+    out = {}
+    if layout == "landsat-bqa-pre":
+        out["fill"] = (_bits(a, 0) | _bits(a, 1) | _bits(a, 2)) > 0
+        out["water"] = _bits(a, 4, 2) >= level
+        out["cloud_shadow"] = _bits(a, 6, 2) >= level
+        out["snow"] = _bits(a, 10, 2) >= level
+        out["cirrus"] = _bits(a, 12, 2) >= level
+        out["cloud"] = _bits(a, 14, 2) >= level
+    elif layout == "landsat-bqa-c1":
+        out["fill"] = (_bits(a, 0) | _bits(a, 1)) > 0
+        out["cloud"] = (_bits(a, 4) > 0) | (_bits(a, 5, 2) >= level)
+        out["cloud_shadow"] = _bits(a, 7, 2) >= level
+        out["snow"] = _bits(a, 9, 2) >= level
+        out["cirrus"] = _bits(a, 11, 2) >= level
+        out["water"] = np.zeros(a.shape, bool)  # not in the C1 BQA
+    elif layout == "landsat-qa-pixel":
+        out["fill"] = _bits(a, 0) > 0
+        out["cloud"] = (_bits(a, 1) > 0) | (_bits(a, 3) > 0) | (_bits(a, 8, 2) >= level)
+        out["cloud_shadow"] = (_bits(a, 4) > 0) | (_bits(a, 10, 2) >= level)
+        out["snow"] = (_bits(a, 5) > 0) | (_bits(a, 12, 2) >= level)
+        out["cirrus"] = (_bits(a, 2) > 0) | (_bits(a, 14, 2) >= level)
+        out["water"] = _bits(a, 7) > 0
+    elif layout == "s2-scl":
+        out["fill"] = (a == 0) | (a == 1)
+        out["cloud"] = (a == 9) | ((a == 8) if level == 2 else np.zeros(a.shape, bool))
+        out["cloud_shadow"] = (a == 3) | (a == 2)
+        out["cirrus"] = a == 10
+        out["snow"] = a == 11
+        out["water"] = a == 6
+    else:  # s2-qa60
+        out["fill"] = np.zeros(a.shape, bool)
+        out["cloud"] = _bits(a, 10) > 0
+        out["cirrus"] = _bits(a, 11) > 0
+        out["cloud_shadow"] = np.zeros(a.shape, bool)
+        out["snow"] = np.zeros(a.shape, bool)
+        out["water"] = np.zeros(a.shape, bool)
+    out["layout"] = layout
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# built-in screen
+# --------------------------------------------------------------------------------------------------
+
+
+def screen_stats(values: np.ndarray) -> dict:
+    """Scene statistics for :func:`cloud_screen` from a (decimated) sample of valid values."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {"median": 0.0, "sigma": 0.0, "n": 0}
+    med = float(np.median(v))
+    sigma = float(1.4826 * np.median(np.abs(v - med)))
+    return {"median": med, "sigma": sigma, "n": int(v.size)}
+
+
+def cloud_screen(image: np.ndarray, valid: np.ndarray, stats: dict, modality: str = "optical",
+                 cloud_k: float = 1.0, water_k: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """``(cloud, water)`` boolean (H, W) arrays of the built-in screen (module docstring).
+
+    image: (H, W) or (H, W, C) values of the band being matched (composites are averaged); valid:
+    (H, W) bool; stats: :func:`screen_stats` of the whole overlap (so every block uses the same
+    thresholds); modality: water is only screened on ``nir``/``swir``.
+    """
+    import cv2
+
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim == 3:
+        img = img.mean(axis=2)
+    ok = np.asarray(valid, bool) & np.isfinite(img)
+    cloud = np.zeros(img.shape, bool)
+    water = np.zeros(img.shape, bool)
+    if stats.get("n", 0) == 0 or stats["sigma"] <= 0 or not ok.any():
+        return cloud, water
+    fill = np.where(ok, img, np.float32(stats["median"]))
+    sm = cv2.GaussianBlur(fill, (0, 0), 1.5)
+    cloud = ok & (sm > stats["median"] + cloud_k * stats["sigma"])
+    if modality in ("nir", "swir"):
+        mean = cv2.blur(fill, (7, 7))
+        sq = cv2.blur(fill * fill, (7, 7))
+        local_std = np.sqrt(np.maximum(sq - mean * mean, 0.0))
+        water = ok & (sm < stats["median"] - water_k * stats["sigma"]) & (local_std < 0.5 * stats["sigma"])
+    return cloud, water
+
+
+# --------------------------------------------------------------------------------------------------
+# work-grid masks
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class WorkMasks:
+    """Mask rasters on the work grid: ``paths[role]`` = uint8 GeoTIFF (1 valid, 0 masked) or None;
+    ``report`` = per side, what was masked (fractions of the overlap) and from which sources."""
+
+    paths: dict = field(default_factory=lambda: {"moving": None, "reference": None})
+    report: dict = field(default_factory=dict)
+
+    def path(self, role: str):
+        return self.paths.get(role)
+
+    def any(self) -> bool:
+        return any(self.paths.values())
+
+
+def _open_on_grid(path, grid, what: str):
+    """(dataset, WarpedVRT on ``grid`` with nearest neighbour) of a mask or QA raster."""
+    import rasterio
+    from rasterio.crs import CRS
+    from rasterio.errors import RasterioIOError
+    from rasterio.vrt import WarpedVRT
+
+    p = Path(os.fspath(path))
+    if not p.exists():
+        raise InputError(f"{what} not found: {p}; check the path")
+    try:
+        src = rasterio.open(p)
+    except RasterioIOError as exc:
+        raise InputError(f"{what} {p} is not a raster GDAL can read; give a GeoTIFF or another GDAL raster") from exc
+    if src.crs is None or src.transform.is_identity:
+        src.close()
+        raise InputError(f"{what} {p} has no CRS or geotransform; georeference it like the image it masks")
+    kw = dict(crs=CRS.from_wkt(grid.crs_wkt), transform=grid.affine, width=grid.width, height=grid.height)
+    from rasterio.enums import Resampling
+
+    kw["resampling"] = Resampling.nearest
+    if src.nodata is not None:
+        kw.update(src_nodata=src.nodata, nodata=src.nodata)
+    else:
+        kw.update(add_alpha=True)
+    return src, WarpedVRT(src, **kw)
+
+
+def _read_vrt(vrt, window):
+    data = vrt.read(1, window=window)
+    inside = vrt.read_masks(1, window=window) > 0
+    return data, inside
+
+
+def _windows(width: int, height: int, block: int):
+    from rasterio.windows import Window
+
+    for r in range(0, height, block):
+        for c in range(0, width, block):
+            yield Window(c, r, min(block, width - c), min(block, height - r))
+
+
+def _halo(win, halo: int, width: int, height: int):
+    from rasterio.windows import Window
+
+    c0, r0 = max(0, int(win.col_off) - halo), max(0, int(win.row_off) - halo)
+    c1 = min(width, int(win.col_off + win.width) + halo)
+    r1 = min(height, int(win.row_off + win.height) + halo)
+    return Window(c0, r0, c1 - c0, r1 - r0), (int(win.row_off) - r0, int(win.col_off) - c0)
+
+
+def _screen_sample(vrt, bands, grid) -> np.ndarray:
+    """Valid values of ``bands`` over the whole work grid, decimated to ≤ 1024 px a side."""
+    f = max(1.0, max(grid.width, grid.height) / 1024.0)
+    h, w = max(1, int(grid.height / f)), max(1, int(grid.width / f))
+    data = vrt.read(list(bands), out_shape=(len(bands), h, w))
+    masks = vrt.read_masks(list(bands), out_shape=(len(bands), h, w))
+    val = data.astype(np.float64).mean(axis=0)
+    ok = np.all(masks > 0, axis=0) & np.isfinite(val)
+    return val[ok]
+
+
+def build_work_masks(config: MaskConfig, grid, sides: Mapping[str, tuple], folder, block: int = 1024,
+                     progress=None) -> WorkMasks:
+    """Write the work-grid mask of every side that has a source; returns a :class:`WorkMasks`.
+
+    sides: role (``moving``/``reference``) -> ``(raster path, bands tuple, modality)`` of the image
+    (used by the built-in screen). folder: where the mask GeoTIFFs go (a temporary folder the caller
+    removes). Each mask is written window by window (``block`` px, with a halo of the buffer).
+    """
+    import cv2
+    import rasterio
+
+    from .raster import warped_vrt
+
+    out = WorkMasks()
+    folder = Path(folder)
+    b = int(config.mask_buffer_px)
+    kernel = np.ones((2 * b + 1, 2 * b + 1), np.uint8) if b else None
+    for role, (img_path, bands, modality) in sides.items():
+        s = config.side(role)
+        if not (s["mask"] or s["qa"] or s["screen"]):
+            continue
+        opened = []
+        rep = {"sources": [], "masked_fraction": 0.0, "by_source": {}}
+        try:
+            mask_vrt = qa_vrt = img_vrt = None
+            qa_type = None
+            if s["mask"]:
+                src, mask_vrt = _open_on_grid(s["mask"], grid, f"{role} mask file")
+                opened += [mask_vrt, src]
+                rep["sources"].append({"kind": "mask file", "path": str(s["mask"]),
+                                       "meaning": "0 = masked, nonzero = valid"})
+            if s["qa"]:
+                qa_type = s["qa_type"] or guess_qa_type(s["qa"])
+                src, qa_vrt = _open_on_grid(s["qa"], grid, f"{role} QA band")
+                opened += [qa_vrt, src]
+                layout = qa_type
+                if qa_type == "landsat-bqa":
+                    sample = src.read(1, out_shape=(1, min(src.height, 512), min(src.width, 512)))
+                    coll, how = landsat_bqa_collection(s["qa"], sample)
+                    layout = {"pre": "landsat-bqa-pre", "c1": "landsat-bqa-c1", "c2": "landsat-qa-pixel"}[coll]
+                    rep["qa_layout_reason"] = how
+                qa_type = layout
+                rep["sources"].append({"kind": "QA band", "path": str(s["qa"]), "layout": layout,
+                                       "classes": ["fill", *config.qa_classes], "confidence": config.qa_confidence})
+            stats = None
+            if s["screen"]:
+                if modality not in _SCREEN_MODALITIES:
+                    log.info("cloud screen skipped on the %s side: modality %s is not optical", role, modality)
+                    rep["sources"].append({"kind": "cloud screen", "skipped": f"modality {modality} is not optical"})
+                else:
+                    src = rasterio.open(img_path)
+                    img_vrt = warped_vrt(src, grid, "bilinear")
+                    opened += [img_vrt, src]
+                    stats = screen_stats(_screen_sample(img_vrt, bands, grid))
+                    rep["sources"].append({"kind": "cloud screen", "modality": modality, "stats": stats,
+                                           "cloud_k": config.cloud_screen_k, "water_k": config.water_screen_k})
+            if mask_vrt is None and qa_vrt is None and img_vrt is None:
+                continue
+            path = folder / f"{role}_mask.tif"
+            prof = dict(driver="GTiff", width=grid.width, height=grid.height, count=1, dtype="uint8",
+                        crs=rasterio.crs.CRS.from_wkt(grid.crs_wkt), transform=grid.affine, tiled=True,
+                        blockxsize=256, blockysize=256, compress="deflate")
+            counts = {"mask file": 0, "qa": 0, "cloud screen": 0, "total": 0}
+            with rasterio.open(path, "w", **prof) as dst:
+                for win in _windows(grid.width, grid.height, block):
+                    big, (dr, dc) = _halo(win, b, grid.width, grid.height)
+                    bad = np.zeros((int(big.height), int(big.width)), bool)
+                    if mask_vrt is not None:
+                        v, inside = _read_vrt(mask_vrt, big)
+                        m = inside & (v == 0)
+                        counts["mask file"] += int(m[dr: dr + int(win.height), dc: dc + int(win.width)].sum())
+                        bad |= m
+                    if qa_vrt is not None:
+                        v, inside = _read_vrt(qa_vrt, big)
+                        flags = decode_qa(v, qa_type, config.qa_confidence)
+                        m = flags["fill"].copy()
+                        for c in config.qa_classes:
+                            m |= flags[c]
+                        m &= inside
+                        counts["qa"] += int(m[dr: dr + int(win.height), dc: dc + int(win.width)].sum())
+                        bad |= m
+                    if img_vrt is not None:
+                        from .raster import BandSelection, read_on_grid
+
+                        img, ok = read_on_grid(img_vrt, BandSelection(tuple(bands)), big)
+                        cl, wa = cloud_screen(img, ok, stats, modality, config.cloud_screen_k, config.water_screen_k)
+                        m = cl | wa
+                        counts["cloud screen"] += int(m[dr: dr + int(win.height), dc: dc + int(win.width)].sum())
+                        bad |= m
+                    if kernel is not None and bad.any():
+                        bad = cv2.dilate(bad.astype(np.uint8), kernel) > 0
+                    bad = bad[dr: dr + int(win.height), dc: dc + int(win.width)]
+                    counts["total"] += int(bad.sum())
+                    dst.write((~bad).astype(np.uint8), 1, window=win)
+            n = float(grid.width * grid.height)
+            rep["masked_fraction"] = round(counts["total"] / n, 6)
+            rep["by_source"] = {k: round(v / n, 6) for k, v in counts.items() if k != "total"}
+            rep["buffer_px"] = b
+            out.paths[role] = str(path)
+            out.report[role] = rep
+            log.info("%s mask: %.1f %% of the work grid masked", role, 100 * rep["masked_fraction"])
+        finally:
+            for o in opened:
+                try:
+                    o.close()
+                except Exception:  # pragma: no cover
+                    pass
+    return out
+
+
+def read_mask_window(path, window) -> np.ndarray:
+    """(H, W) bool valid of ``window`` (a rasterio Window of the work grid) of a work-grid mask file;
+    pixels outside the grid are valid."""
+    import rasterio
+
+    with rasterio.open(path) as src:
+        data = src.read(1, window=window, boundless=True, fill_value=1)
+    return data > 0
+
+
+def valid_at(path, xy: np.ndarray, block: int = 512) -> np.ndarray:
+    """(N,) bool: the work-grid mask ``path`` is valid at the (nearest) pixel of each of ``xy`` (N, 2)
+    work-grid pixels (x = column, y = row). Points outside the grid count as valid."""
+    import rasterio
+    from rasterio.windows import Window
+
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    out = np.ones(len(xy), bool)
+    if not len(xy):
+        return out
+    c = np.rint(xy[:, 0]).astype(np.int64)
+    r = np.rint(xy[:, 1]).astype(np.int64)
+    with rasterio.open(path) as src:
+        inside = (c >= 0) & (r >= 0) & (c < src.width) & (r < src.height)
+        keys = (r // block) * (1 << 32) + (c // block)
+        for key in np.unique(keys[inside]):
+            sel = inside & (keys == key)
+            br, bc = int(key >> 32) * block, int(key & ((1 << 32) - 1)) * block
+            win = Window(bc, br, min(block, src.width - bc), min(block, src.height - br))
+            data = src.read(1, window=win)
+            out[sel] = data[r[sel] - br, c[sel] - bc] > 0
+    return out

@@ -1,0 +1,758 @@
+"""The quality verdict of a run: ``aligned``, ``aligned-with-warnings`` or ``refused``, with its evidence.
+
+A co-registration tool whose "aligned" can be believed must refuse when the evidence is weak and
+must not invent motion when the images already agree. The verdict rests on measurements (every
+threshold is a :class:`QualityConfig` field, documented with its measurements in docs/trust.md):
+
+- **independent GCPs**: near-identical GCPs (reference positions within ``duplicate_radius_px``,
+  typically one feature seen by overlapping tiles) count once (:func:`independent_gcps`); fewer than
+  ``min_independent_gcps`` is a refusal.
+- **held-out residuals**: spatial-block cross-validation of the chosen transform kind (cells of the
+  reference work grid assigned to 5 folds; each fold predicted by a fit to the others), so a spline
+  that follows a local cluster of wrong points is caught by its neighbours (:func:`cross_validate`).
+- **inliers**: the share of the matcher's raw matches that survive every filter.
+- **spatial coverage**: convex hull of the GCPs as a share of the valid overlap, GCPs per quadrant.
+- **agreement between tiles**: each tile's median residual against the global fit.
+- **significance** (:func:`significance`): an F test of the fitted model against the identity
+  (weighted residual sums of squares, ``2N - p`` degrees of freedom) and a spatial block bootstrap of
+  the correction field ``T(p) - p`` on a lattice over the overlap (its standard error). A correction
+  that is not significant (p ≥ ``significance_alpha``, or nowhere ≥ 3 standard errors) or whose RMS
+  over the overlap is below the systematic floor ``min_correction_px`` means **already aligned**: the
+  identity is applied (do no harm).
+- **image similarity** after versus before the warp, on a few sampled tiles (:func:`similarity_change`):
+  NCC of intensities for same-modality pairs, gradient-orientation agreement (sign-invariant
+  ``Σ Re(g0² ḡ1²) / Σ |g0|²|g1|²`` of complex gradients ``g = gx + i·gy``) otherwise. A correction of
+  ``similarity_min_shift_px`` or more that makes the images less similar is a refusal.
+
+Per-GCP uncertainty (:func:`gcp_sigma`): the a-priori variance ``sigma2 / confidence`` of each GCP
+(the matcher's fine-level variance and confidence, the inverse of the fit weight), scaled by the
+variance factor of the fit residuals, exported as ``sigma_px`` (one axis, work pixels).
+
+Failures are made actionable: :func:`tile_map` writes where matching worked (GeoJSON, one polygon
+per tile) and :func:`suggest` names the next step.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import ConfigError, TooFewGCPsError
+from .gcps import SIGMA2_FLOOR, GCPSet
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "STATUSES",
+    "QualityConfig",
+    "Verdict",
+    "independent_gcps",
+    "cross_validate",
+    "coverage_evidence",
+    "tile_agreement",
+    "significance",
+    "image_similarity",
+    "similarity_change",
+    "gcp_sigma",
+    "systematic_floor",
+    "assess",
+    "refused_verdict",
+    "similarity_kind",
+    "suggest",
+    "tile_map",
+    "write_tile_map",
+]
+
+STATUSES = ("aligned", "aligned-with-warnings", "refused")
+_SIM_KINDS = ("auto", "ncc", "gradient", "orientation", "none")
+#: optical-family modalities: band-to-band pairs among them share geometry and most edges
+_OPTICAL_FAMILY = ("optical", "nir", "swir", "infrared")
+_NPARAMS = {"identity": 0, "shift": 2, "affine": 6, "poly2": 12, "poly3": 20}
+
+
+def _num(name, v, lo=0.0, allow_none=False, integer=False):
+    if v is None and allow_none:
+        return
+    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v) and v >= lo
+    if integer:
+        ok = ok and float(v).is_integer()
+    if not ok:
+        kind = "an integer" if integer else "a number"
+        raise ConfigError(f"quality option {name} must be {kind} ≥ {lo:g}, got {v!r}")
+
+
+@dataclass(frozen=True)
+class QualityConfig:
+    """Thresholds of the verdict (docs/trust.md gives the measurements behind each default).
+
+    min_quality: the lowest verdict whose result is written: ``aligned-with-warnings`` (default) or
+        ``aligned`` (``--strict``: any warning refuses). force: write even when refused (the verdict
+        and the exit code still say ``refused``).
+    do_no_harm: apply the identity when the correction is not significant ("already aligned").
+    duplicate_radius_px: GCPs whose reference positions are closer count once.
+    min_independent_gcps / warn_independent_gcps: refuse below / warn below this many independent GCPs.
+    max_cv_rmse_px / warn_cv_rmse_px: refuse / warn above this held-out (block CV) RMSE (work px).
+    min_inlier_ratio / warn_inlier_ratio: refuse / warn below this share of raw matches kept.
+    min_hull_fraction / warn_hull_fraction: refuse (non-shift models) / warn below this convex-hull
+        share of the valid overlap.
+    max_tile_disagreement_px: warn when a tile's median residual exceeds this.
+    significance_alpha: the F test's level; the correction must also reach 3 bootstrap standard errors.
+    min_correction_px: corrections whose RMS over the overlap is below this are not applied; None =
+        by modality pair (:func:`systematic_floor`: 0.1 same modality, 0.35 band-to-band optical,
+        0.5 cross-modal).
+    similarity: ``auto`` | ``ncc`` | ``gradient`` | ``orientation`` | ``none``; similarity_tiles: tiles
+        sampled; similarity_tol: largest tolerated drop; similarity_min_shift_px: smallest mean
+        correction the similarity test judges; min_similarity: warn below this after the warp.
+    bootstrap: bootstrap replicates for the standard error of the correction (0 = off).
+    """
+
+    min_quality: str = "aligned-with-warnings"
+    force: bool = False
+    do_no_harm: bool = True
+    duplicate_radius_px: float = 1.0
+    min_independent_gcps: int = 6
+    warn_independent_gcps: int = 12
+    max_cv_rmse_px: float = 2.0
+    warn_cv_rmse_px: float = 1.0
+    min_inlier_ratio: float = 0.05
+    warn_inlier_ratio: float = 0.2
+    min_hull_fraction: float = 0.01
+    warn_hull_fraction: float = 0.1
+    max_tile_disagreement_px: float = 1.0
+    significance_alpha: float = 0.001
+    min_correction_px: float | None = None
+    similarity: str = "auto"
+    similarity_tiles: int = 4
+    similarity_tol: float = 0.005
+    similarity_min_shift_px: float = 0.5
+    min_similarity: float = 0.02
+    bootstrap: int = 40
+
+    def __post_init__(self):
+        if self.min_quality not in ("aligned", "aligned-with-warnings"):
+            raise ConfigError(f"min_quality must be 'aligned' or 'aligned-with-warnings', got {self.min_quality!r}")
+        if self.similarity not in _SIM_KINDS:
+            raise ConfigError(f"similarity must be one of {', '.join(_SIM_KINDS)}, got {self.similarity!r}")
+        for name in ("duplicate_radius_px", "max_cv_rmse_px", "warn_cv_rmse_px", "min_inlier_ratio",
+                     "warn_inlier_ratio", "min_hull_fraction", "warn_hull_fraction", "max_tile_disagreement_px",
+                     "similarity_tol", "similarity_min_shift_px", "min_similarity"):
+            _num(name, getattr(self, name))
+        _num("min_correction_px", self.min_correction_px, allow_none=True)
+        for name in ("min_independent_gcps", "warn_independent_gcps", "similarity_tiles", "bootstrap"):
+            _num(name, getattr(self, name), integer=True)
+        if not (0 < self.significance_alpha < 1):
+            raise ConfigError(f"significance_alpha must be in (0, 1), got {self.significance_alpha!r}")
+        for name in ("force", "do_no_harm"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"quality option {name} must be true or false, got {getattr(self, name)!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Verdict:
+    """status (one of :data:`STATUSES`), reasons (why refused, or why "already aligned"), warnings,
+    evidence (the measurements), already_aligned, applied (``fitted`` | ``identity`` | ``none``),
+    suggestions (next steps)."""
+
+    status: str
+    reasons: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    evidence: dict = field(default_factory=dict)
+    already_aligned: bool = False
+    applied: str = "fitted"
+    suggestions: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"status": self.status, "reasons": list(self.reasons), "warnings": list(self.warnings),
+                "already_aligned": self.already_aligned, "applied": self.applied,
+                "suggestions": list(self.suggestions), "evidence": self.evidence}
+
+
+# --------------------------------------------------------------------------------------------------
+# evidence
+# --------------------------------------------------------------------------------------------------
+
+
+def independent_gcps(gcps: GCPSet, radius_px: float = 1.0) -> tuple[GCPSet, dict]:
+    """Merge near-identical GCPs: points whose reference positions lie within ``radius_px`` of each
+    other (transitively) form one feature, represented by its highest-weight point.
+
+    Returns ``(independent set, info)`` with info = ``{"name", "n_in", "n_out", "radius_px",
+    "n_clusters_merged"}``.
+    """
+    n = len(gcps)
+    info = {"name": "de-duplication", "n_in": n, "n_out": n, "in": n, "out": n, "radius_px": float(radius_px),
+            "n_clusters_merged": 0}
+    if n < 2 or radius_px <= 0:
+        return gcps, info
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(gcps.ref_xy).query_pairs(float(radius_px), output_type="ndarray")
+    if not len(pairs):
+        return gcps, info
+    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    ncomp, label = connected_components(adj, directed=False)
+    score = gcps.weights()
+    order = np.lexsort((np.arange(n), -score, label))
+    first = np.ones(n, bool)
+    first[1:] = label[order][1:] != label[order][:-1]
+    keep = np.zeros(n, bool)
+    keep[order[first]] = True
+    sizes = np.bincount(label)
+    info.update(n_out=int(keep.sum()), out=int(keep.sum()), n_clusters_merged=int((sizes > 1).sum()))
+    return gcps.subset(keep), info
+
+
+def _fit(kind, ref, mov, w, tps_opts=None):
+    from .transforms import ShiftTransform, fit_transform
+
+    if kind == "identity":
+        return ShiftTransform(np.zeros(2))
+    if kind == "tps":
+        return fit_transform("tps", ref, mov, w, **(tps_opts or {}))
+    return fit_transform(kind, ref, mov, w)
+
+
+def _cells(ref_xy: np.ndarray, cell_px: float) -> np.ndarray:
+    c = np.floor(ref_xy / cell_px).astype(np.int64)
+    _, label = np.unique(c[:, 0] * (1 << 32) + c[:, 1], return_inverse=True)
+    return label.reshape(-1)
+
+
+def _block_size(ref_xy: np.ndarray, n_blocks: int = 16, lo: float = 16.0, hi: float = 128.0) -> float:
+    ext = np.ptp(ref_xy, axis=0).max() if len(ref_xy) else 1.0
+    return float(np.clip(ext / math.sqrt(n_blocks), lo, hi))
+
+
+def cross_validate(kind: str, gcps: GCPSet, folds: int = 5, seed: int = 0, block_px: float | None = None,
+                   tps_opts: dict | None = None) -> dict:
+    """Held-out residuals of ``kind`` by spatial-block K-fold cross-validation.
+
+    Cells of ``block_px`` (default: the GCPs' extent / 4, within 16-128 px) are assigned to ``folds``
+    folds (deterministic permutation from ``seed``); each fold is predicted by a fit to the others.
+    Returns ``{"kind", "rmse_px", "median_px", "p90_px", "n", "n_predicted", "folds", "block_px",
+    "residuals"}`` (residuals: (N, 2) array, NaN where a fold could not be fitted).
+    """
+    n = len(gcps)
+    block_px = block_px or _block_size(gcps.ref_xy)
+    out = {"kind": kind, "rmse_px": None, "median_px": None, "p90_px": None, "n": n, "n_predicted": 0,
+           "folds": 0, "block_px": float(block_px), "residuals": np.full((n, 2), np.nan)}
+    if n < 3:
+        return out
+    cells = _cells(gcps.ref_xy, block_px)
+    n_cells = int(cells.max()) + 1
+    k = int(min(folds, n_cells))
+    if k < 2:  # one cell: fall back to point folds
+        cells, n_cells = np.arange(n), n
+        k = int(min(folds, n))
+    perm = np.random.default_rng(seed).permutation(n_cells)
+    fold_of_cell = np.empty(n_cells, np.int64)
+    fold_of_cell[perm] = np.arange(n_cells) % k
+    fold = fold_of_cell[cells]
+    w = gcps.weights()
+    res = np.full((n, 2), np.nan)
+    for f in range(k):
+        test = fold == f
+        try:
+            t = _fit(kind, gcps.ref_xy[~test], gcps.mov_xy[~test], w[~test], tps_opts)
+        except (TooFewGCPsError, np.linalg.LinAlgError):
+            continue
+        res[test] = t(gcps.ref_xy[test]) - gcps.mov_xy[test]
+    ok = np.isfinite(res).all(1)
+    out.update(residuals=res, folds=k, n_predicted=int(ok.sum()))
+    if ok.any():
+        r = np.hypot(res[ok, 0], res[ok, 1])
+        out.update(rmse_px=float(np.sqrt((r ** 2).mean())), median_px=float(np.median(r)),
+                   p90_px=float(np.percentile(r, 90)))
+    return out
+
+
+def coverage_evidence(ref_xy: np.ndarray, valid: np.ndarray, factor: float) -> dict:
+    """Convex-hull share of the valid overlap and GCP counts per quadrant.
+
+    valid: (h, w) bool validity of the overlap on a coarse grid, ``factor`` work px per cell.
+    Quadrants split the valid overlap's bounding box at its centre (``nw``, ``ne``, ``sw``, ``se``).
+    """
+    valid = np.asarray(valid, bool)
+    area = float(valid.sum()) * factor * factor
+    rows, cols = np.nonzero(valid)
+    if not len(rows):
+        return {"hull_fraction": 0.0, "quadrants": {}, "valid_area_px": 0.0, "empty_quadrants": []}
+    x0, x1 = cols.min() * factor, (cols.max() + 1) * factor
+    y0, y1 = rows.min() * factor, (rows.max() + 1) * factor
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    xy = np.asarray(ref_xy, float).reshape(-1, 2)
+    hull = 0.0
+    if len(xy) >= 3:
+        from shapely.geometry import MultiPoint
+
+        hull = float(MultiPoint([tuple(p) for p in xy]).convex_hull.area)
+    east, south = xy[:, 0] >= cx, xy[:, 1] >= cy
+    quads = {"nw": int((~east & ~south).sum()), "ne": int((east & ~south).sum()),
+             "sw": int((~east & south).sum()), "se": int((east & south).sum())}
+    # a quadrant counts as empty only where the overlap has valid pixels in it
+    qvalid = {}
+    h, w = valid.shape
+    ci, ri = int(round(cx / factor)), int(round(cy / factor))
+    qvalid["nw"] = valid[:ri, :ci].any()
+    qvalid["ne"] = valid[:ri, ci:].any()
+    qvalid["sw"] = valid[ri:, :ci].any()
+    qvalid["se"] = valid[ri:, ci:].any()
+    empty = [q for q, c in quads.items() if c == 0 and qvalid[q]]
+    return {"hull_fraction": round(min(1.0, hull / area) if area else 0.0, 4), "quadrants": quads,
+            "valid_area_px": area, "empty_quadrants": empty}
+
+
+def tile_agreement(T, gcps: GCPSet, min_points: int = 3) -> dict:
+    """Each tile's median residual ``T(ref) - mov`` (tiles with ≥ ``min_points`` GCPs).
+
+    Returns ``{"n_tiles", "max_px", "rms_px", "per_tile": {tile_id: [dx, dy]}, "worst_tile"}``.
+    """
+    res = T(gcps.ref_xy) - gcps.mov_xy if len(gcps) else np.zeros((0, 2))
+    per = {}
+    for t in np.unique(gcps.tile_id):
+        sel = gcps.tile_id == t
+        if sel.sum() >= min_points:
+            per[int(t)] = np.median(res[sel], axis=0)
+    if not per:
+        return {"n_tiles": 0, "max_px": None, "rms_px": None, "per_tile": {}, "worst_tile": None}
+    mags = {t: float(np.hypot(*v)) for t, v in per.items()}
+    worst = max(mags, key=mags.get)
+    return {"n_tiles": len(per), "max_px": mags[worst], "rms_px": float(np.sqrt(np.mean(np.square(list(mags.values()))))),
+            "per_tile": {str(t): [float(v[0]), float(v[1])] for t, v in per.items()}, "worst_tile": worst}
+
+
+def _n_params(T) -> float:
+    if T.kind == "tps":
+        dof = getattr(T, "effective_dof", float("nan"))
+        return 2.0 * dof if math.isfinite(dof) and dof > 0 else float(T.n_params)
+    return float(_NPARAMS.get(T.kind, getattr(T, "n_params", 2)))
+
+
+def _lattice(valid: np.ndarray, factor: float, n: int = 21) -> np.ndarray:
+    """Points of an n×n lattice over the valid overlap (work px)."""
+    h, w = valid.shape
+    xs = (np.linspace(0, w - 1, n) + 0.5) * factor - 0.5
+    ys = (np.linspace(0, h - 1, n) + 0.5) * factor - 0.5
+    gx, gy = np.meshgrid(xs, ys)
+    ci = np.clip(np.floor((gx + 0.5) / factor).astype(int), 0, w - 1)
+    ri = np.clip(np.floor((gy + 0.5) / factor).astype(int), 0, h - 1)
+    keep = valid[ri, ci]
+    pts = np.stack([gx[keep], gy[keep]], 1)
+    return pts if len(pts) else np.stack([gx.ravel(), gy.ravel()], 1)
+
+
+def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: int = 40, seed: int = 0,
+                 block_px: float | None = None) -> dict:
+    """Is the fitted correction different from doing nothing?
+
+    F test: ``F = ((RSS0 - RSS1) / p) / (RSS1 / (2N - p))`` with RSS0 = Σ w |mov - ref|² (identity),
+    RSS1 = Σ w |T(ref) - mov|², weights normalised to mean 1, p = the model's parameters (TPS: twice
+    its effective degrees of freedom). Bootstrap: spatial cells (``block_px``) resampled with
+    replacement, the model refitted, the correction field ``T(q) - q`` on a lattice over the valid
+    overlap recorded; its standard error per lattice point.
+
+    Returns ``{"f_stat", "p_value", "dof", "correction_rms_px", "correction_max_px", "correction_mean_px",
+    "se_rms_px", "z_max", "bootstrap", "sigma_point_px"}``.
+    """
+    from scipy import stats
+
+    n = len(gcps)
+    q = _lattice(valid, factor)
+    corr = T(q) - q
+    mag = np.hypot(corr[:, 0], corr[:, 1])
+    out = {"correction_rms_px": float(np.sqrt((mag ** 2).mean())), "correction_max_px": float(mag.max()),
+           "correction_mean_px": corr.mean(0).tolist(), "f_stat": None, "p_value": None, "dof": None,
+           "se_rms_px": None, "z_max": None, "bootstrap": 0, "sigma_point_px": None}
+    if n == 0:
+        return out
+    w = gcps.weights()
+    w = w / w.mean()
+    d = gcps.mov_xy - gcps.ref_xy
+    r = T(gcps.ref_xy) - gcps.mov_xy
+    rss0 = float((w * (d ** 2).sum(1)).sum())
+    rss1 = float((w * (r ** 2).sum(1)).sum())
+    p = _n_params(T)
+    dof2 = 2.0 * n - p
+    out["sigma_point_px"] = float(1.4826 * np.median(np.abs(r))) if n else None
+    if dof2 >= 1 and p > 0:
+        s2 = max(rss1 / dof2, 1e-12)
+        f = max(rss0 - rss1, 0.0) / p / s2
+        out.update(f_stat=float(f), p_value=float(stats.f.sf(f, p, dof2)), dof=[float(p), float(dof2)])
+    if bootstrap and n >= 3:
+        block_px = block_px or _block_size(gcps.ref_xy)
+        cells = _cells(gcps.ref_xy, block_px)
+        n_cells = int(cells.max()) + 1
+        members = [np.flatnonzero(cells == c) for c in range(n_cells)]
+        rng = np.random.default_rng(seed)
+        tps_opts = None
+        reps = int(bootstrap)
+        if T.kind == "tps":
+            tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 200}
+            reps = min(reps, 8)
+        fields = []
+        for _ in range(reps):
+            pick = rng.integers(0, n_cells, n_cells) if n_cells > 1 else None
+            idx = np.concatenate([members[c] for c in pick]) if pick is not None else rng.integers(0, n, n)
+            try:
+                t = _fit(T.kind, gcps.ref_xy[idx], gcps.mov_xy[idx], gcps.weights()[idx], tps_opts)
+            except (TooFewGCPsError, np.linalg.LinAlgError, ValueError):
+                continue
+            fields.append(t(q) - q)
+        if len(fields) >= 5 or (T.kind == "tps" and len(fields) >= 4):
+            f = np.stack(fields)  # (B, M, 2)
+            se = np.sqrt(f.var(axis=0, ddof=1).sum(axis=1))  # radial SE per lattice point
+            out["se_rms_px"] = float(np.sqrt((se ** 2).mean()))
+            out["z_max"] = float((mag / np.maximum(se, 1e-9)).max())
+            out["bootstrap"] = len(fields)
+    return out
+
+
+def systematic_floor(modalities: Sequence[str]) -> float:
+    """The smallest correction worth applying for a modality pair (work px): 0.1 for the same
+    modality, 0.35 between optical-family bands (optical, NIR, SWIR), 0.5 otherwise (SAR, thermal,
+    maps...). Same-grid real band pairs (truth: the identity) showed apparent offsets up to 0.31 px
+    between Landsat-8 red and NIR and 0.21 px RMS between Sentinel-2 B8A and B11 (docs/trust.md)."""
+    a, b = (tuple(modalities) + ("optical", "optical"))[:2]
+    if a == b:
+        return 0.1
+    if a in _OPTICAL_FAMILY and b in _OPTICAL_FAMILY:
+        return 0.35
+    return 0.5
+
+
+# --------------------------------------------------------------------------------------------------
+# image similarity
+# --------------------------------------------------------------------------------------------------
+
+
+def _gradients(img: np.ndarray):
+    import cv2
+
+    sm = cv2.GaussianBlur(img, (0, 0), 1.0)
+    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
+    return gx, gy
+
+
+def image_similarity(a: np.ndarray, b: np.ndarray, valid: np.ndarray, kind: str) -> float | None:
+    """Similarity of two (H, W) float images over ``valid`` pixels.
+
+    ``ncc``: normalised cross-correlation of intensities; ``gradient``: NCC of gradient magnitudes;
+    ``orientation``: ``Σ Re(g_a² conj(g_b²)) / Σ |g_a|² |g_b|²`` (1 = all edges parallel, 0 = unrelated,
+    insensitive to contrast inversion). Pixels next to invalid ones are left out of the gradients.
+    """
+    import cv2
+
+    valid = np.asarray(valid, bool)
+    if valid.sum() < 64:
+        return None
+    a = np.asarray(a, np.float32)
+    b = np.asarray(b, np.float32)
+    if kind == "ncc":
+        x, y = a[valid].astype(np.float64), b[valid].astype(np.float64)
+        x -= x.mean()
+        y -= y.mean()
+        den = math.sqrt((x * x).sum() * (y * y).sum())
+        return float((x * y).sum() / den) if den > 0 else None
+    inner = cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    if inner.sum() < 64:
+        return None
+    ma, mb = float(a[valid].mean()), float(b[valid].mean())
+    ax, ay = _gradients(np.where(valid, a, ma).astype(np.float32))
+    bx, by = _gradients(np.where(valid, b, mb).astype(np.float32))
+    if kind == "gradient":
+        return image_similarity(np.hypot(ax, ay), np.hypot(bx, by), inner, "ncc")
+    ga = (ax + 1j * ay)[inner].astype(np.complex128)
+    gb = (bx + 1j * by)[inner].astype(np.complex128)
+    den = float((np.abs(ga) ** 2 * np.abs(gb) ** 2).sum())
+    return float(np.real(ga ** 2 * np.conj(gb ** 2)).sum() / den) if den > 0 else None
+
+
+def similarity_kind(modalities: Sequence[str], requested: str = "auto") -> str:
+    if requested != "auto":
+        return requested
+    a, b = (tuple(modalities) + ("optical", "optical"))[:2]
+    return "ncc" if a == b else "orientation"
+
+
+def similarity_change(mov_img, mov_valid, mov_origin, ref_img, ref_valid, ref_origin, T,
+                      modalities=("optical", "optical"), kind: str = "auto") -> dict | None:
+    """Similarity of the reference tile with the moving image before (identity) and after ``T``.
+
+    mov_img/mov_valid: a moving window on the work grid whose pixel (0, 0) is work pixel
+    ``mov_origin`` (col, row); it should extend beyond the reference window by the correction.
+    ref_img/ref_valid: the reference window, origin ``ref_origin``. Both images are normalised with
+    their modality (:func:`ufm_coreg.modalities.normalize`). Returns ``{"kind", "before", "after",
+    "gain", "n_px", "mean_correction_px"}`` or None when too few pixels are valid both ways.
+    """
+    import cv2
+
+    from ..modalities import normalize
+
+    kind = similarity_kind(modalities, kind)
+    m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
+    mv = np.asarray(mov_valid, bool)
+    rv = np.asarray(ref_valid, bool)
+    mn = normalize(mov_img, m0, mv)
+    rn = normalize(ref_img, m1, rv)
+    h, w = rn.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float64) + ref_origin[0], np.arange(h, dtype=np.float64) + ref_origin[1])
+    p = np.stack([gx.ravel(), gy.ravel()], 1)
+    sims, valids = {}, {}
+    tp = T(p)
+    for name, xy in (("before", p), ("after", tp)):
+        mx = (xy[:, 0] - mov_origin[0]).reshape(h, w).astype(np.float32)
+        my = (xy[:, 1] - mov_origin[1]).reshape(h, w).astype(np.float32)
+        samp = cv2.remap(mn, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        sv = cv2.remap(mv.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=0) > 0.999
+        sims[name] = samp
+        valids[name] = sv
+    both = rv & valids["before"] & valids["after"]
+    before = image_similarity(sims["before"], rn, both, kind)
+    after = image_similarity(sims["after"], rn, both, kind)
+    if before is None or after is None:
+        return None
+    corr = np.hypot(*(tp - p).T)
+    return {"kind": kind, "before": before, "after": after, "gain": after - before, "n_px": int(both.sum()),
+            "mean_correction_px": float(corr.mean())}
+
+
+# --------------------------------------------------------------------------------------------------
+# per-GCP uncertainty
+# --------------------------------------------------------------------------------------------------
+
+
+def gcp_sigma(T, gcps: GCPSet) -> tuple[np.ndarray, float]:
+    """``(sigma_px (N,), variance_factor)``: per-axis positional uncertainty of every GCP.
+
+    A-priori variance ``v_i = max(sigma2_i, SIGMA2_FLOOR) / confidence_i`` (the inverse of the fit
+    weight); the variance factor ``f = Σ |r_i|² / v_i / (2N - p)`` of the fit residuals r rescales
+    it: ``sigma_i = sqrt(f · v_i)``. ``f`` ≈ 1 when the matcher's σ² is calibrated.
+    """
+    n = len(gcps)
+    if n == 0:
+        return np.zeros(0), float("nan")
+    v = np.maximum(gcps.sigma2, SIGMA2_FLOOR) / np.maximum(gcps.confidence, 1e-6)
+    r = T(gcps.ref_xy) - gcps.mov_xy
+    dof = max(2.0 * n - _n_params(T), 1.0)
+    f = float(((r ** 2).sum(1) / v).sum() / dof)
+    return np.sqrt(max(f, 1e-12) * v), f
+
+
+# --------------------------------------------------------------------------------------------------
+# the verdict
+# --------------------------------------------------------------------------------------------------
+
+
+def _summarise_similarity(items: Sequence[dict] | None) -> dict | None:
+    items = [s for s in (items or []) if s]
+    if not items:
+        return None
+    wts = np.array([s["n_px"] for s in items], float)
+    mean = lambda k: float(np.average([s[k] for s in items], weights=wts))  # noqa: E731
+    return {"kind": items[0]["kind"], "before": mean("before"), "after": mean("after"), "gain": mean("gain"),
+            "mean_correction_px": mean("mean_correction_px"), "n_tiles": len(items), "n_px": int(wts.sum()),
+            "per_tile": [{k: s[k] for k in ("tile_id", "before", "after", "gain") if k in s} for s in items]}
+
+
+def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.ndarray, factor: float = 1.0,
+           modalities: Sequence[str] = ("optical", "optical"), n_raw: int | None = None,
+           dedup: dict | None = None, similarity: Sequence[dict] | None = None,
+           prior_warnings: Sequence[str] = ()) -> Verdict:
+    """The verdict for the final (independent) GCPs and the fitted ``T``.
+
+    valid/factor: the valid overlap on a coarse grid (``factor`` work px per cell), for coverage and
+    the correction lattice. n_raw: matches the matcher returned (for the inlier ratio). dedup: the
+    :func:`independent_gcps` info. similarity: :func:`similarity_change` results (one per sampled
+    tile, or None). prior_warnings: warnings the pipeline already raised (kept in the verdict).
+    The verdict does not change ``T``: when ``already_aligned`` the caller applies the identity.
+    """
+    cfg = config or QualityConfig()
+    n = len(gcps)
+    n_raw = n if n_raw is None else int(n_raw)
+    refuse, warn, notes = [], list(prior_warnings), []
+    floor = cfg.min_correction_px if cfg.min_correction_px is not None else systematic_floor(modalities)
+    ev: dict[str, Any] = {"thresholds": {**cfg.to_dict(), "min_correction_px": floor}}
+
+    d = gcps.displacement()
+    ev["gcps"] = {"n_raw": n_raw, "n_independent": n, "duplicates_merged": (dedup or {}).get("n_in", n) - n,
+                  "inlier_ratio": round(n / n_raw, 4) if n_raw else None}
+    if n < cfg.min_independent_gcps:
+        refuse.append(f"only {n} independent GCPs (after merging {ev['gcps']['duplicates_merged']} duplicates), "
+                      f"fewer than the {cfg.min_independent_gcps} required")
+    elif n < cfg.warn_independent_gcps:
+        warn.append(f"only {n} independent GCPs: the fit rests on little evidence")
+    ratio = ev["gcps"]["inlier_ratio"]
+    if ratio is not None and n_raw >= 20:
+        if ratio < cfg.min_inlier_ratio:
+            refuse.append(f"only {ratio:.1%} of the {n_raw} matches survived filtering (minimum "
+                          f"{cfg.min_inlier_ratio:.0%}): most matches are wrong")
+        elif ratio < cfg.warn_inlier_ratio:
+            warn.append(f"only {ratio:.1%} of the {n_raw} matches survived filtering")
+
+    tps_opts = None
+    if T.kind == "tps":
+        tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 300}
+    cv = cross_validate(T.kind, gcps, tps_opts=tps_opts) if n >= 3 else None
+    if cv is not None:
+        cv = {k: v for k, v in cv.items() if k != "residuals"}
+        cv["identity_rmse_px"] = float(np.sqrt((d ** 2).sum(1).mean())) if n else None
+        ev["cross_validation"] = cv
+        if cv["rmse_px"] is None:
+            refuse.append(f"the {T.kind} model could not be cross-validated on {n} GCPs")
+        elif cv["rmse_px"] > cfg.max_cv_rmse_px:
+            refuse.append(f"held-out GCPs miss the {T.kind} fit by {cv['rmse_px']:.2f} px RMS "
+                          f"(maximum {cfg.max_cv_rmse_px:g} px): the GCPs do not agree on one correction")
+        elif cv["rmse_px"] > cfg.warn_cv_rmse_px:
+            warn.append(f"held-out GCPs miss the fit by {cv['rmse_px']:.2f} px RMS")
+
+    cov = coverage_evidence(gcps.ref_xy, valid, factor)
+    ev["coverage"] = cov
+    if n >= 3:
+        if T.kind != "shift" and cov["hull_fraction"] < cfg.min_hull_fraction:
+            refuse.append(f"the GCPs span {cov['hull_fraction']:.1%} of the overlap, too little for a {T.kind} "
+                          f"model (minimum {cfg.min_hull_fraction:.0%})")
+        elif cov["hull_fraction"] < cfg.warn_hull_fraction:
+            warn.append(f"the GCPs span only {cov['hull_fraction']:.0%} of the overlap: the correction elsewhere "
+                        "is extrapolated")
+        if T.kind != "shift" and cov["empty_quadrants"]:
+            warn.append(f"no GCP in the {', '.join(cov['empty_quadrants'])} quadrant(s) of the overlap")
+
+    ta = tile_agreement(T, gcps)
+    ev["tiles"] = ta
+    if ta["n_tiles"] >= 2 and ta["max_px"] is not None and ta["max_px"] > cfg.max_tile_disagreement_px:
+        warn.append(f"tile {ta['worst_tile']} disagrees with the fit by {ta['max_px']:.2f} px (median residual)")
+
+    sig = significance(T, gcps, valid, factor, cfg.bootstrap) if n else {}
+    ev["significance"] = sig
+    already = False
+    if cfg.do_no_harm and n >= cfg.min_independent_gcps and not refuse:
+        why = []
+        if sig.get("p_value") is not None and sig["p_value"] >= cfg.significance_alpha:
+            why.append(f"F test p = {sig['p_value']:.3g} ≥ {cfg.significance_alpha:g}")
+        if sig.get("z_max") is not None and sig["z_max"] < 3.0:
+            why.append(f"the correction stays within {sig['z_max']:.1f} standard errors of zero")
+        if sig.get("correction_rms_px") is not None and sig["correction_rms_px"] < floor:
+            why.append(f"its RMS over the overlap, {sig['correction_rms_px']:.3f} px, is below the "
+                       f"{floor:g} px systematic floor of this modality pair")
+        if why:
+            already = True
+            notes.append("already aligned: the fitted correction is not significantly different from zero ("
+                         + "; ".join(why) + "); the identity is applied")
+
+    sim = _summarise_similarity(similarity)
+    ev["similarity"] = sim
+    if sim is not None and not already and not refuse:
+        if sim["mean_correction_px"] >= cfg.similarity_min_shift_px and sim["gain"] < -cfg.similarity_tol:
+            refuse.append(f"the warp lowers the image similarity ({sim['kind']} {sim['before']:.3f} -> "
+                          f"{sim['after']:.3f}): it would misalign the images")
+        elif sim["after"] < cfg.min_similarity:
+            warn.append(f"the images are barely similar after the warp ({sim['kind']} {sim['after']:.3f})")
+
+    status = "refused" if refuse else ("aligned-with-warnings" if warn else "aligned")
+    if status == "aligned-with-warnings" and cfg.min_quality == "aligned":
+        refuse.append("warnings are not accepted (--strict): " + "; ".join(warn))
+        status = "refused"
+    return Verdict(status, refuse if status == "refused" else notes, warn, ev, already_aligned=already and not refuse,
+                   applied=("none" if status == "refused" else ("identity" if already else "fitted")))
+
+
+def refused_verdict(reason: str, evidence: dict | None = None, warnings: Sequence[str] = ()) -> Verdict:
+    """A ``refused`` verdict when no fit could be made (too few GCPs, no match)."""
+    return Verdict("refused", [reason], list(warnings), evidence or {}, False, "none")
+
+
+def suggest(verdict: Verdict, context: dict) -> list[str]:
+    """Next steps for a refused (or weak) run, from its evidence and ``context``.
+
+    context keys (all optional): ``tiles`` (the report's tile rows), ``max_shift`` (px),
+    ``global_shifts`` (per tile (dx, dy) of the matcher's coarse search), ``modality_sources``
+    ({side: "given"|"guessed"}), ``modalities``, ``matcher``, ``masks`` (bool), ``work_res``.
+    """
+    out = []
+    rows = [t for t in context.get("tiles", []) if not str(t.get("status", "")).startswith(("skipped", "not selected"))]
+    if rows:
+        no_match = [t for t in rows if not t.get("n_kept")]
+        if len(no_match) > 0.5 * len(rows):
+            out.append(f"matching failed in {len(no_match)} of {len(rows)} tiles (see the tile map): try another "
+                       "band (--moving-band / --reference-band) that looks more like the other image")
+    ms = context.get("max_shift")
+    gs = [np.hypot(*g) for g in context.get("global_shifts", []) if g is not None]
+    if ms and gs and max(gs) > 0.7 * ms:
+        out.append(f"the coarse search hit {max(gs):.1f} px of the {ms:g} px limit: give a larger --max-shift")
+    elif not ms and gs and max(gs) > 10:
+        out.append("large shifts were found: give --max-shift explicitly and check the georeferencing")
+    mods = tuple(context.get("modalities") or ())
+    if any(v == "guessed" for v in (context.get("modality_sources") or {}).values()):
+        out.append(f"the modalities were guessed ({' / '.join(mods)}): set --moving-modality and "
+                   "--reference-modality")
+    if len(mods) == 2 and mods[0] != mods[1]:
+        res = context.get("work_res")
+        out.append("cross-modal pairs match better at a coarser grid: try --work-resolution "
+                   + (f"{2 * res:g}" if res else "twice the pixel size") + (
+                       "; or --matcher ufm" if context.get("matcher") == "classical" else ""))
+    if not context.get("masks") and ("optical" in mods or "nir" in mods or "swir" in mods):
+        ev = verdict.evidence or {}
+        if ev.get("tiles", {}).get("max_px") or ev.get("coverage", {}).get("empty_quadrants"):
+            out.append("clouds or water may hold wrong GCPs: mask them (--moving-qa FILE, --cloud-screen, "
+                       "--moving-mask FILE)")
+    if not out:
+        out.append("check that the two rasters show the same area, and that they overlap")
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# tile map
+# --------------------------------------------------------------------------------------------------
+
+
+def tile_map(grid, tile_rows: Sequence[dict], agreement: dict | None = None) -> dict:
+    """A GeoJSON FeatureCollection (RFC 7946: WGS 84 lon/lat) with one polygon per tile.
+
+    Properties: ``id``, ``status``, ``success`` (the tile gave kept GCPs), ``n_matches``, ``n_kept``,
+    ``valid_fraction``, ``median_residual_px`` (from :func:`tile_agreement`, or None).
+    """
+    from pyproj import CRS, Transformer
+
+    tr = Transformer.from_crs(CRS.from_wkt(grid.crs_wkt), CRS.from_epsg(4326), always_xy=True)
+    per = (agreement or {}).get("per_tile", {})
+    feats = []
+    for t in tile_rows:
+        w = t["window"]
+        c0, r0, c1, r1 = w["col"], w["row"], w["col"] + w["width"], w["row"] + w["height"]
+        edge = np.linspace(0.0, 1.0, 5)[:-1]
+        ring = ([(c0 + (c1 - c0) * e, r0) for e in edge] + [(c1, r0 + (r1 - r0) * e) for e in edge]
+                + [(c1 - (c1 - c0) * e, r1) for e in edge] + [(c0, r1 - (r1 - r0) * e) for e in edge])
+        px = np.array(ring, float) - 0.5  # corners -> pixel-centre coordinates
+        XY = grid.to_map(px)
+        lon, lat = tr.transform(XY[:, 0], XY[:, 1])
+        coords = [[round(float(a), 9), round(float(b), 9)] for a, b in zip(lon, lat)]
+        coords.append(coords[0])
+        res = per.get(str(t["id"]))
+        feats.append({"type": "Feature", "id": int(t["id"]) + 1,
+                      "geometry": {"type": "Polygon", "coordinates": [coords]},
+                      "properties": {"id": int(t["id"]), "status": t.get("status"),
+                                     "success": bool(t.get("n_kept", 0)), "n_matches": int(t.get("n_matches", 0)),
+                                     "n_kept": int(t.get("n_kept", 0)),
+                                     "valid_fraction": t.get("valid_fraction", t.get("valid_fraction_estimate")),
+                                     "median_residual_px": None if res is None else float(np.hypot(*res))}})
+    return {"type": "FeatureCollection", "name": "tiles", "features": feats,
+            "ufm_note": "one polygon per tile of the work grid; success = the tile gave GCPs kept by the fit"}
+
+
+def write_tile_map(path, grid, tile_rows: Sequence[dict], agreement: dict | None = None) -> None:
+    """Write :func:`tile_map` as GeoJSON to ``path`` (the caller gives a temporary path)."""
+    doc = tile_map(grid, tile_rows, agreement)
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, allow_nan=False, separators=(",", ":"))
+        fh.write("\n")
