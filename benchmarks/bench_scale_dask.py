@@ -83,7 +83,10 @@ def main():
         g = np.linspace(0.05 * n, 0.95 * n, 9)
         q = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
         err = res.transform(q) - (q - np.asarray(args["shift"]))
-        out.update(status="aligned", wall_s=time.perf_counter() - t0, timings=res.report["timings"],
+        v = res.report.get("verdict")
+        reasons = v.get("reasons") if isinstance(v, dict) else None
+        out.update(status=res.status, verdict_reason=(reasons or [""])[0], wall_s=time.perf_counter() - t0,
+                   timings=res.report["timings"],
                    transform=res.transform.kind, n_gcps=len(res.gcps), rmse_px=res.report["accuracy"]["rmse_px"],
                    check_rmse_px=float(np.sqrt((err ** 2).sum(1).mean())), executor=res.report["matcher"]["executor"],
                    tiles=res.report["tiles"]["n_selected"], n_raw=res.report["gcps"]["n_raw"])
@@ -244,6 +247,9 @@ def main(argv=None):
             say(f"optical moving written in {time.perf_counter() - t:.0f} s")
             pairs.append(("optical->optical", mov, {"moving_modality": "optical", "reference_modality": "optical"}))
         base = {"matcher": "classical", "format": "GTiff", "resampling": "cubic", "overwrite": True}
+        if _accepts("force"):  # write even when the verdict refuses: the timing covers the whole pipeline
+            base["force"] = True
+        log["options"] = base
 
         for name, mov, mods in pairs:
             out = root / "aligned.tif"
@@ -259,7 +265,7 @@ def main(argv=None):
                 r.update(pair=name, run=label)
                 log["runs"].append(r)
                 say(f"{name}: {label}: {r['status']} in {r['wall_s']:.1f} s, peak {r['peak_rss_mb']:.0f} MB"
-                    + (f" ({r.get('error')})" if r["status"] != "aligned" else ""))
+                    + (f" ({r.get('error') or r.get('verdict_reason')})" if r["status"] != "aligned" else ""))
             out.unlink(missing_ok=True)
 
         sweep = []
@@ -291,6 +297,17 @@ def main(argv=None):
     return log
 
 
+def _accepts(key: str) -> bool:
+    from ufm_coreg.config import CoregConfig
+    from ufm_coreg.errors import ConfigError
+
+    try:
+        CoregConfig.from_dict({key: True})
+    except ConfigError:
+        return False
+    return True
+
+
 def _uptime() -> str:
     try:
         return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
@@ -303,21 +320,28 @@ def _print(log: dict) -> None:
     print(f"\nscene {n}² px ({n * n / 1e6:.0f} Mpx), known shift {log['shift']} px, matcher: classical "
           "(no trained UFM weights exist yet)")
     print(f"machine at start: {log['uptime_start']}")
-    print(f"{'pair':<17} {'run':<31} {'status':<8} {'wall s':>7} {'match s':>8} {'write s':>8} {'start s':>8} "
-          f"{'peak RSS MB':>12} {'procs':>5} {'GCPs':>6} {'model':>7} {'check px':>9} {'load':>10}")
+    print(f"options: {log.get('options')}")
+    print(f"{'pair':<17} {'run':<31} {'status':<22} {'wall s':>7} {'plan s':>7} {'match s':>8} {'fit s':>6} "
+          f"{'write s':>8} {'start s':>8} {'peak RSS MB':>12} {'procs':>5} {'GCPs':>6} {'model':>7} {'check px':>9} "
+          f"{'load':>10}")
     for r in log["runs"]:
         t = r.get("timings", {})
-        print(f"{r['pair']:<17} {r['run']:<31} {r['status']:<8} {r['wall_s']:>7.1f} {t.get('match', 0):>8.1f} "
+        plan = t.get("open", 0) + t.get("plan", 0) + t.get("prepare", 0)
+        fit = t.get("fit", 0) + t.get("verdict", 0)
+        print(f"{r['pair']:<17} {r['run']:<31} {r['status']:<22} {r['wall_s']:>7.1f} {plan:>7.1f} "
+              f"{t.get('match', 0):>8.1f} {fit:>6.1f} "
               f"{t.get('write', 0):>8.1f} {r.get('cluster_start_s', 0):>8.1f} {r['peak_rss_mb']:>12.0f} "
               f"{r['processes']:>5} {r.get('n_gcps', 0):>6} {r.get('transform', '-'):>7} "
               f"{r.get('check_rmse_px', float('nan')):>9.3f} {r['load_before']:>4.1f}-{r['load_after']:<4.1f}")
         if r["status"] == "failed":
             print(f"{'':<17} -> {r['error']}")
+        elif r.get("verdict_reason") and r["status"] != "aligned":
+            print(f"{'':<17} -> verdict: {r['verdict_reason']}")
     for pair in dict.fromkeys(r["pair"] for r in log["runs"]):
         rows = [r for r in log["runs"] if r["pair"] == pair]
         warp = next(r for r in rows if r["run"].startswith("rasterio"))
         for r in rows:
-            if r["status"] == "aligned":
+            if "timings" in r:
                 t = r["timings"]
                 budget = 3 * warp["wall_s"] + t.get("match", 0)
                 print(f"{pair}, {r['run']}: {r['wall_s']:.1f} s vs 3 × warp + matching = {budget:.1f} s "
@@ -326,7 +350,7 @@ def _print(log: dict) -> None:
     if log.get("sweep"):
         print(f"\npeak RSS of the in-process run vs scene size ({log['sweep'][0]['pair']} crops):")
         for r in log["sweep"]:
-            print(f"  {r['size']:>6}²  {r['status']:<8} wall {r['wall_s']:6.1f} s  peak RSS {r['peak_rss_mb']:6.0f} MB  "
+            print(f"  {r['size']:>6}²  {r['status']:<22} wall {r['wall_s']:6.1f} s  peak RSS {r['peak_rss_mb']:6.0f} MB  "
                   f"check {r.get('check_rmse_px', float('nan')):.3f} px  load {r['load_before']:.1f}")
     print(f"machine at end: {log.get('uptime_end')}")
 

@@ -31,10 +31,15 @@ __all__ = ["coregister", "apply_solution", "CoregResult", "resolve_matcher", "re
 class CoregResult:
     """What a run returns.
 
-    status: ``"aligned"``; transform: the fitted ``T`` (reference work px -> moving work px);
+    status: the verdict, ``"aligned"``, ``"aligned-with-warnings"`` or ``"refused"`` (a refused run
+    raises :class:`~ufm_coreg.errors.RefusedError` or ``TooFewGCPsError`` carrying this result as
+    ``.result``, unless forced); transform: the fitted ``T`` (reference work px -> moving work px;
+    None when nothing could be fitted); applied_transform: the ``T`` the output was written with
+    (the identity when the verdict says "already aligned"; None when nothing was applied);
     gcps: the GCPs kept after every filter (work-grid pixels); report: the report dict (also written
-    as JSON when a report path applies); outputs: kind -> path of every file written
-    (``raster``, ``report``, ``points``, ``gcps``, ``gcp_csv``, ``vrt``).
+    as JSON when a report path applies; ``report["verdict"]`` = ``{"status", "reasons", "warnings",
+    "already_aligned", "applied", "suggestions", "evidence"}``); outputs: kind -> path of every file
+    written (``raster``, ``report``, ``points``, ``gcps``, ``gcp_csv``, ``vrt``, ``tile_map``).
     """
 
     status: str
@@ -42,6 +47,11 @@ class CoregResult:
     gcps: Any
     report: dict
     outputs: dict = field(default_factory=dict)
+    applied_transform: Any = None
+
+    @property
+    def verdict(self) -> dict:
+        return self.report.get("verdict") or {}
 
     @property
     def output(self) -> str | None:
@@ -52,7 +62,9 @@ class CoregResult:
         return self.outputs.get("report")
 
     def summary(self) -> dict:
-        """The ``--json`` summary: status, output, report, transform, n_gcps, rmse_px, shift_px, verdict."""
+        """The ``--json`` summary: status, output, report, transform, n_gcps, rmse_px, shift_px, verdict,
+        applied (``fitted`` | ``identity`` | ``none``: what the output received; ``transform`` and
+        ``shift_px`` describe the fit)."""
         acc = self.report.get("accuracy", {})
         return {
             "status": self.status,
@@ -63,6 +75,7 @@ class CoregResult:
             "rmse_px": acc.get("rmse_px"),
             "shift_px": acc.get("mean_shift_px"),
             "verdict": self.report.get("verdict"),
+            "applied": (self.report.get("verdict") or {}).get("applied"),
         }
 
 
@@ -136,8 +149,9 @@ def _plan_outputs(cfg, output, inputs: list[str]) -> dict:
     report = o.report
     if report == "auto":
         report = None if output is None else str(Path(output).with_suffix("")) + ".report.json"
+    tile_map = o.tile_map if o.tile_map not in (None, "auto") else None
     for kind, value in (("report", report), ("points", o.points), ("gcps", o.gcps), ("gcp_csv", o.gcp_csv),
-                        ("vrt", o.vrt)):
+                        ("vrt", o.vrt), ("tile_map", tile_map)):
         if value:
             targets[kind] = check_output_path(value, inputs, o.overwrite, f"{kind} output")
     if "gcps" in targets and targets["gcps"].suffix.lower() not in (".gpkg", ".geojson", ".json"):
@@ -258,7 +272,9 @@ def _gcp_export_arrays(gcps, T, grid, mov_info):
     mov_pixel = map_to_pixel(mov_info.transform, mov_map)
     map_xy = grid.to_map(gcps.ref_xy)
     res = T(gcps.ref_xy) - gcps.mov_xy
-    fields = {"confidence": gcps.confidence, "sigma2": gcps.sigma2, "tile_id": gcps.tile_id,
+    from .trust import gcp_fields
+
+    fields = {"confidence": gcps.confidence, "sigma2": gcps.sigma2, **gcp_fields(T, gcps), "tile_id": gcps.tile_id,
               "residual_px": np.hypot(res[:, 0], res[:, 1])}
     return mov_pixel, map_xy, res, fields
 
@@ -317,14 +333,17 @@ def coregister(moving, reference, output=None, config=None, progress=None, execu
     timer = _Timer()
     from .execute.tasks import close_cached_readers
 
-    with gdal_env(cfg.input.gdal_cache_mb):
+    import tempfile
+
+    # scratch: the work-grid mask rasters (ufm_coreg.geo.masks), removed when the run ends
+    with gdal_env(cfg.input.gdal_cache_mb), tempfile.TemporaryDirectory(prefix="ufm-coreg-") as scratch:
         try:
-            return _coregister(moving, reference, output, cfg, reporter, executor, timer)
+            return _coregister(moving, reference, output, cfg, reporter, executor, timer, scratch)
         finally:
             close_cached_readers()  # the rasters this process opened for reading windows
 
 
-def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> CoregResult:
+def _coregister(moving, reference, output, cfg, reporter, executor, timer, scratch=None) -> CoregResult:
     from .execute import make_executor
     from .execute.tasks import MatcherSpec, TileTask, read_tile_pair
     from .geo.filtering import filter_gcps
@@ -417,9 +436,18 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
     reporter.info(f"matcher: {mname} ({mreason})")
     timer.lap("prepare")
 
+    # masks (mask files, QA bands, cloud screen) on the work grid; masked pixels never give GCPs
+    from . import trust
+
+    masks = trust.prepare_masks(cfg.masks, grid, {"moving": (mov.path, mov_bands.bands, mod_m),
+                                                   "reference": (ref.path, ref_bands.bands, mod_r)}, scratch)
+    mask_paths = (masks.path("moving"), masks.path("reference")) if masks else (None, None)
+    min_valid_of = trust.task_min_valid(masks, selected, tcfg.min_valid)
+    timer.lap("masks")
+
     # 4. match tiles through the executor ---------------------------------------------------------
     tasks = [TileTask(t, (mov.path, mov_bands.bands), (ref.path, ref_bands.bands), grid, (mod_m, mod_r), spec,
-                      tcfg.min_valid, "bilinear", cfg.input.gdal_cache_mb) for t in selected]
+                      min_valid_of[t.id], "bilinear", cfg.input.gdal_cache_mb, mask_paths) for t in selected]
     if executor is not None:
         try:  # a bare dask.distributed.Client becomes a DaskExecutor (ufm_coreg.execute.dask)
             from .execute.dask import coerce_executor
@@ -459,24 +487,94 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
                 f"the {mname} matcher failed on every tile ({failed[0].status}); try another --matcher"
             )
 
-    # 5. GCPs, filtering, fit -----------------------------------------------------------------------
+    # 5. GCPs, masks, filtering, de-duplication, fit --------------------------------------------------
+    from .geo.quality import independent_gcps
+    from .geo.transforms import ShiftTransform
+
     reporter.progress(0.76, "filtering GCPs and fitting the transform")
     by_id = {t.id: t for t in selected}
     sets = [GCPSet.from_match(r.match_result(), (by_id[r.tile_id].col, by_id[r.tile_id].row), r.tile_id)
             for r in results.values() if r.n_matches]
     raw = GCPSet.concat(sets)
     n_raw = len(raw)
-    if n_raw == 0:
-        raise TooFewGCPsError(
-            f"the {mname} matcher found no match in {len(results)} tiles; the images may not share content "
-            "(wrong files, clouds, very different sensors): try another --matcher or set the modalities"
-        )
-    kept, filt = filter_gcps(raw, cfg.filter)
-    stages = list(filt.get("stages", [])) if isinstance(filt, dict) else []
-    kept, cap = _cap_gcps(kept, fit_cfg.max_points, grid)
-    if cap:
-        stages.append(cap)
-    T, fit_rep = _fit(kept, fit_cfg, warnings)
+    qcfg = cfg.quality
+    context = {"max_shift": dict(spec.options).get("max_shift"), "modalities": [mod_m, mod_r],
+               "modality_sources": {"moving": src_m, "reference": src_r}, "matcher": mname,
+               "masks": bool(masks and masks.any()), "work_res": grid.res,
+               "global_shifts": [r.extras.get("global_shift") for r in results.values()
+                                 if isinstance(r.extras.get("global_shift"), list)]}
+
+    def tile_rows_for(final_set):
+        kept_per_tile = {}
+        for tid in final_set.tile_id.tolist():
+            kept_per_tile[tid] = kept_per_tile.get(tid, 0) + 1
+        rows = []
+        for t in tiles:
+            status, est = statuses[t.id]
+            r = results.get(t.id)
+            row = {"id": t.id, "window": t.to_dict(), "valid_fraction_estimate": round(est, 4)}
+            if r is not None:
+                row.update(status=r.status, valid_fraction=round(r.valid_fraction, 4), n_matches=r.n_matches,
+                           n_kept=kept_per_tile.get(t.id, 0), seconds=round(r.seconds_read + r.seconds_match, 4))
+            else:
+                row.update(status=status, n_matches=0, n_kept=0)
+            rows.append(row)
+        return rows
+
+    def build_report(verdict, T_fit, applied, final_set, n_after, fit_rep, accuracy, stages, rows):
+        solution = Solution(grid, applied.to_dict(), mov_grid, ref_grid).to_dict() if applied is not None else None
+        return {
+            "format": REPORT_FORMAT,
+            "version": REPORT_VERSION,
+            "status": verdict.status,
+            "inputs": {"moving": {**mov.summary(), "bands": list(mov_bands.bands)},
+                       "reference": {**ref.summary(), "bands": list(ref_bands.bands)}},
+            "modalities": {"moving": {"modality": mod_m, "source": src_m, "reason": why_m},
+                           "reference": {"modality": mod_r, "source": src_r, "reason": why_r}},
+            "work_grid": {**grid.to_dict(), **{k: v for k, v in grid_info.items()}, "crs": _crs_str(grid.crs_wkt)},
+            "matcher": {"name": mname, "reason": mreason, "weights": mcfg.weights, "device": mcfg.device,
+                        "options": dict(spec.options), "executor": getattr(ex, "name", type(ex).__name__)},
+            "masks": masks.report if masks else None,
+            "tiles": {"n_total": len(tiles), "n_selected": len(selected),
+                      "n_matched": sum(1 for r in results.values() if r.n_matches),
+                      "tile_size": tcfg.tile_size, "tile_overlap": tcfg.tile_overlap, "items": rows},
+            "gcps": {"n_raw": n_raw, "n_after_filters": n_after, "n_final": len(final_set), "stages": stages},
+            "fit": fit_rep,
+            "accuracy": accuracy,
+            "timings": {},
+            "outputs": {},
+            "verdict": verdict.to_dict(),
+            "config": cfg.to_dict() if isinstance(mcfg.matcher, str) else None,
+            "solution": solution,
+        }
+
+    stages: list = []
+    kept = raw
+    try:
+        if n_raw == 0:
+            raise TooFewGCPsError(
+                f"the {mname} matcher found no match in {len(results)} tiles; the images may not share content "
+                "(wrong files, clouds, very different sensors): try another --matcher or set the modalities"
+            )
+        unmasked, mstage = trust.drop_masked(raw, masks)
+        kept, filt = filter_gcps(unmasked, cfg.filter)
+        stages = ([mstage] if mstage else []) + (list(filt.get("stages", [])) if isinstance(filt, dict) else [])
+        kept, dedup = independent_gcps(kept, qcfg.duplicate_radius_px)
+        stages.append(dedup)
+        kept, cap = _cap_gcps(kept, fit_cfg.max_points, grid)
+        if cap:
+            stages.append(cap)
+        T, fit_rep = _fit(kept, fit_cfg, warnings)
+    except TooFewGCPsError as exc:
+        # refused before any fit: the evidence (tile map, counts) still goes to an explicit report
+        rows = tile_rows_for(GCPSet.empty())
+        verdict = trust.refused(str(exc), warnings, {**context, "tiles": rows},
+                                {"gcps": {"n_raw": n_raw, "n_independent": len(kept) if stages else 0}})
+        report = build_report(verdict, None, None, GCPSet.empty(), len(kept) if stages else 0, {}, {}, stages, rows)
+        written = trust.write_evidence(cfg, targets, report, grid, rows, None, timer)
+        err = TooFewGCPsError(trust.refusal_message(verdict))
+        err.result = CoregResult("refused", None, GCPSet.empty(), report, written)
+        raise err from exc
     final, rej_info = _reject(T, kept, fit_cfg.reject_k)
     if 0 < len(final) < len(kept):
         # refit the chosen kind on the survivors (the model choice stands: no second cross-validation)
@@ -497,46 +595,40 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
         warn(f"the residual RMSE is {accuracy['rmse_px']:.2f} px: the fit may be poor; check the GCP export")
     log.info("fitted %s on %d GCPs: RMSE %.3f px", T.kind, len(final), accuracy["rmse_px"] or float("nan"))
 
-    # 6. report dict --------------------------------------------------------------------------------
-    kept_per_tile = {}
-    for tid in final.tile_id.tolist():
-        kept_per_tile[tid] = kept_per_tile.get(tid, 0) + 1
-    tile_rows = []
-    for t in tiles:
-        status, est = statuses[t.id]
-        r = results.get(t.id)
-        row = {"id": t.id, "window": t.to_dict(), "valid_fraction_estimate": round(est, 4)}
-        if r is not None:
-            row.update(status=r.status, valid_fraction=round(r.valid_fraction, 4), n_matches=r.n_matches,
-                       n_kept=kept_per_tile.get(t.id, 0), seconds=round(r.seconds_read + r.seconds_match, 4))
-        else:
-            row.update(status=status, n_matches=0, n_kept=0)
-        tile_rows.append(row)
-    out_grid = ref_grid
-    solution = Solution(grid, T.to_dict(), mov_grid, out_grid)
-    report = {
-        "format": REPORT_FORMAT,
-        "version": REPORT_VERSION,
-        "status": "aligned",
-        "inputs": {"moving": {**mov.summary(), "bands": list(mov_bands.bands)},
-                   "reference": {**ref.summary(), "bands": list(ref_bands.bands)}},
-        "modalities": {"moving": {"modality": mod_m, "source": src_m, "reason": why_m},
-                       "reference": {"modality": mod_r, "source": src_r, "reason": why_r}},
-        "work_grid": {**grid.to_dict(), **{k: v for k, v in grid_info.items()}, "crs": _crs_str(grid.crs_wkt)},
-        "matcher": {"name": mname, "reason": mreason, "weights": mcfg.weights, "device": mcfg.device,
-                    "options": dict(spec.options), "executor": getattr(ex, "name", type(ex).__name__)},
-        "tiles": {"n_total": len(tiles), "n_selected": len(selected),
-                  "n_matched": sum(1 for r in results.values() if r.n_matches),
-                  "tile_size": tcfg.tile_size, "tile_overlap": tcfg.tile_overlap, "items": tile_rows},
-        "gcps": {"n_raw": n_raw, "n_after_filters": len(kept), "n_final": len(final), "stages": stages},
-        "fit": fit_rep,
-        "accuracy": accuracy,
-        "timings": {},
-        "outputs": {},
-        "verdict": {"status": "aligned", "warnings": warnings},
-        "config": cfg.to_dict() if isinstance(mcfg.matcher, str) else None,
-        "solution": solution.to_dict(),
-    }
+    # 6. verdict (ufm_coreg.geo.quality) and report ------------------------------------------------------
+    reporter.progress(0.78, "checking the evidence")
+    sims = trust.similarity_samples(tasks, final, T, grid, (mod_m, mod_r), qcfg.similarity_tiles, qcfg.similarity)
+    rows = tile_rows_for(final)
+    prior = list(warnings)
+    verdict = trust.judge(final, T, qcfg, coverage, (mod_m, mod_r), n_raw, dedup, sims, prior,
+                          {**context, "tiles": rows})
+    for w in verdict.warnings[len(prior):]:
+        log.warning(w)
+        reporter.warning(w)
+    refused = verdict.status == "refused"
+    if refused and qcfg.force:
+        applied = T
+        verdict.applied = "fitted"
+        verdict.evidence["forced"] = True
+        warn_msg = "forced: the output is written although the verdict is refused (--force)"
+        verdict.warnings.append(warn_msg)
+        reporter.warning(warn_msg)
+    elif verdict.already_aligned:
+        applied = ShiftTransform(np.zeros(2))
+        reporter.info(verdict.reasons[0])
+    else:
+        applied = None if refused else T
+    fit_rep = {**fit_rep, "applied": verdict.applied}
+    report = build_report(verdict, T, applied, final, len(kept), fit_rep, accuracy, stages, rows)
+    timer.lap("verdict")
+    if refused and not qcfg.force:
+        written = trust.write_evidence(cfg, targets, report, grid, rows, verdict.evidence.get("tiles"), timer)
+        from .errors import RefusedError
+
+        few = bool(verdict.reasons) and verdict.reasons[0].startswith("only ") and "independent GCPs" in verdict.reasons[0]
+        exc = (TooFewGCPsError if few else RefusedError)(trust.refusal_message(verdict))
+        exc.result = CoregResult("refused", T, final, report, written)
+        raise exc
 
     # 7. outputs (atomic) -------------------------------------------------------------------------------
     written: dict[str, str] = {}
@@ -545,12 +637,12 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
         if "raster" in targets:
             o = cfg.output
             if o.no_resample:
-                corrected = corrected_geotransform(mov_grid, grid, T)
+                corrected = corrected_geotransform(mov_grid, grid, applied)
                 summary = write_no_resample(mov.path, corrected, targets["raster"], outs, o.format,
                                             dict(o.creation_options), o.block_size, write_stage)
             else:
-                summary = write_aligned(mov.path, out_grid, grid, T, targets["raster"], outs, o.resampling, o.format,
-                                        dict(o.creation_options), o.block_size, write_stage)
+                summary = write_aligned(mov.path, ref_grid, grid, applied, targets["raster"], outs, o.resampling,
+                                        o.format, dict(o.creation_options), o.block_size, write_stage)
             written["raster"] = str(targets["raster"])
             report["outputs"]["raster"] = summary
         timer.lap("write")
@@ -560,6 +652,9 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
         for k in ("points", "gcps", "gcp_csv", "vrt"):
             if k in written:
                 report["outputs"][k] = written[k]
+        if "report" in targets or "tile_map" in targets:
+            trust.stage_tile_map(cfg, targets, outs, report, grid, rows, verdict.evidence.get("tiles"),
+                                 verdict.status != "aligned", written)
         timer.lap("exports")
         report["timings"] = timer.done()
         if "report" in targets:
@@ -570,7 +665,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer) -> Co
         outs.commit()
     _check_inputs_untouched(mov, ref)
     reporter.progress(1.0, "done")
-    return CoregResult("aligned", T, final, report, written)
+    return CoregResult(verdict.status, T, final, report, written, applied_transform=applied)
 
 
 class _write_errors:

@@ -78,7 +78,8 @@ class BatchResult:
 
     @property
     def failed(self) -> list[BatchItem]:
-        return [i for i in self.items if i.status == "failed"]
+        """Rows that were not aligned (``failed``, or a forced ``refused`` whose output was written)."""
+        return [i for i in self.items if not _ok(i.status)]
 
     @property
     def exit_code(self) -> int:
@@ -92,6 +93,10 @@ class BatchResult:
 # --------------------------------------------------------------------------------------------------
 # summary files
 # --------------------------------------------------------------------------------------------------
+
+
+def _ok(status: str) -> bool:
+    return status == "reference" or status.startswith("aligned")
 
 
 def _fmt(v, nd=3) -> str:
@@ -118,8 +123,8 @@ def _md_cell(v) -> str:
 
 
 def _markdown(items: Sequence[BatchItem], reference: str) -> str:
-    n_ok = sum(i.status == "aligned" for i in items)
-    n_bad = sum(i.status == "failed" for i in items)
+    n_ok = sum(i.status.startswith("aligned") for i in items)
+    n_bad = sum(not _ok(i.status) for i in items)
     lines = [f"# ufm-coreg batch onto `{reference}`", "",
              f"{n_ok} aligned, {n_bad} failed, {len(items)} rows.", "",
              "| file | status | verdict | transform | GCPs | RMSE px | shift px (x, y) | seconds |",
@@ -264,8 +269,10 @@ def coregister_many(movings: Sequence, reference=None, *, time_series: bool = Fa
             except UfmError as exc:
                 if exc.exit_code == 130:
                     raise
-                items.append(BatchItem(m, "failed", seconds=time.perf_counter() - t0, error=_first_line(exc),
-                                       exit_code=exc.exit_code))
+                refused = getattr(exc, "result", None)  # a refused run carries its result and verdict
+                items.append(BatchItem(m, "failed", _verdict_text(getattr(refused, "status", None)),
+                                       seconds=time.perf_counter() - t0, error=_first_line(exc),
+                                       exit_code=exc.exit_code, result=refused))
             except Exception as exc:  # a bug on one raster must not sink the batch; the row says what
                 log.debug("unexpected error on %s", m, exc_info=True)
                 items.append(BatchItem(m, "failed", seconds=time.perf_counter() - t0,
@@ -277,7 +284,7 @@ def coregister_many(movings: Sequence, reference=None, *, time_series: bool = Fa
                                        s.get("shift_px"), time.perf_counter() - t0, s.get("output"), s.get("report"),
                                        result=res))
             it = items[-1]
-            if it.status == "failed":
+            if not _ok(it.status):
                 reporter.warning(f"{m}: {it.error}")
                 log.warning("batch: %s failed: %s", m, it.error)
             if csv_path:
@@ -285,5 +292,5 @@ def coregister_many(movings: Sequence, reference=None, *, time_series: bool = Fa
     finally:
         if own:
             ex.close()
-    reporter.progress(1.0, f"{sum(i.status == 'aligned' for i in items)} of {len(movings)} rasters aligned")
+    reporter.progress(1.0, f"{sum(i.status.startswith('aligned') for i in items)} of {len(movings)} rasters aligned")
     return result

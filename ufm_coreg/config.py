@@ -297,7 +297,7 @@ class CoregConfig:
     def __post_init__(self):
         for name in ("filter", "masks", "quality"):
             if getattr(self, name) is None:
-                object.__setattr__(self, name, _LAZY[name]())
+                object.__setattr__(self, name, _LAZY[name]()())
 
     # -- the one merge point -------------------------------------------------------------------
     def replace(self, overrides: Mapping[str, Any] | None = None, **kw) -> "CoregConfig":

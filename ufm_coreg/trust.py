@@ -9,7 +9,8 @@
   :func:`refusal_message`, the one-line error of a refused run.
 - :func:`gcp_fields`: per-GCP uncertainty and weight for the exports.
 
-Nothing here writes outputs; the API does, atomically.
+:func:`stage_tile_map` and :func:`write_evidence` write through the API's atomic outputs (a
+refused run keeps only an explicitly requested report and its tile map).
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 __all__ = ["prepare_masks", "task_min_valid", "drop_masked", "similarity_samples", "judge", "refused",
-           "refusal_message", "gcp_fields", "tile_map_path"]
+           "refusal_message", "gcp_fields", "tile_map_path", "stage_tile_map", "write_evidence"]
 
 
 def prepare_masks(mask_cfg, grid, sides: dict, scratch):
@@ -169,3 +170,51 @@ def tile_map_path(output_cfg, report_path):
     name = Path(report_path).name
     stem = name[: -len(".report.json")] if name.endswith(".report.json") else Path(name).stem
     return Path(report_path).with_name(stem + ".tiles.geojson")
+
+
+def stage_tile_map(cfg, targets, outs, report, grid, rows, agreement, wanted: bool, written: dict) -> None:
+    """Write the per-tile GeoJSON map into ``outs``: to an explicit ``tile_map`` path always, next to
+    the report (``tile_map="auto"``) when ``wanted`` (the verdict is not a plain ``aligned``)."""
+    from .errors import UfmError
+    from .geo.quality import write_tile_map
+    from .geo.warp import check_output_path
+
+    if "tile_map" in targets:
+        target = targets["tile_map"]
+    elif wanted and "report" in targets:
+        target = tile_map_path(cfg.output, targets["report"])
+        if target is None:
+            return
+        try:
+            target = check_output_path(target, [], cfg.output.overwrite, "tile map")
+        except UfmError as exc:
+            log.warning("tile map not written: %s", exc)
+            return
+    else:
+        return
+    write_tile_map(outs.temp_for(target), grid, rows, agreement)
+    written["tile_map"] = str(target)
+    report["outputs"]["tile_map"] = str(target)
+
+
+def write_evidence(cfg, targets, report, grid, rows, agreement, timer) -> dict:
+    """A refused run writes no raster and no GCP export: only a report the user asked for by name
+    (``--report PATH``, not the automatic one) and the tile map next to it (or at ``--tile-map``)."""
+    from .api import _write_errors
+    from .geo.report import write_json
+    from .geo.warp import AtomicOutputs
+
+    written: dict[str, str] = {}
+    explicit = cfg.output.report not in (None, "auto")
+    keep = {k: v for k, v in targets.items() if (k == "report" and explicit) or k == "tile_map"}
+    if not keep:
+        return written
+    with AtomicOutputs() as outs, _write_errors():
+        stage_tile_map(cfg, keep, outs, report, grid, rows, agreement, True, written)
+        report["timings"] = timer.done()
+        if "report" in keep:
+            written["report"] = str(keep["report"])
+            report["outputs"]["report"] = written["report"]
+            write_json(outs.temp_for(keep["report"]), report)
+        outs.commit()
+    return written

@@ -3,11 +3,15 @@
 The moving GeoTIFF keeps the reference's georeferencing but its content is warped: moving pixel q
 shows source pixel S(q) (``cv2.remap`` with Lanczos: OpenCV's cubic kernel (a = -0.75) shifts
 high frequencies by up to ~0.06 px at quarter-pixel offsets, which would bias the truth itself).
-The true transform is T = S⁻¹ and the error at an independent check point q is S(T̂(q)) - q.
+Pixels whose Lanczos support (±3 px) leaves the source are nodata: they would blend in the zero
+border. The true transform is T = S⁻¹ and the error at an independent check point q is S(T̂(q)) - q.
 
-Different bands of one product are not perfectly co-registered (Sentinel-2 B05/B8A differ by an
-affine of up to ~0.3 px here); for cross-band cases the truth is S⁻¹ ∘ T₀, with T₀ the engine's own
-estimate on the unwarped pair, so the test measures how well the *added* warp is recovered.
+Different bands of one product are not perfectly co-registered, and not by one fixed warp: on
+Landsat-8 B4/B5 the GCP residual of the unwarped pair is ~0.3 px RMSE whatever the model (same band:
+~0.02 px) and a shift, an affine and a poly2 fitted to it differ by ~0.1 px. For cross-band cases
+the truth is therefore S⁻¹ ∘ T₀ with T₀ the engine's estimate on the unwarped pair *with the
+transform kind the engine chose for the warped pair*: the test measures how well the added warp
+is recovered, not which of two near-equal models a borderline cross-validation picked.
 
 Everything runs through ``coregister()`` with the classical matcher on GeoTIFFs in tmp_path.
 """
@@ -74,7 +78,8 @@ def make_moving(data, profile, kind, path):
     s = S(np.stack([gx, gy], -1))
     m = cv2.remap(data.astype(np.float32), s[..., 0].astype(np.float32), s[..., 1].astype(np.float32),
                   cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    inside = (s[..., 0] >= 0) & (s[..., 1] >= 0) & (s[..., 0] <= w - 1) & (s[..., 1] <= h - 1)
+    # Lanczos-4 reads ±3 px around S(q): closer to the edge the zero border would leak in
+    inside = (s[..., 0] >= 3) & (s[..., 1] >= 3) & (s[..., 0] <= w - 4) & (s[..., 1] <= h - 4)
     m = np.clip(np.rint(m), 1, np.iinfo(data.dtype).max).astype(data.dtype)
     m[~inside] = 0
     write_band(path, m, profile, nodata=0)
@@ -112,6 +117,19 @@ def test_optical_to_optical_recovers_the_synthetic_warp(optical_crop, kind):
         np.testing.assert_allclose(res.transform(np.array([[0.0, 0.0]]))[0], [-2.37, 1.61], atol=0.1)
 
 
+class SameModelTruth:
+    """T₀ of the unwarped cross-band pair, fitted with a given transform kind (cached)."""
+
+    def __init__(self, moving, reference, **kw):
+        self.moving, self.reference, self.kw, self.cache = moving, reference, kw, {}
+
+    def __call__(self, kind):
+        if kind not in self.cache:
+            self.cache[kind] = coregister(self.moving, self.reference, matcher="classical", transform=kind,
+                                          **self.kw).transform
+        return self.cache[kind]
+
+
 @pytest.fixture(scope="module")
 def s2_cross(shared_data, tmp_path_factory):
     """Sentinel-2 20 m red edge B05 (moving) -> NIR B8A (reference) and T0 on the unwarped pair."""
@@ -122,8 +140,7 @@ def s2_cross(shared_data, tmp_path_factory):
     b8a, _ = read_band(folder / "s2_B8A.jp2", win)
     ref = write_band(d / "b8a.tif", b8a, prof)
     base = write_band(d / "b05.tif", b05, prof)
-    t0 = coregister(base, ref, matcher="classical").transform
-    return ref, b05, prof, d, t0
+    return ref, b05, prof, d, SameModelTruth(base, ref)
 
 
 @pytest.mark.parametrize("kind", ["shift", "affine", "poly2"])
@@ -131,7 +148,7 @@ def test_red_edge_to_nir_recovers_the_synthetic_warp(s2_cross, kind):
     ref, data, prof, d, t0 = s2_cross
     S = make_moving(data, prof, kind, d / f"mov_{kind}.tif")
     res = coregister(str(d / f"mov_{kind}.tif"), ref, matcher="classical")
-    rmse, mx = check_error(S, res.transform, data.shape[1], data.shape[0], T0=t0)
+    rmse, mx = check_error(S, res.transform, data.shape[1], data.shape[0], T0=t0(res.transform.kind))
     print(f"S2 B05->B8A {kind}: chosen {res.transform.kind}, {len(res.gcps)} GCPs, check RMSE {rmse:.3f} px")
     assert rmse <= LIMITS[kind], (kind, res.transform.kind, rmse)
 
@@ -139,7 +156,8 @@ def test_red_edge_to_nir_recovers_the_synthetic_warp(s2_cross, kind):
 @pytest.fixture(scope="module")
 def landsat(shared_data, tmp_path_factory):
     """Landsat-8 red B4 (moving) -> NIR B5 (reference), medium/high-confidence clouds masked with BQA
-    (bits 14-15 of the pre-collection QA band), and T0 on the unwarped pair."""
+    (bits 14-15 of the pre-collection QA band: 15 % of the scene, half of it isolated 1-4 px specks),
+    and T0 on the unwarped, identically masked pair."""
     d = tmp_path_factory.mktemp("l8")
     folder = shared_data / "landsat8_sentinel2" / "landsat8" / "small_full_data_cloudy"
     b4, prof = read_band(folder / "l8_B4.tif")
@@ -151,16 +169,18 @@ def landsat(shared_data, tmp_path_factory):
     ref = write_band(d / "b5.tif", b5, prof, nodata=0)
     b4m = b4.copy()
     b4m[cloud] = 0
-    t0 = coregister(write_band(d / "b4.tif", b4m, prof, nodata=0), ref, matcher="classical", min_valid=0.3).transform
+    t0 = SameModelTruth(write_band(d / "b4.tif", b4m, prof, nodata=0), ref, min_valid=0.3)
     return ref, b4, cloud, prof, d, t0
 
 
 @pytest.mark.parametrize("kind", ["shift", "affine", "poly2"])
 def test_landsat_red_to_nir(landsat, kind):
-    """Red -> NIR on a cloudy Landsat-8 subset. MEASURED, NOT AT THE ACCEPTANCE TARGET: the classical
-    matcher's sub-pixel estimate on this band pair locks towards whole pixels (an integer shift is
-    recovered to ~0.03 px, a quarter-pixel one to only ~0.2 px), so the check-point RMSE is 0.1-0.5 px (guarded at 0.75 px).
-    This guards the sub-pixel level reached until the matcher improves."""
+    """Red -> NIR on a cloudy Landsat-8 subset with the clouds masked in both rasters.
+
+    The masks sit on each raster's pixel grid, so when the content moves by a fraction of a pixel
+    the mask edges move by whole pixels; the matcher must not lock onto them (it did: 0.41 px on
+    the shift before its common-window fix). Same-band B4 -> B4 with these masks shows the matcher
+    alone: 0.017 px on the shift."""
     import cv2
 
     ref, b4, cloud, prof, d, t0 = landsat
@@ -176,9 +196,9 @@ def test_landsat_red_to_nir(landsat, kind):
         m[moved_cloud] = 0
         dst.write(m, 1)
     res = coregister(str(d / f"mov_{kind}.tif"), ref, matcher="classical", min_valid=0.3)
-    rmse, mx = check_error(S, res.transform, w, h, T0=t0)
+    rmse, mx = check_error(S, res.transform, w, h, T0=t0(res.transform.kind))
     print(f"L8 B4->B5 {kind}: chosen {res.transform.kind}, {len(res.gcps)} GCPs, check RMSE {rmse:.3f} px (target {LIMITS[kind]})")
-    assert rmse <= 0.75, (kind, res.transform.kind, rmse)
+    assert rmse <= LIMITS[kind], (kind, res.transform.kind, rmse)
 
 
 def test_real_sentinel2_pair_matches_the_arosics_estimate(shared_data, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from rasterio.transform import from_origin
+from rasterio.crs import CRS
 from rasterio.windows import Window
 
 from ufm_coreg.errors import InputError, NoOverlapError
@@ -178,3 +179,58 @@ def test_no_overlap_raises():
     sliver = GridSpec(wkt, tuple(from_origin(500000 + 950, 5800000, 10, 10))[:6], 100, 100)
     with pytest.raises(NoOverlapError, match="overlap on only 5×100 work pixels"):
         plan_work_grid(sliver, ref)
+
+
+def _coordinate_raster(path, crs="EPSG:32616", n=384, res=30.0):
+    """A float64 raster whose band 1 holds each pixel's column and band 2 its row: any resampling
+    kernel that reproduces linear functions returns the source coordinates it sampled."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    yy, xx = np.mgrid[0:n, 0:n].astype(np.float64)
+    t = from_origin(452475.0, 3408645.0, res, res)
+    with rasterio.open(path, "w", driver="GTiff", width=n, height=n, count=2, dtype="float64", crs=crs,
+                       transform=t) as dst:
+        dst.write(np.stack([xx, yy]))
+    return str(path)
+
+
+def test_bilinear_read_on_the_native_grid_is_exact(tmp_path):
+    import rasterio
+
+    p = _coordinate_raster(tmp_path / "c.tif")
+    grid = GridSpec.of_raster(open_raster(p))
+    with rasterio.open(p) as src, warped_vrt(src, grid, "bilinear") as vrt:
+        img, valid = read_on_grid(vrt, BandSelection((1, 2)), Window(100, 60, 200, 150), src, grid)
+    assert valid.all()
+    yy, xx = np.mgrid[60:210, 100:300]
+    np.testing.assert_array_equal(img[..., 0], xx)
+    np.testing.assert_array_equal(img[..., 1], yy)
+
+
+def test_reprojected_read_samples_the_exact_source_coordinates(tmp_path):
+    """Onto a Web Mercator work grid: the source coordinates GDAL sampled (read back through the
+    coordinate raster) match the exact CRS chain within 0.01 px (with GDAL's default approximation,
+    0.125 px, they were off by 0.05 px here)."""
+    import rasterio
+    from rasterio.warp import calculate_default_transform
+
+    from ufm_coreg.geo.grid import transform_xy
+
+    p = _coordinate_raster(tmp_path / "c.tif")
+    with rasterio.open(p) as src:
+        t, w, h = calculate_default_transform(src.crs, "EPSG:3857", src.width, src.height, *src.bounds,
+                                              resolution=33.0)
+        grid = GridSpec(CRS.from_epsg(3857).to_wkt(), tuple(t)[:6], w, h)
+        win = Window(40, 40, w - 80, h - 80)
+        with warped_vrt(src, grid, "bilinear") as vrt:
+            img, valid = read_on_grid(vrt, BandSelection((1, 2)), win, src, grid)
+        r, c = np.mgrid[0:int(win.height), 0:int(win.width)].astype(np.float64)
+        centres = np.stack([(c + 40 + 0.5).ravel(), (r + 40 + 0.5).ravel()], 1)
+        xy = np.column_stack([t.c + centres[:, 0] * t.a, t.f + centres[:, 1] * t.e])
+        sx, sy = transform_xy(grid.crs_wkt, src.crs.to_wkt(), xy).T
+        st = src.transform
+        exact = np.column_stack([(sx - st.c) / st.a - 0.5, (sy - st.f) / st.e - 0.5])
+    assert valid.all()
+    err = np.hypot(img[..., 0].ravel() - exact[:, 0], img[..., 1].ravel() - exact[:, 1])
+    assert err.max() < 0.01, err.max()

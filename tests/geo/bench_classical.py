@@ -4,7 +4,8 @@
 
 Prints, per pair and warp kind, the check-point RMSE of the fitted transform (same method as
 tests/geo/test_classical.py: absolute for same-band pairs, relative to the unwarped pair's own fit
-for band-to-band pairs) and the CPU time per 512² tile (single thread: set OMP_NUM_THREADS=1).
+for band-to-band pairs), the same for Landsat-8 with its BQA cloud mask in both tiles, and the CPU
+time per 512² tile (single thread: set OMP_NUM_THREADS=1).
 """
 from __future__ import annotations
 
@@ -54,6 +55,36 @@ def solve(m, mov, ref, valid, kind):
     return fit_transform(kind, g.ref_xy, g.mov_xy, g.weights()), len(r), len(g)
 
 
+def masked_rows(root, m):
+    """L8 red -> red and red -> NIR with the BQA cloud mask (15 %, many 1-4 px specks) in both tiles,
+    the moving one moved with the content (nearest neighbour through S)."""
+    import rasterio
+
+    with rasterio.open(root / L8.format("BQA")) as ds:
+        cloud = (ds.read(1) >> 14) >= 2
+    ref = read(root, L8.format("B4"), 1, None)
+    h, w = ref.shape
+    q = check_points(h, w)
+    for name, src_band in (("L8 red->red BQA", "B4"), ("L8 red->NIR BQA", "B5")):
+        src = read(root, L8.format(src_band), 1, None)
+        base_T = None
+        for kind in ("identity", "shift", "affine", "poly2"):
+            mov, valid, s = synthesise(src, kind)
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+            sx, sy = s(xx, yy)
+            moved = cloud[np.clip(np.rint(sy), 0, h - 1).astype(int), np.clip(np.rint(sx), 0, w - 1).astype(int)]
+            r = m.match(np.where(moved, 0, mov), np.where(cloud, 0, ref), ("nir", "optical"), valid & ~moved, ~cloud)
+            g, _ = filter_gcps(GCPSet.from_match(r))
+            if kind == "identity":
+                base = {k: fit_transform(k, g.ref_xy, g.mov_xy, g.weights()) for k in ("shift", "affine", "poly2")}
+                continue
+            T = fit_transform(kind, g.ref_xy, g.mov_xy, g.weights())
+            p = T(q)
+            px, py = s(p[:, 0], p[:, 1])
+            target = base[kind](q) if src_band != "B4" else q
+            print(f"{name:18s} {kind:6s} {len(r):7d} {len(g):5d} {rmse(np.column_stack([px, py]) - target):8.3f}")
+
+
 def main():
     root = data_root(required=True)
     m = ClassicalMatcher()
@@ -69,6 +100,7 @@ def main():
             sx, sy = s(p[:, 0], p[:, 1])
             target = solve(m, base, ref, bvalid, kind)[0](q) if relative else q
             print(f"{name:18s} {kind:6s} {n:7d} {k:5d} {rmse(np.column_stack([sx, sy]) - target):8.3f}")
+    masked_rows(root, m)
     ref = read(root, L8.format("B4"), 1, 512)
     mov, valid, _ = synthesise(read(root, L8.format("B5"), 1, 512), "affine")
     m.match(mov, ref, ("nir", "optical"), valid, None)

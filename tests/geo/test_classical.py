@@ -122,6 +122,50 @@ def test_masks_and_nan_are_respected():
     assert len(ClassicalMatcher().match(np.full((128, 128), np.nan), ref[:128, :128])) == 0
 
 
+def _masks_moved_with_the_content(shape, d, seed=1):
+    """Invalid masks (10 % blobs + isolated 1-px specks, like a Landsat BQA cloud mask) of the
+    reference and of a moving tile whose content is displaced by ``d``: the moving mask sits on its
+    own pixel grid, so it moves by the *rounded* displacement."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    f = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), 10)
+    inv = (f > np.quantile(f, 0.9)) | (rng.random((h, w)) < 0.002)
+    di = np.rint(d).astype(int)
+    return inv, np.roll(inv, (di[1], di[0]), axis=(0, 1))
+
+
+@pytest.mark.parametrize("d", [(2.37, -1.61), (0.25, 0.5), (2.0, -1.0)])
+def test_mask_edges_do_not_pull_towards_whole_pixels(d):
+    """Masks move by whole pixels when the content moves by a fraction: patches that touch a mask
+    must still measure the content (before the common-window fix: bias 0.18 px, RMS 0.26 px on the
+    sub-pixel shifts, while the whole-pixel shift was exact)."""
+    ref = _texture(h=384, w=384, seed=0, sigma=1.5)
+    d = np.array(d)
+    inv_r, inv_m = _masks_moved_with_the_content(ref.shape, d)
+    mov = fourier_shift(ref, d)
+    r = ClassicalMatcher().match(np.where(inv_m, 0, mov), np.where(inv_r, 0, ref), ("optical", "optical"),
+                                 ~inv_m, ~inv_r)
+    assert len(r) >= 40
+    e = r.keypoints0 - r.keypoints1 - d
+    assert np.abs(e.mean(axis=0)).max() < 0.01, e.mean(axis=0)
+    assert np.sqrt((e**2).sum(1).mean()) < 0.03
+    # the keypoints never land on masked pixels
+    k0, k1 = np.rint(r.keypoints0).astype(int), np.rint(r.keypoints1).astype(int)
+    assert not inv_m[k0[:, 1], k0[:, 0]].any() and not inv_r[k1[:, 1], k1[:, 0]].any()
+
+
+def test_a_patch_whose_common_window_is_nearly_empty_is_dropped():
+    ref = _texture(seed=12)
+    d = np.array([0.4, -0.3])
+    mov = fourier_shift(ref, d)
+    inv = np.zeros(ref.shape, bool)
+    inv[::12, :] = True  # every 12th row invalid: 92 % valid, but no pixel is 6 px from a mask edge
+    r = ClassicalMatcher().match(mov, ref, mask0=~inv, mask1=~inv)
+    assert len(r) == 0
+
+
 def test_unrelated_and_featureless_tiles_get_low_confidence():
     m = ClassicalMatcher(min_confidence=0.0)
     a, b = _texture(seed=4), _texture(seed=5)
@@ -191,6 +235,28 @@ def test_optical_to_optical_known_warps(shared_data, name, ref_spec, mov_spec):
         T, _ = _solve(m, mov, ref, ("optical", "optical"), valid, kind)
         err = rmse(error_at(T, s, q))
         assert err <= limit, f"{name} {kind}: check-point RMSE {err:.3f} px > {limit}"
+
+
+@pytest.mark.data
+def test_landsat_cloud_masks_moved_by_whole_pixels(shared_data):
+    """Same band (L8 B4), the BQA cloud mask (15 %, many 1-4 px specks) in both tiles, the moving one
+    moved with the content by the rounded shift: the fitted shift must stay exact (before the
+    common-window fix of the matcher: 0.17 px check-point RMSE at the test's Lanczos shift)."""
+    import rasterio
+
+    ref = _read(shared_data, L8.format("B4"))
+    with rasterio.open(shared_data / L8.format("BQA")) as ds:
+        cloud = (ds.read(1) >> 14) >= 2
+    mov, valid, s = synthesise(ref, "shift")
+    di = np.rint(SHIFT).astype(int)
+    moved = np.roll(cloud, (di[1], di[0]), axis=(0, 1))
+    r = ClassicalMatcher().match(np.where(moved, 0, mov), np.where(cloud, 0, ref), ("optical", "optical"),
+                                 valid & ~moved, ~cloud)
+    gcps, info = filter_gcps(GCPSet.from_match(r, tile_id=0))
+    assert len(gcps) >= 60, info
+    T = fit_transform("shift", gcps.ref_xy, gcps.mov_xy, gcps.weights())
+    err = rmse(error_at(T, s, check_points(*ref.shape)))
+    assert err < 0.03, err
 
 
 @pytest.mark.data

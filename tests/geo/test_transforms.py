@@ -233,3 +233,114 @@ def test_gcpset_basics():
     assert w[0] == pytest.approx(1.0 / 0.0025) and w[1] == pytest.approx(0.5)
     with pytest.raises(ValueError, match="N rows"):
         GCPSet(np.zeros((3, 2)), np.zeros((2, 2)))
+
+
+# --------------------------------------------------------------------------------------------------
+# spatial cross-validation and the auto choice on engine-like GCPs
+# --------------------------------------------------------------------------------------------------
+
+
+def _engine_like_gcps(truth, noise="correlated", seed=0, step=32.0, size=1280):
+    """GCPs as the engine makes them: a jittered lattice of ``step`` px (one per thinning cell)
+    with 0.1 px errors. ``noise="correlated"``: half of the error is a smooth random field
+    (correlation length ~30 px, as overlapping correlation patches give) and every point is seen
+    again, 0-3 px away, by an overlapping tile with nearly the same error."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    g = (np.arange(size // step) + 0.5) * step
+    ref = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2) + rng.uniform(-8, 8, (len(g) ** 2, 2))
+    err = rng.normal(0, 0.1, ref.shape)
+    if noise == "correlated":
+        field = [cv2.GaussianBlur(rng.normal(size=(size, size)).astype(np.float32), (0, 0), 20) for _ in range(2)]
+        ix = np.clip(ref.astype(int), 0, size - 1)
+        err = 0.5 * err + np.stack([f[ix[:, 1], ix[:, 0]] / f.std() * 0.1 for f in field], 1)
+    mov = truth(ref) + err
+    if noise == "correlated":
+        dd = rng.uniform(-3, 3, ref.shape)
+        ref2 = ref + dd
+        ref, mov = np.concatenate([ref, ref2]), np.concatenate([mov, truth(ref2) + err + rng.normal(0, 0.02, err.shape)])
+    return ref, mov
+
+
+def _affine_1280(p):
+    a, s = np.deg2rad(0.3), 1.002
+    c, sn = np.cos(a) * s, np.sin(a) * s
+    x, y = p[:, 0] - 640, p[:, 1] - 640
+    return np.column_stack([640 + c * x - sn * y + 1.3, 640 + sn * x + c * y - 0.8])
+
+
+def _poly2_1280(p):
+    u, v = (p[:, 0] - 640) / 640, (p[:, 1] - 640) / 640
+    return p + np.column_stack([1.0 + 1.5 * u * u + 0.8 * u * v - 0.6 * v, -0.5 + 1.2 * v * v - 1.0 * u * u + 0.7 * u])
+
+
+def test_spatial_cv_residuals_equal_explicit_refits():
+    """The closed-form held-out residuals (leave-out lemma) equal fits without each neighbourhood."""
+    from ufm_coreg.geo import transforms as tr
+
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(0, 1000, (120, 2))
+    mov = _poly2_truth(ref) + rng.normal(0, 0.3, ref.shape)
+    ref, mov, w = tr._prepare(ref, mov, rng.uniform(0.2, 3.0, 120))
+    centre, scale = tr._normalisation(ref)
+    uv, disp = (ref - centre) / scale, mov - ref
+    blocks = tr._Blocks(ref, 120.0)
+    T, sm_tps, lam, _ = tr._fit_tps(ref, uv, disp, w, centre, scale, smoothing=0.05, max_points=50)
+    x_tps, omega, _ = tr._tps_design(uv, T.centres)
+    cases = [(tr._design(uv, 2), None, tr._Smoother(tr._design(uv, 2), w, disp), 0.0), (x_tps, omega, sm_tps, lam)]
+    for x, om, sm, lam_ in cases:
+        closed = tr._held_out(sm, blocks, lam_)
+        assert np.isfinite(closed).all()
+        for i in range(0, 120, 7):
+            keep = ~np.isin(np.arange(120), blocks.idx[i][blocks.valid[i]])
+            a = x[keep].T @ (w[keep, None] * x[keep]) + (0 if om is None else lam_ * om)
+            beta = np.linalg.solve(a, x[keep].T @ (w[keep, None] * disp[keep]))
+            np.testing.assert_allclose(closed[i], x[i] @ beta - disp[i], atol=1e-8)
+    # the neighbourhoods: every point within the buffer of a held-out point is left out with it
+    i = 5
+    d = np.hypot(*(ref - ref[i]).T)
+    assert set(blocks.idx[i][blocks.valid[i]].tolist()) == set(np.flatnonzero(d <= 120.0).tolist())
+
+
+@pytest.mark.parametrize("noise", ["independent", "correlated"])
+def test_auto_chooses_affine_for_a_pure_affine_warp(noise):
+    """Noisy GCPs of a pure affine warp: auto picks affine, not poly3 and not a TPS fitted to the
+    noise (random K-fold CV with GCV smoothing chose a TPS with ~1300 effective parameters on the
+    correlated case)."""
+    import time
+
+    ref, mov = _engine_like_gcps(_affine_1280, noise)
+    t = time.perf_counter()
+    T, rep = select_transform(ref, mov)
+    seconds = time.perf_counter() - t
+    print(f"\nbenchmark select_transform: {len(ref)} GCPs ({noise} noise), {seconds:.2f} s, chose {rep['chosen']}, "
+          f"CV RMSE {({k: None if v is None else round(v, 3) for k, v in rep['cv_rmse_px'].items()})}")
+    assert rep["chosen"] == "affine", rep["reason"]
+    assert all(rep["cv_rmse_px"][k] is not None for k in KINDS)
+    assert rep["cv"]["n_scored"]["tps"] == len(ref)
+    q = np.random.default_rng(3).uniform(100, 1180, (500, 2))
+    assert rmse(T(q) - _affine_1280(q)) < 0.02
+
+
+@pytest.mark.parametrize("noise", ["independent", "correlated"])
+def test_auto_chooses_poly2_for_a_second_order_distortion(noise):
+    ref, mov = _engine_like_gcps(_poly2_1280, noise, seed=1)
+    T, rep = select_transform(ref, mov)
+    assert rep["chosen"] == "poly2", rep["reason"]
+    q = np.random.default_rng(4).uniform(100, 1180, (500, 2))
+    assert rmse(T(q) - _poly2_1280(q)) < 0.03
+
+
+def test_tps_wins_only_where_it_predicts_held_out_points_better():
+    """A smooth bump no polynomial of degree ≤ 3 follows: the TPS is chosen, with smoothing."""
+    def bump(p):
+        r2 = ((p - 640.0) ** 2).sum(1) / 200.0**2
+        return p + np.column_stack([1.5 * np.exp(-r2), -1.0 * np.exp(-r2)])
+
+    ref, mov = _engine_like_gcps(bump, "independent", seed=2)
+    T, rep = select_transform(ref, mov)
+    assert rep["chosen"] == "tps", rep["reason"]
+    assert 6 < rep["tps"]["effective_dof"] < 0.5 * len(ref)
+    q = np.random.default_rng(5).uniform(100, 1180, (500, 2))
+    assert rmse(T(q) - bump(q)) < 0.05

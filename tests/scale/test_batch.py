@@ -158,3 +158,35 @@ def test_cli_batch_time_series_on_a_running_dask_scheduler(pair, pair2, dask_clu
     r = CliRunner().invoke(cli, ["batch", pair.reference, pair.moving, "-d", str(tmp_path / "u"),
                                  "--executor", "pool", "--dask-scheduler", "tcp://127.0.0.1:9"])
     assert r.exit_code == 2 and "needs the dask executor" in r.stderr
+
+
+def test_verdicts_decide_the_rows_and_the_exit_code(pair, tmp_path, monkeypatch):
+    """aligned-with-warnings counts as aligned; a refusal (raised, or forced and written) as a failure."""
+    import ufm_coreg.api as api
+    from ufm_coreg.errors import RefusedError
+
+    class Fake:
+        def __init__(self, status):
+            self.status = status
+
+        def summary(self):
+            return {"status": self.status, "output": "o.tif", "report": "o.report.json", "transform": "shift",
+                    "n_gcps": 9, "rmse_px": 0.5, "shift_px": [1.0, -2.0], "verdict": {"status": self.status}}
+
+    outcomes = iter(["aligned-with-warnings", "raise", "refused"])
+
+    def fake_coregister(moving, reference, output=None, **kw):
+        what = next(outcomes)
+        if what == "raise":
+            exc = RefusedError("refused: the held-out RMSE is 7.1 px (maximum 2.0 px)")
+            exc.result = Fake("refused")
+            raise exc
+        return Fake(what)
+
+    monkeypatch.setattr(api, "coregister", fake_coregister)
+    res = coregister_many(["a.tif", "b.tif", "c.tif"], reference=pair.reference, out_dir=tmp_path)
+    assert [(i.status, i.verdict) for i in res.items] == [("aligned-with-warnings", "aligned-with-warnings"),
+                                                          ("failed", "refused"), ("refused", "refused")]
+    assert res.items[1].exit_code == 1 and "held-out RMSE" in res.items[1].error
+    assert [i.file for i in res.failed] == ["b.tif", "c.tif"] and res.exit_code == 1
+    assert "1 aligned, 2 failed, 3 rows." in (tmp_path / "summary.md").read_text()

@@ -22,8 +22,10 @@ def _worker_cache_state():
 
     from ufm_coreg.execute import tasks
 
+    import cv2
+
     return {"pid": os.getpid(), "matchers": [id(m) for m in tasks._MATCHERS.values()],
-            "readers": len(tasks._READERS)}
+            "readers": len(tasks._READERS), "cv2_threads": cv2.getNumThreads()}
 
 
 def _assert_same_solution(a, b):
@@ -51,6 +53,8 @@ def test_dask_cluster_gives_the_same_gcps_and_transform_as_in_process(pair, dask
     assert len(states) == 2
     assert all(s["pid"] != os.getpid() for s in states.values())
     assert sum(len(s["matchers"]) for s in states.values()) >= 1
+    # a worker that ran tiles uses its one thread for OpenCV too (2 workers on 2 cores: no oversubscription)
+    assert all(s["cv2_threads"] == 1 for s in states.values() if s["matchers"])
     assert ex.client is dask_client and dask_client.status == "running"
     # the aligned rasters are identical too (the write happens once, in this process)
     import rasterio
@@ -143,4 +147,4 @@ def test_an_own_local_cluster_is_started_and_closed(pair):
 
 def test_an_unreachable_scheduler_is_a_one_line_config_error():
     with pytest.raises(ConfigError, match="could not reach the Dask scheduler at tcp://127.0.0.1:9"):
-        DaskExecutor(scheduler="tcp://127.0.0.1:9", wait_for_workers_s=2)
+        DaskExecutor(scheduler="tcp://127.0.0.1:9", connect_timeout_s=2)

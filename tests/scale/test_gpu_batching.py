@@ -175,3 +175,16 @@ def test_plan_rounds_groups_tiles_only_for_ufm_on_cuda(pair):
     flat = [t.tile.id for r in rounds for u in r for t in u]
     assert flat == [t.tile.id for t in tasks]
     assert list(flatten_results([[1, 2], 3, [4]])) == [1, 2, 3, 4]
+
+
+def test_cpu_threads_follow_omp_num_threads(monkeypatch):
+    """On a Dask worker (OMP_NUM_THREADS=1) N worker processes must not each start N torch threads."""
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        Matcher(FakeUFM(), device="cpu")
+        assert torch.get_num_threads() == 1
+        Matcher(FakeUFM(), device="cpu", threads=2)
+        assert torch.get_num_threads() == 2  # an explicit choice wins
+    finally:
+        torch.set_num_threads(before)

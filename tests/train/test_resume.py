@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from ufm_coreg.train.checkpoint import load_resume
@@ -113,3 +114,47 @@ def test_lr_schedule_and_auto_horizon(synth_root, tmp_path):
     assert tr.horizon == 20 + 270
     tr.save_checkpoint()
     assert Trainer(cfg, resume=True).horizon == 290
+
+
+@pytest.mark.slow
+def test_sigterm_checkpoints_and_resume_continues(synth_root, tmp_path):
+    """A real `kill` of a running `ufm-coreg train`: the checkpoint is written, the exit code is 130,
+    and the same command continues from the step it reached."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    from _ufm_train_helpers import TINY_OVERRIDES
+
+    cfg = {
+        "stage": 1, "model": {"preset": "tiny", "overrides": TINY_OVERRIDES},
+        "data": {"root": str(synth_root), "crop": 64, "batch_size": 2,
+                 "sources": [{"kind": "images", "paths": ["opt.png"], "modality": "optical"}]},
+        "augment": {"min_matches": 4},
+        "run": {"max_steps": 100000, "threads": 1, "log_every": 1, "checkpoint_every_steps": 0,
+                "checkpoint_every_minutes": 0},
+        "validation": {"sets": [], "at_start": False, "every_steps": 0},
+    }
+    p = tmp_path / "cfg.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "ufm_coreg", "train", "--config", str(p), "--out", str(out), "--progress", "none"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "log.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 120 and (not log.exists() or log.read_text().count('"train"') < 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    st = load_resume(out / "resume.pt")
+    assert st["step"] >= 3
+    # the same command with a budget just above the step reached continues from there
+    cmd2 = cmd + ["--max-steps", str(st["step"] + 2), "--json"]
+    r = subprocess.run(cmd2, capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1])["step"] == st["step"] + 2

@@ -27,6 +27,8 @@ def _fmt_row(r: dict) -> str:
         return f"reference {r['file']}"
     if r["status"] == "failed":
         return f"FAILED    {r['file']}: {r['error']}"
+    if not r["status"].startswith("aligned"):  # a forced refusal: written, but not aligned
+        return f"{r['status'].upper():<9} {r['file']} -> {r['output']} (written although the verdict is {r['status']})"
     rmse = "n/a" if r.get("rmse_px") is None else f"{r['rmse_px']:.3f}"
     verdict = f", {r['verdict']}" if r.get("verdict") else ""
     return f"{r['status']:<9} {r['file']} -> {r['output']} ({r['transform']}, {r['n_gcps']} GCPs, RMSE {rmse} px" \

@@ -5,7 +5,7 @@ import click
 
 from ..modalities import known_modalities
 from .options import (cli_executor, executor_options, output_options, parse_creation_options, print_summary,
-                      progress_option, run_command, verbosity_options)
+                      progress_option, run_command, trust_options, trust_overrides, verbosity_options)
 
 _MODALITIES = ["auto", *known_modalities()]
 
@@ -15,11 +15,26 @@ def _fmt_shift(s):
 
 
 def human_summary(summary: dict) -> str:
+    """First line: the verdict, the model, GCPs, RMSE, shift and the files; then why "already
+    aligned" (the identity was applied), the warnings' count and the suggested next steps."""
     rmse = summary.get("rmse_px")
     rmse_s = "n/a" if rmse is None else f"{rmse:.3f}"
-    return (f"aligned: {summary.get('transform')} from {summary.get('n_gcps')} GCPs, residual RMSE {rmse_s} px, "
-            f"mean shift {_fmt_shift(summary.get('shift_px'))} px -> {summary.get('output')}"
-            f" (report: {summary.get('report')})")
+    verdict = summary.get("verdict") or {}
+    status = verdict.get("status") or summary.get("status") or "aligned"
+    if verdict.get("evidence", {}).get("forced"):
+        status += " (forced)"
+    fit = (f"{summary.get('transform')} from {summary.get('n_gcps')} GCPs, residual RMSE {rmse_s} px, "
+           f"mean shift {_fmt_shift(summary.get('shift_px'))} px")
+    if verdict.get("already_aligned"):
+        fit = f"already aligned, the identity was applied (fitted {fit})"
+    lines = [f"{status}: {fit} -> {summary.get('output')} (report: {summary.get('report')})"]
+    for r in verdict.get("reasons") or []:
+        lines.append(f"  {r}")
+    if verdict.get("warnings"):
+        lines.append(f"  {len(verdict['warnings'])} warning(s): " + "; ".join(verdict["warnings"]))
+    for s in verdict.get("suggestions") or []:
+        lines.append(f"  next: {s}")
+    return "\n".join(lines)
 
 
 @click.command("coregister")
@@ -56,17 +71,21 @@ def human_summary(summary: dict) -> str:
 @click.option("--gcps", "gcps_path", type=click.Path(path_type=str), default=None, help="GCPs as .gpkg or .geojson.")
 @click.option("--gcp-csv", type=click.Path(path_type=str), default=None, help="GCP table as CSV.")
 @click.option("--vrt", type=click.Path(path_type=str), default=None, help="VRT of the moving raster with the GCPs.")
+@trust_options
 @verbosity_options
 @progress_option
 def coregister(moving, reference, output, moving_band, reference_band, moving_rgb, reference_rgb, moving_modality,
                reference_modality, matcher, weights, device, transform, fallback, work_resolution, max_shift,
                tile_size, tile_overlap, max_tiles, min_valid, workers, executor_kind, dask_scheduler, overwrite,
                json_summary, creation_options, output_format, resampling, no_resample, report_path, points, gcps_path,
-               gcp_csv, vrt, verbose, quiet, progress):
+               gcp_csv, vrt, verbose, quiet, progress, **trust):
     """Co-register MOVING onto REFERENCE and write the aligned raster to OUTPUT.
 
     \b
-    Exit codes: 0 aligned, 1 co-registration failed, 2 bad usage or input, 130 interrupted.
+    The verdict is aligned, aligned-with-warnings or refused (docs/trust.md); a refused run writes
+    no raster unless --force is given.
+    Exit codes: 0 aligned (with or without warnings), 1 co-registration failed or refused (also
+    with --force), 2 bad usage or input, 130 interrupted.
     """
     co = parse_creation_options(creation_options)
     overrides = dict(
@@ -76,6 +95,7 @@ def coregister(moving, reference, output, moving_band, reference_band, moving_rg
         tile_size=tile_size, tile_overlap=tile_overlap, max_tiles=max_tiles, min_valid=min_valid, workers=workers,
         overwrite=overwrite, resampling=resampling, no_resample=no_resample,
         creation_options=co or None, report=report_path, points=points, gcps=gcps_path, gcp_csv=gcp_csv, vrt=vrt,
+        **trust_overrides(**trust),
     )
     if output_format:
         overrides["format"] = "COG" if output_format.upper() == "COG" else "GTiff"
@@ -89,5 +109,9 @@ def coregister(moving, reference, output, moving_band, reference_band, moving_rg
     def done(result):
         s = result.summary()
         print_summary(s, json_summary, quiet, human_summary(s))
+        if result.status == "refused":  # written with --force: the exit code still says refused
+            import sys
+
+            sys.exit(1)
 
     run_command(body, progress=progress, verbose=verbose, quiet=quiet, json_summary=json_summary, on_success=done)

@@ -30,6 +30,8 @@ __all__ = [
     "print_summary",
     "executor_options",
     "cli_executor",
+    "trust_options",
+    "trust_overrides",
 ]
 
 
@@ -237,9 +239,68 @@ def _restore_signal(previous) -> None:
             pass
 
 
-def _failure_summary(status: str, message: str, exit_code: int) -> dict:
-    return {"status": status, "output": None, "report": None, "transform": None, "n_gcps": 0, "rmse_px": None,
-            "shift_px": None, "verdict": None, "error": message, "exit_code": exit_code}
+def _failure_summary(status: str, message: str, exit_code: int, result=None) -> dict:
+    """The ``--json`` object of a failed run (``status`` = ``failed``/``cancelled``); a refused run's
+    result (``exc.result``) adds its verdict (``verdict.status`` = ``refused``), evidence and counts;
+    nothing was written, so ``output`` stays None."""
+    out = {"status": status, "output": None, "report": None, "transform": None, "n_gcps": 0, "rmse_px": None,
+           "shift_px": None, "verdict": None, "error": message, "exit_code": exit_code}
+    if result is not None and callable(getattr(result, "summary", None)):
+        keep = ("report", "transform", "n_gcps", "rmse_px", "shift_px", "verdict")
+        out.update({k: v for k, v in result.summary().items() if k in keep})
+    return out
+
+
+def trust_options(f):
+    """Masks and the quality verdict (issue 10): ``--moving-mask``/``--reference-mask``, QA bands,
+    ``--cloud-screen``, ``--min-quality``/``--strict``, ``--force``, ``--min-correction``, ``--tile-map``."""
+    from ..geo.masks import QA_TYPES
+
+    qa_types = click.Choice(list(QA_TYPES))
+    opts = [
+        click.option("--moving-mask", type=click.Path(path_type=str), default=None,
+                     help="Mask raster for the moving image (any CRS): 0 = masked, nonzero = valid."),
+        click.option("--reference-mask", type=click.Path(path_type=str), default=None,
+                     help="Mask raster for the reference image (any CRS): 0 = masked, nonzero = valid."),
+        click.option("--moving-qa", type=click.Path(path_type=str), default=None,
+                     help="Quality band of the moving product (Landsat BQA/QA_PIXEL, Sentinel-2 SCL/QA60): "
+                     "clouds, cloud shadows, cirrus and snow are masked."),
+        click.option("--moving-qa-type", type=qa_types, default=None, help="Layout of --moving-qa (default: from the name)."),
+        click.option("--reference-qa", type=click.Path(path_type=str), default=None,
+                     help="Quality band of the reference product (as --moving-qa)."),
+        click.option("--reference-qa-type", type=qa_types, default=None, help="Layout of --reference-qa."),
+        click.option("--qa-classes", default=None, metavar="LIST",
+                     help="QA classes to mask, comma-separated (cloud,cloud_shadow,cirrus,snow,water; "
+                     "default cloud,cloud_shadow,cirrus,snow)."),
+        click.option("--cloud-screen", is_flag=True, default=None,
+                     help="Built-in cloud/water screen for optical data without a QA band (see docs/trust.md)."),
+        click.option("--min-quality", type=click.Choice(["aligned", "aligned-with-warnings"]), default=None,
+                     help="Lowest verdict whose result is written (default aligned-with-warnings)."),
+        click.option("--strict", is_flag=True, default=False, help="Same as --min-quality aligned: any warning refuses."),
+        click.option("--force", is_flag=True, default=None,
+                     help="Write the output even when the verdict is refused (the exit code is still 1)."),
+        click.option("--min-correction", type=float, default=None, metavar="PX",
+                     help="Corrections whose RMS is below this (work px) are not applied: 'already aligned' "
+                     "(default 0.35 optical bands, 0.5 cross-modal)."),
+        click.option("--tile-map", type=click.Path(path_type=str), default=None,
+                     help="GeoJSON of where matching worked (default: next to the report when the verdict is "
+                     "not a plain 'aligned')."),
+    ]
+    for o in reversed(opts):
+        f = o(f)
+    return f
+
+
+def trust_overrides(moving_mask=None, reference_mask=None, moving_qa=None, moving_qa_type=None, reference_qa=None,
+                    reference_qa_type=None, qa_classes=None, cloud_screen=None, min_quality=None, strict=False,
+                    force=None, min_correction=None, tile_map=None) -> dict:
+    """Config overrides (flat keys) for the :func:`trust_options` values."""
+    classes = tuple(c.strip() for c in qa_classes.split(",") if c.strip()) if qa_classes else None
+    return dict(moving_mask=moving_mask, reference_mask=reference_mask, moving_qa=moving_qa,
+                moving_qa_type=moving_qa_type, reference_qa=reference_qa, reference_qa_type=reference_qa_type,
+                qa_classes=classes, cloud_screen="both" if cloud_screen else None,
+                min_quality="aligned" if strict else min_quality, force=force, min_correction_px=min_correction,
+                tile_map=tile_map)
 
 
 def run_command(body: Callable[[object], object], *, progress: str | None, verbose: int, quiet: int,
@@ -249,13 +310,14 @@ def run_command(body: Callable[[object], object], *, progress: str | None, verbo
 
     setup_logging(verbose, quiet)
     reporter = make_reporter(progress, verbose, quiet)
-    code, message, status, tb = 0, None, None, None
+    code, message, status, tb, failed_result = 0, None, None, None, None
     previous = _terminate_as_interrupt()
     try:
         result = body(reporter)
     except UfmError as exc:
         code, message = exc.exit_code, str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         status = "cancelled" if code == 130 else "failed"
+        failed_result = getattr(exc, "result", None)  # a refused run: its verdict goes into --json
         tb = traceback.format_exc() if verbose >= 1 else None
     except KeyboardInterrupt:
         code, message, status = 130, "interrupted; no output was written", "cancelled"
@@ -274,7 +336,9 @@ def run_command(body: Callable[[object], object], *, progress: str | None, verbo
         if isinstance(reporter, _JsonReporter):
             reporter.error(message, code)
         if json_summary:
-            click.echo(json.dumps(_failure_summary(status, message, code)))
+            from ..geo.report import to_jsonable
+
+            click.echo(json.dumps(to_jsonable(_failure_summary(status, message, code, failed_result))))
         sys.exit(code)
     on_success(result)
 

@@ -113,6 +113,15 @@ def _execute(cfg, resume: bool, data_root, progress, verbose, quiet, json_summar
     from ..errors import UfmError
     from ..train.trainer import Trainer
 
+    import signal
+
+    def _term(signum, frame):  # `kill PID` checkpoints like Ctrl-C does
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, _term)
+    except ValueError:  # not in the main thread (e.g. some test runners): keep the default
+        pass
     setup_logging(verbose, quiet)
     bar = None
     try:

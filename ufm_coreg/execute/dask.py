@@ -15,7 +15,8 @@ and returns only matches. The fit and the write happen once, in the calling proc
 
 Worker processes run one task at a time: a process-wide lock guards the per-process matcher and
 raster caches, so a worker started with several threads is still correct (just not faster; start
-workers with ``--nthreads 1`` and more processes instead).
+workers with ``--nthreads 1`` and more processes instead). OpenCV in a worker uses as many threads as
+the worker has (Dask sets ``OMP_NUM_THREADS=1`` for numpy and torch; OpenCV needs telling).
 
 ``dask[distributed]`` is an optional extra (``pip install 'ufm-coreg[distributed]'``); it is imported
 only when a Dask executor is made.
@@ -34,6 +35,8 @@ __all__ = ["DaskExecutor", "coerce_executor", "is_dask_client", "worker_environm
 
 #: how long to wait for the first worker of a cluster we connect to
 WAIT_FOR_WORKERS_S = 60.0
+#: how long to try to reach a scheduler
+CONNECT_TIMEOUT_S = 10.0
 
 _TASK_LOCK = threading.Lock()
 
@@ -99,6 +102,28 @@ def _close_readers() -> int:
     return 0
 
 
+_THREADS_SET = False
+
+
+def _limit_threads() -> None:
+    """Once per worker process: OpenCV uses as many threads as the worker has (Dask already sets
+    ``OMP_NUM_THREADS``, which numpy and torch follow, but OpenCV ignores it), so that N worker
+    processes on N cores do not each start N threads."""
+    global _THREADS_SET
+    if _THREADS_SET:
+        return
+    _THREADS_SET = True
+    try:
+        from distributed import get_worker
+
+        n = int(get_worker().state.nthreads)
+        import cv2
+
+        cv2.setNumThreads(max(1, n))
+    except Exception as exc:  # pragma: no cover - not on a worker, or no OpenCV
+        log.debug("could not limit the worker's threads: %s", exc)
+
+
 def _run_locked(task, fn: Callable[[Any], Any]):
     """Run ``fn(task)`` on a worker, one task per process at a time (see the module docstring).
 
@@ -107,6 +132,7 @@ def _run_locked(task, fn: Callable[[Any], Any]):
     from ..errors import UfmError
 
     with _TASK_LOCK:
+        _limit_threads()
         try:
             return fn(task)
         except UfmError:
@@ -133,14 +159,16 @@ class DaskExecutor:
     of a running scheduler (``tcp://host:8786``); or n_workers: start a ``LocalCluster`` with that
     many worker processes of ``threads_per_worker`` threads (default 1) and ``memory_limit`` each.
     check_versions: refuse workers that run another ufm-coreg version than this process.
-    retries: how often Dask re-runs a task whose worker died.
+    retries: how often Dask re-runs a task whose worker died. connect_timeout_s: how long to try to
+    reach ``scheduler``; wait_for_workers_s: how long to wait there for a first worker.
     """
 
     name = "dask"
 
     def __init__(self, client=None, *, scheduler: str | None = None, n_workers: int | None = None,
                  threads_per_worker: int = 1, memory_limit: str | int = "auto", check_versions: bool = True,
-                 retries: int = 0, wait_for_workers_s: float = WAIT_FOR_WORKERS_S, **cluster_kwargs):
+                 retries: int = 0, wait_for_workers_s: float = WAIT_FOR_WORKERS_S,
+                 connect_timeout_s: float = CONNECT_TIMEOUT_S, **cluster_kwargs):
         given = sum(x is not None for x in (client, scheduler, n_workers))
         if given > 1:
             raise ConfigError("give one of client, scheduler or n_workers to DaskExecutor, not several")
@@ -152,7 +180,7 @@ class DaskExecutor:
             distributed = require_distributed()
             if scheduler is not None:
                 try:
-                    client = distributed.Client(scheduler, timeout=wait_for_workers_s)
+                    client = distributed.Client(scheduler, timeout=connect_timeout_s)
                 except (OSError, TimeoutError) as exc:
                     raise ConfigError(
                         f"could not reach the Dask scheduler at {scheduler} ({exc}); check the address "

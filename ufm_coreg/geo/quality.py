@@ -19,7 +19,11 @@ threshold is a :class:`QualityConfig` field, documented with its measurements in
   that is not significant (p ≥ ``significance_alpha``, or nowhere ≥ 3 standard errors) or whose RMS
   over the overlap is below the systematic floor ``min_correction_px`` means **already aligned**: the
   identity is applied (do no harm).
-- **image similarity** after versus before the warp, on a few sampled tiles (:func:`similarity_change`):
+- **plausibility** (:func:`plausibility`): a model that mirrors the image, or rotates / scales it
+  beyond ``max_rotation_deg`` / ``max_scale_change``, is a refusal (wrong matches between georeferenced
+  rasters, e.g. a rotated or flipped image).
+- **image similarity** after versus before the warp, on a few sampled tiles
+  (:func:`ufm_coreg.geo.similarity.similarity_change`):
   NCC of intensities for same-modality pairs, gradient-orientation agreement (sign-invariant
   ``Σ Re(g0² ḡ1²) / Σ |g0|²|g1|²`` of complex gradients ``g = gx + i·gy``) otherwise. A correction of
   ``similarity_min_shift_px`` or more that makes the images less similar is a refusal.
@@ -43,6 +47,7 @@ import numpy as np
 
 from ..errors import ConfigError, TooFewGCPsError
 from .gcps import SIGMA2_FLOOR, GCPSet
+from .similarity import image_similarity, similarity_change, similarity_kind  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +60,7 @@ __all__ = [
     "coverage_evidence",
     "tile_agreement",
     "significance",
+    "plausibility",
     "image_similarity",
     "similarity_change",
     "gcp_sigma",
@@ -102,11 +108,14 @@ class QualityConfig:
     max_tile_disagreement_px: warn when a tile's median residual exceeds this.
     significance_alpha: the F test's level; the correction must also reach 3 bootstrap standard errors.
     min_correction_px: corrections whose RMS over the overlap is below this are not applied; None =
-        by modality pair (:func:`systematic_floor`: 0.1 same modality, 0.35 band-to-band optical,
-        0.5 cross-modal).
+        by modality pair (:func:`systematic_floor`: 0.35 between optical-family bands, 0.5 when
+        SAR, thermal or other modalities are involved).
     similarity: ``auto`` | ``ncc`` | ``gradient`` | ``orientation`` | ``none``; similarity_tiles: tiles
         sampled; similarity_tol: largest tolerated drop; similarity_min_shift_px: smallest mean
         correction the similarity test judges; min_similarity: warn below this after the warp.
+    max_rotation_deg / max_scale_change: refuse a model that rotates the image by more than this
+        or scales it by more than this fraction anywhere, or mirrors it (implausible between
+        georeferenced rasters: such fits come from wrong matches).
     bootstrap: bootstrap replicates for the standard error of the correction (0 = off).
     """
 
@@ -130,6 +139,8 @@ class QualityConfig:
     similarity_tol: float = 0.005
     similarity_min_shift_px: float = 0.5
     min_similarity: float = 0.02
+    max_rotation_deg: float = 10.0
+    max_scale_change: float = 0.2
     bootstrap: int = 40
 
     def __post_init__(self):
@@ -139,7 +150,8 @@ class QualityConfig:
             raise ConfigError(f"similarity must be one of {', '.join(_SIM_KINDS)}, got {self.similarity!r}")
         for name in ("duplicate_radius_px", "max_cv_rmse_px", "warn_cv_rmse_px", "min_inlier_ratio",
                      "warn_inlier_ratio", "min_hull_fraction", "warn_hull_fraction", "max_tile_disagreement_px",
-                     "similarity_tol", "similarity_min_shift_px", "min_similarity"):
+                     "similarity_tol", "similarity_min_shift_px", "min_similarity", "max_rotation_deg",
+                     "max_scale_change"):
             _num(name, getattr(self, name))
         _num("min_correction_px", self.min_correction_px, allow_none=True)
         for name in ("min_independent_gcps", "warn_independent_gcps", "similarity_tiles", "bootstrap"):
@@ -360,8 +372,15 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
     replacement, the model refitted, the correction field ``T(q) - q`` on a lattice over the valid
     overlap recorded; its standard error per lattice point.
 
+    The correction is measured where the GCPs support it: lattice points within ``support_px`` of a
+    GCP (twice the median GCP spacing, at least 32 px). ``correction_rms_px`` is its RMS there;
+    ``unsupported_fraction`` the share of the overlap farther from every GCP and
+    ``extrapolated_max_px`` the largest correction there (a polynomial between two strips of clear
+    ground can invent a large one).
+
     Returns ``{"f_stat", "p_value", "dof", "correction_rms_px", "correction_max_px", "correction_mean_px",
-    "se_rms_px", "z_max", "bootstrap", "sigma_point_px"}``.
+    "correction_rms_all_px", "unsupported_fraction", "extrapolated_max_px", "support_px", "se_rms_px",
+    "z_max", "bootstrap", "sigma_point_px"}``.
     """
     from scipy import stats
 
@@ -369,8 +388,24 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
     q = _lattice(valid, factor)
     corr = T(q) - q
     mag = np.hypot(corr[:, 0], corr[:, 1])
-    out = {"correction_rms_px": float(np.sqrt((mag ** 2).mean())), "correction_max_px": float(mag.max()),
-           "correction_mean_px": corr.mean(0).tolist(), "f_stat": None, "p_value": None, "dof": None,
+    supported = np.ones(len(q), bool)
+    support_px = None
+    if n >= 2:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(gcps.ref_xy)
+        spacing = float(np.median(tree.query(gcps.ref_xy, k=2)[0][:, 1]))
+        support_px = max(32.0, 2.0 * spacing)
+        supported = tree.query(q, k=1)[0] <= support_px
+        if not supported.any():
+            supported[:] = True
+    ms = mag[supported]
+    out = {"correction_rms_px": float(np.sqrt((ms ** 2).mean())), "correction_max_px": float(ms.max()),
+           "correction_mean_px": corr[supported].mean(0).tolist(),
+           "correction_rms_all_px": float(np.sqrt((mag ** 2).mean())),
+           "unsupported_fraction": round(float(1.0 - supported.mean()), 4),
+           "extrapolated_max_px": float(mag[~supported].max()) if (~supported).any() else 0.0,
+           "support_px": support_px, "f_stat": None, "p_value": None, "dof": None,
            "se_rms_px": None, "z_max": None, "bootstrap": 0, "sigma_point_px": None}
     if n == 0:
         return out
@@ -396,8 +431,8 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
         tps_opts = None
         reps = int(bootstrap)
         if T.kind == "tps":
-            tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 200}
-            reps = min(reps, 8)
+            tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 100}
+            reps = min(reps, 6)
         fields = []
         for _ in range(reps):
             pick = rng.integers(0, n_cells, n_cells) if n_cells > 1 else None
@@ -409,122 +444,41 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
             fields.append(t(q) - q)
         if len(fields) >= 5 or (T.kind == "tps" and len(fields) >= 4):
             f = np.stack(fields)  # (B, M, 2)
-            se = np.sqrt(f.var(axis=0, ddof=1).sum(axis=1))  # radial SE per lattice point
+            se = np.sqrt(f.var(axis=0, ddof=1).sum(axis=1))[supported]  # radial SE per lattice point
             out["se_rms_px"] = float(np.sqrt((se ** 2).mean()))
-            out["z_max"] = float((mag / np.maximum(se, 1e-9)).max())
+            out["z_max"] = float((ms / np.maximum(se, 1e-9)).max())
             out["bootstrap"] = len(fields)
     return out
 
 
+def plausibility(T, valid: np.ndarray, factor: float) -> dict:
+    """The local linear part of ``T`` on a lattice over the valid overlap (central differences):
+    ``{"max_rotation_deg", "min_scale", "max_scale", "mirrored"}``. Between georeferenced rasters a
+    correction is a shift plus small distortions; large rotations, scale changes or a mirror mean
+    the GCPs follow something else (a rotated or flipped image, repeated structures)."""
+    q = _lattice(valid, factor, 11)
+    h = 1.0
+    jx = (T(q + [h, 0]) - T(q - [h, 0])) / (2 * h)  # d T / dx: (N, 2)
+    jy = (T(q + [0, h]) - T(q - [0, h])) / (2 * h)
+    a, b, c, d = jx[:, 0], jy[:, 0], jx[:, 1], jy[:, 1]
+    det = a * d - b * c
+    rot = np.degrees(np.arctan2(c - b, a + d))
+    scale = np.sqrt(np.abs(det))
+    return {"max_rotation_deg": float(np.abs(rot).max()), "min_scale": float(scale.min()),
+            "max_scale": float(scale.max()), "mirrored": bool((det <= 0).any())}
+
+
 def systematic_floor(modalities: Sequence[str]) -> float:
-    """The smallest correction worth applying for a modality pair (work px): 0.1 for the same
-    modality, 0.35 between optical-family bands (optical, NIR, SWIR), 0.5 otherwise (SAR, thermal,
-    maps...). Same-grid real band pairs (truth: the identity) showed apparent offsets up to 0.31 px
-    between Landsat-8 red and NIR and 0.21 px RMS between Sentinel-2 B8A and B11 (docs/trust.md)."""
+    """The smallest correction worth applying (RMS over the overlap, work px): 0.35 when both
+    sides are optical-family bands (optical, NIR, SWIR, infrared, whatever the pair), 0.5 otherwise
+    (SAR, thermal, maps, ...). Same-grid real band pairs, whose truth is the identity, showed apparent
+    corrections up to 0.31 px (Landsat-8 red vs NIR, consistent over the band triangle: content, not
+    geometry) and 0.21 px RMS (Sentinel-2 B8A vs B11); modality guesses from file names are often
+    wrong (Landsat B5 is NIR, Sentinel-2 B5 red edge), so the floor does not trust "same modality"."""
     a, b = (tuple(modalities) + ("optical", "optical"))[:2]
-    if a == b:
-        return 0.1
     if a in _OPTICAL_FAMILY and b in _OPTICAL_FAMILY:
         return 0.35
     return 0.5
-
-
-# --------------------------------------------------------------------------------------------------
-# image similarity
-# --------------------------------------------------------------------------------------------------
-
-
-def _gradients(img: np.ndarray):
-    import cv2
-
-    sm = cv2.GaussianBlur(img, (0, 0), 1.0)
-    gx = cv2.Sobel(sm, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(sm, cv2.CV_32F, 0, 1, ksize=3)
-    return gx, gy
-
-
-def image_similarity(a: np.ndarray, b: np.ndarray, valid: np.ndarray, kind: str) -> float | None:
-    """Similarity of two (H, W) float images over ``valid`` pixels.
-
-    ``ncc``: normalised cross-correlation of intensities; ``gradient``: NCC of gradient magnitudes;
-    ``orientation``: ``Σ Re(g_a² conj(g_b²)) / Σ |g_a|² |g_b|²`` (1 = all edges parallel, 0 = unrelated,
-    insensitive to contrast inversion). Pixels next to invalid ones are left out of the gradients.
-    """
-    import cv2
-
-    valid = np.asarray(valid, bool)
-    if valid.sum() < 64:
-        return None
-    a = np.asarray(a, np.float32)
-    b = np.asarray(b, np.float32)
-    if kind == "ncc":
-        x, y = a[valid].astype(np.float64), b[valid].astype(np.float64)
-        x -= x.mean()
-        y -= y.mean()
-        den = math.sqrt((x * x).sum() * (y * y).sum())
-        return float((x * y).sum() / den) if den > 0 else None
-    inner = cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    if inner.sum() < 64:
-        return None
-    ma, mb = float(a[valid].mean()), float(b[valid].mean())
-    ax, ay = _gradients(np.where(valid, a, ma).astype(np.float32))
-    bx, by = _gradients(np.where(valid, b, mb).astype(np.float32))
-    if kind == "gradient":
-        return image_similarity(np.hypot(ax, ay), np.hypot(bx, by), inner, "ncc")
-    ga = (ax + 1j * ay)[inner].astype(np.complex128)
-    gb = (bx + 1j * by)[inner].astype(np.complex128)
-    den = float((np.abs(ga) ** 2 * np.abs(gb) ** 2).sum())
-    return float(np.real(ga ** 2 * np.conj(gb ** 2)).sum() / den) if den > 0 else None
-
-
-def similarity_kind(modalities: Sequence[str], requested: str = "auto") -> str:
-    if requested != "auto":
-        return requested
-    a, b = (tuple(modalities) + ("optical", "optical"))[:2]
-    return "ncc" if a == b else "orientation"
-
-
-def similarity_change(mov_img, mov_valid, mov_origin, ref_img, ref_valid, ref_origin, T,
-                      modalities=("optical", "optical"), kind: str = "auto") -> dict | None:
-    """Similarity of the reference tile with the moving image before (identity) and after ``T``.
-
-    mov_img/mov_valid: a moving window on the work grid whose pixel (0, 0) is work pixel
-    ``mov_origin`` (col, row); it should extend beyond the reference window by the correction.
-    ref_img/ref_valid: the reference window, origin ``ref_origin``. Both images are normalised with
-    their modality (:func:`ufm_coreg.modalities.normalize`). Returns ``{"kind", "before", "after",
-    "gain", "n_px", "mean_correction_px"}`` or None when too few pixels are valid both ways.
-    """
-    import cv2
-
-    from ..modalities import normalize
-
-    kind = similarity_kind(modalities, kind)
-    m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
-    mv = np.asarray(mov_valid, bool)
-    rv = np.asarray(ref_valid, bool)
-    mn = normalize(mov_img, m0, mv)
-    rn = normalize(ref_img, m1, rv)
-    h, w = rn.shape
-    gx, gy = np.meshgrid(np.arange(w, dtype=np.float64) + ref_origin[0], np.arange(h, dtype=np.float64) + ref_origin[1])
-    p = np.stack([gx.ravel(), gy.ravel()], 1)
-    sims, valids = {}, {}
-    tp = T(p)
-    for name, xy in (("before", p), ("after", tp)):
-        mx = (xy[:, 0] - mov_origin[0]).reshape(h, w).astype(np.float32)
-        my = (xy[:, 1] - mov_origin[1]).reshape(h, w).astype(np.float32)
-        samp = cv2.remap(mn, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        sv = cv2.remap(mv.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                       borderValue=0) > 0.999
-        sims[name] = samp
-        valids[name] = sv
-    both = rv & valids["before"] & valids["after"]
-    before = image_similarity(sims["before"], rn, both, kind)
-    after = image_similarity(sims["after"], rn, both, kind)
-    if before is None or after is None:
-        return None
-    corr = np.hypot(*(tp - p).T)
-    return {"kind": kind, "before": before, "after": after, "gain": after - before, "n_px": int(both.sum()),
-            "mean_correction_px": float(corr.mean())}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -602,7 +556,7 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
 
     tps_opts = None
     if T.kind == "tps":
-        tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 300}
+        tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 150}
     cv = cross_validate(T.kind, gcps, tps_opts=tps_opts) if n >= 3 else None
     if cv is not None:
         cv = {k: v for k, v in cv.items() if k != "residuals"}
@@ -628,6 +582,18 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
         if T.kind != "shift" and cov["empty_quadrants"]:
             warn.append(f"no GCP in the {', '.join(cov['empty_quadrants'])} quadrant(s) of the overlap")
 
+    if n >= 3 and T.kind != "shift":
+        pl = plausibility(T, valid, factor)
+        ev["plausibility"] = pl
+        if pl["mirrored"]:
+            refuse.append(f"the fitted {T.kind} model mirrors the image: the GCPs follow a flipped or unrelated image")
+        elif pl["max_rotation_deg"] > cfg.max_rotation_deg:
+            refuse.append(f"the fitted {T.kind} model rotates the image by up to {pl['max_rotation_deg']:.1f}° "
+                          f"(maximum {cfg.max_rotation_deg:g}°): implausible between georeferenced rasters")
+        elif max(pl["max_scale"] - 1.0, 1.0 - pl["min_scale"]) > cfg.max_scale_change:
+            refuse.append(f"the fitted {T.kind} model scales the image by {pl['min_scale']:.2f}-{pl['max_scale']:.2f} "
+                          f"(maximum change {cfg.max_scale_change:.0%}): implausible between georeferenced rasters")
+
     ta = tile_agreement(T, gcps)
     ev["tiles"] = ta
     if ta["n_tiles"] >= 2 and ta["max_px"] is not None and ta["max_px"] > cfg.max_tile_disagreement_px:
@@ -635,20 +601,25 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
 
     sig = significance(T, gcps, valid, factor, cfg.bootstrap) if n else {}
     ev["significance"] = sig
+    if T.kind != "shift" and sig.get("unsupported_fraction", 0) > 0.2 and \
+            sig.get("extrapolated_max_px", 0) > max(0.5, 2.0 * sig.get("correction_max_px", 0)):
+        warn.append(f"the {T.kind} model is extrapolated over {sig['unsupported_fraction']:.0%} of the overlap "
+                    f"(no GCP within {sig['support_px']:.0f} px), where it reaches {sig['extrapolated_max_px']:.2f} px "
+                    f"against {sig['correction_max_px']:.2f} px near the GCPs")
     already = False
     if cfg.do_no_harm and n >= cfg.min_independent_gcps and not refuse:
         why = []
         if sig.get("p_value") is not None and sig["p_value"] >= cfg.significance_alpha:
-            why.append(f"F test p = {sig['p_value']:.3g} ≥ {cfg.significance_alpha:g}")
+            why.append(f"the fitted correction is not significant (F test p = {sig['p_value']:.3g} ≥ "
+                       f"{cfg.significance_alpha:g})")
         if sig.get("z_max") is not None and sig["z_max"] < 3.0:
-            why.append(f"the correction stays within {sig['z_max']:.1f} standard errors of zero")
+            why.append(f"the fitted correction stays within {sig['z_max']:.1f} standard errors of zero")
         if sig.get("correction_rms_px") is not None and sig["correction_rms_px"] < floor:
-            why.append(f"its RMS over the overlap, {sig['correction_rms_px']:.3f} px, is below the "
-                       f"{floor:g} px systematic floor of this modality pair")
+            why.append(f"the fitted correction, {sig['correction_rms_px']:.3f} px RMS where GCPs support it, is below "
+                       f"the {floor:g} px systematic floor of this modality pair (min_correction_px)")
         if why:
             already = True
-            notes.append("already aligned: the fitted correction is not significantly different from zero ("
-                         + "; ".join(why) + "); the identity is applied")
+            notes.append("already aligned: " + "; ".join(why) + "; the identity is applied")
 
     sim = _summarise_similarity(similarity)
     ev["similarity"] = sim
@@ -680,6 +651,13 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
     ({side: "given"|"guessed"}), ``modalities``, ``matcher``, ``masks`` (bool), ``work_res``.
     """
     out = []
+    if any(str(r).startswith("warnings are not accepted") for r in verdict.reasons):
+        out.append("review the warnings above; run without --strict (--min-quality aligned-with-warnings) to accept "
+                   "them, or --force to write this result")
+    cov = (verdict.evidence or {}).get("coverage") or {}
+    if cov.get("hull_fraction") is not None and cov["hull_fraction"] < 0.1:
+        out.append("the GCPs cover a small part of the overlap: mask less (masks, --min-valid), use more tiles "
+                   "(--max-tiles) or a simpler --transform (shift)")
     rows = [t for t in context.get("tiles", []) if not str(t.get("status", "")).startswith(("skipped", "not selected"))]
     if rows:
         no_match = [t for t in rows if not t.get("n_kept")]

@@ -34,6 +34,11 @@ __all__ = [
 
 #: the smallest raster side (pixels) that can be co-registered
 MIN_RASTER_SIZE = 16
+#: largest error (source px) GDAL's approximate transformer may make when reading onto the work
+#: grid. GDAL's default, 0.125 px, displaced reprojected tiles by up to 0.08 px (measured: UTM ->
+#: Web Mercator, 512² tiles), as much as the matcher's whole error budget; 0.01 px costs no
+#: measurable time. Identical grids are affine and exact either way.
+READ_TOLERANCE_PX = 0.01
 
 
 def gdal_env(cache_mb: int = 64, **options):
@@ -211,7 +216,8 @@ def _resampling(name: str):
 def warped_vrt(src, grid, resampling: str = "bilinear"):
     """A :class:`~rasterio.vrt.WarpedVRT` of open dataset ``src`` on ``grid`` (a
     :class:`ufm_coreg.geo.grid.GridSpec`). Pixels outside the source are masked: through the source
-    nodata when it has one, through an added alpha band otherwise."""
+    nodata when it has one, through an added alpha band otherwise. The transformer's approximation
+    error is bounded by ``READ_TOLERANCE_PX``."""
     from rasterio.crs import CRS
     from rasterio.vrt import WarpedVRT
 
@@ -221,6 +227,7 @@ def warped_vrt(src, grid, resampling: str = "bilinear"):
         width=grid.width,
         height=grid.height,
         resampling=_resampling(resampling),
+        tolerance=READ_TOLERANCE_PX,
     )
     has_alpha = any(c.name == "alpha" for c in src.colorinterp)
     if src.nodata is not None:

@@ -4,8 +4,14 @@ Top-level keys of a report (``format`` = ``"ufm-coreg-report"``, ``version`` = 1
 ``inputs``, ``modalities``, ``work_grid``, ``matcher``, ``tiles`` (one entry per tile: window,
 n_matches, n_kept, status), ``gcps`` (counts before/after every filter stage), ``fit`` (chosen
 model, CV table, reason), ``accuracy`` (residual RMSE in px and map units, CE90, max, mean shift),
-``timings`` (seconds per phase), ``outputs``, ``verdict`` (``{"status": "aligned", "warnings": []}``),
-``config`` and ``solution``.
+``timings`` (seconds per phase), ``outputs``, ``masks`` (what each side's masks removed, or None),
+``verdict``, ``config`` and ``solution`` (None when the run was refused).
+
+``verdict`` (:class:`ufm_coreg.geo.quality.Verdict`, docs/trust.md) = ``{"status": "aligned" |
+"aligned-with-warnings" | "refused", "reasons": [...], "warnings": [...], "already_aligned": bool,
+"applied": "fitted" | "identity" | "none", "suggestions": [...], "evidence": {"gcps", "cross_validation",
+"coverage", "plausibility", "tiles", "significance", "similarity", "thresholds"}}``; the top-level
+``status`` repeats ``verdict["status"]``.
 
 ``solution`` holds everything :func:`ufm_coreg.api.apply_solution` needs to warp another band or
 file of the same acquisition exactly like the moving image: the work grid, ``T.to_dict()``, the

@@ -11,7 +11,7 @@ Kinds:
 - ``poly2``   full 2nd-order polynomial displacement per axis (12 parameters).
 - ``poly3``   full 3rd-order polynomial displacement per axis (20 parameters).
 - ``tps``     thin-plate spline displacement with an affine part and a smoothing parameter
-  chosen by generalised cross-validation (GCV) unless given.
+  chosen by spatial cross-validation unless given (see :func:`select_transform`).
 
 Polynomials and the TPS work in *normalised* coordinates ``u = (x - cx) / s``, ``v = (y - cy) / s``
 (centre and half-extent of the fitting points' bounding box) so the normal equations stay well
@@ -41,6 +41,7 @@ __all__ = [
     "TPSTransform",
     "fit_transform",
     "select_transform",
+    "cv_buffer_px",
     "residuals",
     "rmse",
     "ce90",
@@ -53,6 +54,10 @@ _DEGREE = {"affine": 1, "poly2": 2, "poly3": 3}
 MIN_POINTS = {"shift": 1, "affine": 3, "poly2": 6, "poly3": 10, "tps": 3}
 #: parameters per kind (TPS: the affine part; its kernel adds 2 per point, see ``effective_dof``)
 N_PARAMS = {"shift": 2, "affine": 6, "poly2": 12, "poly3": 20, "tps": 6}
+#: the most kernel centres of a TPS (more GCPs get weighted cell means as centres)
+TPS_MAX_CENTRES = 400
+#: the spatial-CV buffer in mean GCP spacings (see :func:`cv_buffer_px`)
+CV_BUFFER_SPACINGS = 1.5
 
 
 # --------------------------------------------------------------------------------------------------
@@ -329,9 +334,12 @@ def fit_transform(kind: str, ref_xy, mov_xy, weights=None, **opts) -> Transform:
 
     kind: ``shift``, ``affine``, ``poly2``, ``poly3`` or ``tps``.
     ref_xy, mov_xy: (N, 2) reference / moving work pixels; weights: (N,) ≥ 0 or None (all 1).
-    opts (tps only): ``smoothing`` = ``"auto"`` (default, GCV) or a float λ ≥ 0 in normalised units
-    (``(K + λ W⁻¹) c + P a = d``); ``max_points`` (default 1500): more GCPs are merged into weighted
-    cell means first (the fit is O(N³)); ``max_gcv_points`` caps the points used to choose λ.
+    opts (tps only): ``smoothing`` = ``"auto"`` (default: the λ that minimises the spatial
+    cross-validation error, see :func:`spatial_cv`) or a float λ ≥ 0 in normalised units
+    (``minimise Σ w (d - f)² + λ J(f)``, weights normalised to mean 1); ``max_points`` (default
+    ``TPS_MAX_CENTRES``): the most kernel centres, more GCPs get weighted cell means as centres (all
+    GCPs stay in the fit, so the cost is O(N·K²)); ``buffer_px``: the spatial-CV buffer (default
+    :func:`cv_buffer_px`).
     Raises :class:`~ufm_coreg.errors.TooFewGCPsError` when there are too few (or degenerate) points.
     """
     if kind not in KINDS:
@@ -356,15 +364,13 @@ def fit_transform(kind: str, ref_xy, mov_xy, weights=None, **opts) -> Transform:
         if rank < a.shape[1] or (sv[-1] / sv[0] < 1e-10):
             raise _too_few(kind, n, "the points are degenerate, e.g. on one line")
         return PolyTransform(kind, coef, centre, scale)
-    return _fit_tps(uv, disp, w, centre, scale, **opts)
+    return _fit_tps(ref, uv, disp, w, centre, scale, **opts)[0]
 
 
 def _aggregate(uv, disp, w, max_points: int):
     """Weighted cell means on the coarsest-needed square grid so that at most ``max_points`` remain.
 
-    A thin-plate spline on N points costs O(N³) to fit and O(N) per evaluated point; GCPs closer
-    than the cell size carry little extra shape information for a smooth warp, so they are merged
-    (position and displacement averaged with their weights, weights summed).
+    Returns ``(uv, disp, weights)`` of the cells (weights summed, then normalised to mean 1).
     """
     extent = float(max(np.ptp(uv[:, 0]), np.ptp(uv[:, 1]), 1e-9))
     cell = extent / np.sqrt(max_points)
@@ -382,91 +388,250 @@ def _aggregate(uv, disp, w, max_points: int):
     return uv_c, d_c, ws / ws.mean()
 
 
-def _fit_tps(uv, disp, w, centre, scale, smoothing="auto", max_points: int = 1500,
-             max_gcv_points: int = 1500) -> TPSTransform:
-    n = len(uv)
-    if n > max_points:
-        uv, disp, w = _aggregate(uv, disp, w, int(max_points))
-        n = len(uv)
-    p = _design(uv, 1)
-    if np.linalg.matrix_rank(p) < 3:
-        raise _too_few("tps", n, "the points are degenerate, e.g. on one line")
-    if n == 3:  # no kernel freedom: exact affine
-        coef = np.linalg.solve(p, disp)
-        return TPSTransform(np.zeros((0, 2)), np.zeros((0, 2)), coef, centre, scale, 0.0, 3.0)
-    if isinstance(smoothing, str):
-        if smoothing != "auto":
-            raise ConfigError(f"tps smoothing must be 'auto' or a number ≥ 0, got {smoothing!r}")
-        eig = None
-        if n > max_gcv_points:
-            idx = np.random.default_rng(0).choice(n, max_gcv_points, replace=False)
-            lam, _ = _tps_gcv(uv[idx], disp[idx], w[idx])
-            lam *= n / max_gcv_points  # the data term grows with N, the roughness term does not
+# --------------------------------------------------------------------------------------------------
+# Penalised least squares in closed form, and spatial cross-validation
+# --------------------------------------------------------------------------------------------------
+
+
+class _Smoother:
+    """``minimise Σ w_i |y_i - (Xβ)_i|² + λ βᵀΩβ`` for every λ at once (Demmler-Reinsch basis).
+
+    x: (N, P) design; w: (N,) weights; y: (N, 2) displacements; omega: (P, P) penalty or None.
+    With √W X = U S Vᵀ (rank r) and S⁻¹ Vᵀ Ω V S⁻¹ = Q diag(e) Qᵀ, the orthonormal basis Z = U Q
+    gives √W ŷ = Z diag(g) Zᵀ √W y with g = 1 / (1 + λ e), the hat matrix's trace Σ g (effective
+    degrees of freedom per axis) and β = V S⁻¹ Q diag(g) Zᵀ √W y. Polynomials have Ω = 0 (g = 1).
+    ``null``: the columns of ``x`` that are never penalised (for the block check of :class:`_BlockCV`).
+    """
+
+    def __init__(self, x, w, y, omega=None, null=None):
+        self.sw = np.sqrt(w)
+        a = x * self.sw[:, None]
+        if len(a) >= 2 * a.shape[1]:
+            # tall: the Gram matrix (P × P) is much cheaper than an SVD of A and, for these
+            # designs (condition ≤ ~1e6 when N ≥ 2P), accurate enough
+            s2, v = np.linalg.eigh(a.T @ a)
+            s2, v = s2[::-1], v[:, ::-1]
+            keep = s2 > max(float(s2[0]), 1e-300) * 1e-13 if len(s2) else np.zeros(0, bool)
+            s, vt = np.sqrt(s2[keep]), v[:, keep].T
+            u = (a @ vt.T) / s
         else:
-            lam, info = _tps_gcv(uv, disp, w)
-            eig = info["eigenvalues"]
-    else:
-        eig = None
-        lam = float(smoothing)
-        if not lam >= 0:
-            raise ConfigError(f"tps smoothing must be ≥ 0, got {smoothing!r}")
-    lam = max(lam, 1e-9)
-    k = _tps_kernel(uv, uv)
-    sys = np.zeros((n + 3, n + 3))
-    sys[:n, :n] = k + np.diag(lam / w)
-    sys[:n, n:] = p
-    sys[n:, :n] = p.T
-    rhs = np.zeros((n + 3, 2))
-    rhs[:n] = disp
-    try:
-        sol = np.linalg.solve(sys, rhs)
-    except np.linalg.LinAlgError:
-        sol = np.linalg.lstsq(sys, rhs, rcond=None)[0]
-    c, a = sol[:n], sol[n:]
-    # effective degrees of freedom per axis: trace of the smoother matrix
-    dof = float(3 + (eig / (eig + lam)).sum()) if eig is not None else _tps_dof(k, p, w, lam)
-    return TPSTransform(uv, c, a, centre, scale, lam, dof)
+            u, s, vt = np.linalg.svd(a, full_matrices=False)
+            r = int((s > s[0] * 1e-10).sum()) if len(s) and s[0] > 0 else 0
+            u, s, vt = u[:, :r], s[:r], vt[:r]
+        self.full_rank = len(s) == x.shape[1]
+        if omega is None:
+            e, q = np.zeros(len(s)), np.eye(len(s))
+        else:
+            c = (vt @ omega @ vt.T) / np.outer(s, s)
+            e, q = np.linalg.eigh(0.5 * (c + c.T))
+            e = np.maximum(e, 0.0)
+        self.e = e
+        self.z = u @ q
+        self.coef_map = vt.T @ (q / s[:, None])
+        self.swy = y * self.sw[:, None]
+        self.zy = self.z.T @ self.swy
+        cols = x if null is None else x[:, null]
+        self.z_null = np.linalg.qr(cols * self.sw[:, None])[0]
+
+    def g(self, lam: float) -> np.ndarray:
+        return 1.0 / (1.0 + lam * self.e)
+
+    def dof(self, lam: float) -> float:
+        return float(self.g(lam).sum())
+
+    def coef(self, lam: float) -> np.ndarray:
+        return self.coef_map @ (self.g(lam)[:, None] * self.zy)
 
 
-def _tps_reduced(uv, w):
-    """Eigen-decomposition of the weighted TPS kernel restricted to the affine null space."""
-    sw = np.sqrt(w)
-    k = _tps_kernel(uv, uv) * sw[:, None] * sw[None, :]
-    p = _design(uv, 1) * sw[:, None]
-    q, _ = np.linalg.qr(p, mode="complete")
-    q2 = q[:, 3:]
-    lam_k, u = np.linalg.eigh(q2.T @ k @ q2)
-    return np.maximum(lam_k, 0.0), u, q2, sw
+class _BlockCV:
+    """Held-out residuals of a :class:`_Smoother` for the blocks ``sel`` of a :class:`_Blocks`.
+
+    For a penalised least-squares smoother the fit without a set D predicts D with
+    ``y_D - f⁻ᴰ(x_D) = (I - H_DD)⁻¹ (y_D - ŷ_D)`` (the leave-out lemma, for blocks): exact, one fit.
+    A block is not scored when the points outside it cannot determine the unpenalised part.
+    """
+
+    def __init__(self, sm: _Smoother, blocks: "_Blocks", sel=None):
+        idx, valid, held = blocks.idx, blocks.valid, blocks.held
+        if sel is not None:
+            idx, valid, held = idx[sel], valid[sel], held[sel]
+            width = max(int(valid.sum(axis=1).max(initial=1)), 1)
+            idx, valid, held = idx[:, :width], valid[:, :width], held[:, :width]
+        self.sm, self.idx, self.valid = sm, idx, valid
+        self.zd = sm.z[idx] * valid[..., None]  # (B, M, r)
+        zn = sm.z_null[idx] * valid[..., None]  # (B, M, p0)
+        p0 = zn.shape[-1]
+        ok = np.linalg.eigvalsh(np.eye(p0)[None] - np.matmul(np.swapaxes(zn, 1, 2), zn)).min(axis=1) > 1e-8
+        self.use = held & ok[:, None]
+
+    def residuals(self, lam: float) -> np.ndarray:
+        """(N, 2) ``fit - y`` of every scored point from outside its neighbourhood; NaN: not scored."""
+        sm = self.sm
+        g = sm.g(lam)
+        et = sm.swy - sm.z @ (g[:, None] * sm.zy)  # √W (y - ŷ)
+        m = self.idx.shape[1]
+        a = np.eye(m)[None] - np.matmul(self.zd * g, np.swapaxes(self.zd, 1, 2))
+        bad = ~self.use.any(axis=1)
+        a[bad] = np.eye(m)
+        try:
+            sol = np.linalg.solve(a, et[self.idx] * self.valid[..., None])
+        except np.linalg.LinAlgError:  # a numerically singular block: solve one by one
+            sol = np.stack([np.linalg.lstsq(ai, bi, rcond=None)[0]
+                            for ai, bi in zip(a, et[self.idx] * self.valid[..., None])])
+        out = np.full((len(sm.sw), 2), np.nan)
+        out[self.idx[self.use]] = -sol[self.use] / sm.sw[self.idx[self.use]][:, None]
+        return out
 
 
-def _tps_gcv(uv, disp, w) -> tuple[float, dict]:
-    """λ minimising GCV(λ) = N |(I - H) ỹ|² / tr(I - H)² (Wahba), both axes pooled."""
-    n = len(uv)
-    lam_k, u, q2, sw = _tps_reduced(uv, w)
-    g = u.T @ (q2.T @ (disp * sw[:, None]))  # (n-3, 2)
-    g2 = (g**2).sum(1)
-    base = float(np.median(lam_k[lam_k > 0])) if (lam_k > 0).any() else 1.0
-    grid = base * np.logspace(-7, 4, 45)
-    scores = []
-    for lam in grid:
-        f = lam / (lam_k + lam)
-        rss = (g2 * f**2).sum()
-        tr = f.sum()  # trace(I - H) (the affine part contributes 0)
-        scores.append(n * rss / max(tr, 1e-12) ** 2)
+def _held_out(sm: _Smoother, blocks: "_Blocks", lam: float, chunk: int = 256) -> np.ndarray:
+    """(N, 2) held-out residuals over all blocks, in chunks of similar size (bounded memory)."""
+    out = np.full((len(sm.sw), 2), np.nan)
+    order = np.argsort(blocks.valid.sum(axis=1), kind="stable")
+    for i in range(0, len(order), chunk):
+        part = _BlockCV(sm, blocks, order[i: i + chunk]).residuals(lam)
+        ok = np.isfinite(part).all(axis=1)
+        out[ok] = part[ok]
+    return out
+
+
+class _Blocks:
+    """Held-out sets of the spatial CV (h-block leave-one-out): each point is predicted by a fit
+    without the points within ``buffer`` (Euclidean, reference px) of it, itself included.
+
+    idx (N, M) point indices of each left-out set (padded), valid (N, M) real entries, held (N, M)
+    the predicted point.
+    """
+
+    def __init__(self, ref_px: np.ndarray, buffer: float):
+        from scipy.spatial import cKDTree
+
+        self.buffer = float(buffer)
+        n = len(ref_px)
+        near = cKDTree(ref_px).query_ball_point(ref_px, self.buffer)
+        width = max(len(r) for r in near)
+        self.idx = np.zeros((n, width), np.int64)
+        self.valid = np.zeros((n, width), bool)
+        for i, r in enumerate(near):
+            self.idx[i, : len(r)] = r
+            self.valid[i, : len(r)] = True
+        self.held = self.valid & (self.idx == np.arange(n)[:, None])
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+
+def cv_buffer_px(ref_xy: np.ndarray) -> float:
+    """Default spatial-CV buffer (px): twice the mean GCP spacing ``√(area / N)``, at most a fifth of
+    the extent. Neighbouring matches share image content (overlapping correlation patches, the same
+    feature seen by overlapping tiles), so their errors are correlated over about twice their
+    spacing; held-out points closer than that to a training point would reward fitting the noise."""
+    ref = np.asarray(ref_xy, dtype=np.float64).reshape(-1, 2)
+    n = max(len(ref), 1)
+    ext = np.ptp(ref, axis=0) if len(ref) else np.ones(2)
+    area = max(float(ext[0]), 1.0) * max(float(ext[1]), 1.0)
+    return float(max(1.0, min(CV_BUFFER_SPACINGS * np.sqrt(area / n), max(float(ext.max()), 1.0) / 5.0)))
+
+
+def _cv_rmse(res: np.ndarray) -> tuple[float, int]:
+    ok = np.isfinite(res).all(axis=1)
+    return (rmse(res[ok]) if ok.any() else float("nan")), int(ok.sum())
+
+
+def _tps_design(uv: np.ndarray, centres: np.ndarray):
+    """Design (N, K) and penalty (K, K) of a TPS with kernel ``centres`` (K, 2): columns
+    ``φ(|u - c|) N`` (N: a basis of the kernel coefficients with ``Pcᵀ c = 0``) then ``[1, u, v]``;
+    the penalty is the bending energy ``γᵀ Nᵀ K_cc N γ``. Returns ``(x, omega, N)``."""
+    k = len(centres)
+    q, _ = np.linalg.qr(_design(centres, 1), mode="complete")
+    null = q[:, 3:]
+    x = np.hstack([_tps_kernel(uv, centres) @ null, _design(uv, 1)])
+    omega = np.zeros((k, k))
+    omega[: k - 3, : k - 3] = null.T @ _tps_kernel(centres, centres) @ null
+    return x, omega, null
+
+
+def _choose_lambda(sm: _Smoother, blocks: "_Blocks", max_blocks: int = 256) -> tuple[float, float]:
+    """λ minimising the spatial-CV RMSE of up to ``max_blocks`` evenly picked held-out points: 14
+    values of λ whose effective degrees of freedom are log-spaced from the affine part to 70 % of
+    the basis, then a golden-section search (log λ) between the best one's neighbours.
+    Returns ``(λ, CV RMSE on those points)``."""
+    sel = np.unique(np.linspace(0, len(blocks) - 1, min(len(blocks), max_blocks)).round().astype(int))
+    cvs = _BlockCV(sm, blocks, sel)
+
+    def score(t):
+        v = _cv_rmse(cvs.residuals(float(np.exp(t))))[0]
+        return v if np.isfinite(v) else np.inf
+
+    e = sm.e
+    pos = e[e > 1e-12 * max(float(e.max(initial=0.0)), 1e-300)]
+    if not len(pos):
+        return 0.0, _cv_rmse(cvs.residuals(0.0))[0]
+    n0, r = len(e) - len(pos), len(e)
+    targets = n0 + (r - n0) * np.geomspace(0.5 / max(r - n0, 1), 0.7, 14)
+    lo = np.full(len(targets), np.log(1e-6 / pos.max()))
+    hi = np.full(len(targets), np.log(1e6 / pos.min()))
+    for _ in range(60):  # bisection on log λ: dof(λ) decreases with λ
+        mid = 0.5 * (lo + hi)
+        dof = (1.0 / (1.0 + np.exp(mid)[:, None] * e[None])).sum(1)
+        hi = np.where(dof < targets, mid, hi)
+        lo = np.where(dof < targets, lo, mid)
+    ts = 0.5 * (lo + hi)
+    scores = [score(t) for t in ts]
     i = int(np.argmin(scores))
-    return float(grid[i]), {"grid": grid.tolist(), "gcv": [float(s) for s in scores], "eigenvalues": lam_k}
+    best_t, best = ts[i], scores[i]
+    a, b = ts[max(i - 1, 0)], ts[min(i + 1, len(ts) - 1)]
+    g = (np.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - g * (b - a), a + g * (b - a)
+    fc, fd = score(c), score(d)
+    for _ in range(8):
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - g * (b - a)
+            fc = score(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + g * (b - a)
+            fd = score(d)
+    for t, f in ((c, fc), (d, fd)):
+        if f < best:
+            best_t, best = t, f
+    return float(np.exp(best_t)), float(best)
 
 
-def _tps_dof(k, p, w, lam) -> float:
-    n = len(w)
-    if n > 1500:
-        return float("nan")
-    sw = np.sqrt(w)
-    q, _ = np.linalg.qr(p * sw[:, None], mode="complete")
-    q2 = q[:, 3:]
-    ev = np.linalg.eigvalsh(q2.T @ (k * sw[:, None] * sw[None, :]) @ q2)
-    ev = np.maximum(ev, 0.0)
-    return float(3 + (ev / (ev + lam)).sum())
+def _fit_tps(ref, uv, disp, w, centre, scale, smoothing="auto", max_points: int | None = None,
+             buffer_px: float | None = None, blocks: "_Blocks | None" = None):
+    """TPS fit; returns ``(TPSTransform, smoother, λ, blocks)`` (blocks None unless λ was chosen)."""
+    n = len(uv)
+    if np.linalg.matrix_rank(_design(uv, 1)) < 3:
+        raise _too_few("tps", n, "the points are degenerate, e.g. on one line")
+    auto = isinstance(smoothing, str)
+    if auto and smoothing != "auto":
+        raise ConfigError(f"tps smoothing must be 'auto' or a number ≥ 0, got {smoothing!r}")
+    if not auto and not float(smoothing) >= 0:
+        raise ConfigError(f"tps smoothing must be ≥ 0, got {smoothing!r}")
+    k = int(max_points or TPS_MAX_CENTRES)
+    k = min(k, n)
+    centres = np.unique(np.round(uv, 12), axis=0)
+    if len(centres) > k:
+        centres = _aggregate(uv, disp, w, k)[0]
+    if len(centres) < 4:  # no kernel freedom left: the affine part only
+        centres = np.zeros((0, 2))
+        x, omega, null = _design(uv, 1), None, np.zeros((0, 0))
+    else:
+        x, omega, null = _tps_design(uv, centres)
+    sm = _Smoother(x, w, disp, omega, null=slice(x.shape[1] - 3, None))
+    if auto:
+        if blocks is None:
+            blocks = _Blocks(ref, buffer_px or cv_buffer_px(ref))
+        lam = _choose_lambda(sm, blocks)[0] if omega is not None else 0.0
+    else:
+        lam = float(smoothing)
+    beta = sm.coef(lam)
+    kc = len(centres)
+    kernel = null @ beta[: max(kc - 3, 0)] if kc else np.zeros((0, 2))
+    affine = beta[max(kc - 3, 0):]
+    T = TPSTransform(centres, kernel, affine, centre, scale, lam, sm.dof(lam))
+    return T, sm, lam, blocks
 
 
 # --------------------------------------------------------------------------------------------------
@@ -542,22 +707,38 @@ def select_transform(
     mov_xy,
     weights=None,
     candidates: Sequence[str] = KINDS,
-    folds: int = 5,
-    seed: int = 0,
+    folds: int | None = None,
+    seed: int | None = None,
+    buffer_px: float | None = None,
 ) -> tuple[Transform, dict]:
-    """Choose the transform kind by K-fold cross-validation and fit it on all points.
+    """Choose the transform kind by spatial cross-validation and fit it on all points.
 
-    Each candidate with enough points (``POINTS_PER_PARAM`` = 3 points per parameter; TPS needs
-    ``MIN_TPS_POINTS`` = 30) is fitted on K-1 folds and scored by the RMSE of the radial residual on
-    the held-out fold (all folds pooled). Candidates are visited from simple to complex (the order of
-    ``KINDS``); a more complex one replaces the current choice only if its CV RMSE is at least
-    ``REL_GAIN`` (10 %) lower **and** lower by more than ``ABS_GAIN_PX`` (0.02 px). The folds are a
-    deterministic permutation drawn from ``seed``.
+    **Spatial CV** (h-block leave-one-out): every GCP is predicted by a fit from which all GCPs
+    within ``buffer_px`` of it (default :func:`cv_buffer_px`, 1.5 mean GCP spacings) are left out,
+    so no training point is a near neighbour of the predicted one. Random K-fold CV let neighbouring
+    GCPs, whose errors are correlated (overlapping correlation patches, the same content seen by
+    overlapping tiles), predict each other, and a near-interpolating TPS won by fitting that
+    correlated noise. Every fit here is a (penalised) linear least-squares smoother, so all held-out
+    residuals come in closed form from one fit per kind (the leave-out lemma for blocks, exact). The
+    TPS's λ is the one that minimises the same CV error on up to 256 evenly picked points (one
+    parameter: its optimism is far below the selection margin), its centres at most
+    ``TPS_MAX_CENTRES`` weighted cell means; its CV RMSE is then taken over all points.
+
+    Candidates need ``POINTS_PER_PARAM`` = 3 points per parameter (TPS: ``MIN_TPS_POINTS`` = 30) and
+    a score on at least 80 % of the points (a point whose neighbourhood holds nearly all points
+    cannot be predicted). They are visited from simple to complex (the order of ``KINDS``); a more
+    complex one replaces the current choice only if its CV RMSE (radial, unweighted, over the scored
+    points) is at least ``REL_GAIN`` (10 %) lower **and** lower by more than ``ABS_GAIN_PX``
+    (0.02 px) than that of *every* simpler candidate. Deterministic; ``folds`` and ``seed`` are accepted for compatibility and unused.
 
     Returns ``(T, report)`` with report = ``{"chosen", "reason", "cv_rmse_px": {kind: value or None},
-    "skipped": {kind: why}, "n_points", "folds"}``.
+    "skipped": {kind: why}, "n_points", "folds" (number of held-out sets), "cv": {"method",
+    "buffer_px", "n_blocks", "n_scored": {kind: n}}, "tps": {"smoothing",
+    "effective_dof", "n_centres"} (when scored)}``.
     Raises :class:`~ufm_coreg.errors.TooFewGCPsError` when no candidate has enough points.
     """
+    import time
+
     ref, mov, w = _prepare(ref_xy, mov_xy, weights)
     n = len(ref)
     order = [k for k in KINDS if k in candidates]
@@ -566,31 +747,55 @@ def select_transform(
         raise ConfigError(f"unknown transform candidates {unknown}; use {', '.join(KINDS)}")
     if not order:
         raise ConfigError("select_transform needs at least one candidate kind")
-    folds = int(max(2, min(folds, n))) if n >= 2 else 1
-    fold_of = np.empty(n, dtype=np.int64)
-    if n:
-        perm = np.random.default_rng(seed).permutation(n)
-        fold_of[perm] = np.arange(n) % folds
     cv: dict[str, float | None] = {}
     skipped: dict[str, str] = {}
+    scored_n: dict[str, int] = {}
+    seconds: dict[str, float] = {}
+    fitted: dict[str, Transform] = {}
+    tps_info: dict = {}
+    blocks = None
+    if n >= 2:
+        buffer = float(buffer_px) if buffer_px else cv_buffer_px(ref)
+        blocks = _Blocks(ref, buffer)
+        centre, scale = _normalisation(ref)
+        uv = (ref - centre) / scale
+        disp = mov - ref
     for kind in order:
-        if not _eligible(kind, n):
+        if blocks is None or not _eligible(kind, n):
             need = MIN_TPS_POINTS if kind == "tps" else max(MIN_POINTS[kind], POINTS_PER_PARAM * N_PARAMS[kind])
             skipped[kind] = f"needs at least {need} points for cross-validation, has {n}"
             cv[kind] = None
             continue
-        res = np.full((n, 2), np.nan)
-        try:
-            for f in range(folds):
-                test = fold_of == f
-                t = fit_transform(kind, ref[~test], mov[~test], w[~test])
-                res[test] = t(ref[test]) - mov[test]
-        except TooFewGCPsError as exc:
-            skipped[kind] = f"a fold could not be fitted ({exc})"
+        t0 = time.perf_counter()
+        if kind == "tps":
+            try:
+                T, sm, lam, _ = _fit_tps(ref, uv, disp, w, centre, scale, blocks=blocks)
+            except TooFewGCPsError as exc:
+                skipped[kind], cv[kind] = f"could not be fitted ({exc})", None
+                continue
+            res = _held_out(sm, blocks, lam)
+            fitted[kind] = T
+            tps_info = {"smoothing": lam, "effective_dof": T.effective_dof, "n_centres": len(T.centres)}
+        else:
+            x = np.ones((n, 1)) if kind == "shift" else _design(uv, _DEGREE[kind])
+            sm = _Smoother(x, w, disp)
+            if not sm.full_rank:
+                skipped[kind], cv[kind] = "the points are degenerate for this kind (e.g. on one line)", None
+                continue
+            res = _held_out(sm, blocks, 0.0)
+        value, k = _cv_rmse(res)
+        seconds[kind] = round(time.perf_counter() - t0, 4)
+        scored_n[kind] = k
+        if k < 0.8 * n:
+            skipped[kind] = (f"only {k} of {n} points could be predicted from outside their "
+                             f"{blocks.buffer:.0f}-px neighbourhoods")
             cv[kind] = None
             continue
-        cv[kind] = rmse(res)
+        cv[kind] = value
     scored = [k for k in order if cv.get(k) is not None]
+    report_cv = {"method": "h-block leave-one-out", "buffer_px": blocks.buffer if blocks else None,
+                 "n_blocks": len(blocks) if blocks else 0, "n_scored": scored_n}
+    log.debug("transform auto: CV seconds per kind %s", seconds)
     if not scored:
         simplest = order[0]
         if n >= MIN_POINTS[simplest]:
@@ -602,30 +807,38 @@ def select_transform(
                 "cv_rmse_px": cv,
                 "skipped": skipped,
                 "n_points": n,
-                "folds": folds,
+                "folds": report_cv["n_blocks"],
+                "cv": report_cv,
             }
         raise _too_few(simplest, n)
     chosen = scored[0]
     reason = f"{chosen} is the simplest candidate with enough points (CV RMSE {cv[chosen]:.3f} px)"
-    for kind in scored[1:]:
-        cur, new = cv[chosen], cv[kind]
-        if new <= cur * (1.0 - REL_GAIN) and cur - new > ABS_GAIN_PX:
+    for i, kind in enumerate(scored[1:], 1):
+        # against the best simpler candidate, not only the current choice: a model that is only a
+        # little better than one which itself just missed the margin has not earned its complexity
+        best = min(cv[k] for k in scored[:i])
+        new = cv[kind]
+        if new <= best * (1.0 - REL_GAIN) and best - new > ABS_GAIN_PX:
             reason = (
-                f"{kind} lowers the cross-validated RMSE from {cur:.3f} px ({chosen}) to {new:.3f} px"
+                f"{kind} lowers the cross-validated RMSE from {cv[chosen]:.3f} px ({chosen}) to {new:.3f} px"
             )
             chosen = kind
     if chosen == scored[0] and len(scored) > 1:
         reason = (
-            f"{chosen} (CV RMSE {cv[chosen]:.3f} px): no more complex candidate lowered it by "
-            f"{REL_GAIN:.0%} and {ABS_GAIN_PX} px"
+            f"{chosen} (CV RMSE {cv[chosen]:.3f} px): no more complex candidate lowered the best simpler "
+            f"one by {REL_GAIN:.0%} and {ABS_GAIN_PX} px"
         )
-    t = fit_transform(chosen, ref, mov, w)
+    t = fitted.get(chosen) or fit_transform(chosen, ref, mov, w)
     log.info("transform auto: %s", reason)
-    return t, {
+    rep = {
         "chosen": chosen,
         "reason": reason,
         "cv_rmse_px": cv,
         "skipped": skipped,
         "n_points": n,
-        "folds": folds,
+        "folds": report_cv["n_blocks"],
+        "cv": report_cv,
     }
+    if tps_info:
+        rep["tps"] = tps_info
+    return t, rep

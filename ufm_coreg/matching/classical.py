@@ -130,20 +130,24 @@ def _represent(img: np.ndarray, valid: np.ndarray, kind: str, sigma: float) -> t
     margin = int(np.ceil(_MARGIN_SIGMAS * sigma)) + _MARGIN_PX
     k = np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)
     core = cv2.erode(valid.astype(np.uint8), k, borderType=cv2.BORDER_CONSTANT, borderValue=1)
-    ramp = _ramp_weight(core, _TAPER_PX)
+    ramp = _raised_cosine(_distance(core > 0), _TAPER_PX)
     return (rep * ramp).astype(rep.dtype, copy=False), ramp >= 1.0
 
 
-def _ramp_weight(support: np.ndarray, width: float) -> np.ndarray:
-    """(H, W) float32 weight: 0 outside ``support`` (uint8/bool), rising as a raised cosine to 1 over
-    ``_TAPER_PX`` px inside it (Euclidean distance to the nearest pixel outside; image edges are not
-    boundaries)."""
+def _distance(support: np.ndarray) -> np.ndarray:
+    """(H, W) float32 Euclidean distance of every pixel to the nearest pixel outside ``support``
+    (bool); image edges are not boundaries (a support without holes gives large distances)."""
     import cv2
 
     sup = np.ascontiguousarray(support, dtype=np.uint8)
     if sup.all():
-        return np.ones(sup.shape, np.float32)
-    dist = cv2.distanceTransform(sup, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        return np.full(sup.shape, 1e6, np.float32)
+    return cv2.distanceTransform(sup, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+
+
+def _raised_cosine(dist: np.ndarray, width: float) -> np.ndarray:
+    """Weight of a pixel at ``dist`` px from the edge of its support: 0 at ≤ 0.5 px, rising as a
+    raised cosine to 1 at ``width + 0.5`` px."""
     x = np.clip((dist - 0.5) / max(width, 1e-6), 0.0, 1.0)
     return (0.5 - 0.5 * np.cos(np.pi * x)).astype(np.float32)
 
@@ -624,10 +628,8 @@ class ClassicalMatcher:
         pad = self.search_radius + _RECUT_MARGIN + 2
         rep0 = np.pad(rep0, pad, mode="edge")
         rep1 = np.pad(rep1, pad, mode="edge")
-        if full0 is not None:
-            full0 = np.pad(full0, pad, mode="edge")
-        if full1 is not None:
-            full1 = np.pad(full1, pad, mode="edge")
+        edge0 = None if full0 is None else _distance(np.pad(full0, pad, mode="edge"))
+        edge1 = None if full1 is None else _distance(np.pad(full1, pad, mode="edge"))
         ys, xs = ys + pad, xs + pad
         ym, xm = ys + off[1], xs + off[0]
         n = len(ys)
@@ -653,9 +655,9 @@ class ClassicalMatcher:
         peak = best
         w2 = self._w2
         masked = np.zeros(n, bool)
-        if full0 is not None or full1 is not None:
+        if edge0 is not None or edge1 is not None:
             # sub-pixel stage on patches that touch a mask: one window common to both patches
-            win, masked, w2 = self._common_windows(full0, full1, ys, xs, ym, xm, d)
+            win, masked, w2 = self._common_windows(edge0, edge1, ys, xs, ym, xm, d)
             rw = _prep(self._cut(rep1, ys, xs), win)
             fr = _fft2(rw)
         delta = np.zeros((n, 2))
@@ -674,12 +676,13 @@ class ClassicalMatcher:
             # masked real tiles), so the masked patches iterate further, until the residuals vanish
             idx = np.flatnonzero(masked)
             for _ in range(self.masked_iterations):
+                if not len(idx):
+                    break
                 part = self._refine(rep0, ym[idx], xm[idx], d[idx], win[idx], sgn[idx], fr[idx], weights)
                 for whole, p_ in zip((mw, fm, x, xw, delta, peak), part):
                     whole[idx] = p_
                 d[idx] += part[4]
-                if np.abs(part[4]).max() < 1e-3:
-                    break
+                idx = idx[np.abs(part[4]).max(axis=1) >= 1e-3]  # the converged ones stop
         # distinctiveness on the aligned surface (peak at zero) with the interpolated peak height, so
         # the confidence does not depend on the sub-pixel phase of the displacement
         if self.resample_iterations > 0:
@@ -710,34 +713,32 @@ class ClassicalMatcher:
         delta, peak, _ = _surface_newton(xw, np.zeros((len(d), 2)), iterations=3, max_dev=0.75)
         return mw, fm, x, xw, delta, peak
 
-    def _common_windows(self, full0, full1, ys, xs, ym, xm, d):
+    def _common_windows(self, edge0, edge1, ys, xs, ym, xm, d):
         """Per-patch windows ``(N, P, P)`` for the sub-pixel stage, a bool (N,) of the patches that
         touch a mask, and the windows' energies ``Σ w²`` (N,).
 
         Masks sit on each image's own pixel grid: their edges move by whole pixels when the content
         moves by a fraction, so a patch whose support ends at a mask edge is pulled towards the
-        integer displacement (0.2 px per patch on a sub-pixel shift with 15 % masked, before this).
+        integer displacement (0.2 px per patch on a sub-pixel shift with 10 % masked, before this).
         Here both patches get the *same* window, the Hann window times a raised-cosine ramp inside
         the intersection of the reference patch's full-weight pixels and the moving patch's (cut at
-        the rounded current displacement, eroded by 1 px for the rounding). Like the Hann window it
-        then only pulls the residual towards the current estimate, so the Fourier re-cut iterations
-        converge to the displacement of the content alone. ``full0``/``full1`` are padded like the
-        representations; ``d`` (N, 2) is the current displacement relative to ``(xm, ym)``.
+        the rounded current displacement, eroded by ``_COMMON_ERODE`` px for the rounding): the
+        distance to the intersection's edge is the smaller of the two distances. Like the Hann
+        window it then only pulls the residual towards the current estimate, so the Fourier re-cut
+        iterations converge to the displacement of the content alone. ``edge0``/``edge1``: distance
+        (px) of every padded-tile pixel to the nearest pixel that is not at full weight, or None;
+        ``d`` (N, 2) is the current displacement relative to ``(xm, ym)``.
         """
-        import cv2
-
         p, n = self.patch_size, len(ys)
-        common = np.ones((n, p, p), bool)
-        if full1 is not None:
-            common &= self._cut(full1, ys, xs)
-        if full0 is not None:
-            f0 = cv2.erode(full0.astype(np.uint8), np.ones((2 * _COMMON_ERODE + 1,) * 2, np.uint8), borderType=cv2.BORDER_REPLICATE) > 0
+        dmin = np.full((n, p, p), np.inf, np.float32)
+        if edge1 is not None:
+            dmin = np.minimum(dmin, self._cut(edge1, ys, xs))
+        if edge0 is not None:
             di = np.rint(d).astype(int)
-            common &= self._cut(f0, ym + di[:, 1], xm + di[:, 0])
-        masked = ~common.reshape(n, -1).all(axis=1)
+            dmin = np.minimum(dmin, self._cut(edge0, ym + di[:, 1], xm + di[:, 0]) - _COMMON_ERODE)
+        masked = (dmin < _COMMON_TAPER_PX + 0.5).reshape(n, -1).any(axis=1)
         wins = np.broadcast_to(self._win.astype(np.float32), (n, p, p)).copy()
-        for i in np.flatnonzero(masked):
-            wins[i] *= _ramp_weight(common[i], _COMMON_TAPER_PX)
+        wins[masked] *= _raised_cosine(dmin[masked], _COMMON_TAPER_PX)
         w2 = (wins.astype(np.float64) ** 2).sum(axis=(1, 2))
         return wins, masked, w2
 

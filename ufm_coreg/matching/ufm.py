@@ -141,6 +141,15 @@ def _is_oom(exc: BaseException) -> bool:
         isinstance(exc, RuntimeError) and "out of memory" in str(exc).lower())
 
 
+def _env_threads() -> int | None:
+    """``OMP_NUM_THREADS`` when set (Dask's nanny sets it to 1 in its workers), else None."""
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", ""))
+    except ValueError:
+        return None
+    return n if n > 0 else None
+
+
 def _available_cores() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -160,7 +169,8 @@ class Matcher:
     one pair and measures its peak memory, later calls take as many pairs as fit in 60 % of the free
     GPU memory (:func:`auto_batch_size`); a batch that runs out of GPU memory is halved and retried;
     amp: mixed precision on CUDA (the model computes its similarity and fine softmax in float32);
-    threads: CPU threads (default: all cores available to this process).
+    threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
+    available to this process).
     """
 
     name = "ufm"
@@ -184,7 +194,7 @@ class Matcher:
         self._sizes: dict = {}  # image shapes -> pairs per call (auto batch, or halved after OOM)
         self.amp = bool(amp) and self.device.startswith("cuda")
         if self.device == "cpu":
-            n = threads or _available_cores()
+            n = threads or _env_threads() or _available_cores()
             if torch.get_num_threads() != n:
                 torch.set_num_threads(n)
 

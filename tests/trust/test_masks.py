@@ -1,0 +1,195 @@
+"""Masks: QA band layouts (Landsat pre-collection / C1 / C2, Sentinel-2 SCL / QA60), mask files in
+another CRS read onto the work grid, the buffer, GCP sampling and the built-in cloud screen."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _trust_data import texture_image
+
+from ufm_coreg.errors import ConfigError, InputError
+from ufm_coreg.geo.grid import GridSpec
+from ufm_coreg.geo.masks import (MaskConfig, build_work_masks, cloud_screen, decode_qa, guess_qa_type,
+                                 landsat_bqa_collection, read_mask_window, screen_stats, valid_at)
+
+GRID = GridSpec("EPSG:32633", (10.0, 0.0, 500000.0, 0.0, -10.0, 5800000.0), 200, 160)
+
+
+def _grid():
+    from pyproj import CRS
+
+    return GridSpec(CRS.from_epsg(32633).to_wkt(), GRID.transform, GRID.width, GRID.height)
+
+
+def test_landsat_pre_collection_bits_as_in_the_shared_scene():
+    # values that occur in l8_BQA.tif (LC80200392015216LGN00, pre-collection)
+    v = np.array([20480, 20512, 23552, 28672, 36864, 45056, 53248, 61440, 1])
+    med = decode_qa(v, "landsat-bqa-pre", "medium")
+    high = decode_qa(v, "landsat-bqa-pre", "high")
+    #                                  clear  water? snow  cirrus cl-maybe cl-maybe+ci cl-yes cl+ci fill
+    assert med["cloud"].tolist() == [False, False, False, False, True, True, True, True, False]
+    assert high["cloud"].tolist() == [False, False, False, False, False, False, True, True, False]
+    assert med["cirrus"].tolist() == [False, False, False, True, False, True, False, True, False]
+    assert med["snow"].tolist() == [False, False, True, False, False, False, False, False, False]
+    assert med["water"].tolist() == [False, True, False, False, False, False, False, False, False]
+    assert med["fill"].tolist() == [False] * 8 + [True]
+    assert not med["cloud_shadow"].any() and med["layout"] == "landsat-bqa-pre"
+
+
+def test_landsat_collection1_and_collection2_documented_values():
+    # USGS Collection 1 BQA values for Landsat 8: clear 2720, cloud (high) 2800, shadow (high) 2976,
+    # snow (high) 3744, cirrus (high) 6816, fill 1
+    c1 = decode_qa(np.array([2720, 2800, 2976, 3744, 6816, 1]), "landsat-bqa-c1")
+    assert c1["cloud"].tolist() == [False, True, False, False, False, False]
+    assert c1["cloud_shadow"].tolist() == [False, False, True, False, False, False]
+    assert c1["snow"].tolist() == [False, False, False, True, False, False]
+    assert c1["cirrus"].tolist() == [False, False, False, False, True, False]
+    assert c1["fill"].tolist() == [False] * 5 + [True]
+    # Collection 2 QA_PIXEL: clear land 21824, water 21952, cloud (high) 22280, cloud shadow 23888, fill 1
+    c2 = decode_qa(np.array([21824, 21952, 22280, 23888, 1]), "landsat-qa-pixel")
+    assert c2["cloud"].tolist() == [False, False, True, False, False]
+    assert c2["water"].tolist() == [False, True, False, False, False]
+    assert c2["cloud_shadow"].tolist() == [False, False, False, True, False]
+    assert c2["fill"].tolist() == [False, False, False, False, True]
+
+
+def test_sentinel2_scl_and_qa60():
+    scl = decode_qa(np.arange(12), "s2-scl")
+    assert np.flatnonzero(scl["fill"]).tolist() == [0, 1]
+    assert np.flatnonzero(scl["cloud_shadow"]).tolist() == [2, 3]
+    assert np.flatnonzero(scl["cloud"]).tolist() == [8, 9]
+    assert np.flatnonzero(decode_qa(np.arange(12), "s2-scl", "high")["cloud"]).tolist() == [9]
+    assert np.flatnonzero(scl["cirrus"]).tolist() == [10] and np.flatnonzero(scl["snow"]).tolist() == [11]
+    assert np.flatnonzero(scl["water"]).tolist() == [6]
+    qa60 = decode_qa(np.array([0, 1024, 2048, 3072]), "s2-qa60")
+    assert qa60["cloud"].tolist() == [False, True, False, True]
+    assert qa60["cirrus"].tolist() == [False, False, True, True]
+
+
+def test_bqa_collection_from_mtl_or_values(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "X_MTL.txt").write_text('GROUP = L1_METADATA_FILE\n  COLLECTION_NUMBER = 01\n')
+    assert landsat_bqa_collection(tmp_path / "a" / "X_BQA.TIF")[0] == "c1"
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "Y_MTL.txt").write_text('    LANDSAT_SCENE_ID = "LC80200392015216LGN00"\n')
+    assert landsat_bqa_collection(tmp_path / "b" / "Y_BQA.TIF")[0] == "pre"
+    # no MTL: the bits tell
+    assert landsat_bqa_collection(tmp_path / "none.tif", np.array([20480, 53248]))[0] == "pre"
+    assert landsat_bqa_collection(tmp_path / "none.tif", np.array([2720, 2800]))[0] == "c1"
+    # auto type decodes like the layout it detects
+    v = np.array([2720, 2800])
+    assert decode_qa(v, "landsat-bqa")["cloud"].tolist() == [False, True]
+    assert decode_qa(np.array([20480, 53248]), "landsat-bqa")["layout"] == "landsat-bqa-pre"
+
+
+def test_the_shared_landsat_bqa_is_pre_collection(landsat):
+    import rasterio
+
+    coll, how = landsat_bqa_collection(landsat / "l8_BQA.tif")
+    assert coll == "pre" and "l8_MTL.txt" in how
+    with rasterio.open(landsat / "l8_BQA.tif") as src:
+        flags = decode_qa(src.read(1), "landsat-bqa", source=landsat / "l8_BQA.tif")
+    assert flags["layout"] == "landsat-bqa-pre"
+    assert flags["cloud"].mean() == pytest.approx(0.1486, abs=0.001)  # medium + high confidence
+    assert flags["cirrus"].mean() == pytest.approx(0.3117, abs=0.001)
+    assert not flags["fill"].any()
+
+
+def test_qa_type_from_name_and_config_checks():
+    assert guess_qa_type("LC08_L1TP_BQA.TIF") == "landsat-bqa"
+    assert guess_qa_type("LC09_QA_PIXEL.TIF") == "landsat-qa-pixel"
+    assert guess_qa_type("T33UUU_20200101_SCL_20m.jp2") == "s2-scl"
+    assert guess_qa_type("MSK_QA60.tif") == "s2-qa60"
+    with pytest.raises(ConfigError, match="cannot tell the QA layout"):
+        guess_qa_type("quality.tif")
+    with pytest.raises(ConfigError, match="moving_qa_type must be one of"):
+        MaskConfig(moving_qa_type="landsat-9000")
+    with pytest.raises(ConfigError, match="qa_classes"):
+        MaskConfig(qa_classes=("cloud", "dust"))
+    assert MaskConfig(cloud_screen=True).cloud_screen == "both" and not MaskConfig().any()
+    assert MaskConfig(moving_mask="m.tif").side("moving")["mask"] == "m.tif"
+
+
+def test_mask_file_in_another_crs_lands_on_the_work_grid_with_its_buffer(tmp_path, raster):
+    """A mask in EPSG:4326 masks a block of the UTM work grid; outside its footprint nothing is masked."""
+    from pyproj import Transformer
+    from rasterio.transform import from_bounds
+
+    grid = _grid()
+    # the block of work pixels cols 50-99, rows 40-79, described in lon/lat by a finer mask raster
+    to_ll = Transformer.from_crs(32633, 4326, always_xy=True)
+    X0, Y0 = 500000.0 + 30 * 10, 5800000.0 - 20 * 10  # mask raster covers cols 30-129, rows 20-119
+    X1, Y1 = X0 + 100 * 10, Y0 - 100 * 10
+    lon0, lat0 = to_ll.transform(X0, Y0)
+    lon1, lat1 = to_ll.transform(X1, Y1)
+    n = 400
+    t = from_bounds(lon0, lat1, lon1, lat0, n, n)
+    # mask value 0 inside the block: map each mask pixel centre back to UTM
+    to_utm = Transformer.from_crs(4326, 32633, always_xy=True)
+    cc, rr = np.meshgrid(np.arange(n) + 0.5, np.arange(n) + 0.5)
+    lon = t.c + cc * t.a
+    lat = t.f + rr * t.e
+    X, Y = to_utm.transform(lon, lat)
+    col = (X - 500000.0) / 10 - 0.5
+    row = (5800000.0 - Y) / 10 - 0.5
+    inside = (col >= 49.5) & (col < 99.5) & (row >= 39.5) & (row < 79.5)
+    mpath = raster("mask4326.tif", np.where(inside, 0, 7).astype("uint8"), crs="EPSG:4326", transform=t)
+    for buf in (0, 3):
+        out = build_work_masks(MaskConfig(moving_mask=mpath, mask_buffer_px=buf), grid,
+                               {"moving": ("unused.tif", (1,), "optical")}, tmp_path)
+        assert out.path("reference") is None
+        from rasterio.windows import Window
+
+        valid = read_mask_window(out.path("moving"), Window(0, 0, grid.width, grid.height))
+        masked = ~valid
+        rows, cols = np.nonzero(masked)
+        assert abs(cols.min() - (50 - buf)) <= 1 and abs(cols.max() - (99 + buf)) <= 1
+        assert abs(rows.min() - (40 - buf)) <= 1 and abs(rows.max() - (79 + buf)) <= 1
+        expected = (50 + 2 * buf) * (40 + 2 * buf) / (grid.width * grid.height)
+        assert out.report["moving"]["masked_fraction"] == pytest.approx(expected, rel=0.08)
+        # GCP sampling: inside the block, at its edge, outside, outside the grid
+        ok = valid_at(out.path("moving"), np.array([[75.0, 60.0], [49.4 - buf - 1.0, 60.0], [10.0, 10.0],
+                                                    [-5.0, 3.0]]))
+        assert ok.tolist() == [False, True, True, True]
+
+
+def test_qa_band_mask_and_missing_file(tmp_path, raster):
+    grid = _grid()
+    qa = np.full((grid.height, grid.width), 20480, np.uint16)  # pre-collection "clear"
+    qa[100:120, 10:30] = 53248  # high-confidence cloud
+    qa[0:10, 0:10] = 28672  # cirrus
+    p = raster("x_BQA.tif", qa)
+    out = build_work_masks(MaskConfig(reference_qa=p, mask_buffer_px=0), grid,
+                           {"reference": ("unused.tif", (1,), "optical")}, tmp_path)
+    from rasterio.windows import Window
+
+    valid = read_mask_window(out.path("reference"), Window(0, 0, grid.width, grid.height))
+    assert (~valid).sum() == 20 * 20 + 10 * 10
+    assert not valid[100:120, 10:30].any() and valid[50:90, 50:150].all()
+    assert out.report["reference"]["sources"][0]["layout"] == "landsat-bqa-pre"
+    only_cloud = build_work_masks(MaskConfig(reference_qa=p, qa_classes=("cloud",), mask_buffer_px=0), grid,
+                                  {"reference": ("unused.tif", (1,), "optical")}, tmp_path)
+    v2 = read_mask_window(only_cloud.path("reference"), Window(0, 0, grid.width, grid.height))
+    assert (~v2).sum() == 400
+    with pytest.raises(InputError, match="QA band not found"):
+        build_work_masks(MaskConfig(moving_qa=str(tmp_path / "nope_BQA.tif")), grid,
+                         {"moving": ("unused.tif", (1,), "optical")}, tmp_path)
+
+
+def test_cloud_screen_finds_a_bright_blob_and_dark_water_only_in_nir():
+    img = texture_image(200, seed=3).astype(np.float32)
+    yy, xx = np.mgrid[:200, :200]
+    cloud = (xx - 60) ** 2 + (yy - 60) ** 2 < 25 ** 2
+    water = (xx - 150) ** 2 + (yy - 140) ** 2 < 25 ** 2
+    img[cloud] = img.max() * 1.5
+    img[water] = img.min() * 0.5
+    valid = np.ones(img.shape, bool)
+    stats = screen_stats(img[::2, ::2])
+    cl, wa = cloud_screen(img, valid, stats, "nir", cloud_k=2.0)
+    # the interiors are found; the rims (blur, texture window) are left to the mask buffer
+    core_c = (xx - 60) ** 2 + (yy - 60) ** 2 < 20 ** 2
+    core_w = (xx - 150) ** 2 + (yy - 140) ** 2 < 20 ** 2
+    assert cl[core_c].mean() > 0.98 and cl[cloud].mean() > 0.85 and cl[~cloud].mean() < 0.05
+    assert wa[core_w].mean() > 0.98 and wa[water].mean() > 0.7 and wa[~water].mean() < 0.02
+    _, wa_opt = cloud_screen(img, valid, stats, "optical", cloud_k=2.0)
+    assert not wa_opt.any()

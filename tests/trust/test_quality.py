@@ -1,0 +1,213 @@
+"""The verdict's evidence on synthetic GCP sets with a known truth: duplicates, held-out residuals,
+coverage, significance / "already aligned", image similarity, per-GCP sigma, the tile map."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from ufm_coreg.errors import ConfigError
+from ufm_coreg.geo.gcps import GCPSet
+from ufm_coreg.geo.quality import (QualityConfig, assess, coverage_evidence, cross_validate, gcp_sigma,
+                                   image_similarity, independent_gcps, significance, similarity_change,
+                                   systematic_floor, tile_map, write_tile_map)
+from ufm_coreg.geo.transforms import ShiftTransform, fit_transform
+
+VALID = np.ones((64, 64), bool)  # a 512² overlap on a coarse grid of 8 px cells
+FACTOR = 8.0
+
+
+def lattice_gcps(shift=(0.0, 0.0), noise=0.05, n_side=12, seed=0, size=512, sigma2=None):
+    rng = np.random.default_rng(seed)
+    g = np.linspace(20, size - 20, n_side)
+    ref = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    mov = ref + np.asarray(shift) + rng.normal(0, noise, ref.shape)
+    n = len(ref)
+    s2 = np.full(n, noise ** 2 if sigma2 is None else sigma2)
+    tiles = (ref[:, 0] >= size / 2).astype(int) + 2 * (ref[:, 1] >= size / 2).astype(int)
+    return GCPSet(ref, mov, np.full(n, 0.8), s2, tiles)
+
+
+def test_duplicates_from_overlapping_tiles_count_once():
+    base = lattice_gcps(n_side=3)
+    feature = np.array([[60.0, 60.0]])
+    dup = GCPSet(np.repeat(feature, 3, 0) + [[0, 0], [0.4, 0.1], [0.2, -0.5]], np.repeat(feature + 2.7, 3, 0),
+                 np.array([0.5, 0.9, 0.7]), np.full(3, 0.01), np.array([4, 5, 6]))
+    both = GCPSet.concat([base, dup])
+    ind, info = independent_gcps(both, 1.0)
+    assert len(both) == 12 and len(ind) == 10 and info["n_clusters_merged"] == 1
+    kept = ind.tile_id[np.isin(ind.tile_id, [4, 5, 6])]
+    assert kept.tolist() == [5]  # the highest-weight copy
+    # the 120-px BigEarthNet case: one feature three times is one GCP, and that refuses
+    v = assess(*_single(dup), valid=np.ones((15, 15), bool), factor=8.0)
+    assert v.status == "refused" and "independent GCPs" in v.reasons[0]
+
+
+def _single(dup):
+    ind, info = independent_gcps(dup, 1.0)
+    return ind, ShiftTransform(np.array([2.7, 2.7])), QualityConfig()
+
+
+def test_block_cross_validation_exposes_a_local_cluster_that_a_spline_follows():
+    g = lattice_gcps(noise=0.05, n_side=16)
+    bad = (g.ref_xy[:, 0] > 380) & (g.ref_xy[:, 1] > 380)  # a 3-px wrong cluster (clouds) in one corner
+    g.mov_xy[bad] += [3.0, -1.0]
+    tps = fit_transform("tps", g.ref_xy, g.mov_xy, g.weights())
+    fitted = np.hypot(*(tps(g.ref_xy[bad]) - g.mov_xy[bad]).T)
+    cv = cross_validate("tps", g, block_px=128.0)
+    held = np.hypot(*cv["residuals"][bad].T)
+    assert fitted.mean() < 1.0  # the spline follows the cluster...
+    assert np.nanmedian(held) > 2.0  # ...but neighbours predict the cluster's block badly
+    clean = cross_validate("shift", lattice_gcps(noise=0.05, n_side=16))
+    assert clean["rmse_px"] == pytest.approx(0.05 * np.sqrt(2), rel=0.25)
+
+
+def test_coverage_hull_and_quadrants():
+    g = lattice_gcps()
+    full = coverage_evidence(g.ref_xy, VALID, FACTOR)
+    assert full["hull_fraction"] == pytest.approx((472 / 512) ** 2, abs=0.02) and not full["empty_quadrants"]
+    corner = g.subset((g.ref_xy[:, 0] < 200) & (g.ref_xy[:, 1] < 200))
+    c = coverage_evidence(corner.ref_xy, VALID, FACTOR)
+    assert c["hull_fraction"] < 0.15 and sorted(c["empty_quadrants"]) == ["ne", "se", "sw"]
+    assert c["quadrants"]["nw"] == len(corner)
+
+
+def test_significance_tells_noise_from_a_real_shift():
+    zero = lattice_gcps(shift=(0.0, 0.0), noise=0.3, seed=2)
+    T0 = fit_transform("shift", zero.ref_xy, zero.mov_xy, zero.weights())
+    s0 = significance(T0, zero, VALID, FACTOR)
+    assert s0["p_value"] > 0.001 and s0["z_max"] < 3.0 and s0["correction_rms_px"] < 0.1
+    real = lattice_gcps(shift=(0.5, 0.0), noise=0.05, seed=2)
+    T1 = fit_transform("shift", real.ref_xy, real.mov_xy, real.weights())
+    s1 = significance(T1, real, VALID, FACTOR)
+    assert s1["p_value"] < 1e-10 and s1["z_max"] > 20 and s1["correction_rms_px"] == pytest.approx(0.5, abs=0.02)
+    assert 0 < s1["se_rms_px"] < 0.02
+
+
+def test_verdict_aligned_already_aligned_and_refusals():
+    cfg = QualityConfig()
+    # a clear 2 px shift: aligned, the fit is applied
+    g = lattice_gcps(shift=(2.0, -1.0), noise=0.05)
+    T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
+    v = assess(g, T, cfg, valid=VALID, factor=FACTOR, n_raw=len(g))
+    assert v.status == "aligned" and v.applied == "fitted" and not v.already_aligned and not v.warnings
+    assert v.evidence["cross_validation"]["rmse_px"] < 0.15
+    # nothing to correct: already aligned, the identity is applied
+    z = lattice_gcps(shift=(0.0, 0.0), noise=0.2, seed=4)
+    Tz = fit_transform("affine", z.ref_xy, z.mov_xy, z.weights())
+    vz = assess(z, Tz, cfg, valid=VALID, factor=FACTOR, n_raw=len(z))
+    assert vz.status == "aligned" and vz.already_aligned and vz.applied == "identity"
+    assert vz.reasons and vz.reasons[0].startswith("already aligned")
+    # a significant but tiny correction stays below the systematic floor of optical bands (0.35 px)
+    t = lattice_gcps(shift=(0.2, 0.1), noise=0.02, seed=5)
+    Tt = fit_transform("shift", t.ref_xy, t.mov_xy, t.weights())
+    vt = assess(t, Tt, cfg, valid=VALID, factor=FACTOR, modalities=("optical", "nir"))
+    assert vt.evidence["significance"]["p_value"] < 1e-6 and vt.already_aligned
+    assert "systematic floor" in vt.reasons[0]
+    vt0 = assess(t, Tt, QualityConfig(min_correction_px=0.0), valid=VALID, factor=FACTOR)
+    assert not vt0.already_aligned and vt0.applied == "fitted"
+    # unrelated images: GCPs that agree on nothing
+    rng = np.random.default_rng(7)
+    u = lattice_gcps(noise=0.0)
+    u.mov_xy += rng.uniform(-3, 3, u.mov_xy.shape)
+    Tu = fit_transform("affine", u.ref_xy, u.mov_xy, u.weights())
+    vu = assess(u, Tu, cfg, valid=VALID, factor=FACTOR, n_raw=len(u))
+    assert vu.status == "refused" and any("held-out" in r for r in vu.reasons) and vu.applied == "none"
+    # a poor inlier ratio
+    vi = assess(g, T, cfg, valid=VALID, factor=FACTOR, n_raw=100 * len(g))
+    assert vi.status == "refused" and "survived filtering" in vi.reasons[0]
+
+
+def test_warnings_and_strict():
+    g = lattice_gcps(shift=(2.0, -1.0), noise=0.05)
+    corner = g.subset((g.ref_xy[:, 0] < 150) & (g.ref_xy[:, 1] < 150))
+    T = fit_transform("shift", corner.ref_xy, corner.mov_xy, corner.weights())
+    v = assess(corner, T, QualityConfig(), valid=VALID, factor=FACTOR, prior_warnings=["3 of 4 tiles failed"])
+    assert v.status == "aligned-with-warnings"
+    assert v.warnings[0] == "3 of 4 tiles failed" and any("span only" in w for w in v.warnings)
+    strict = assess(corner, T, QualityConfig(min_quality="aligned"), valid=VALID, factor=FACTOR)
+    assert strict.status == "refused" and strict.reasons[0].startswith("warnings are not accepted")
+
+
+def test_a_warp_that_lowers_the_similarity_is_refused():
+    g = lattice_gcps(shift=(1.5, 0.0), noise=0.05)
+    T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
+    worse = [{"kind": "ncc", "before": 0.9, "after": 0.6, "gain": -0.3, "n_px": 1000, "mean_correction_px": 1.5}]
+    v = assess(g, T, QualityConfig(), valid=VALID, factor=FACTOR, similarity=worse)
+    assert v.status == "refused" and "lowers the image similarity" in v.reasons[0]
+    better = [{"kind": "ncc", "before": 0.6, "after": 0.9, "gain": 0.3, "n_px": 1000, "mean_correction_px": 1.5}]
+    assert assess(g, T, QualityConfig(), valid=VALID, factor=FACTOR, similarity=better).status == "aligned"
+
+
+def rough_field(size=240, seed=0):
+    """Gaussian-smoothed white noise (σ = 2 px): edges in every direction, no long-range order."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.normal(0, 1, (size, size)).astype(np.float32), (0, 0), 2.0) * 1000 + 5000
+
+
+def test_image_similarity_measures():
+    a, b = rough_field(128, 1), rough_field(128, 9)
+    valid = np.ones(a.shape, bool)
+    assert image_similarity(a, a, valid, "ncc") == pytest.approx(1.0)
+    assert image_similarity(a, a.max() - a, valid, "orientation") == pytest.approx(1.0, abs=1e-6)  # inversion
+    assert abs(image_similarity(a, b, valid, "orientation")) < 0.1
+    assert abs(image_similarity(a, b, valid, "ncc")) < 0.1
+    assert image_similarity(a, a, valid, "gradient") == pytest.approx(1.0)
+
+
+def test_similarity_change_rewards_the_true_shift_and_punishes_a_wrong_one():
+    F = rough_field(240, 2)  # F[r, c] = the field at work px (c - 40, r - 40)
+    d = (3, -2)
+    ref = F[40:200, 40:200]  # work px 0..159
+    # moving window: origin (-20, -20), 200 px; it shows F(p - d)
+    mov = F[20 - d[1]: 220 - d[1], 20 - d[0]: 220 - d[0]]
+    ok, mok = np.ones(ref.shape, bool), np.ones(mov.shape, bool)
+    right = similarity_change(mov, mok, (-20, -20), ref, ok, (0, 0), ShiftTransform(np.array(d, float)))
+    wrong = similarity_change(mov, mok, (-20, -20), ref, ok, (0, 0), ShiftTransform(-np.array(d, float)))
+    assert right["kind"] == "ncc" and right["after"] > 0.99 and right["before"] < 0.5
+    assert wrong["gain"] < 0 and wrong["mean_correction_px"] == pytest.approx(np.hypot(*d))
+    cross = similarity_change(mov, mok, (-20, -20), 2 * ref.max() - ref, ok, (0, 0),
+                              ShiftTransform(np.array(d, float)), modalities=("sar", "optical"))
+    assert cross["kind"] == "orientation" and cross["after"] > 0.95 and cross["gain"] > 0.5
+
+
+def test_gcp_sigma_is_calibrated_by_the_residuals():
+    g = lattice_gcps(shift=(1.0, 1.0), noise=0.2, n_side=20, sigma2=0.01)  # the matcher says 0.1 px, truth 0.2
+    T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
+    sigma, f = gcp_sigma(T, g)
+    # a-priori variance 0.01 / 0.8 (σ² / confidence) against a true 0.2² per axis: factor 3.2
+    assert f == pytest.approx(0.04 / 0.0125, rel=0.2)
+    assert np.median(sigma) == pytest.approx(0.2, rel=0.1)
+
+
+def test_tile_map_geojson(tmp_path):
+    from pyproj import CRS
+
+    from ufm_coreg.geo.grid import GridSpec
+
+    grid = GridSpec(CRS.from_epsg(32633).to_wkt(), (10.0, 0.0, 500000.0, 0.0, -10.0, 5800000.0), 512, 256)
+    rows = [{"id": 0, "window": {"col": 0, "row": 0, "width": 256, "height": 256}, "status": "matched", "n_matches": 40,
+             "n_kept": 30, "valid_fraction": 1.0},
+            {"id": 1, "window": {"col": 256, "row": 0, "width": 256, "height": 256}, "status": "no matches",
+             "n_matches": 0, "n_kept": 0, "valid_fraction": 0.9}]
+    doc = tile_map(grid, rows, {"per_tile": {"0": [0.3, 0.4]}})
+    assert [f["properties"]["success"] for f in doc["features"]] == [True, False]
+    assert doc["features"][0]["properties"]["median_residual_px"] == pytest.approx(0.5)
+    ring = np.array(doc["features"][1]["geometry"]["coordinates"][0])
+    assert ring.shape == (17, 2) and np.allclose(ring[0], ring[-1])
+    assert 14.9 < ring[:, 0].mean() < 15.1 and 52.2 < ring[:, 1].mean() < 52.4  # UTM 33N near (500 km, 5800 km)
+    write_tile_map(tmp_path / "t.geojson", grid, rows)
+    assert json.loads((tmp_path / "t.geojson").read_text())["type"] == "FeatureCollection"
+
+
+def test_config_checks_and_floors():
+    with pytest.raises(ConfigError, match="min_quality"):
+        QualityConfig(min_quality="great")
+    with pytest.raises(ConfigError, match="min_independent_gcps"):
+        QualityConfig(min_independent_gcps=2.5)
+    with pytest.raises(ConfigError, match="significance_alpha"):
+        QualityConfig(significance_alpha=1.5)
+    assert systematic_floor(("optical", "nir")) == 0.35 and systematic_floor(("optical", "optical")) == 0.35
+    assert systematic_floor(("sar", "optical")) == 0.5
