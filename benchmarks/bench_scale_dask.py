@@ -12,7 +12,8 @@ What it does, all in one run (printed numbers, not a timed test):
    ``LocalCluster`` of 1 and 2 worker processes (``threads_per_worker=1``), writing the aligned scene
    (GTiff, DEFLATE, cubic) on the reference grid. The parent samples the resident memory of the
    child and all its descendants (psutil, every 50 ms; RSS summed over processes, so shared pages
-   count once per process) and reports the peak.
+   count once per process) and reports the peak, and the CPU seconds (user + system) of the tree
+   (less sensitive than wall time to a busy machine).
 3. Times a plain window-wise warp of the same moving scene onto the reference grid with
    ``rasterio.warp.reproject`` (GDAL's warper, cubic, same output format), for comparison.
 4. Peak RSS of the in-process run on 2,500², 5,000² and 10,000² crops of the optical pair (flat).
@@ -179,7 +180,7 @@ def run_child(payload: dict, workdir: Path, interval: float = 0.05) -> dict:
         t0 = time.perf_counter()
         p = subprocess.Popen([sys.executable, "-c", CHILD, json.dumps(payload)], stdout=fo, stderr=fe)
         root = psutil.Process(p.pid)
-        peak, n_procs = 0, 1
+        peak, n_procs, cpu = 0, 1, {}
         while p.poll() is None:
             total = 0
             try:
@@ -189,6 +190,8 @@ def run_child(payload: dict, workdir: Path, interval: float = 0.05) -> dict:
             for q in procs:
                 try:
                     total += q.memory_info().rss
+                    ct = q.cpu_times()
+                    cpu[q.pid] = ct.user + ct.system  # the last figure seen per process
                 except psutil.Error:
                     pass
             peak, n_procs = max(peak, total), max(n_procs, len(procs))
@@ -199,7 +202,8 @@ def run_child(payload: dict, workdir: Path, interval: float = 0.05) -> dict:
         sys.stderr.write(err_f.read_text()[-3000:])
         raise SystemExit(f"the child ({payload['kind']}) failed with exit code {p.returncode}")
     res = json.loads(text[-1])
-    res.update(peak_rss_mb=peak / 2**20, processes=n_procs, child_s=elapsed, load_before=load0[0],
+    res.update(peak_rss_mb=peak / 2**20, processes=n_procs, child_s=elapsed, cpu_s=sum(cpu.values()),
+               load_before=load0[0],
                load_after=os.getloadavg()[0])
     return res
 
@@ -322,7 +326,7 @@ def _print(log: dict) -> None:
     print(f"machine at start: {log['uptime_start']}")
     print(f"options: {log.get('options')}")
     print(f"{'pair':<17} {'run':<31} {'status':<22} {'wall s':>7} {'plan s':>7} {'match s':>8} {'fit s':>6} "
-          f"{'write s':>8} {'start s':>8} {'peak RSS MB':>12} {'procs':>5} {'GCPs':>6} {'model':>7} {'check px':>9} "
+          f"{'write s':>8} {'start s':>8} {'CPU s':>6} {'peak RSS MB':>12} {'procs':>5} {'GCPs':>6} {'model':>7} {'check px':>9} "
           f"{'load':>10}")
     for r in log["runs"]:
         t = r.get("timings", {})
@@ -330,7 +334,7 @@ def _print(log: dict) -> None:
         fit = t.get("fit", 0) + t.get("verdict", 0)
         print(f"{r['pair']:<17} {r['run']:<31} {r['status']:<22} {r['wall_s']:>7.1f} {plan:>7.1f} "
               f"{t.get('match', 0):>8.1f} {fit:>6.1f} "
-              f"{t.get('write', 0):>8.1f} {r.get('cluster_start_s', 0):>8.1f} {r['peak_rss_mb']:>12.0f} "
+              f"{t.get('write', 0):>8.1f} {r.get('cluster_start_s', 0):>8.1f} {r['cpu_s']:>6.0f} {r['peak_rss_mb']:>12.0f} "
               f"{r['processes']:>5} {r.get('n_gcps', 0):>6} {r.get('transform', '-'):>7} "
               f"{r.get('check_rmse_px', float('nan')):>9.3f} {r['load_before']:>4.1f}-{r['load_after']:<4.1f}")
         if r["status"] == "failed":

@@ -345,14 +345,17 @@ def _pair_files(folder: Path) -> list[tuple[int, Path, Path, Path]]:
 
 
 def _views_from_pair_list(name, items, mods, use, black_border=True) -> list[PairView]:
+    """Views of (label, image1, image2, H) items. ``black_border`` masks the black fill of image 2 only
+    (in SRIF only image 2 is rotated; image 1 is never warped, and masking its dark edges would cut
+    away up to half of a night photo)."""
     views = []
     for label, p1, p2, H in items:
         if use == "pair":
-            views.append(PairView(f"{name}/{label}", BandReader(p1, black_border=black_border),
+            views.append(PairView(f"{name}/{label}", BandReader(p1),
                                   BandReader(p2, black_border=black_border), mods, H))
         else:
             p = p1 if use == "a" else p2
-            r = BandReader(p, black_border=black_border)
+            r = BandReader(p, black_border=black_border and use == "b")
             views.append(PairView(f"{name}/{label}:{use}", r, r, (mods[0 if use == "a" else 1],) * 2, np.eye(3)))
     return views
 
