@@ -66,7 +66,6 @@ def example_rasters():
 def shoot():
     try:
         import processing
-        from qgis.gui import QgsCollapsibleGroupBoxBasic
         layers = {}
         for name, path in example_rasters():
             layer = QgsRasterLayer(path, name)
@@ -77,9 +76,19 @@ def shoot():
             "MOVING_MODALITY": 2, "REFERENCE_MODALITY": 1})
         dlg.resize(CFG["width"], CFG["height"])
         dlg.show()
+
+        def expand():
+            # once the dialog is shown, through the Qt property: findChildren() with the Python
+            # class QgsCollapsibleGroupBoxBasic returned no box here (QGIS 3.22), so the box stayed
+            # collapsed
+            from qgis.PyQt.QtWidgets import QGroupBox
+
+            for box in dlg.findChildren(QGroupBox):
+                if box.metaObject().className().startswith("QgsCollapsibleGroupBox"):
+                    box.setProperty("collapsed", False)
+
         if CFG["advanced"]:
-            for box in dlg.findChildren(QgsCollapsibleGroupBoxBasic):
-                box.setCollapsed(False)
+            QTimer.singleShot(500, expand)
 
         def grab():
             try:

@@ -3,7 +3,8 @@
 The algorithm is a translator (DESIGN.md: front ends only translate): it turns its parameters into
 a ``ufm-coreg coregister`` command line, runs it through :mod:`.engine` (a subprocess, never an
 import: QGIS's Python must not load the engine's torch/rasterio/GDAL), relays progress to the
-feedback object and returns the output paths and the engine's summary.
+feedback object and returns the output paths and the engine's summary, whose quality verdict
+(aligned / aligned-with-warnings / refused, with reasons, warnings and suggestions) goes to the log.
 """
 from __future__ import annotations
 
@@ -14,9 +15,12 @@ from qgis.core import (
     QgsProcessing,
     QgsProcessingAlgorithm,
     QgsProcessingException,
+    QgsProcessingOutputBoolean,
+    QgsProcessingOutputFile,
     QgsProcessingOutputNumber,
     QgsProcessingOutputString,
     QgsProcessingParameterBand,
+    QgsProcessingParameterBoolean,
     QgsProcessingParameterDefinition,
     QgsProcessingParameterEnum,
     QgsProcessingParameterFileDestination,
@@ -59,6 +63,16 @@ TRANSFORMS = [
 RESAMPLINGS = [("nearest", "nearest"), ("bilinear", "bilinear"), ("cubic", "cubic"), ("lanczos", "lanczos")]
 MATCHERS = [("auto", "auto"), ("ufm", "ufm (learned)"), ("classical", "classical (phase correlation)")]
 DEVICES = [("auto", "auto"), ("cpu", "cpu"), ("cuda", "cuda")]
+#: layouts of a product's quality band (the engine's --moving-qa-type / --reference-qa-type)
+QA_TYPES = [
+    ("auto", "auto (from the file name)"),
+    ("landsat-bqa", "Landsat-8 Level-1 BQA (pre-collection or Collection 1)"),
+    ("landsat-bqa-pre", "Landsat-8 BQA, pre-collection"),
+    ("landsat-bqa-c1", "Landsat-8 BQA, Collection 1"),
+    ("landsat-qa-pixel", "Landsat Collection 2 QA_PIXEL"),
+    ("s2-scl", "Sentinel-2 L2A scene classification (SCL)"),
+    ("s2-qa60", "Sentinel-2 L1C cloud mask (QA60)"),
+]
 
 ENUMS = {
     "MOVING_MODALITY": MODALITIES,
@@ -67,6 +81,8 @@ ENUMS = {
     "RESAMPLING": RESAMPLINGS,
     "MATCHER": MATCHERS,
     "DEVICE": DEVICES,
+    "MOVING_QA_TYPE": QA_TYPES,
+    "REFERENCE_QA_TYPE": QA_TYPES,
 }
 ENUM_DEFAULTS = {"RESAMPLING": 2}  # cubic; every other enum defaults to its first entry ("auto")
 
@@ -81,6 +97,7 @@ class _Adapter:
     def __init__(self, feedback):
         self.feedback = feedback
         self._text = None
+        self.shown = set()  # info/warning texts already in the log (not repeated from the summary)
 
     def progress(self, percent, message):
         if message and message != self._text:
@@ -89,9 +106,11 @@ class _Adapter:
         self.feedback.setProgress(float(percent))
 
     def info(self, message):
+        self.shown.add(message)
         self.feedback.pushInfo(message)
 
     def warning(self, message):
+        self.shown.add(message)
         self.feedback.pushWarning(message)
 
     def error(self, message):
@@ -119,6 +138,12 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     TILE_SIZE = "TILE_SIZE"
     MAX_TILES = "MAX_TILES"
     DEVICE = "DEVICE"
+    MOVING_QA = "MOVING_QA"
+    MOVING_QA_TYPE = "MOVING_QA_TYPE"
+    REFERENCE_QA = "REFERENCE_QA"
+    REFERENCE_QA_TYPE = "REFERENCE_QA_TYPE"
+    CLOUD_SCREEN = "CLOUD_SCREEN"
+    STRICT = "STRICT"
     OUTPUT = "OUTPUT"
     GCPS = "GCPS"
     POINTS = "POINTS"
@@ -185,9 +210,24 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 self.MAX_TILES, tr("Maximum number of tiles (0 = engine default)"),
                 QgsProcessingParameterNumber.Integer, 0, False, 0, 100000),
             self._enum(self.DEVICE, tr("Device")),
+            QgsProcessingParameterRasterLayer(
+                self.MOVING_QA, tr("Moving quality band (Landsat BQA/QA_PIXEL, Sentinel-2 SCL/QA60)"),
+                None, True),
+            self._enum(self.MOVING_QA_TYPE, tr("Moving quality band type")),
+            QgsProcessingParameterRasterLayer(
+                self.REFERENCE_QA, tr("Reference quality band (Landsat BQA/QA_PIXEL, Sentinel-2 SCL/QA60)"),
+                None, True),
+            self._enum(self.REFERENCE_QA_TYPE, tr("Reference quality band type")),
+            QgsProcessingParameterBoolean(
+                self.CLOUD_SCREEN, tr("Built-in cloud screen (optical data without a quality band)"),
+                False, False),
+            QgsProcessingParameterBoolean(
+                self.STRICT, tr("Strict: refuse on any quality warning"), False, False),
         ]
         for param in advanced:
             param.setFlags(param.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
+            if param.name() in _PARAM_HELP:
+                param.setHelp(tr(_PARAM_HELP[param.name()]))
             self.addParameter(param)
 
         self.addParameter(QgsProcessingParameterRasterDestination(self.OUTPUT, tr("Aligned raster")))
@@ -202,6 +242,13 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
 
         self.addOutput(QgsProcessingOutputString("STATUS", tr("Engine status")))
         self.addOutput(QgsProcessingOutputString("VERDICT", tr("Quality verdict")))
+        self.addOutput(QgsProcessingOutputString("VERDICT_REASONS", tr("Reasons of the verdict")))
+        self.addOutput(QgsProcessingOutputString("VERDICT_WARNINGS", tr("Warnings of the verdict")))
+        self.addOutput(QgsProcessingOutputBoolean(
+            "ALREADY_ALIGNED", tr("Already aligned (the identity was applied)")))
+        self.addOutput(QgsProcessingOutputString(
+            "APPLIED", tr("Correction applied (fitted, identity or none)")))
+        self.addOutput(QgsProcessingOutputFile("TILE_MAP", tr("Per-tile map (GeoJSON)")))
         self.addOutput(QgsProcessingOutputString("TRANSFORM", tr("Fitted transform")))
         self.addOutput(QgsProcessingOutputNumber("N_GCPS", tr("Number of GCPs used")))
         self.addOutput(QgsProcessingOutputNumber("RMSE_PX", tr("GCP residual RMSE (pixels)")))
@@ -212,6 +259,22 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         options = ENUMS[name]
         return QgsProcessingParameterEnum(
             name, label, [lbl for _, lbl in options], False, ENUM_DEFAULTS.get(name, 0), False)
+
+    def _qa_args(self, parameters, context, feedback):
+        """``--moving-qa PATH [--moving-qa-type T]`` (and the reference's) for the set QA bands."""
+        args = []
+        for side, qa, qa_type in (("moving", self.MOVING_QA, self.MOVING_QA_TYPE),
+                                  ("reference", self.REFERENCE_QA, self.REFERENCE_QA_TYPE)):
+            kind = self._enum_value(parameters, qa_type, context)
+            if parameters.get(qa) in (None, ""):
+                if kind != "auto":
+                    feedback.pushWarning(tr("{0} is set but no {1} quality band is given; it is ignored.")
+                                         .format(qa_type, side))
+                continue
+            args += [f"--{side}-qa", self._raster_path(parameters, qa, context)]
+            if kind != "auto":
+                args += [f"--{side}-qa-type", kind]
+        return args
 
     # ---------------------------------------------------------------- checks
     def canExecute(self):
@@ -272,6 +335,11 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         max_tiles = self.parameterAsInt(parameters, self.MAX_TILES, context)
         if max_tiles > 0:
             args += ["--max-tiles", str(max_tiles)]
+        args += self._qa_args(parameters, context, feedback)
+        if self.parameterAsBoolean(parameters, self.CLOUD_SCREEN, context):
+            args.append("--cloud-screen")
+        if self.parameterAsBoolean(parameters, self.STRICT, context):
+            args.append("--strict")
         if report:
             args += ["--report", report]
         if points:
@@ -282,9 +350,12 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         args += ["--overwrite", "--progress", "json", "--json"]
 
         default_report = os.path.splitext(output)[0] + ".report.json"
-        guard = engine.OutputGuard([output, gcps, points, report or default_report])
+        tile_map = engine.tile_map_path(report or default_report)
+        guard = engine.OutputGuard([output, gcps, points, report or default_report, tile_map])
+        tile_map_before = _mtime(tile_map)
+        adapter = _Adapter(feedback)
         try:
-            run = engine.run_engine(command + args, _Adapter(feedback))
+            run = engine.run_engine(command + args, adapter)
         except engine.EngineCancelled as exc:
             feedback.pushInfo(tr("The ufm-coreg engine stopped (exit status {0}).").format(exc.exit_code))
             removed = guard.cleanup()
@@ -292,7 +363,16 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 feedback.pushInfo(tr("Removed partial outputs: {0}").format(", ".join(removed)))
             raise QgsProcessingException(tr("Cancelled by the user; no output was written.")) from exc
         except engine.EngineError as exc:
-            guard.cleanup()
+            if engine.refused_verdict(exc) is None:
+                guard.cleanup()
+                raise QgsProcessingException(str(exc)) from exc
+            # refused: the verdict goes to the log; an explicitly requested report and its tile map
+            # are the evidence of why, so they stay (a partial raster or GCP file does not)
+            self._log_summary(exc.summary, feedback, adapter.shown)
+            evidence = [p for p in (report, tile_map if report else None) if p and os.path.isfile(p)]
+            guard.cleanup(keep=evidence)
+            for path in evidence:
+                feedback.pushInfo(tr("Kept for inspection: {0}").format(path))
             raise QgsProcessingException(str(exc)) from exc
         if feedback.isCanceled():  # cancelled just as the engine finished: keep the promise
             guard.cleanup()
@@ -311,7 +391,10 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         results[self.REPORT] = report or summary.get("report") or (
             default_report if os.path.exists(default_report) else None)
         results.update(self._summary_outputs(summary))
-        self._log_summary(summary, feedback)
+        if _mtime(tile_map) not in (None, tile_map_before):  # written by this run
+            results["TILE_MAP"] = tile_map
+            feedback.pushInfo(tr("ufm-coreg: per-tile map (where matching worked): {0}").format(tile_map))
+        self._log_summary(summary, feedback, adapter.shown)
         missing = [p for p in (output, gcps, points) if p and not os.path.exists(p)]
         if missing:
             raise QgsProcessingException(tr("The engine reported success but did not write {0}; "
@@ -332,12 +415,18 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
 
     @staticmethod
     def _verdict(summary):
-        """(status, warnings) from the summary's verdict (a dict ``{"status", "warnings"}`` or a word)."""
+        """The summary's verdict as a dict with ``status`` (None if unknown), ``reasons``,
+        ``warnings``, ``suggestions`` (lists of str), ``already_aligned`` (bool) and ``applied``
+        (str or None); an engine that gives the verdict as one word gives only ``status``."""
         verdict = summary.get("verdict")
-        if isinstance(verdict, dict):
-            warnings = verdict.get("warnings") or []
-            return verdict.get("status"), [str(w) for w in warnings]
-        return verdict, []
+        if not isinstance(verdict, dict):
+            verdict = {"status": verdict}
+        out = {"status": verdict.get("status"), "already_aligned": bool(verdict.get("already_aligned")),
+               "applied": verdict.get("applied")}
+        for key in ("reasons", "warnings", "suggestions"):
+            items = verdict.get(key) or []
+            out[key] = [str(items)] if isinstance(items, str) else [str(i) for i in items]
+        return out
 
     @classmethod
     def _summary_outputs(cls, summary):
@@ -347,9 +436,14 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             sx, sy = shift
         elif isinstance(shift, dict):
             sx, sy = shift.get("x"), shift.get("y")
+        verdict = cls._verdict(summary)
         return {
             "STATUS": summary.get("status"),
-            "VERDICT": cls._verdict(summary)[0],
+            "VERDICT": verdict["status"],
+            "VERDICT_REASONS": "; ".join(verdict["reasons"]),
+            "VERDICT_WARNINGS": "; ".join(verdict["warnings"]),
+            "ALREADY_ALIGNED": verdict["already_aligned"],
+            "APPLIED": verdict["applied"],
             "TRANSFORM": summary.get("transform"),
             "N_GCPS": summary.get("n_gcps"),
             "RMSE_PX": summary.get("rmse_px"),
@@ -358,22 +452,94 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         }
 
     @classmethod
-    def _log_summary(cls, summary, feedback):
+    def _log_summary(cls, summary, feedback, shown=()):
+        """The summary and its verdict in the log: one line with the verdict and the fit, whether
+        the correction was applied, each reason (info), each warning (warning) and each suggested
+        next step (info, ``suggestion: ...``). Messages the engine already sent during the run
+        (``shown``) are not repeated."""
         if not summary:
             feedback.pushWarning(tr("The engine printed no summary (--json); see the report."))
             return
-        status, warnings = cls._verdict(summary)
-        parts = [f"verdict {status}", f"transform {summary.get('transform')}",
-                 f"{summary.get('n_gcps')} GCPs"]
+        verdict = cls._verdict(summary)
+        status = verdict["status"] or summary.get("status")
+        parts = [f"verdict {status}"]
+        if summary.get("transform") is not None:
+            parts.append(f"transform {summary.get('transform')}")
+        parts.append(f"{summary.get('n_gcps') or 0} GCPs")
         if summary.get("rmse_px") is not None:
             parts.append(f"RMSE {float(summary['rmse_px']):.3f} px")
         shift = summary.get("shift_px")
         if isinstance(shift, (list, tuple)) and len(shift) == 2 and None not in shift:
             parts.append(f"shift ({float(shift[0]):+.3f}, {float(shift[1]):+.3f}) px")
         feedback.pushInfo("ufm-coreg: " + ", ".join(parts))
-        for warning in warnings:
-            feedback.pushWarning("ufm-coreg: " + warning)
+        applied = verdict["applied"]
+        if verdict["already_aligned"]:
+            feedback.pushInfo(tr("ufm-coreg: already aligned: the fitted correction is not significant, "
+                                 "the identity was applied (the pixels are unchanged)"))
+        elif applied == "none" or status == "refused":
+            feedback.pushInfo(tr("ufm-coreg: no correction applied: the verdict is refused and no "
+                                 "raster was written"))
+        elif applied == "identity":
+            feedback.pushInfo(tr("ufm-coreg: the identity was applied"))
+        elif applied is not None:
+            feedback.pushInfo(tr("ufm-coreg: correction applied: the fitted {0}")
+                              .format(summary.get("transform") or "transform"))
+        for reason in verdict["reasons"]:
+            if reason not in shown:
+                feedback.pushInfo("ufm-coreg: reason: " + dialog_words(reason))
+        for warning in verdict["warnings"]:
+            if warning not in shown:
+                feedback.pushWarning("ufm-coreg: " + dialog_words(warning))
+        for suggestion in verdict["suggestions"]:
+            feedback.pushInfo("ufm-coreg: suggestion: " + dialog_words(suggestion))
 
+
+#: the engine's options that this algorithm has a parameter for -> the parameter's name in the dialog
+OPTION_LABELS = {
+    "--moving-band": "Moving band", "--reference-band": "Reference band",
+    "--moving-modality": "Moving modality", "--reference-modality": "Reference modality",
+    "--transform": "Transform", "--resampling": "Resampling", "--matcher": "Matcher",
+    "--tile-size": "Tile size", "--max-tiles": "Maximum number of tiles", "--device": "Device",
+    "--moving-qa": "Moving quality band", "--reference-qa": "Reference quality band",
+    "--moving-qa-type": "Moving quality band type", "--reference-qa-type": "Reference quality band type",
+    "--cloud-screen": "Built-in cloud screen", "--strict": "Strict",
+}
+_OPTION = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*[a-z0-9]")
+
+
+def dialog_words(text):
+    """The engine's advice with its command-line options named as this dialog's parameters
+    (``--moving-band`` -> ``"Moving band"``); options the dialog has no parameter for stay."""
+    return _OPTION.sub(lambda m: f'"{OPTION_LABELS[m.group(0)]}"' if m.group(0) in OPTION_LABELS
+                       else m.group(0), str(text))
+
+
+def _mtime(path):
+    """Modification time of ``path`` in ns, or None when it is not a file."""
+    try:
+        return os.stat(path).st_mtime_ns if path and os.path.isfile(path) else None
+    except OSError:
+        return None
+
+
+#: per-parameter help (the dialog's tooltips); the quality options of the engine (docs/trust.md)
+_PARAM_HELP = {
+    "MOVING_QA": "The quality band of the moving product (Landsat-8 BQA, Landsat Collection 2 "
+                 "QA_PIXEL, Sentinel-2 SCL or QA60). Pixels it flags as cloud, cloud shadow, cirrus "
+                 "or snow are not used for matching (ufm-coreg --moving-qa).",
+    "MOVING_QA_TYPE": "The layout of the moving quality band; auto recognises it from the file name "
+                      "(and, for Landsat-8 BQA, the MTL file next to it) (--moving-qa-type).",
+    "REFERENCE_QA": "The quality band of the reference product, as for the moving raster "
+                    "(--reference-qa).",
+    "REFERENCE_QA_TYPE": "The layout of the reference quality band (--reference-qa-type).",
+    "CLOUD_SCREEN": "For optical data without a quality band: masks bright (cloud-like) pixels, and "
+                    "dark low-texture water on NIR/SWIR bands, of both images before matching. It "
+                    "also flags other very bright surfaces (snow, sand, roofs) and ignores cloud "
+                    "shadows; use a quality band when the product has one (--cloud-screen).",
+    "STRICT": "Refuse the result when the quality verdict has any warning (few or clustered tie "
+              "points, uneven residuals, ...): only a plain 'aligned' verdict writes a raster "
+              "(--strict).",
+}
 
 _SHORT_HELP = """
 <p>Aligns the <b>moving</b> raster onto the <b>reference</b> raster. Tie points are found
@@ -402,7 +568,22 @@ fast phase-correlation matcher for same-sensor images, <i>auto</i> chooses from 
 tolerate larger misregistration, more tiles give more tie points but take longer. 0 keeps the
 engine's defaults.</dd>
 <dt>Device (advanced)</dt><dd>cpu, cuda (NVIDIA GPU) or auto.</dd>
+<dt>Quality bands (advanced)</dt><dd>the QA band of each product (Landsat BQA or QA_PIXEL,
+Sentinel-2 SCL or QA60) and its layout (<i>auto</i>: from the file name); clouds, cloud shadows,
+cirrus and snow are then left out of the matching.</dd>
+<dt>Built-in cloud screen (advanced)</dt><dd>for optical data without a QA band: masks bright,
+cloud-like pixels (and water on NIR/SWIR bands). It cannot tell snow, sand or roofs from clouds.</dd>
+<dt>Strict (advanced)</dt><dd>refuse the result on any quality warning; only a plain
+<i>aligned</i> verdict writes a raster.</dd>
 </dl>
+<h3>Quality verdict</h3>
+<p>Every run ends with a verdict: <i>aligned</i>, <i>aligned-with-warnings</i> (the raster is
+written; the warnings say what to check) or <i>refused</i> (the tie points do not support a
+trustworthy correction: the algorithm fails with the reason and writes no raster, no tie points and
+no .points file; a report you asked for is still written, with a per-tile map
+<code>&lt;report&gt;.tiles.geojson</code> showing where matching failed). When the fitted correction
+is not significant the rasters are <i>already aligned</i>: the identity is applied and the pixels
+are unchanged. The log lists the verdict, its reasons, warnings and suggested next steps.</p>
 <h3>Outputs</h3>
 <dl>
 <dt>Aligned raster</dt><dd>GeoTIFF of the moving raster on the reference grid.</dd>
@@ -414,7 +595,8 @@ them there.</dd>
 </dd>
 </dl>
 <p>The verdict, transform, number of GCPs and residual RMSE are printed in the log and returned as
-outputs (VERDICT, TRANSFORM, N_GCPS, RMSE_PX, SHIFT_X_PX, SHIFT_Y_PX). In scripts the choice
+outputs (VERDICT, VERDICT_REASONS, VERDICT_WARNINGS, ALREADY_ALIGNED, APPLIED, TRANSFORM, N_GCPS,
+RMSE_PX, SHIFT_X_PX, SHIFT_Y_PX, and TILE_MAP when a tile map was written). In scripts the choice
 parameters also accept the command-line words, e.g.
 <code>{'MATCHER': 'classical', 'TRANSFORM': 'shift'}</code>.</p>
 """

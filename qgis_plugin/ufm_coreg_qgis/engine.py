@@ -8,9 +8,15 @@ GDAL QGIS is linked against), so the plugin talks to the engine through its comm
   ``{"event": "progress", "progress": <0-100>, "message": ...}``, ``{"event": "info"|"warning",
   "message": ...}`` and, on failure, ``{"event": "error", "message": ..., "exit_code": ...}``;
 * ``--json`` prints one summary object on stdout (``status``, ``output``, ``report``, ``transform``,
-  ``n_gcps``, ``rmse_px``, ``shift_px``, ``verdict``);
-* exit status 0 aligned, 1 co-registration failed, 2 bad usage or input, 130 interrupted; an error
-  is one stderr line ``ufm-coreg: error: <message>``.
+  ``n_gcps``, ``rmse_px``, ``shift_px``, ``verdict``), also when the run fails (``status`` is then
+  ``failed``; a refused run keeps its ``verdict``, whose ``status`` is ``refused``);
+* the verdict is ``{"status": "aligned"|"aligned-with-warnings"|"refused", "reasons": [...],
+  "warnings": [...], "already_aligned": bool, "applied": "fitted"|"identity"|"none",
+  "suggestions": [...], "evidence": {...}}``;
+* exit status 0 aligned (with or without warnings), 1 co-registration failed or refused, 2 bad
+  usage or input, 130 interrupted; an error is one stderr line ``ufm-coreg: error: <message>``.
+  A refused run writes no raster and no GCP export, but an explicitly requested report (``--report
+  PATH``) is written, with a per-tile map ``<stem>.tiles.geojson`` next to it.
 
 This module imports nothing from QGIS so that it can be tested with a plain Python; the algorithm
 adapts ``QgsProcessingFeedback`` to the small :class:`Feedback` protocol below.
@@ -43,6 +49,8 @@ __all__ = [
     "engine_status",
     "run_engine",
     "strip_error_prefix",
+    "refused_verdict",
+    "tile_map_path",
     "OutputGuard",
 ]
 
@@ -92,11 +100,16 @@ class Feedback(Protocol):
 
 
 class EngineError(RuntimeError):
-    """The engine ran and failed; ``str(error)`` is its one-line message (prefix stripped)."""
+    """The engine ran and failed; ``str(error)`` is its one-line message (prefix stripped).
 
-    def __init__(self, message: str, exit_code: int | None = None):
+    ``summary`` is the ``--json`` object the engine printed on failure ({} if none): for a refused
+    run it holds the verdict (see :func:`refused_verdict`).
+    """
+
+    def __init__(self, message: str, exit_code: int | None = None, summary: Mapping | None = None):
         super().__init__(message)
         self.exit_code = exit_code
+        self.summary = dict(summary or {})
 
 
 class EngineCancelled(EngineError):
@@ -390,7 +403,7 @@ def run_engine(command: Sequence[str], feedback: Feedback, *, poll_s: float = 0.
     run.summary = _parse_summary(stdout_lines)
 
     if run.cancelled or run.returncode == 130:
-        raise EngineCancelled("cancelled by the user; no output was written", run.returncode)
+        raise EngineCancelled("cancelled by the user; no output was written", run.returncode, run.summary)
     if run.returncode != 0:
         message = None
         if error_event and error_event.get("message"):
@@ -402,8 +415,32 @@ def run_engine(command: Sequence[str], feedback: Feedback, *, poll_s: float = 0.
                        f"{strip_error_prefix(run.stderr_tail[-1])}")
         if not message:
             message = f"the ufm-coreg engine stopped with exit status {run.returncode} and no message"
-        raise EngineError(message, run.returncode)
+        raise EngineError(message, run.returncode, run.summary)
     return run
+
+
+def refused_verdict(error: EngineError) -> dict | None:
+    """The verdict of a run the engine *refused* (exit status 1, ``verdict.status == "refused"``),
+    else None (any other failure, a cancel, or an engine without verdicts)."""
+    if isinstance(error, EngineCancelled) or error.exit_code != 1:
+        return None
+    verdict = error.summary.get("verdict")
+    if isinstance(verdict, dict) and verdict.get("status") == "refused":
+        return verdict
+    return None
+
+
+def tile_map_path(report_path: str | None) -> str | None:
+    """Where the engine writes its per-tile map next to a report: ``a.report.json`` ->
+    ``a.tiles.geojson``, ``a.json`` -> ``a.tiles.geojson`` (None without a report)."""
+    if not report_path:
+        return None
+    folder, name = os.path.split(report_path)
+    if name.endswith(".report.json"):
+        stem = name[: -len(".report.json")]
+    else:
+        stem = os.path.splitext(name)[0]
+    return os.path.join(folder, stem + ".tiles.geojson")
 
 
 def _parse_event(line: str) -> dict | None:
@@ -472,10 +509,15 @@ class OutputGuard:
                 return True
         return False
 
-    def cleanup(self) -> list[str]:
-        """Delete what the run created; returns the paths removed."""
+    def cleanup(self, keep: Iterable[str] = ()) -> list[str]:
+        """Delete what the run created, except the files in ``keep`` (e.g. the report and tile map
+        of a refused run, which are the evidence of why); returns the paths removed. Temporary
+        files are always removed."""
+        keep_set = {os.path.abspath(k) for k in keep if k}
         removed = []
         for p in self.paths:
+            if p in keep_set:
+                continue
             if p not in self.existed and os.path.isfile(p):
                 try:
                     os.remove(p)

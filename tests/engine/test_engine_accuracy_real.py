@@ -6,9 +6,11 @@ high frequencies by up to ~0.06 px at quarter-pixel offsets, which would bias th
 Pixels whose Lanczos support (±3 px) leaves the source are nodata: they would blend in the zero
 border. The true transform is T = S⁻¹ and the error at an independent check point q is S(T̂(q)) - q.
 
-Different bands of one product are not perfectly co-registered, and not by one fixed warp: on
-Landsat-8 B4/B5 the GCP residual of the unwarped pair is ~0.3 px RMSE whatever the model (same band:
-~0.02 px) and a shift, an affine and a poly2 fitted to it differ by ~0.1 px. For cross-band cases
+Different bands of one product are not perfectly co-registered, and not by one fixed warp: on the
+cloud-masked Landsat-8 B4/B5 pair the GCP residual is 0.29-0.34 px RMSE whatever the model (B4 on
+itself: 0.003 px), a shift, an affine and a poly2 fitted to it differ by 0.07-0.11 px at the check
+points, and with the clouds left in the mean offset moves from (0.14, 0.21) to (0.15, -0.36) px
+(cloud parallax between the red and NIR detectors). For cross-band cases
 the truth is therefore S⁻¹ ∘ T₀ with T₀ the engine's estimate on the unwarped pair *with the
 transform kind the engine chose for the warped pair*: the test measures how well the added warp
 is recovered, not which of two near-equal models a borderline cross-validation picked.

@@ -40,6 +40,8 @@ def test_protocol_and_config_errors():
         ClassicalMatcher(patch_size=33)
     with pytest.raises(ConfigError, match="max_shift"):
         ClassicalMatcher(max_shift=-1)
+    with pytest.raises(ConfigError, match="masked_iterations"):
+        ClassicalMatcher(masked_iterations=-1)
 
 
 def test_subpixel_shift_recovered_on_synthetic_texture():

@@ -278,6 +278,7 @@ def _poly2_1280(p):
 def test_spatial_cv_residuals_equal_explicit_refits():
     """The closed-form held-out residuals (leave-out lemma) equal fits without each neighbourhood."""
     from ufm_coreg.geo import transforms as tr
+    from ufm_coreg.geo.spatial_cv import Neighbourhoods, Smoother, held_out
 
     rng = np.random.default_rng(0)
     ref = rng.uniform(0, 1000, (120, 2))
@@ -285,12 +286,12 @@ def test_spatial_cv_residuals_equal_explicit_refits():
     ref, mov, w = tr._prepare(ref, mov, rng.uniform(0.2, 3.0, 120))
     centre, scale = tr._normalisation(ref)
     uv, disp = (ref - centre) / scale, mov - ref
-    blocks = tr._Blocks(ref, 120.0)
+    blocks = Neighbourhoods(ref, 120.0)
     T, sm_tps, lam, _ = tr._fit_tps(ref, uv, disp, w, centre, scale, smoothing=0.05, max_points=50)
     x_tps, omega, _ = tr._tps_design(uv, T.centres)
-    cases = [(tr._design(uv, 2), None, tr._Smoother(tr._design(uv, 2), w, disp), 0.0), (x_tps, omega, sm_tps, lam)]
+    cases = [(tr._design(uv, 2), None, Smoother(tr._design(uv, 2), w, disp), 0.0), (x_tps, omega, sm_tps, lam)]
     for x, om, sm, lam_ in cases:
-        closed = tr._held_out(sm, blocks, lam_)
+        closed = held_out(sm, blocks, lam_)
         assert np.isfinite(closed).all()
         for i in range(0, 120, 7):
             keep = ~np.isin(np.arange(120), blocks.idx[i][blocks.valid[i]])

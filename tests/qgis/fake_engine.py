@@ -6,6 +6,11 @@ by the environment variable FAKE_UFM_MODE:
 
   ok            progress 0..100 (with one out-of-order value), info, warning, a noise line,
                 writes -o OUTPUT (via a temporary file + rename) and the optional files, --json summary
+  already       like ok, but the verdict says "already aligned" (identity applied; the reason is also
+                sent as an info event, as the engine does)
+  refused       a refused verdict (exit 1): writes a partial -o OUTPUT and --gcps file (which the
+                bridge must remove), the --report and its <stem>.tiles.geojson (which it must keep),
+                the error event + one-line message and the failure --json summary with the verdict
   error         the engine's no-overlap error: JSON error event + one-line message, exit 2
   fail          a co-registration failure (exit 1) with only the plain one-line message
   crash         a Python traceback and exit 1 (no JSON error event)
@@ -20,6 +25,12 @@ import os
 import signal
 import sys
 import time
+
+
+ALREADY_REASON = "already aligned: the fitted correction is not significant; the identity is applied"
+REFUSED_REASONS = ["fake: no match in 9 tiles", "fake: the GCPs cover 1 % of the overlap"]
+REFUSED_SUGGESTIONS = ["fake: try another band (--moving-band / --reference-band)",
+                       "fake: give --max-shift and set the modalities (--moving-modality)"]
 
 
 def emit(obj):
@@ -44,12 +55,14 @@ def main(argv):
         stem, suffix = os.path.splitext(base)
         tmp = os.path.join(folder, f".{stem}.ufm-tmp-fake{suffix}")  # the engine's naming
 
-    if mode == "ok":
+    if mode in ("ok", "already"):
         for pct, msg in ((0, "opening rasters"), (20, "matching tiles"), (10, "late line"),
                          (60, "fitting"), (100, "done")):
             emit({"event": "progress", "progress": pct, "message": msg})
             time.sleep(0.02)
         emit({"event": "info", "message": "fake: 12 GCPs kept"})
+        if mode == "already":
+            emit({"event": "info", "message": ALREADY_REASON})
         emit({"event": "warning", "message": "fake: low texture in 2 tiles"})
         sys.stderr.write("a stray line that is not JSON\n")
         with open(tmp, "w") as f:
@@ -59,11 +72,42 @@ def main(argv):
             if opt(argv, name):
                 with open(opt(argv, name), "w") as f:
                     f.write("{}" if name == "--report" else "x")
+        already = mode == "already"
         print(json.dumps({"status": "aligned", "output": output, "report": opt(argv, "--report"),
                           "transform": "shift", "n_gcps": 12, "rmse_px": 0.25,
                           "shift_px": [2.5, -1.5],
-                          "verdict": {"status": "aligned", "warnings": ["fake: uneven residuals"]}}))
+                          "verdict": {"status": "aligned", "reasons": [ALREADY_REASON] if already else [],
+                                      "warnings": ["fake: uneven residuals"],
+                                      "already_aligned": already,
+                                      "applied": "identity" if already else "fitted",
+                                      "suggestions": ["fake: check the north-east corner"],
+                                      "evidence": {}}}))
         return 0
+    if mode == "refused":
+        emit({"event": "progress", "progress": 0, "message": "opening rasters"})
+        emit({"event": "progress", "progress": 75, "message": "matched 9/9 tiles"})
+        for name in ("-o", "--gcps"):  # partial files a broken engine might leave
+            if opt(argv, name):
+                with open(opt(argv, name), "w") as f:
+                    f.write("partial")
+        report = opt(argv, "--report")
+        verdict = {"status": "refused", "reasons": REFUSED_REASONS, "warnings": ["fake: clustered GCPs"],
+                   "already_aligned": False, "applied": "none", "suggestions": REFUSED_SUGGESTIONS,
+                   "evidence": {"gcps": {"n_raw": 0}}}
+        if report:
+            with open(report, "w") as f:
+                json.dump({"status": "refused", "verdict": verdict}, f)
+            stem = os.path.basename(report)
+            stem = stem[:-len(".report.json")] if stem.endswith(".report.json") else os.path.splitext(stem)[0]
+            with open(os.path.join(os.path.dirname(report), stem + ".tiles.geojson"), "w") as f:
+                json.dump({"type": "FeatureCollection", "features": []}, f)
+        msg = "refused: " + REFUSED_REASONS[0] + "; next: " + REFUSED_SUGGESTIONS[0]
+        emit({"event": "error", "message": msg, "exit_code": 1})
+        sys.stderr.write("ufm-coreg: error: " + msg + "\n")
+        print(json.dumps({"status": "failed", "output": None, "report": report, "transform": None,
+                          "n_gcps": 0, "rmse_px": None, "shift_px": None, "verdict": verdict,
+                          "error": msg, "exit_code": 1}))
+        return 1
     if mode == "error":
         msg = ("the rasters do not overlap: moving.tif and reference.tif share no area; "
                "check that both are georeferenced in the right place")

@@ -77,12 +77,124 @@ def test_command_line_mapping_and_summary(fake_engine, pair, tmp_path):
     assert not [p for p in os.listdir(out.parent) if p.startswith(".")], "temporary file left"
 
 
+def test_verdict_goes_to_the_log_and_outputs(fake_engine, pair, tmp_path):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    fb = RecordingFeedback()
+    res = _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif")}, fb)
+    assert (res["VERDICT"], res["VERDICT_REASONS"], res["VERDICT_WARNINGS"]) == (
+        "aligned", "", "fake: uneven residuals")
+    assert res["ALREADY_ALIGNED"] is False and res["APPLIED"] == "fitted"
+    assert "ufm-coreg: correction applied: the fitted shift" in fb.infos, fb.infos
+    assert "ufm-coreg: suggestion: fake: check the north-east corner" in fb.infos, fb.infos
+    assert not [i for i in fb.infos if "already aligned" in i], fb.infos
+    assert "TILE_MAP" not in res  # no report asked for: no tile map
+
+
+def test_already_aligned_is_said_once(fake_engine, pair, tmp_path):
+    from fake_engine import ALREADY_REASON
+
+    fake_engine.mode("already")
+    moving, reference = pair
+    fb = RecordingFeedback()
+    res = _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif")}, fb)
+    assert res["ALREADY_ALIGNED"] is True and res["APPLIED"] == "identity"
+    assert res["VERDICT_REASONS"] == ALREADY_REASON
+    assert any(i.startswith("ufm-coreg: already aligned:") and "identity was applied" in i
+               for i in fb.infos), fb.infos
+    # the engine sent the reason during the run; the summary does not repeat it
+    assert ALREADY_REASON in fb.infos, fb.infos
+    assert not [i for i in fb.infos if i.startswith("ufm-coreg: reason:")], fb.infos
+    assert not [i for i in fb.infos if "correction applied" in i], fb.infos
+
+
+def test_quality_options_reach_the_command_line(fake_engine, pair, tmp_path):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    qa = write_tif(tmp_path / "LC08_QA_PIXEL.TIF", np.zeros((64, 64), np.uint16),
+                   (500000.0, 10.0, 0.0, 4000000.0, 0.0, -10.0))
+    _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif"),
+          "MOVING_QA": qa, "MOVING_QA_TYPE": "landsat-qa-pixel", "REFERENCE_QA": qa,
+          "CLOUD_SCREEN": True, "STRICT": True})
+    argv = fake_engine.calls()[-1]["argv"]
+
+    def opt(name):
+        return argv[argv.index(name) + 1]
+
+    assert opt("--moving-qa") == qa and opt("--moving-qa-type") == "landsat-qa-pixel"
+    assert opt("--reference-qa") == qa and "--reference-qa-type" not in argv  # auto: from the name
+    assert "--cloud-screen" in argv and "--strict" in argv
+
+    fb = RecordingFeedback()
+    _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "b.tif"),
+          "REFERENCE_QA_TYPE": 5}, fb)  # a type without a band: ignored, with a warning
+    argv = fake_engine.calls()[-1]["argv"]
+    for flag in ("--moving-qa", "--reference-qa", "--reference-qa-type", "--cloud-screen", "--strict"):
+        assert flag not in argv, flag
+    assert any("REFERENCE_QA_TYPE" in w and "ignored" in w for w in fb.warnings), fb.warnings
+
+
+@pytest.mark.parametrize("with_report", [True, False])
+def test_refused_run_keeps_the_report_and_tile_map_only(fake_engine, pair, tmp_path, with_report):
+    from fake_engine import REFUSED_REASONS, REFUSED_SUGGESTIONS
+
+    fake_engine.mode("refused")
+    moving, reference = pair
+    out = tmp_path / "out"
+    out.mkdir()
+    params = {"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(out / "a.tif"),
+              "GCPS": str(out / "a_gcps.gpkg")}
+    if with_report:
+        params["REPORT"] = str(out / "a.report.json")
+    fb = RecordingFeedback()
+    with pytest.raises(QgsProcessingException) as info:
+        _run(params, fb)
+    message = str(info.value)
+    assert message.startswith("refused: fake: no match in 9 tiles; next: fake: try another band"), message
+    kept = sorted(os.listdir(out))
+    assert kept == (["a.report.json", "a.tiles.geojson"] if with_report else []), kept
+    for reason in REFUSED_REASONS:
+        assert "ufm-coreg: reason: " + reason in fb.infos, fb.infos
+    # the advice names the dialog's parameters, not the command line's options (except those
+    # without a parameter)
+    assert REFUSED_SUGGESTIONS[0].endswith("(--moving-band / --reference-band)")
+    assert ('ufm-coreg: suggestion: fake: try another band ("Moving band" / "Reference band")'
+            in fb.infos), fb.infos
+    assert ('ufm-coreg: suggestion: fake: give --max-shift and set the modalities ("Moving modality")'
+            in fb.infos), fb.infos
+    assert "ufm-coreg: fake: clustered GCPs" in fb.warnings, fb.warnings
+    assert any(i.startswith("ufm-coreg: verdict refused, 0 GCPs") for i in fb.infos), fb.infos
+    assert any("no correction applied" in i for i in fb.infos), fb.infos
+    assert [i for i in fb.infos if i.startswith("Kept for inspection")] == (
+        [f"Kept for inspection: {out / n}" for n in kept]), fb.infos
+
+
+def test_output_guard_keeps_only_what_it_is_told(tmp_path):
+    from ufm_coreg_qgis.engine import OutputGuard, tile_map_path
+
+    assert tile_map_path(str(tmp_path / "a.report.json")) == str(tmp_path / "a.tiles.geojson")
+    assert tile_map_path(str(tmp_path / "r.json")) == str(tmp_path / "r.tiles.geojson")
+    assert tile_map_path(None) is None
+    old = tmp_path / "old.tif"
+    old.write_text("before")
+    names = ["a.tif", "r.json", "r.tiles.geojson"]
+    guard = OutputGuard([str(tmp_path / n) for n in names] + [str(old)])
+    for name in names + [".a.ufm-tmp-x1.tif"]:
+        (tmp_path / name).write_text("new")
+    removed = guard.cleanup(keep=[str(tmp_path / "r.json"), str(tmp_path / "r.tiles.geojson")])
+    assert sorted(os.path.basename(r) for r in removed) == [".a.ufm-tmp-x1.tif", "a.tif"]
+    assert sorted(os.listdir(tmp_path)) == ["old.tif", "r.json", "r.tiles.geojson"]
+    assert sorted(os.path.basename(r) for r in guard.cleanup()) == ["r.json", "r.tiles.geojson"]
+    assert os.listdir(tmp_path) == ["old.tif"] and old.read_text() == "before"
+
+
 def test_defaults_leave_optional_outputs_off(fake_engine, pair, tmp_path):
     fake_engine.mode("ok")
     moving, reference = pair
     res = _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif")})
     argv = fake_engine.calls()[-1]["argv"]
-    for flag in ("--gcps", "--points", "--report", "--tile-size", "--max-tiles"):
+    for flag in ("--gcps", "--points", "--report", "--tile-size", "--max-tiles", "--moving-qa",
+                 "--reference-qa", "--cloud-screen", "--strict"):
         assert flag not in argv
     assert argv[argv.index("--transform") + 1] == "auto"
     assert argv[argv.index("--resampling") + 1] == "cubic"

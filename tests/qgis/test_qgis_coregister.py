@@ -6,11 +6,18 @@ crop, the moving image the same crop with its content displaced by a known sub-p
 must recover the shift, write an aligned raster that an independent phase correlation finds
 aligned, a GCP layer and a .points file QGIS's georeferencer reads correctly. Cancelling stops the
 engine; a pair that does not overlap gives the engine's one-line message.
+
+The quality verdict (no shared data needed): a moving raster of pure noise on the reference's grid
+is refused (the exception names the refusal, the log gets the reasons and suggestions, the report
+and its tile map stay, no raster or GCP file is written); a raster matched with itself is "already
+aligned" (the identity is applied and the pixels are unchanged).
 """
 from __future__ import annotations
 
 import json
 import os
+import re
+import subprocess
 import time
 
 import numpy as np
@@ -114,6 +121,12 @@ def test_coregister_recovers_known_shift(plugin, use_engine, real_engine, pair, 
     dx, dy = solution["shift"]
     assert abs(dx - TRUE_SHIFT[0]) < 0.1 and abs(dy - TRUE_SHIFT[1]) < 0.1, solution
     assert any(f"{res['N_GCPS']} GCPs" in i for i in fb.infos), fb.infos
+    # --- the verdict, in the outputs and the log
+    assert res["VERDICT"] == report["verdict"]["status"] == "aligned", report["verdict"]
+    assert res["ALREADY_ALIGNED"] is False and res["APPLIED"] == "fitted"
+    assert res["VERDICT_REASONS"] == "" and res["VERDICT_WARNINGS"] == ""
+    assert any(i.startswith("ufm-coreg: verdict aligned, transform shift") for i in fb.infos), fb.infos
+    assert "ufm-coreg: correction applied: the fitted shift" in fb.infos, fb.infos
 
     # --- progress arrived, never decreased, finished
     assert len(fb.values) >= 3 and fb.values[-1] == 100, fb.values
@@ -225,3 +238,99 @@ def test_cancel_stops_the_real_engine_and_leaves_no_output(plugin, use_engine, r
     assert "The ufm-coreg engine stopped (exit status 130)." in fb.infos, fb.infos
     assert os.listdir(out_dir) == [], os.listdir(out_dir)
     assert elapsed < 30, elapsed
+
+
+# ---------------------------------------------------------------- the quality verdict (synthetic)
+
+GRID = (500000.0, 30.0, 0.0, 4000000.0, 0.0, -30.0)
+
+
+def smooth_field(size, seed, sigma_px=2.0):
+    """A textured image: white noise low-passed with a Gaussian of ``sigma_px`` (periodic)."""
+    rng = np.random.default_rng(seed)
+    noise = rng.standard_normal((size, size))
+    k = np.fft.fftfreq(size)
+    gauss = np.exp(-2.0 * np.pi ** 2 * sigma_px ** 2 * (k[:, None] ** 2 + k[None, :] ** 2))
+    field = np.real(np.fft.ifft2(np.fft.fft2(noise) * gauss))
+    return ((field - field.min()) / np.ptp(field) * 1000.0 + 100.0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("synthetic")
+    ref = smooth_field(256, seed=1)
+    noise = np.random.default_rng(2).uniform(100.0, 1100.0, ref.shape).astype(np.float32)
+    return {"reference": write_tif(folder / "texture_reference.tif", ref, GRID),
+            "noise": write_tif(folder / "noise_moving.tif", noise, GRID), "ref": ref}
+
+
+def test_refused_run_keeps_the_report_and_logs_why(plugin, use_engine, real_engine, synthetic, tmp_path):
+    use_engine(real_engine)
+    out = tmp_path / "out"
+    out.mkdir()
+    paths = {"OUTPUT": str(out / "aligned.tif"), "GCPS": str(out / "gcps.gpkg"),
+             "POINTS": str(out / "gcps.points"), "REPORT": str(out / "run.report.json")}
+    fb = RecordingFeedback()
+    with pytest.raises(QgsProcessingException) as info:
+        _run({"MOVING": synthetic["noise"], "REFERENCE": synthetic["reference"], "MATCHER": "classical",
+              "TRANSFORM": "shift", "TILE_SIZE": 128, "MAX_TILES": 16, "DEVICE": "cpu", **paths}, fb)
+    message = str(info.value)
+    assert message.startswith("refused: "), message
+    assert "\n" not in message.strip() and "ufm-coreg: error:" not in message, message
+
+    # the evidence stays, nothing else was written
+    assert sorted(os.listdir(out)) == ["run.report.json", "run.tiles.geojson"], os.listdir(out)
+    with open(paths["REPORT"], encoding="utf-8") as f:
+        report = json.load(f)
+    verdict = report["verdict"]
+    assert verdict["status"] == "refused" and verdict["reasons"], verdict
+    assert verdict["reasons"][0] in message, (verdict["reasons"][0], message)
+    with open(out / "run.tiles.geojson", encoding="utf-8") as f:
+        tiles = json.load(f)
+    assert tiles["type"] == "FeatureCollection" and len(tiles["features"]) >= 4, tiles
+
+    # the log got the verdict, each reason and each suggestion
+    assert any(i.startswith("ufm-coreg: verdict refused") for i in fb.infos), fb.infos
+    assert any("no correction applied" in i for i in fb.infos), fb.infos
+    from ufm_coreg_qgis.algorithm import dialog_words
+
+    for reason in verdict["reasons"]:
+        assert "ufm-coreg: reason: " + dialog_words(reason) in fb.infos, (reason, fb.infos)
+    for warning in verdict["warnings"]:
+        assert any(w.endswith(dialog_words(warning)) for w in fb.warnings), (warning, fb.warnings)
+    assert verdict["suggestions"], verdict
+    for suggestion in verdict["suggestions"]:
+        assert "ufm-coreg: suggestion: " + dialog_words(suggestion) in fb.infos, (suggestion, fb.infos)
+    assert f"Kept for inspection: {paths['REPORT']}" in fb.infos, fb.infos
+
+
+def test_a_raster_matched_with_itself_is_already_aligned(plugin, use_engine, real_engine, synthetic,
+                                                         tmp_path):
+    use_engine(real_engine)
+    fb = RecordingFeedback()
+    output = tmp_path / "same.tif"
+    res = _run({"MOVING": synthetic["reference"], "REFERENCE": synthetic["reference"],
+                "MATCHER": "classical", "TRANSFORM": "shift", "TILE_SIZE": 128, "MAX_TILES": 16,
+                "DEVICE": "cpu", "OUTPUT": str(output)}, fb)
+    assert res["VERDICT"] == "aligned" and res["ALREADY_ALIGNED"] is True, res
+    assert res["APPLIED"] == "identity", res
+    assert res["VERDICT_REASONS"].startswith("already aligned"), res["VERDICT_REASONS"]
+    assert any(i.startswith("ufm-coreg: verdict aligned") for i in fb.infos), fb.infos
+    assert any(i.startswith("ufm-coreg: already aligned:") for i in fb.infos), fb.infos
+    aligned, gt, _ = read_band(output)
+    assert np.allclose(gt, GRID)
+    assert np.abs(aligned - synthetic["ref"]).max() < 1e-3, "the identity leaves the pixels unchanged"
+
+
+def test_quality_band_types_match_the_engine(real_engine):
+    from ufm_coreg_qgis.algorithm import QA_TYPES
+
+    proc = subprocess.run([real_engine, "coregister", "--help"], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "COLUMNS": "200"})
+    assert proc.returncode == 0, proc.stderr
+    found = re.search(r"--moving-qa-type\s+\[([^\]]+)\]", proc.stdout)
+    assert found, proc.stdout
+    engine_types = [t.strip() for t in re.sub(r"\s+", "", found.group(1)).split("|")]
+    assert [v for v, _ in QA_TYPES] == ["auto"] + engine_types
+    for flag in ("--reference-qa-type", "--cloud-screen", "--strict"):
+        assert flag in proc.stdout, flag

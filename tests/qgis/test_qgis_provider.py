@@ -9,10 +9,12 @@ pytest.importorskip("qgis.core", reason="qgis is not importable; tests/qgis run 
 
 from qgis.core import (  # noqa: E402
     QgsApplication,
+    QgsProcessingParameterBoolean,
     QgsProcessingParameterDefinition,
     QgsProcessingParameterEnum,
     QgsProcessingParameterFileDestination,
     QgsProcessingParameterRasterDestination,
+    QgsProcessingParameterRasterLayer,
     QgsProcessingParameterVectorDestination,
 )
 
@@ -84,11 +86,19 @@ def test_parameters(plugin):
     assert set(params) == {
         "MOVING", "MOVING_BAND", "MOVING_MODALITY", "REFERENCE", "REFERENCE_BAND",
         "REFERENCE_MODALITY", "TRANSFORM", "RESAMPLING", "MATCHER", "TILE_SIZE", "MAX_TILES",
-        "DEVICE", "OUTPUT", "GCPS", "POINTS", "REPORT"}
+        "DEVICE", "MOVING_QA", "MOVING_QA_TYPE", "REFERENCE_QA", "REFERENCE_QA_TYPE", "CLOUD_SCREEN",
+        "STRICT", "OUTPUT", "GCPS", "POINTS", "REPORT"}
+    quality = {"MOVING_QA", "MOVING_QA_TYPE", "REFERENCE_QA", "REFERENCE_QA_TYPE", "CLOUD_SCREEN", "STRICT"}
     advanced = {n for n, p in params.items() if p.flags() & QgsProcessingParameterDefinition.FlagAdvanced}
-    assert advanced == {"MATCHER", "TILE_SIZE", "MAX_TILES", "DEVICE"}
+    assert advanced == {"MATCHER", "TILE_SIZE", "MAX_TILES", "DEVICE"} | quality
     optional = {n for n, p in params.items() if p.flags() & QgsProcessingParameterDefinition.FlagOptional}
-    assert optional == {"GCPS", "POINTS", "REPORT", "MOVING_BAND", "REFERENCE_BAND"}
+    assert optional == {"GCPS", "POINTS", "REPORT", "MOVING_BAND", "REFERENCE_BAND", "MOVING_QA", "REFERENCE_QA"}
+    for name in quality:  # each new option explains itself in the dialog
+        assert len(params[name].help()) > 40, name
+    assert isinstance(params["MOVING_QA"], QgsProcessingParameterRasterLayer)
+    assert isinstance(params["STRICT"], QgsProcessingParameterBoolean) and params["STRICT"].defaultValue() is False
+    assert params["CLOUD_SCREEN"].defaultValue() is False
+    assert params["MOVING_QA_TYPE"].options()[params["MOVING_QA_TYPE"].defaultValue()].startswith("auto")
     assert isinstance(params["OUTPUT"], QgsProcessingParameterRasterDestination)
     assert isinstance(params["GCPS"], QgsProcessingParameterVectorDestination)
     assert isinstance(params["POINTS"], QgsProcessingParameterFileDestination)
@@ -103,7 +113,11 @@ def test_parameters(plugin):
     assert params["RESAMPLING"].options()[params["RESAMPLING"].defaultValue()] == "cubic"
     outputs = {o.name() for o in alg.outputDefinitions()}
     assert {"OUTPUT", "GCPS", "POINTS", "REPORT", "RMSE_PX", "N_GCPS", "TRANSFORM", "VERDICT",
-            "SHIFT_X_PX", "SHIFT_Y_PX", "STATUS"} <= outputs
+            "SHIFT_X_PX", "SHIFT_Y_PX", "STATUS", "VERDICT_REASONS", "VERDICT_WARNINGS",
+            "ALREADY_ALIGNED", "APPLIED", "TILE_MAP"} <= outputs
+    help_text = alg.shortHelpString()
+    for word in ("Quality verdict", "refused", "already aligned", "tiles.geojson", "Strict", "cloud screen"):
+        assert word in help_text, word
 
 
 def test_cli_words_accepted_and_bad_words_rejected(plugin, tmp_path):

@@ -29,6 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import ConfigError, TooFewGCPsError
+from .spatial_cv import BlockCV, Neighbourhoods, Smoother, cv_buffer_px, cv_rmse, held_out
 
 log = logging.getLogger(__name__)
 
@@ -56,8 +57,6 @@ MIN_POINTS = {"shift": 1, "affine": 3, "poly2": 6, "poly3": 10, "tps": 3}
 N_PARAMS = {"shift": 2, "affine": 6, "poly2": 12, "poly3": 20, "tps": 6}
 #: the most kernel centres of a TPS (more GCPs get weighted cell means as centres)
 TPS_MAX_CENTRES = 400
-#: the spatial-CV buffer in mean GCP spacings (see :func:`cv_buffer_px`)
-CV_BUFFER_SPACINGS = 1.5
 
 
 # --------------------------------------------------------------------------------------------------
@@ -388,155 +387,6 @@ def _aggregate(uv, disp, w, max_points: int):
     return uv_c, d_c, ws / ws.mean()
 
 
-# --------------------------------------------------------------------------------------------------
-# Penalised least squares in closed form, and spatial cross-validation
-# --------------------------------------------------------------------------------------------------
-
-
-class _Smoother:
-    """``minimise Σ w_i |y_i - (Xβ)_i|² + λ βᵀΩβ`` for every λ at once (Demmler-Reinsch basis).
-
-    x: (N, P) design; w: (N,) weights; y: (N, 2) displacements; omega: (P, P) penalty or None.
-    With √W X = U S Vᵀ (rank r) and S⁻¹ Vᵀ Ω V S⁻¹ = Q diag(e) Qᵀ, the orthonormal basis Z = U Q
-    gives √W ŷ = Z diag(g) Zᵀ √W y with g = 1 / (1 + λ e), the hat matrix's trace Σ g (effective
-    degrees of freedom per axis) and β = V S⁻¹ Q diag(g) Zᵀ √W y. Polynomials have Ω = 0 (g = 1).
-    ``null``: the columns of ``x`` that are never penalised (for the block check of :class:`_BlockCV`).
-    """
-
-    def __init__(self, x, w, y, omega=None, null=None):
-        self.sw = np.sqrt(w)
-        a = x * self.sw[:, None]
-        if len(a) >= 2 * a.shape[1]:
-            # tall: the Gram matrix (P × P) is much cheaper than an SVD of A and, for these
-            # designs (condition ≤ ~1e6 when N ≥ 2P), accurate enough
-            s2, v = np.linalg.eigh(a.T @ a)
-            s2, v = s2[::-1], v[:, ::-1]
-            keep = s2 > max(float(s2[0]), 1e-300) * 1e-13 if len(s2) else np.zeros(0, bool)
-            s, vt = np.sqrt(s2[keep]), v[:, keep].T
-            u = (a @ vt.T) / s
-        else:
-            u, s, vt = np.linalg.svd(a, full_matrices=False)
-            r = int((s > s[0] * 1e-10).sum()) if len(s) and s[0] > 0 else 0
-            u, s, vt = u[:, :r], s[:r], vt[:r]
-        self.full_rank = len(s) == x.shape[1]
-        if omega is None:
-            e, q = np.zeros(len(s)), np.eye(len(s))
-        else:
-            c = (vt @ omega @ vt.T) / np.outer(s, s)
-            e, q = np.linalg.eigh(0.5 * (c + c.T))
-            e = np.maximum(e, 0.0)
-        self.e = e
-        self.z = u @ q
-        self.coef_map = vt.T @ (q / s[:, None])
-        self.swy = y * self.sw[:, None]
-        self.zy = self.z.T @ self.swy
-        cols = x if null is None else x[:, null]
-        self.z_null = np.linalg.qr(cols * self.sw[:, None])[0]
-
-    def g(self, lam: float) -> np.ndarray:
-        return 1.0 / (1.0 + lam * self.e)
-
-    def dof(self, lam: float) -> float:
-        return float(self.g(lam).sum())
-
-    def coef(self, lam: float) -> np.ndarray:
-        return self.coef_map @ (self.g(lam)[:, None] * self.zy)
-
-
-class _BlockCV:
-    """Held-out residuals of a :class:`_Smoother` for the blocks ``sel`` of a :class:`_Blocks`.
-
-    For a penalised least-squares smoother the fit without a set D predicts D with
-    ``y_D - f⁻ᴰ(x_D) = (I - H_DD)⁻¹ (y_D - ŷ_D)`` (the leave-out lemma, for blocks): exact, one fit.
-    A block is not scored when the points outside it cannot determine the unpenalised part.
-    """
-
-    def __init__(self, sm: _Smoother, blocks: "_Blocks", sel=None):
-        idx, valid, held = blocks.idx, blocks.valid, blocks.held
-        if sel is not None:
-            idx, valid, held = idx[sel], valid[sel], held[sel]
-            width = max(int(valid.sum(axis=1).max(initial=1)), 1)
-            idx, valid, held = idx[:, :width], valid[:, :width], held[:, :width]
-        self.sm, self.idx, self.valid = sm, idx, valid
-        self.zd = sm.z[idx] * valid[..., None]  # (B, M, r)
-        zn = sm.z_null[idx] * valid[..., None]  # (B, M, p0)
-        p0 = zn.shape[-1]
-        ok = np.linalg.eigvalsh(np.eye(p0)[None] - np.matmul(np.swapaxes(zn, 1, 2), zn)).min(axis=1) > 1e-8
-        self.use = held & ok[:, None]
-
-    def residuals(self, lam: float) -> np.ndarray:
-        """(N, 2) ``fit - y`` of every scored point from outside its neighbourhood; NaN: not scored."""
-        sm = self.sm
-        g = sm.g(lam)
-        et = sm.swy - sm.z @ (g[:, None] * sm.zy)  # √W (y - ŷ)
-        m = self.idx.shape[1]
-        a = np.eye(m)[None] - np.matmul(self.zd * g, np.swapaxes(self.zd, 1, 2))
-        bad = ~self.use.any(axis=1)
-        a[bad] = np.eye(m)
-        try:
-            sol = np.linalg.solve(a, et[self.idx] * self.valid[..., None])
-        except np.linalg.LinAlgError:  # a numerically singular block: solve one by one
-            sol = np.stack([np.linalg.lstsq(ai, bi, rcond=None)[0]
-                            for ai, bi in zip(a, et[self.idx] * self.valid[..., None])])
-        out = np.full((len(sm.sw), 2), np.nan)
-        out[self.idx[self.use]] = -sol[self.use] / sm.sw[self.idx[self.use]][:, None]
-        return out
-
-
-def _held_out(sm: _Smoother, blocks: "_Blocks", lam: float, chunk: int = 256) -> np.ndarray:
-    """(N, 2) held-out residuals over all blocks, in chunks of similar size (bounded memory)."""
-    out = np.full((len(sm.sw), 2), np.nan)
-    order = np.argsort(blocks.valid.sum(axis=1), kind="stable")
-    for i in range(0, len(order), chunk):
-        part = _BlockCV(sm, blocks, order[i: i + chunk]).residuals(lam)
-        ok = np.isfinite(part).all(axis=1)
-        out[ok] = part[ok]
-    return out
-
-
-class _Blocks:
-    """Held-out sets of the spatial CV (h-block leave-one-out): each point is predicted by a fit
-    without the points within ``buffer`` (Euclidean, reference px) of it, itself included.
-
-    idx (N, M) point indices of each left-out set (padded), valid (N, M) real entries, held (N, M)
-    the predicted point.
-    """
-
-    def __init__(self, ref_px: np.ndarray, buffer: float):
-        from scipy.spatial import cKDTree
-
-        self.buffer = float(buffer)
-        n = len(ref_px)
-        near = cKDTree(ref_px).query_ball_point(ref_px, self.buffer)
-        width = max(len(r) for r in near)
-        self.idx = np.zeros((n, width), np.int64)
-        self.valid = np.zeros((n, width), bool)
-        for i, r in enumerate(near):
-            self.idx[i, : len(r)] = r
-            self.valid[i, : len(r)] = True
-        self.held = self.valid & (self.idx == np.arange(n)[:, None])
-
-    def __len__(self) -> int:
-        return len(self.idx)
-
-
-def cv_buffer_px(ref_xy: np.ndarray) -> float:
-    """Default spatial-CV buffer (px): twice the mean GCP spacing ``√(area / N)``, at most a fifth of
-    the extent. Neighbouring matches share image content (overlapping correlation patches, the same
-    feature seen by overlapping tiles), so their errors are correlated over about twice their
-    spacing; held-out points closer than that to a training point would reward fitting the noise."""
-    ref = np.asarray(ref_xy, dtype=np.float64).reshape(-1, 2)
-    n = max(len(ref), 1)
-    ext = np.ptp(ref, axis=0) if len(ref) else np.ones(2)
-    area = max(float(ext[0]), 1.0) * max(float(ext[1]), 1.0)
-    return float(max(1.0, min(CV_BUFFER_SPACINGS * np.sqrt(area / n), max(float(ext.max()), 1.0) / 5.0)))
-
-
-def _cv_rmse(res: np.ndarray) -> tuple[float, int]:
-    ok = np.isfinite(res).all(axis=1)
-    return (rmse(res[ok]) if ok.any() else float("nan")), int(ok.sum())
-
-
 def _tps_design(uv: np.ndarray, centres: np.ndarray):
     """Design (N, K) and penalty (K, K) of a TPS with kernel ``centres`` (K, 2): columns
     ``φ(|u - c|) N`` (N: a basis of the kernel coefficients with ``Pcᵀ c = 0``) then ``[1, u, v]``;
@@ -550,22 +400,22 @@ def _tps_design(uv: np.ndarray, centres: np.ndarray):
     return x, omega, null
 
 
-def _choose_lambda(sm: _Smoother, blocks: "_Blocks", max_blocks: int = 256) -> tuple[float, float]:
+def _choose_lambda(sm: Smoother, blocks: "Neighbourhoods", max_blocks: int = 256) -> tuple[float, float]:
     """λ minimising the spatial-CV RMSE of up to ``max_blocks`` evenly picked held-out points: 14
     values of λ whose effective degrees of freedom are log-spaced from the affine part to 70 % of
     the basis, then a golden-section search (log λ) between the best one's neighbours.
     Returns ``(λ, CV RMSE on those points)``."""
     sel = np.unique(np.linspace(0, len(blocks) - 1, min(len(blocks), max_blocks)).round().astype(int))
-    cvs = _BlockCV(sm, blocks, sel)
+    cvs = BlockCV(sm, blocks, sel)
 
     def score(t):
-        v = _cv_rmse(cvs.residuals(float(np.exp(t))))[0]
+        v = cv_rmse(cvs.residuals(float(np.exp(t))))[0]
         return v if np.isfinite(v) else np.inf
 
     e = sm.e
     pos = e[e > 1e-12 * max(float(e.max(initial=0.0)), 1e-300)]
     if not len(pos):
-        return 0.0, _cv_rmse(cvs.residuals(0.0))[0]
+        return 0.0, cv_rmse(cvs.residuals(0.0))[0]
     n0, r = len(e) - len(pos), len(e)
     targets = n0 + (r - n0) * np.geomspace(0.5 / max(r - n0, 1), 0.7, 14)
     lo = np.full(len(targets), np.log(1e-6 / pos.max()))
@@ -599,7 +449,7 @@ def _choose_lambda(sm: _Smoother, blocks: "_Blocks", max_blocks: int = 256) -> t
 
 
 def _fit_tps(ref, uv, disp, w, centre, scale, smoothing="auto", max_points: int | None = None,
-             buffer_px: float | None = None, blocks: "_Blocks | None" = None):
+             buffer_px: float | None = None, blocks: "Neighbourhoods | None" = None):
     """TPS fit; returns ``(TPSTransform, smoother, λ, blocks)`` (blocks None unless λ was chosen)."""
     n = len(uv)
     if np.linalg.matrix_rank(_design(uv, 1)) < 3:
@@ -619,10 +469,10 @@ def _fit_tps(ref, uv, disp, w, centre, scale, smoothing="auto", max_points: int 
         x, omega, null = _design(uv, 1), None, np.zeros((0, 0))
     else:
         x, omega, null = _tps_design(uv, centres)
-    sm = _Smoother(x, w, disp, omega, null=slice(x.shape[1] - 3, None))
+    sm = Smoother(x, w, disp, omega, null=slice(x.shape[1] - 3, None))
     if auto:
         if blocks is None:
-            blocks = _Blocks(ref, buffer_px or cv_buffer_px(ref))
+            blocks = Neighbourhoods(ref, buffer_px or cv_buffer_px(ref))
         lam = _choose_lambda(sm, blocks)[0] if omega is not None else 0.0
     else:
         lam = float(smoothing)
@@ -756,7 +606,7 @@ def select_transform(
     blocks = None
     if n >= 2:
         buffer = float(buffer_px) if buffer_px else cv_buffer_px(ref)
-        blocks = _Blocks(ref, buffer)
+        blocks = Neighbourhoods(ref, buffer)
         centre, scale = _normalisation(ref)
         uv = (ref - centre) / scale
         disp = mov - ref
@@ -773,17 +623,17 @@ def select_transform(
             except TooFewGCPsError as exc:
                 skipped[kind], cv[kind] = f"could not be fitted ({exc})", None
                 continue
-            res = _held_out(sm, blocks, lam)
+            res = held_out(sm, blocks, lam)
             fitted[kind] = T
             tps_info = {"smoothing": lam, "effective_dof": T.effective_dof, "n_centres": len(T.centres)}
         else:
             x = np.ones((n, 1)) if kind == "shift" else _design(uv, _DEGREE[kind])
-            sm = _Smoother(x, w, disp)
+            sm = Smoother(x, w, disp)
             if not sm.full_rank:
                 skipped[kind], cv[kind] = "the points are degenerate for this kind (e.g. on one line)", None
                 continue
-            res = _held_out(sm, blocks, 0.0)
-        value, k = _cv_rmse(res)
+            res = held_out(sm, blocks, 0.0)
+        value, k = cv_rmse(res)
         seconds[kind] = round(time.perf_counter() - t0, 4)
         scored_n[kind] = k
         if k < 0.8 * n:

@@ -4,7 +4,9 @@ Algorithm for one pair of tiles of the same size on the same work grid (``image0
 ``image1`` = reference):
 
 1. **Normalise** each tile with :func:`ufm_coreg.modalities.normalize`; NaN/inf and ``mask`` False are
-   invalid, filled with the valid mean before filtering and zeroed (with a margin) afterwards.
+   invalid, filled with the valid mean before filtering; afterwards the representation is zero
+   within 3σ of them and rises to full weight over a 2-px raised cosine (a hard edge would ring in
+   the Fourier re-cut).
 2. **Represent** each tile by its complex gradient field ``gx + i·gy`` after a Gaussian (σ = 1 px)
    (``representation="gradient"``, default). Contrast inversion between bands turns the correlation
    peak negative, so peaks of either sign are accepted (``allow_inversion``) and the moving patch is
@@ -27,6 +29,15 @@ Algorithm for one pair of tiles of the same size on the same work grid (``image0
    (Fourier-interpolated) correlation surface, found by Newton steps on its analytic gradient and
    Hessian. Whitening is regularised (``whiten_floor`` = 0.1 × the mean spectral magnitude), which
    keeps smooth, nearly band-limited tiles at ~0.002 px instead of ~0.03 px.
+   **Masks**: a mask sits on its own image's pixel grid, so when the content moves by a fraction of
+   a pixel the mask edges move by whole pixels, and a patch whose support ends at a mask edge was
+   pulled towards the integer displacement (0.18 px bias, 0.26 px RMS per patch on synthetic tiles
+   with 10 % masked; 0.17 px fitted-shift error on Landsat-8 B4 with its BQA cloud mask). Patches
+   touching a mask are therefore refined with one window *common* to both patches (Hann × a ramp
+   inside the intersection of both full-weight regions, the moving one cut at the current
+   displacement), which only pulls towards the current estimate, and iterate the re-cut until the
+   residual vanishes (``masked_iterations``); now 0.002 px bias, 0.007 px RMS, 0.002 px on B4/BQA.
+   A patch whose common window keeps < 10 % of the Hann energy is dropped.
 6. **Confidence** = windowed NCC of the aligned representations × peak distinctiveness
    (1 - second peak / first peak); unrelated or featureless tiles score ≤ 0.11 in our runs, good
    same-band matches ~0.9, band-to-band ~0.6-0.9. Both use the aligned, interpolated surface, so they
@@ -417,6 +428,8 @@ class ClassicalMatcher:
     sigma2_scale: calibration factor of the sigma2 estimate.
     allow_inversion: accept negative correlation peaks (contrast inversion) for linear representations.
     global_whiten: whitening exponent of the whole-tile global estimate.
+    masked_iterations: extra Fourier re-cut rounds (at most) for patches that touch a mask, which
+        use a window common to both patches (see the module doc); converged patches stop early.
     """
 
     name = "classical"
@@ -468,6 +481,8 @@ class ClassicalMatcher:
         if weighting not in ("coherence", "phase"):
             raise ConfigError(f"unknown classical weighting {weighting!r}; use 'coherence' or 'phase'")
         self.weighting = weighting
+        if int(masked_iterations) < 0:
+            raise ConfigError(f"masked_iterations must be ≥ 0, got {masked_iterations}")
         self.masked_iterations = int(masked_iterations)
         # linear representations flip sign under contrast inversion: accept negative peaks
         self._signed = self.allow_inversion and representation in ("gradient", "intensity")
