@@ -146,11 +146,17 @@ def _plan_outputs(cfg, output, inputs: list[str]) -> dict:
     targets: dict[str, Path] = {}
     if output is not None:
         targets["raster"] = check_output_path(output, inputs, o.overwrite, "output")
-    report = o.report
-    if report == "auto":
-        report = None if output is None else str(Path(output).with_suffix("")) + ".report.json"
+    def auto(value, suffix):
+        # "auto": next to the output raster (OUTPUT stem + suffix); no output raster -> not written
+        if value != "auto":
+            return value
+        return None if output is None else str(Path(output).with_suffix("")) + suffix
+
+    report = auto(o.report, ".report.json")
+    points = auto(o.points, ".points")
+    gcps = auto(o.gcps, ".gcps.gpkg")
     tile_map = o.tile_map if o.tile_map not in (None, "auto") else None
-    for kind, value in (("report", report), ("points", o.points), ("gcps", o.gcps), ("gcp_csv", o.gcp_csv),
+    for kind, value in (("report", report), ("points", points), ("gcps", gcps), ("gcp_csv", o.gcp_csv),
                         ("vrt", o.vrt), ("tile_map", tile_map)):
         if value:
             targets[kind] = check_output_path(value, inputs, o.overwrite, f"{kind} output")
@@ -488,7 +494,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
             )
 
     # 5. GCPs, masks, filtering, de-duplication, fit --------------------------------------------------
-    from .geo.quality import independent_gcps
+    from .geo.quality import independent_gcps, outlier_survival
     from .geo.transforms import ShiftTransform
 
     reporter.progress(0.76, "filtering GCPs and fitting the transform")
@@ -601,7 +607,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
     rows = tile_rows_for(final)
     prior = list(warnings)
     verdict = trust.judge(final, T, qcfg, coverage, (mod_m, mod_r), n_raw, dedup, sims, prior,
-                          {**context, "tiles": rows})
+                          {**context, "tiles": rows}, inlier_ratio=outlier_survival(stages))
     for w in verdict.warnings[len(prior):]:
         log.warning(w)
         reporter.warning(w)

@@ -178,8 +178,9 @@ class FitConfig:
 
 @dataclass(frozen=True)
 class OutputConfig:
-    """What is written. Paths of side outputs are optional; ``report="auto"`` means OUTPUT stem +
-    ``.report.json`` when an output raster is written (and no report otherwise).
+    """What is written. ``"auto"`` side outputs go next to the output raster (and are not written
+    without one): ``report`` = OUTPUT stem + ``.report.json``, ``points`` (QGIS Georeferencer) = stem +
+    ``.points``, ``gcps`` (GeoPackage) = stem + ``.gcps.gpkg``; None = not written.
 
     The aligned raster is on the reference grid (reference CRS, pixel size, alignment and extent).
     ``no_resample`` (shift/affine only): the moving pixels unchanged with a corrected geotransform.
@@ -193,8 +194,8 @@ class OutputConfig:
     resampling: str = "cubic"
     no_resample: bool = False
     report: str | None = "auto"
-    points: str | None = None
-    gcps: str | None = None
+    points: str | None = "auto"
+    gcps: str | None = "auto"
     gcp_csv: str | None = None
     vrt: str | None = None
     overwrite: bool = False

@@ -117,13 +117,15 @@ def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int 
     return out
 
 
-def judge(gcps, T, quality_cfg, coverage, modalities, n_raw, dedup, similarity, warnings, context):
+def judge(gcps, T, quality_cfg, coverage, modalities, n_raw, dedup, similarity, warnings, context,
+          inlier_ratio=None):
     """The :class:`~ufm_coreg.geo.quality.Verdict` of a fitted run, with ``suggestions`` when it is
     not a plain ``aligned``. ``coverage``: the run's :class:`~ufm_coreg.geo.tiling.Coverage`."""
     from .geo.quality import assess, suggest
 
     v = assess(gcps, T, quality_cfg, valid=coverage.valid, factor=coverage.factor, modalities=modalities,
-               n_raw=n_raw, dedup=dedup, similarity=similarity, prior_warnings=warnings)
+               n_raw=n_raw, dedup=dedup, similarity=similarity, prior_warnings=warnings,
+               inlier_ratio=inlier_ratio)
     if v.status != "aligned":
         v.suggestions = suggest(v, context)
     return v

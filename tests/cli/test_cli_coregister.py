@@ -30,7 +30,13 @@ def test_default_command_with_json_summary_and_json_progress(runner, pair, tmp_p
     prog = [e["progress"] for e in events if e["event"] == "progress"]
     assert prog[-1] == 100.0 and all(b >= a for a, b in zip(prog, prog[1:]))
     assert any(e["event"] == "info" for e in events)
-    assert sorted(os.listdir(tmp_path)) == ["aligned.report.json", "aligned.tif"]
+    # GCP exports are written next to the output by default
+    assert sorted(os.listdir(tmp_path)) == ["aligned.gcps.gpkg", "aligned.points", "aligned.report.json",
+                                            "aligned.tif"]
+    from ufm_coreg.geo.exports import read_points
+
+    pts = read_points(tmp_path / "aligned.points")
+    assert len(pts[0]) == summary["n_gcps"]
 
 
 def test_options_reach_the_engine(runner, pair, tmp_path):
@@ -74,8 +80,8 @@ def test_demo_command_is_honest_about_synthetic_data(runner, tmp_path):
     before = float(r.stdout.split("before: RMSE ")[1].split()[0])
     after = float(r.stdout.split("after:  RMSE ")[1].split()[0])
     assert before > 3.0 and after < 0.1
-    assert sorted(os.listdir(tmp_path / "demo")) == ["aligned.report.json", "aligned.tif", "moving.tif",
-                                                      "reference.tif"]
+    assert sorted(os.listdir(tmp_path / "demo")) == ["aligned.gcps.gpkg", "aligned.points", "aligned.report.json",
+                                                      "aligned.tif", "moving.tif", "reference.tif"]
     r = runner.invoke(cli, ["demo", str(tmp_path / "demo"), "--size", "256", "--json"])
     assert r.exit_code == 0, r.output
     s = json.loads(r.stdout)
@@ -91,5 +97,6 @@ def test_batch_goes_on_after_a_failure(runner, pair, tmp_path):
     rows = json.loads(r.stdout)
     assert [row["status"] for row in rows] == ["aligned", "failed"]
     assert "not a raster" in rows[1]["error"]
-    assert sorted(os.listdir(tmp_path / "out")) == ["moving_aligned.report.json", "moving_aligned.tif", "summary.csv",
+    assert sorted(os.listdir(tmp_path / "out")) == ["moving_aligned.gcps.gpkg", "moving_aligned.points",
+                                                     "moving_aligned.report.json", "moving_aligned.tif", "summary.csv",
                                                      "summary.md"]

@@ -87,7 +87,7 @@ def test_nan_inf_pixels(runner, pair, out_dir, write_tif):
     r = _run(runner, some, pair.reference, "-o", out_dir / "a.tif", "--tile-size", "128", "--tile-overlap", "64",
              "--transform", "affine")
     assert r.exit_code == 0, r.output
-    assert sorted(os.listdir(out_dir)) == ["a.report.json", "a.tif"]
+    assert sorted(os.listdir(out_dir)) == ["a.gcps.gpkg", "a.points", "a.report.json", "a.tif"]
 
 
 def test_output_equal_to_an_input(runner, pair, out_dir):

@@ -40,8 +40,9 @@ def test_demo_pair_is_aligned_to_a_small_fraction_of_a_pixel(demo_pair, aligned)
 
 def test_outputs_report_and_inputs_untouched(demo_pair, aligned):
     res, out_dir, mtimes = aligned
-    assert _listing(out_dir) == ["aligned.report.json", "aligned.tif"]  # no temporary file left
-    assert res.outputs == {"raster": str(out_dir / "aligned.tif"), "report": str(out_dir / "aligned.report.json")}
+    assert _listing(out_dir) == ["aligned.gcps.gpkg", "aligned.points", "aligned.report.json", "aligned.tif"]  # no temporary file left
+    assert res.outputs == {"raster": str(out_dir / "aligned.tif"), "report": str(out_dir / "aligned.report.json"),
+                           "points": str(out_dir / "aligned.points"), "gcps": str(out_dir / "aligned.gcps.gpkg")}
     for p, t in mtimes.items():
         assert os.stat(p).st_mtime_ns == t
     with rasterio.open(out_dir / "aligned.tif") as o, rasterio.open(demo_pair.reference) as r:

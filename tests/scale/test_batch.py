@@ -24,8 +24,9 @@ def pair2(tmp_path_factory):
 
 
 def _files(folder):
-    """The files in ``folder``, less the optional per-run tile maps (written for some verdicts)."""
-    return sorted(n for n in os.listdir(folder) if not n.endswith(".tiles.geojson"))
+    """The rasters, reports and summaries in ``folder`` (not the optional side outputs: GCP exports,
+    tile maps, whose defaults belong to the single-run engine)."""
+    return sorted(n for n in os.listdir(folder) if n.endswith((".tif", ".report.json", ".csv", ".md")))
 
 
 def _read_csv(path):

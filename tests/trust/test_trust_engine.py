@@ -47,7 +47,7 @@ def test_do_no_harm_on_aligned_input(aligned_pair, tmp_path):
         res.report["solution"]["transform"]["shift"] == [0.0, 0.0]
     with rasterio.open(tmp_path / "out.tif") as o, rasterio.open(mov) as m:
         assert np.array_equal(o.read(1), m.read(1))  # the input, resampled with the identity
-    assert sorted(os.listdir(tmp_path)) == ["out.report.json", "out.tif"]  # plain aligned: no tile map
+    assert sorted(os.listdir(tmp_path)) == ["out.gcps.gpkg", "out.points", "out.report.json", "out.tif"]  # no tile map
 
 
 def test_a_real_shift_is_corrected_and_sigma_is_exported(aligned_pair, tmp_path):

@@ -519,14 +519,39 @@ def _summarise_similarity(items: Sequence[dict] | None) -> dict | None:
             "per_tile": [{k: s[k] for k in ("tile_id", "before", "after", "gain") if k in s} for s in items]}
 
 
+#: filter stages that remove *wrong* matches; thinning, the fit cap, duplicate merging and masking
+#: remove good points too and must not count against the inlier ratio
+OUTLIER_STAGES = ("confidence", "tile consistency", "global model", "neighbour consistency", "model rejection")
+
+
+def outlier_survival(stages: Sequence[dict]) -> float | None:
+    """Share of matches that survive the outlier stages: the product of each stage's out/in ratio.
+
+    A product of ratios (not final / raw) so that thinning and capping, which run between the outlier
+    stages, do not make a dense, correct scene look like one whose matches are mostly wrong.
+    """
+    ratio, seen = 1.0, False
+    for st in stages:
+        if st.get("name") not in OUTLIER_STAGES:
+            continue
+        n_in = st.get("n_in", st.get("in"))
+        n_out = st.get("n_out", st.get("out"))
+        if n_in:
+            ratio *= float(n_out) / float(n_in)
+            seen = True
+    return ratio if seen else None
+
+
 def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.ndarray, factor: float = 1.0,
            modalities: Sequence[str] = ("optical", "optical"), n_raw: int | None = None,
            dedup: dict | None = None, similarity: Sequence[dict] | None = None,
-           prior_warnings: Sequence[str] = ()) -> Verdict:
+           prior_warnings: Sequence[str] = (), inlier_ratio: float | None = None) -> Verdict:
     """The verdict for the final (independent) GCPs and the fitted ``T``.
 
     valid/factor: the valid overlap on a coarse grid (``factor`` work px per cell), for coverage and
-    the correction lattice. n_raw: matches the matcher returned (for the inlier ratio). dedup: the
+    the correction lattice. n_raw: matches the matcher returned. inlier_ratio: the share of matches that
+    survived the *outlier* filters (see :func:`outlier_survival`); when None, ``len(gcps) / n_raw`` is
+    used, which is only right when nothing thinned or capped the GCPs. dedup: the
     :func:`independent_gcps` info. similarity: :func:`similarity_change` results (one per sampled
     tile, or None). prior_warnings: warnings the pipeline already raised (kept in the verdict).
     The verdict does not change ``T``: when ``already_aligned`` the caller applies the identity.
@@ -540,7 +565,8 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
 
     d = gcps.displacement()
     ev["gcps"] = {"n_raw": n_raw, "n_independent": n, "duplicates_merged": (dedup or {}).get("n_in", n) - n,
-                  "inlier_ratio": round(n / n_raw, 4) if n_raw else None}
+                  "inlier_ratio": (round(float(inlier_ratio), 4) if inlier_ratio is not None
+                                   else round(n / n_raw, 4) if n_raw else None)}
     if n < cfg.min_independent_gcps:
         refuse.append(f"only {n} independent GCPs (after merging {ev['gcps']['duplicates_merged']} duplicates), "
                       f"fewer than the {cfg.min_independent_gcps} required")
