@@ -18,7 +18,7 @@ augment:
   mask_prob: 0.5
 loss: {max_fine_per_pair: 128}
 optim:
-  lr: 3.0e-4
+  lr: 5.0e-4
   warmup_steps: 50
   total_steps: auto
 run:

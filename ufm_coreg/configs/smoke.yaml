@@ -16,7 +16,7 @@ data:
     - {kind: images, paths: [arosics_s2/*.jp2], modality: optical, zero_is_nodata: true}
 augment: {mask_prob: 0.5, rel_shift_px: 16}
 loss: {max_fine_per_pair: 96}
-optim: {lr: 5.0e-4, warmup_steps: 20, total_steps: 600}
+optim: {lr: 1.0e-3, warmup_steps: 20, total_steps: 600}
 run:
   max_minutes: 8
   out: runs/smoke

@@ -69,7 +69,7 @@ loss:
   weighting: detached
   max_fine_per_pair: 128
 optim:
-  lr: 1.0e-4
+  lr: 1.0e-3   # measured: 1e-3 > 5e-4 > 1e-4 (the paper's, for a 768-wide model) for the tiny model (helper-C report)
   betas: [0.9, 0.98]
   weight_decay: 0.01
   warmup_steps: 200

@@ -81,7 +81,7 @@ augment:
   mask_fraction: [0.2, 0.4]
 loss: {alpha: 1.0, beta: 1.0, coarse_balance: balanced, weighting: detached, max_fine_per_pair: 128}
 optim:
-  lr: 1.0e-4
+  lr: 1.0e-3   # as stage 1 (assistants start at zero output)
   betas: [0.9, 0.98]
   weight_decay: 0.01
   warmup_steps: 100

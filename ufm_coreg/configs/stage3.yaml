@@ -95,7 +95,7 @@ augment:
   mask_fraction: [0.2, 0.4]
 loss: {alpha: 1.0, beta: 1.0, coarse_balance: balanced, weighting: detached, max_fine_per_pair: 128}
 optim:
-  lr: 1.0e-4
+  lr: 5.0e-4   # half of stage 1: the pre-trained attention is unfrozen here (not measured)
   betas: [0.9, 0.98]
   weight_decay: 0.01
   warmup_steps: 100
