@@ -6,8 +6,6 @@ import numpy as np
 from ufm_coreg.train.augment import AugmentConfig, Augmenter
 from ufm_coreg.train.sources import build_source
 
-from _ufm_train_helpers import textured
-
 
 def _view(root):
     return build_source({"kind": "images", "paths": ["opt.png"], "modality": "optical"}, root).views[0]

@@ -7,7 +7,7 @@ import pytest
 from click.testing import CliRunner
 
 from ufm_coreg.errors import ConfigError
-from ufm_coreg.train.config import CONFIG_DIR, from_dict, load_config
+from ufm_coreg.train.config import from_dict, load_config
 
 from _ufm_train_helpers import TINY_OVERRIDES
 

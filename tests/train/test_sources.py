@@ -9,6 +9,12 @@ from ufm_coreg.train import geometry as G
 from ufm_coreg.train.sources import BandReader, build_source, subset_indices
 
 
+def from_origin(west, north, xsize, ysize):
+    from rasterio.transform import Affine
+
+    return Affine(xsize, 0.0, west, 0.0, -ysize, north)
+
+
 def _write_tif(path, arr, transform, crs="EPSG:32633", nodata=None):
     import rasterio
 
@@ -54,8 +60,6 @@ def test_fit_homography_landmarks():
 
 
 def test_grid_homography_pan_band(tmp_path):
-    from rasterio.transform import from_origin
-
     _write_tif(tmp_path / "ms.tif", np.zeros((10, 10), np.uint16), from_origin(1000, 2000, 30, 30))
     _write_tif(tmp_path / "pan.tif", np.zeros((20, 20), np.uint16), from_origin(1000 - 7.5, 2000 + 7.5, 15, 15))
     a, b = BandReader(tmp_path / "ms.tif"), BandReader(tmp_path / "pan.tif")
@@ -66,8 +70,6 @@ def test_grid_homography_pan_band(tmp_path):
 
 
 def test_band_reader_windows_regions_nodata(tmp_path):
-    from rasterio.transform import from_origin
-
     arr = np.arange(100 * 80, dtype=np.float32).reshape(100, 80)
     arr[5, 5] = -9999
     _write_tif(tmp_path / "r.tif", arr, from_origin(0, 0, 10, 10), nodata=-9999)

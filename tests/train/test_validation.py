@@ -1,7 +1,6 @@
 """Validation during training: held-out pairs through the public Matcher, metrics aggregated."""
 from __future__ import annotations
 
-import numpy as np
 
 from ufm_coreg.train.config import ValidationSection
 from ufm_coreg.train.validation import Validator, load_val_pairs

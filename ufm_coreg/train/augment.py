@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
-from typing import Any
-
 import numpy as np
 
 from ..errors import ConfigError
@@ -305,6 +303,3 @@ class Augmenter:
             source=view.name, F_01=F01, meta={"T_a": T_a, "T_b": T_b},
         )
 
-
-def augment_config(d: dict[str, Any] | None) -> AugmentConfig:
-    return AugmentConfig.from_dict(d)
