@@ -10,7 +10,7 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-__all__ = ["MatchResult", "BaseMatcher", "drop_invalid"]
+__all__ = ["MatchResult", "BaseMatcher", "drop_invalid", "valid_mask"]
 
 
 @dataclass
@@ -104,3 +104,17 @@ def drop_invalid(result: MatchResult, mask0: np.ndarray | None, mask1: np.ndarra
         ok[inside] = mask[r[inside], c[inside]]
         keep &= ok
     return result.subset(keep)
+
+
+def valid_mask(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """Boolean H×W "valid" mask of an H×W or H×W×C image: finite in every band and True in ``mask``."""
+    img = np.asarray(image)
+    ok = np.isfinite(img) if np.issubdtype(img.dtype, np.floating) else np.ones(img.shape, bool)
+    if ok.ndim == 3:
+        ok = ok.all(axis=2)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != ok.shape:
+            raise ValueError(f"mask shape {mask.shape} does not match image shape {ok.shape}")
+        ok &= mask
+    return ok

@@ -67,7 +67,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..modalities import normalize
-from .base import MatchResult, drop_invalid
+from .base import MatchResult, drop_invalid, valid_mask
 
 log = logging.getLogger(__name__)
 
@@ -92,19 +92,6 @@ _MIN_COHERENCE_PATCHES = 12
 # --------------------------------------------------------------------------------------------------
 # preprocessing
 # --------------------------------------------------------------------------------------------------
-
-
-def _valid_mask(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    img = np.asarray(image)
-    ok = np.isfinite(img) if np.issubdtype(img.dtype, np.floating) else np.ones(img.shape, bool)
-    if ok.ndim == 3:
-        ok = ok.all(axis=2)
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != ok.shape:
-            raise ValueError(f"mask shape {mask.shape} does not match image shape {ok.shape}")
-        ok &= mask
-    return ok
 
 
 def _represent(img: np.ndarray, valid: np.ndarray, kind: str, sigma: float) -> tuple[np.ndarray, np.ndarray | None]:
@@ -508,8 +495,8 @@ class ClassicalMatcher:
         """Match moving ``image0`` to reference ``image1`` (same size, roughly aligned)."""
         t0 = time.perf_counter()
         m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
-        v0 = _valid_mask(image0, mask0)
-        v1 = _valid_mask(image1, mask1)
+        v0 = valid_mask(image0, mask0)
+        v1 = valid_mask(image1, mask1)
         if v0.shape != v1.shape:
             raise ValueError(
                 f"the classical matcher needs tiles of the same size, got {v0.shape} and {v1.shape}; "

@@ -15,24 +15,11 @@ from typing import Sequence
 import numpy as np
 
 from ..modalities import normalize
-from .base import MatchResult, drop_invalid
+from .base import MatchResult, drop_invalid, valid_mask
 
 __all__ = ["OpenCVMatcher", "SiftMatcher", "OrbMatcher", "AkazeMatcher", "to_uint8"]
 
 log = logging.getLogger(__name__)
-
-
-def _valid_mask(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    img = np.asarray(image)
-    ok = np.isfinite(img) if np.issubdtype(img.dtype, np.floating) else np.ones(img.shape, bool)
-    if ok.ndim == 3:
-        ok = ok.all(axis=2)
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != ok.shape:
-            raise ValueError(f"mask shape {mask.shape} does not match image shape {ok.shape}")
-        ok &= mask
-    return ok
 
 
 def to_uint8(image: np.ndarray, modality: str, valid: np.ndarray | None = None) -> np.ndarray:
@@ -79,7 +66,7 @@ class OpenCVMatcher:
     def _detect(self, image, modality, mask):
         import cv2
 
-        valid = _valid_mask(image, mask)
+        valid = valid_mask(image, mask)
         img8 = to_uint8(image, modality, valid)
         m8 = valid.astype(np.uint8) * 255
         if self.erode > 0 and not valid.all():
@@ -149,7 +136,7 @@ class OpenCVMatcher:
             return MatchResult.empty(**extras)
         i0, i1, conf = self._match_descriptors(d0, d1)
         res = MatchResult(p0[i0], p1[i1], conf, None, extras)
-        res = drop_invalid(res, _valid_mask(image0, mask0), _valid_mask(image1, mask1))
+        res = drop_invalid(res, valid_mask(image0, mask0), valid_mask(image1, mask1))
         order = np.argsort(-res.confidence, kind="stable")
         return res.subset(order)
 
