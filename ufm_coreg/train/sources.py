@@ -52,19 +52,11 @@ CACHE_MAX_PIXELS = 10_000_000
 
 
 def border_valid(img: np.ndarray, threshold: float = 10.0, grow: int = 2) -> np.ndarray:
-    """Valid mask of an image with black fill borders: False on near-black pixels connected to the
-    frame (rotated SRIF images have such borders), grown by ``grow`` pixels."""
-    import cv2
+    """Valid mask of an image with black fill borders (rotated SRIF images have such borders): the
+    evaluation sets' :func:`ufm_coreg.eval.pairs.border_mask`, so training and validation agree."""
+    from ..eval.pairs import border_mask
 
-    dark = (np.asarray(img) <= threshold).astype(np.uint8)
-    n, labels = cv2.connectedComponents(dark, connectivity=4)
-    edge = np.unique(np.r_[labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-    edge = edge[edge > 0]
-    invalid = np.isin(labels, edge) & (dark > 0)
-    if grow > 0 and invalid.any():
-        k = 2 * grow + 1
-        invalid = cv2.dilate(invalid.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-    return ~invalid
+    return border_mask(img, threshold=threshold, grow=grow)
 
 
 class ArrayReader:
