@@ -134,6 +134,10 @@ def test_registered_name_with_hash(registry, tmp_path, trained_like):
     from ufm_coreg.matching.registry import get_matcher, resolve_auto_matcher
 
     assert resolve_auto_matcher()[0] == "ufm"
+    name, reason = resolve_auto_matcher(("sar", "optical"))
+    assert name == "ufm" and "cross-modal pair (sar-optical)" in reason
+    name, reason = resolve_auto_matcher(("optical", "optical"))
+    assert name == "classical" and "same-modality pair" in reason and "--matcher ufm" in reason
     matcher = get_matcher("auto", device="cpu")
     assert matcher.name == "ufm"
     # CLI: list shows the entries, hash prints the digest and a summary

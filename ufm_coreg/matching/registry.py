@@ -17,17 +17,29 @@ log = logging.getLogger(__name__)
 MATCHER_NAMES = ("auto", "ufm", "classical", "sift", "orb", "akaze")
 
 
-def resolve_auto_matcher() -> tuple[str, str]:
-    """``(name, reason)`` for ``--matcher auto``: ``ufm`` when default weights are shipped, else
-    ``classical``. Reads only ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
+def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str, str]:
+    """``(name, reason)`` for ``--matcher auto``.
+
+    Without shipped default weights: ``classical``. With them: ``ufm`` for a cross-modal pair (or when
+    the modalities are unknown), and ``classical`` for a same-modality pair (optical-optical,
+    SAR-SAR, ...), where sub-pixel phase correlation is the more precise tool (measured in
+    docs/MODEL.md: hundredths of a pixel against UFM's tenths). Reads only
+    ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
     from ..model.weights import REGISTRY_PATH, default_weights_available
 
-    if default_weights_available():
-        return "ufm", "trained UFM default weights are installed"
-    return "classical", (
-        f"no trained UFM default weights are shipped ({REGISTRY_PATH.name} 'default' is empty); "
-        f"using the classical matcher (pass --matcher ufm --weights PATH to use your own UFM weights)"
-    )
+    if not default_weights_available():
+        return "classical", (
+            f"no trained UFM default weights are shipped ({REGISTRY_PATH.name} 'default' is empty); "
+            f"using the classical matcher (pass --matcher ufm --weights PATH to use your own UFM weights)"
+        )
+    if modalities is not None and len(set(modalities)) == 1:
+        return "classical", (
+            f"same-modality pair ({modalities[0]}-{modalities[1]}): sub-pixel phase correlation is more precise "
+            f"than UFM there (pass --matcher ufm to use UFM anyway)"
+        )
+    if modalities is not None:
+        return "ufm", f"cross-modal pair ({modalities[0]}-{modalities[1]}) and trained UFM default weights are installed"
+    return "ufm", "trained UFM default weights are installed"
 
 
 def get_matcher(name: str, weights: str | None = None, device: str = "auto", **kw):
