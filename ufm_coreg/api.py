@@ -115,8 +115,10 @@ def _make_config(config, overrides):
     return cfg.replace(overrides) if overrides else cfg
 
 
-def resolve_matcher(matching) -> tuple[str, str]:
-    """``(name, reason)`` of the matcher to run for a :class:`~ufm_coreg.config.MatchingConfig`."""
+def resolve_matcher(matching, modalities: tuple[str, str] | None = None) -> tuple[str, str]:
+    """``(name, reason)`` of the matcher to run for a :class:`~ufm_coreg.config.MatchingConfig`;
+    ``auto`` depends on the (moving, reference) modalities and on the shipped weights
+    (:func:`ufm_coreg.matching.registry.resolve_auto_matcher`)."""
     name = matching.matcher
     if name != "auto":
         return name, "chosen by the user"
@@ -124,7 +126,7 @@ def resolve_matcher(matching) -> tuple[str, str]:
         from .matching.registry import resolve_auto_matcher
     except ImportError:
         return "classical", "matcher registry not installed; the classical matcher is the built-in default"
-    return resolve_auto_matcher()
+    return resolve_auto_matcher(modalities)
 
 
 def resolve_modality(requested: str, info, bands, sample) -> tuple[str, str, str]:
@@ -431,7 +433,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
             reporter.info(f"{side} modality guessed: {why}")
     mcfg = cfg.matching
     if isinstance(mcfg.matcher, str):
-        mname, mreason = resolve_matcher(mcfg)
+        mname, mreason = resolve_matcher(mcfg, (mod_m, mod_r))
         options = dict(mcfg.matcher_options)
         if mcfg.max_shift is not None:
             options.setdefault("max_shift", float(mcfg.max_shift))
