@@ -1,0 +1,106 @@
+"""The scene benchmark's core (benchmarks/bench_scenes.py) on one tiny synthetic case, so it cannot rot:
+a known shift must be measured exactly before alignment and recovered by the engine and the peers,
+and the tables and the benchmark document must render from the rows."""
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+def _load(name):
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def bs():
+    return _load("bench_scenes")
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    """A 384² uint16 raster of the project's synthetic texture (UTM 33N, 10 m)."""
+    from ufm_coreg.demo import write_synthetic
+
+    d = tmp_path_factory.mktemp("bench_src")
+    path = d / "texture.tif"
+    write_synthetic(path, 384, 384, None, seed=3, noise=0.002)
+    return path
+
+
+@pytest.fixture(scope="module")
+def shift_rows(bs, synthetic, tmp_path_factory):
+    case = bs.Case("tiny", "synthetic texture, same band", str(synthetic), str(synthetic))
+    methods = ["engine:classical", "phasecorr", "sift-magsac", "arosics-global"]
+    return bs.run_case(case, "shift", methods, None, tmp_path_factory.mktemp("bench_work"),
+                       arosics=(None, "not installed in this test"))
+
+
+def test_before_error_is_the_known_shift(shift_rows):
+    before = shift_rows[0]["before"]
+    assert before["rmse_px"] == pytest.approx(math.hypot(2.37, 1.61), abs=1e-6)
+    assert before["max_px"] == pytest.approx(before["rmse_px"], abs=1e-6)
+    np.testing.assert_allclose(before["mean_px"], [2.37, -1.61], atol=1e-6)
+
+
+def test_engine_and_peers_recover_the_shift(shift_rows):
+    by = {r["method"]: r for r in shift_rows}
+    eng = by["engine:classical"]
+    assert eng["status"] == "ok" and eng["model"] == "shift", eng
+    assert eng["after"]["rmse_px"] < 0.05, eng["after"]  # an exact Fourier shift: 0.000 when written
+    assert eng["n_points"] > 50 and eng["verdict"] in ("aligned", "aligned-with-warnings"), eng
+    assert by["phasecorr"]["after"]["rmse_px"] < 0.05, by["phasecorr"]
+    assert by["sift-magsac"]["status"] == "ok" and by["sift-magsac"]["after"]["rmse_px"] < 0.1, by["sift-magsac"]
+    aro = by["arosics-global"]
+    assert aro["status"] == "unavailable" and aro["after"] is None and "not installed" in aro["note"]
+
+
+def test_identity_warp_and_known_affine(bs, synthetic, tmp_path):
+    case = bs.Case("tiny", "synthetic", str(synthetic), str(synthetic))
+    prep = bs.prepare(case, "none", None, tmp_path / "none")
+    assert bs.error_stats(prep.errors(lambda X: X))["max_px"] < 1e-9
+    prep = bs.prepare(case, "affine", None, tmp_path / "affine")
+    # the exact inverse of S (as map -> map) has no error; the identity has the warp's displacement
+    B, S = prep.bench, prep.S
+    A = np.stack([S(np.array([[1.0, 0.0]]))[0] - S(np.array([[0.0, 0.0]]))[0],
+                  S(np.array([[0.0, 1.0]]))[0] - S(np.array([[0.0, 0.0]]))[0]], 1)
+    b = S(np.array([[0.0, 0.0]]))[0]
+    inv = lambda X: B.to_map((B.to_px(X) - b) @ np.linalg.inv(A).T)  # noqa: E731
+    assert bs.error_stats(prep.errors(inv))["max_px"] < 1e-6
+    assert bs.error_stats(prep.errors(lambda X: X))["rmse_px"] > 1.0
+
+
+def test_tables_and_document_render(bs, shift_rows, tmp_path):
+    md = bs.markdown(shift_rows)
+    assert "| tiny | shift | 2.865 |" in md and "n/a" in md
+    ra = _load("run_all")
+    import json
+
+    (tmp_path / "scenes.json").write_text(json.dumps({"rows": shift_rows, "arosics": {"python": None, "info": "x"}}))
+    meta = {"date": "2026-01-01 00:00", "quick": True, "seconds": 60.0, "machine": {"cpu": "test cpu", "load": [1.0]},
+            "git": {"commit": "abc", "describe": "abc test", "dirty": False}, "weights": {"default_available": False},
+            "note": None}
+    parts = {"scenes": {"command": "python benchmarks/bench_scenes.py --quick", "exit_code": 0, "seconds": 60.0,
+                        "load_after": [1.0]},
+             "speed": {"command": "python benchmarks/bench_speed.py", "exit_code": 2, "seconds": 1.0, "load_after": [1.0],
+                       "error_tail": ["boom"]}}
+    doc = ra.render(meta, parts, tmp_path)
+    assert "Quick run" in doc and "test cpu" in doc and "| tiny | shift | 2.865 |" in doc
+    assert "**speed failed** (exit 2)" in doc and "boom" in doc and "libgdal-dev" in doc
+
+
+def test_unknown_warp_is_rejected(bs):
+    with pytest.raises(ValueError, match="unknown warp"):
+        bs.warp_fn("spiral", 10, 10)
