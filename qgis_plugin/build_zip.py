@@ -8,8 +8,9 @@ The zip holds one top folder, ``ufm_coreg_qgis/``, with ``__init__.py`` (``class
 ``metadata.txt``, the icon, the help page and the repository's LICENSE, which is the layout QGIS's
 plugin manager and plugins.qgis.org expect. The build checks the metadata first (mandatory keys,
 ``hasProcessingProvider=yes``, the icon exists, the version equals pyproject.toml's) and writes the
-archive reproducibly (sorted entries, fixed timestamps). Standard library only: runs with any
-Python 3.8+.
+archive reproducibly (sorted entries, fixed timestamps). ``email`` and ``repository`` are needed
+only to upload to plugins.qgis.org: without them the build warns, and ``--release`` refuses.
+Standard library only: runs with any Python 3.8+.
 """
 from __future__ import annotations
 
@@ -24,9 +25,10 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 PACKAGE = "ufm_coreg_qgis"
 SOURCE = HERE / PACKAGE
-#: keys plugins.qgis.org rejects a plugin without
-REQUIRED = ("name", "qgisMinimumVersion", "description", "about", "version", "author", "email",
-            "repository")
+#: keys QGIS's plugin manager needs to list and load the plugin
+REQUIRED = ("name", "qgisMinimumVersion", "description", "about", "version", "author")
+#: further keys plugins.qgis.org rejects an upload without (repository: a URL)
+RELEASE_REQUIRED = ("email", "repository")
 EXCLUDED_DIRS = {"__pycache__", ".pytest_cache"}
 EXCLUDED_SUFFIXES = {".pyc", ".pyo", ".orig", ".rej", ".swp"}
 FIXED_TIME = (2024, 1, 1, 0, 0, 0)
@@ -48,10 +50,17 @@ def project_version(pyproject: Path = REPO / "pyproject.toml") -> str | None:
     return match.group(1) if match else None
 
 
-def check_metadata(meta: dict) -> None:
+def check_metadata(meta: dict, release: bool = False) -> None:
     missing = [k for k in REQUIRED if not meta.get(k, "").strip()]
     if missing:
         raise SystemExit(f"metadata.txt lacks {', '.join(missing)}; add them to {SOURCE / 'metadata.txt'}")
+    unreleasable = [k for k in RELEASE_REQUIRED if not meta.get(k, "").strip()]
+    if unreleasable and release:
+        raise SystemExit(f"metadata.txt lacks {', '.join(unreleasable)}, which plugins.qgis.org requires; "
+                         f"add them to {SOURCE / 'metadata.txt'} (see its TODO)")
+    if unreleasable:
+        print(f"note: metadata.txt has no {', '.join(unreleasable)}: the zip installs (Install from ZIP), "
+              "but plugins.qgis.org would reject it", file=sys.stderr)
     if meta.get("hasProcessingProvider", "").lower() != "yes":
         raise SystemExit("metadata.txt must say hasProcessingProvider=yes")
     icon = meta.get("icon", "")
@@ -77,9 +86,9 @@ def plugin_files() -> list[tuple[Path, str]]:
     return sorted(files, key=lambda item: item[1])
 
 
-def build(out: Path | None = None) -> Path:
+def build(out: Path | None = None, release: bool = False) -> Path:
     meta = read_metadata()
-    check_metadata(meta)
+    check_metadata(meta, release)
     out = Path(out) if out else REPO / "dist" / f"{PACKAGE}-{meta['version']}.zip"
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part")
@@ -100,8 +109,10 @@ def build(out: Path | None = None) -> Path:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("-o", "--output", type=Path, help="zip to write (default dist/ufm_coreg_qgis-<version>.zip)")
+    parser.add_argument("--release", action="store_true",
+                        help="also require the keys plugins.qgis.org needs (email, repository)")
     args = parser.parse_args(argv)
-    out = build(args.output)
+    out = build(args.output, args.release)
     with zipfile.ZipFile(out) as zf:
         count = len([n for n in zf.namelist() if not n.endswith("/")])
     print(f"{out}: {count} files under {PACKAGE}/")

@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("-o", "--output", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--width", type=int, default=980)
-    parser.add_argument("--height", type=int, default=900)
+    parser.add_argument("--height", type=int, default=980)
     parser.add_argument("--advanced", action="store_true", help="expand the advanced parameters")
     parser.add_argument("--timeout", type=int, default=240)
     args = parser.parse_args(argv)
@@ -136,6 +136,9 @@ def main(argv=None) -> int:
                   "plugin_parent": str(HERE), "width": args.width, "height": args.height,
                   "advanced": args.advanced}
         env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME", "VIRTUAL_ENV")}
+        # QGIS's embedded Python takes its prefix from the first "python3" on PATH: a pyenv or
+        # virtualenv python3 there makes "import qgis" fail, so the system folders go first
+        env["PATH"] = os.pathsep.join(["/usr/bin", "/bin", env.get("PATH", "")])
         env.update(UFM_SHOT_CONFIG=json.dumps(config), QT_QPA_PLATFORM="xcb",
                    XDG_RUNTIME_DIR=str(tmp), QGIS_CUSTOM_CONFIG_PATH=str(tmp / "profiles"))
         engine = REPO / ".venv" / "bin" / "ufm-coreg"

@@ -16,24 +16,27 @@ from qgis.core import (
     QgsProcessingAlgorithm,
     QgsProcessingException,
     QgsProcessingOutputBoolean,
-    QgsProcessingOutputFile,
+    QgsProcessingOutputLayerDefinition,
     QgsProcessingOutputNumber,
     QgsProcessingOutputString,
     QgsProcessingParameterBand,
     QgsProcessingParameterBoolean,
     QgsProcessingParameterDefinition,
+    QgsProcessingParameterDistance,
     QgsProcessingParameterEnum,
     QgsProcessingParameterFileDestination,
     QgsProcessingParameterNumber,
     QgsProcessingParameterRasterDestination,
     QgsProcessingParameterRasterLayer,
     QgsProcessingParameterVectorDestination,
+    QgsProperty,
 )
-from qgis.PyQt.QtCore import QCoreApplication, QUrl
+from qgis.PyQt.QtCore import QCoreApplication, QUrl, QVariant
 from qgis.PyQt.QtGui import QIcon
 
 from . import engine
 from .settings import configured_engine
+from .texts import OPTION_LABELS, PARAM_HELP, SHORT_HELP, dialog_words  # noqa: F401 (re-exported)
 
 PLUGIN_DIR = os.path.dirname(__file__)
 ICON_PATH = os.path.join(PLUGIN_DIR, "icon.svg")
@@ -61,7 +64,9 @@ TRANSFORMS = [
     ("tps", "thin-plate spline"),
 ]
 RESAMPLINGS = [("nearest", "nearest"), ("bilinear", "bilinear"), ("cubic", "cubic"), ("lanczos", "lanczos")]
-MATCHERS = [("auto", "auto"), ("ufm", "ufm (learned)"), ("classical", "classical (phase correlation)")]
+MATCHERS = [("auto", "auto"), ("ufm", "ufm (learned)"), ("classical", "classical (phase correlation)"),
+            ("sift", "sift (OpenCV keypoints)"), ("orb", "orb (OpenCV keypoints)"),
+            ("akaze", "akaze (OpenCV keypoints)")]
 DEVICES = [("auto", "auto"), ("cpu", "cpu"), ("cuda", "cuda")]
 #: layouts of a product's quality band (the engine's --moving-qa-type / --reference-qa-type)
 QA_TYPES = [
@@ -74,6 +79,22 @@ QA_TYPES = [
     ("s2-qa60", "Sentinel-2 L1C cloud mask (QA60)"),
 ]
 
+#: the classes --qa-classes can mask (the engine's default: cloud, cloud_shadow, cirrus, snow)
+QA_CLASSES = [
+    ("cloud", "cloud"),
+    ("cloud_shadow", "cloud shadow"),
+    ("cirrus", "cirrus"),
+    ("snow", "snow"),
+    ("water", "water"),
+]
+#: --min-quality: the lowest verdict whose result is written (optional: unset = the engine default)
+MIN_QUALITIES = [
+    ("aligned-with-warnings", "aligned-with-warnings (the engine default)"),
+    ("aligned", "aligned (any warning refuses, as Strict)"),
+]
+#: extensions the engine's tile map may have (it writes GeoJSON whatever the name)
+GEOJSON_SUFFIXES = (".geojson", ".json")
+
 ENUMS = {
     "MOVING_MODALITY": MODALITIES,
     "REFERENCE_MODALITY": MODALITIES,
@@ -83,6 +104,7 @@ ENUMS = {
     "DEVICE": DEVICES,
     "MOVING_QA_TYPE": QA_TYPES,
     "REFERENCE_QA_TYPE": QA_TYPES,
+    "MIN_QUALITY": MIN_QUALITIES,
 }
 ENUM_DEFAULTS = {"RESAMPLING": 2}  # cubic; every other enum defaults to its first entry ("auto")
 
@@ -137,17 +159,26 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     MATCHER = "MATCHER"
     TILE_SIZE = "TILE_SIZE"
     MAX_TILES = "MAX_TILES"
+    MAX_SHIFT = "MAX_SHIFT"
+    WORK_RESOLUTION = "WORK_RESOLUTION"
     DEVICE = "DEVICE"
+    MOVING_MASK = "MOVING_MASK"
+    REFERENCE_MASK = "REFERENCE_MASK"
     MOVING_QA = "MOVING_QA"
     MOVING_QA_TYPE = "MOVING_QA_TYPE"
     REFERENCE_QA = "REFERENCE_QA"
     REFERENCE_QA_TYPE = "REFERENCE_QA_TYPE"
+    QA_CLASSES = "QA_CLASSES"
     CLOUD_SCREEN = "CLOUD_SCREEN"
+    MIN_QUALITY = "MIN_QUALITY"
     STRICT = "STRICT"
+    MIN_CORRECTION = "MIN_CORRECTION"
+    FORCE = "FORCE"
     OUTPUT = "OUTPUT"
     GCPS = "GCPS"
     POINTS = "POINTS"
     REPORT = "REPORT"
+    TILE_MAP = "TILE_MAP"
 
     # ---------------------------------------------------------------- identity
     def name(self):
@@ -182,7 +213,7 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     def shortHelpString(self):
         # QGIS's help panel turns every newline into a line break: keep the source wrapped, the
         # text not
-        return re.sub(r"\s*\n\s*", " ", _SHORT_HELP).strip()
+        return re.sub(r"\s*\n\s*", " ", SHORT_HELP).strip()
 
     # ---------------------------------------------------------------- parameters
     def initAlgorithm(self, config=None):
@@ -209,7 +240,17 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             QgsProcessingParameterNumber(
                 self.MAX_TILES, tr("Maximum number of tiles (0 = engine default)"),
                 QgsProcessingParameterNumber.Integer, 0, False, 0, 100000),
+            QgsProcessingParameterNumber(
+                self.MAX_SHIFT, tr("Maximum shift searched, in work pixels (empty: engine default)"),
+                QgsProcessingParameterNumber.Double, None, True, 0.0),
+            QgsProcessingParameterDistance(
+                self.WORK_RESOLUTION, tr("Work resolution, in reference CRS units (empty: the coarser "
+                                         "raster's)"), None, self.REFERENCE, True, 0.0),
             self._enum(self.DEVICE, tr("Device")),
+            QgsProcessingParameterRasterLayer(
+                self.MOVING_MASK, tr("Moving mask raster (0 = masked, nonzero = valid)"), None, True),
+            QgsProcessingParameterRasterLayer(
+                self.REFERENCE_MASK, tr("Reference mask raster (0 = masked, nonzero = valid)"), None, True),
             QgsProcessingParameterRasterLayer(
                 self.MOVING_QA, tr("Moving quality band (Landsat BQA/QA_PIXEL, Sentinel-2 SCL/QA60)"),
                 None, True),
@@ -218,16 +259,29 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 self.REFERENCE_QA, tr("Reference quality band (Landsat BQA/QA_PIXEL, Sentinel-2 SCL/QA60)"),
                 None, True),
             self._enum(self.REFERENCE_QA_TYPE, tr("Reference quality band type")),
+            QgsProcessingParameterEnum(
+                self.QA_CLASSES, tr("Quality band classes to mask (empty: cloud, cloud shadow, cirrus, "
+                                    "snow)"), [lbl for _, lbl in QA_CLASSES], True, None, True),
             QgsProcessingParameterBoolean(
                 self.CLOUD_SCREEN, tr("Built-in cloud screen (optical data without a quality band)"),
                 False, False),
+            QgsProcessingParameterEnum(
+                self.MIN_QUALITY, tr("Lowest verdict whose result is written (empty: engine default)"),
+                [lbl for _, lbl in MIN_QUALITIES], False, None, True),
             QgsProcessingParameterBoolean(
                 self.STRICT, tr("Strict: refuse on any quality warning"), False, False),
+            QgsProcessingParameterNumber(
+                self.MIN_CORRECTION, tr("Smallest correction applied, in work pixels (empty: engine "
+                                        "default; 0: no minimum)"),
+                QgsProcessingParameterNumber.Double, None, True, 0.0),
+            QgsProcessingParameterBoolean(
+                self.FORCE, tr("Force: write the result even when refused (the run still fails)"),
+                False, False),
         ]
         for param in advanced:
             param.setFlags(param.flags() | QgsProcessingParameterDefinition.FlagAdvanced)
-            if param.name() in _PARAM_HELP:
-                param.setHelp(tr(_PARAM_HELP[param.name()]))
+            if param.name() in PARAM_HELP:
+                param.setHelp(tr(PARAM_HELP[param.name()]))
             self.addParameter(param)
 
         self.addParameter(QgsProcessingParameterRasterDestination(self.OUTPUT, tr("Aligned raster")))
@@ -239,6 +293,11 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             None, True, False))
         self.addParameter(QgsProcessingParameterFileDestination(
             self.REPORT, tr("Report (JSON)"), tr("JSON files (*.json)"), None, True, False))
+        tile_map = QgsProcessingParameterVectorDestination(
+            self.TILE_MAP, tr("Per-tile map of where matching worked (GeoJSON)"),
+            QgsProcessing.TypeVectorPolygon, None, True, False)
+        tile_map.setHelp(tr(PARAM_HELP[self.TILE_MAP]))
+        self.addParameter(tile_map)
 
         self.addOutput(QgsProcessingOutputString("STATUS", tr("Engine status")))
         self.addOutput(QgsProcessingOutputString("VERDICT", tr("Quality verdict")))
@@ -248,7 +307,6 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             "ALREADY_ALIGNED", tr("Already aligned (the identity was applied)")))
         self.addOutput(QgsProcessingOutputString(
             "APPLIED", tr("Correction applied (fitted, identity or none)")))
-        self.addOutput(QgsProcessingOutputFile("TILE_MAP", tr("Per-tile map (GeoJSON)")))
         self.addOutput(QgsProcessingOutputString("TRANSFORM", tr("Fitted transform")))
         self.addOutput(QgsProcessingOutputNumber("N_GCPS", tr("Number of GCPs used")))
         self.addOutput(QgsProcessingOutputNumber("RMSE_PX", tr("GCP residual RMSE (pixels)")))
@@ -260,29 +318,13 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         return QgsProcessingParameterEnum(
             name, label, [lbl for _, lbl in options], False, ENUM_DEFAULTS.get(name, 0), False)
 
-    def _qa_args(self, parameters, context, feedback):
-        """``--moving-qa PATH [--moving-qa-type T]`` (and the reference's) for the set QA bands."""
-        args = []
-        for side, qa, qa_type in (("moving", self.MOVING_QA, self.MOVING_QA_TYPE),
-                                  ("reference", self.REFERENCE_QA, self.REFERENCE_QA_TYPE)):
-            kind = self._enum_value(parameters, qa_type, context)
-            if parameters.get(qa) in (None, ""):
-                if kind != "auto":
-                    feedback.pushWarning(tr("{0} is set but no {1} quality band is given; it is ignored.")
-                                         .format(qa_type, side))
-                continue
-            args += [f"--{side}-qa", self._raster_path(parameters, qa, context)]
-            if kind != "auto":
-                args += [f"--{side}-qa-type", kind]
-        return args
-
     # ---------------------------------------------------------------- checks
     def canExecute(self):
         ok, message = engine.engine_status(configured_engine())
         return ok, message
 
     def checkParameterValues(self, parameters, context):
-        # CLI words ("classical", "poly2") are accepted for the enums besides indexes
+        # CLI words ("classical", "poly2", "cloud,water") are accepted for the enums besides indexes
         converted = dict(parameters)
         for name, options in ENUMS.items():
             value = converted.get(name)
@@ -291,32 +333,139 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 if value.strip().lower() not in words:
                     return False, tr("{0}: '{1}' is not one of {2}").format(name, value, ", ".join(words))
                 converted[name] = words.index(value.strip().lower())
-        return super().checkParameterValues(converted, context)
+        try:
+            classes = _enum_words(parameters.get(self.QA_CLASSES), QA_CLASSES)
+        except ValueError as exc:
+            return False, tr("{0}: {1}").format(self.QA_CLASSES, exc)
+        if classes is not None:
+            words = [v for v, _ in QA_CLASSES]
+            converted[self.QA_CLASSES] = [words.index(c) for c in classes]
+        # where the engine would reject the command line, say so before the run, in the dialog's words
+        if _is_set(parameters.get(self.FORCE)) and _truthy(parameters.get(self.FORCE)) \
+                and not _is_set(_static_output(parameters.get(self.OUTPUT))):
+            return False, tr("Force writes the aligned raster even when the verdict is refused: choose "
+                             "a file for the aligned raster (OUTPUT).")
+        ok, message = super().checkParameterValues(converted, context)
+        if not ok:
+            return ok, message
+        for name, label in ((self.MAX_SHIFT, "Maximum shift"), (self.WORK_RESOLUTION, "Work resolution")):
+            value = parameters.get(name)
+            if _is_set(value) and not isinstance(value, QgsProperty) \
+                    and self.parameterAsDouble(parameters, name, context) <= 0:
+                return False, tr("{0} ({1}) must be positive; leave it empty for the engine's default.") \
+                    .format(label, name)
+        quality = converted.get(self.MIN_QUALITY)
+        if _is_set(quality) and not isinstance(quality, QgsProperty) and _truthy(parameters.get(self.STRICT)):
+            if MIN_QUALITIES[self.parameterAsEnum(converted, self.MIN_QUALITY, context)][0] != "aligned":
+                return False, tr("Strict refuses any warning, which contradicts 'Lowest verdict whose "
+                                 "result is written' = aligned-with-warnings; unset one of them.")
+        tile_map = _static_output(parameters.get(self.TILE_MAP))
+        if _is_set(tile_map) and tile_map != QgsProcessing.TEMPORARY_OUTPUT:
+            suffix = os.path.splitext(tile_map)[1].lower()
+            if suffix and suffix not in GEOJSON_SUFFIXES:
+                return False, tr("Per-tile map (TILE_MAP): the engine writes GeoJSON; give a file name "
+                                 "ending in .geojson, not {0}.").format(os.path.basename(tile_map))
+        seen = {}
+        for name in (self.OUTPUT, self.GCPS, self.POINTS, self.REPORT, self.TILE_MAP):
+            path = _static_output(parameters.get(name))
+            if not _is_set(path) or path == QgsProcessing.TEMPORARY_OUTPUT:
+                continue
+            key = os.path.normcase(os.path.abspath(os.path.expanduser(path)))
+            if key in seen:
+                return False, tr("{0} and {1} are the same file ({2}); give different paths.").format(
+                    seen[key], name, path)
+            seen[key] = name
+        return True, ""
 
     def _enum_value(self, parameters, name, context):
+        """The CLI word of an enum parameter; None for an optional enum left empty."""
         raw = parameters.get(name)
         words = [v for v, _ in ENUMS[name]]
         if isinstance(raw, str) and raw.strip().lower() in words:
             return raw.strip().lower()
+        definition = self.parameterDefinition(name)
+        if not _is_set(raw) and definition is not None and definition.defaultValue() is None \
+                and definition.flags() & QgsProcessingParameterDefinition.FlagOptional:
+            return None
         return words[self.parameterAsEnum(parameters, name, context)]
 
-    # ---------------------------------------------------------------- run
-    def processAlgorithm(self, parameters, context, feedback):
-        command = engine.resolve_engine(configured_engine())
-        if command is None:
-            raise QgsProcessingException(engine.engine_status(configured_engine())[1])
+    def _optional_number(self, parameters, name, context):
+        """A number parameter's value as text for the command line, or None when it is empty."""
+        raw = parameters.get(name)
+        if not _is_set(raw):
+            return None
+        value = self.parameterAsDouble(parameters, name, context)
+        return repr(float(value)) if value != int(value) else str(int(value))
 
+    def _optional_raster(self, parameters, name, context):
+        return self._raster_path(parameters, name, context) if _is_set(parameters.get(name)) else None
+
+    def _qa_args(self, parameters, context, feedback):
+        """``--moving-qa PATH [--moving-qa-type T]`` (and the reference's) for the set QA bands, and
+        ``--qa-classes`` when classes are chosen and a quality band is given."""
+        args = []
+        for side, qa, qa_type in (("moving", self.MOVING_QA, self.MOVING_QA_TYPE),
+                                  ("reference", self.REFERENCE_QA, self.REFERENCE_QA_TYPE)):
+            kind = self._enum_value(parameters, qa_type, context)
+            if not _is_set(parameters.get(qa)):
+                if kind != "auto":
+                    feedback.pushWarning(tr("{0} is set but no {1} quality band is given; it is ignored.")
+                                         .format(qa_type, side))
+                continue
+            args += [f"--{side}-qa", self._raster_path(parameters, qa, context)]
+            if kind != "auto":
+                args += [f"--{side}-qa-type", kind]
+        classes = self._qa_classes(parameters, context)
+        if classes:
+            if args:
+                args += ["--qa-classes", ",".join(classes)]
+            else:
+                feedback.pushWarning(tr("{0} is set but no quality band is given; it is ignored.")
+                                     .format(self.QA_CLASSES))
+        return args
+
+    def _qa_classes(self, parameters, context):
+        """The chosen QA classes as CLI words in the engine's order ([] when none are chosen)."""
+        raw = parameters.get(self.QA_CLASSES)
+        try:
+            words = _enum_words(raw, QA_CLASSES)
+        except ValueError as exc:
+            raise QgsProcessingException(f"{self.QA_CLASSES}: {exc}") from exc
+        if words is None and _is_set(raw):  # an expression (models): let QGIS evaluate it
+            options = [v for v, _ in QA_CLASSES]
+            words = [options[i] for i in sorted(set(self.parameterAsEnums(parameters, self.QA_CLASSES, context)))]
+        return words or []
+
+    def _tile_map_output(self, parameters, context):
+        """The TILE_MAP destination as a GeoJSON path (None when skipped). QGIS gives a temporary
+        output (or a name without a suffix) the provider's default vector suffix, .gpkg; the engine
+        writes GeoJSON, so such a path gets .geojson, and a layer to load on completion follows it."""
+        path = self.parameterAsOutputLayer(parameters, self.TILE_MAP, context)
+        if not path or path.lower().endswith(GEOJSON_SUFFIXES):
+            return path or None
+        geojson = os.path.splitext(path)[0] + ".geojson"
+        layers = context.layersToLoadOnCompletion()
+        if path in layers:
+            layers[geojson] = layers.pop(path)
+            context.setLayersToLoadOnCompletion(layers)
+        return geojson
+
+    def build_command(self, parameters, context, feedback):
+        """The engine's command line (without the program) and the output paths it names.
+
+        Returns ``(args, paths)``: ``args`` is the ``coregister ...`` argument list, ``paths`` a dict
+        with ``output``, ``gcps``, ``points``, ``report`` and ``tile_map`` (None when not asked for).
+        Every optional parameter left empty adds no option, so that the engine's default applies.
+        """
         moving = self._raster_path(parameters, self.MOVING, context)
         reference = self._raster_path(parameters, self.REFERENCE, context)
         output = self.parameterAsOutputLayer(parameters, self.OUTPUT, context)
         gcps = self.parameterAsOutputLayer(parameters, self.GCPS, context)
         points = self.parameterAsFileOutput(parameters, self.POINTS, context)
         report = self.parameterAsFileOutput(parameters, self.REPORT, context)
+        tile_map = self._tile_map_output(parameters, context)
         if not output:
             raise QgsProcessingException(tr("Choose a file for the aligned raster."))
-        for path in (output, gcps, points, report):
-            if path:
-                os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
 
         args = [
             "coregister", moving, reference, "-o", output,
@@ -335,22 +484,58 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         max_tiles = self.parameterAsInt(parameters, self.MAX_TILES, context)
         if max_tiles > 0:
             args += ["--max-tiles", str(max_tiles)]
+        for name, flag in ((self.MAX_SHIFT, "--max-shift"), (self.WORK_RESOLUTION, "--work-resolution")):
+            value = self._optional_number(parameters, name, context)
+            if value is not None:
+                args += [flag, value]
+        for name, flag in ((self.MOVING_MASK, "--moving-mask"), (self.REFERENCE_MASK, "--reference-mask")):
+            path = self._optional_raster(parameters, name, context)
+            if path:
+                args += [flag, path]
         args += self._qa_args(parameters, context, feedback)
         if self.parameterAsBoolean(parameters, self.CLOUD_SCREEN, context):
             args.append("--cloud-screen")
+        min_quality = self._enum_value(parameters, self.MIN_QUALITY, context)
+        if min_quality is not None:
+            args += ["--min-quality", min_quality]
         if self.parameterAsBoolean(parameters, self.STRICT, context):
             args.append("--strict")
+        min_correction = self._optional_number(parameters, self.MIN_CORRECTION, context)
+        if min_correction is not None:
+            args += ["--min-correction", min_correction]
+        if self.parameterAsBoolean(parameters, self.FORCE, context):
+            args.append("--force")
         if report:
             args += ["--report", report]
         if points:
             args += ["--points", points]
         if gcps:
             args += ["--gcps", gcps]
+        if tile_map:
+            args += ["--tile-map", tile_map]
         # the user already chose (and confirmed) these paths in QGIS
         args += ["--overwrite", "--progress", "json", "--json"]
+        paths = {"output": output, "gcps": gcps or None, "points": points or None,
+                 "report": report or None, "tile_map": tile_map}
+        return args, paths
+
+    # ---------------------------------------------------------------- run
+    def processAlgorithm(self, parameters, context, feedback):
+        command = engine.resolve_engine(configured_engine())
+        if command is None:
+            raise QgsProcessingException(engine.engine_status(configured_engine())[1])
+
+        args, paths = self.build_command(parameters, context, feedback)
+        output, gcps, points, report = paths["output"], paths["gcps"], paths["points"], paths["report"]
+        for path in paths.values():
+            if path:
+                os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
 
         default_report = os.path.splitext(output)[0] + ".report.json"
-        tile_map = engine.tile_map_path(report or default_report)
+        # an explicit tile map is always written (also when refused); else the engine may write one
+        # next to the report when the verdict is not a plain "aligned"
+        tile_map_asked = paths["tile_map"]
+        tile_map = tile_map_asked or engine.tile_map_path(report or default_report)
         guard = engine.OutputGuard([output, gcps, points, report or default_report, tile_map])
         tile_map_before = _mtime(tile_map)
         adapter = _Adapter(feedback)
@@ -363,13 +548,27 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 feedback.pushInfo(tr("Removed partial outputs: {0}").format(", ".join(removed)))
             raise QgsProcessingException(tr("Cancelled by the user; no output was written.")) from exc
         except engine.EngineError as exc:
-            if engine.refused_verdict(exc) is None:
+            verdict = engine.refused_verdict(exc)
+            if verdict is None:
                 guard.cleanup()
                 raise QgsProcessingException(str(exc)) from exc
-            # refused: the verdict goes to the log; an explicitly requested report and its tile map
-            # are the evidence of why, so they stay (a partial raster or GCP file does not)
             self._log_summary(exc.summary, feedback, adapter.shown)
-            evidence = [p for p in (report, tile_map if report else None) if p and os.path.isfile(p)]
+            if _forced(exc.summary):
+                # --force: the engine wrote the result although it refused it, and exits 1; the run
+                # fails as the command line does, and every file it wrote stays (that was the ask)
+                written = [p for p in (output, gcps, points, report or default_report, tile_map)
+                           if p and os.path.isfile(p)]
+                guard.cleanup(keep=written)
+                for path in written:
+                    feedback.pushInfo(tr("Written because Force is set: {0}").format(path))
+                reasons = verdict.get("reasons") or []
+                raise QgsProcessingException(tr("refused: {0} (Force: the result was written anyway to "
+                                                "{1}; check it before use)").format(
+                    reasons[0] if reasons else "see the log", output)) from exc
+            # refused: the verdict went to the log; an explicitly requested report and tile map are
+            # the evidence of why, so they stay (a partial raster or GCP file does not)
+            evidence = [p for p in (report, tile_map if (report or tile_map_asked) else None)
+                        if p and os.path.isfile(p)]
             guard.cleanup(keep=evidence)
             for path in evidence:
                 feedback.pushInfo(tr("Kept for inspection: {0}").format(path))
@@ -392,10 +591,10 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             default_report if os.path.exists(default_report) else None)
         results.update(self._summary_outputs(summary))
         if _mtime(tile_map) not in (None, tile_map_before):  # written by this run
-            results["TILE_MAP"] = tile_map
+            results[self.TILE_MAP] = tile_map
             feedback.pushInfo(tr("ufm-coreg: per-tile map (where matching worked): {0}").format(tile_map))
         self._log_summary(summary, feedback, adapter.shown)
-        missing = [p for p in (output, gcps, points) if p and not os.path.exists(p)]
+        missing = [p for p in (output, gcps, points, tile_map_asked) if p and not os.path.exists(p)]
         if missing:
             raise QgsProcessingException(tr("The engine reported success but did not write {0}; "
                                             "check the engine version (ufm-coreg --version).")
@@ -476,6 +675,9 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         if verdict["already_aligned"]:
             feedback.pushInfo(tr("ufm-coreg: already aligned: the fitted correction is not significant, "
                                  "the identity was applied (the pixels are unchanged)"))
+        elif status == "refused" and applied == "fitted":
+            feedback.pushWarning(tr("ufm-coreg: forced: the verdict is refused, but the fitted {0} was "
+                                    "applied and written (Force)").format(summary.get("transform") or "transform"))
         elif applied == "none" or status == "refused":
             feedback.pushInfo(tr("ufm-coreg: no correction applied: the verdict is refused and no "
                                  "raster was written"))
@@ -494,24 +696,79 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             feedback.pushInfo("ufm-coreg: suggestion: " + dialog_words(suggestion))
 
 
-#: the engine's options that this algorithm has a parameter for -> the parameter's name in the dialog
-OPTION_LABELS = {
-    "--moving-band": "Moving band", "--reference-band": "Reference band",
-    "--moving-modality": "Moving modality", "--reference-modality": "Reference modality",
-    "--transform": "Transform", "--resampling": "Resampling", "--matcher": "Matcher",
-    "--tile-size": "Tile size", "--max-tiles": "Maximum number of tiles", "--device": "Device",
-    "--moving-qa": "Moving quality band", "--reference-qa": "Reference quality band",
-    "--moving-qa-type": "Moving quality band type", "--reference-qa-type": "Reference quality band type",
-    "--cloud-screen": "Built-in cloud screen", "--strict": "Strict",
-}
-_OPTION = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*[a-z0-9]")
+def _is_set(value):
+    """Whether a raw parameter value is given (None, "", [] and a null QVariant are not)."""
+    if value is None:
+        return False
+    if isinstance(value, str):
+        return bool(value.strip())
+    if isinstance(value, (list, tuple)):
+        return bool(value)
+    if isinstance(value, QVariant):
+        return not value.isNull()
+    return True
 
 
-def dialog_words(text):
-    """The engine's advice with its command-line options named as this dialog's parameters
-    (``--moving-band`` -> ``"Moving band"``); options the dialog has no parameter for stay."""
-    return _OPTION.sub(lambda m: f'"{OPTION_LABELS[m.group(0)]}"' if m.group(0) in OPTION_LABELS
-                       else m.group(0), str(text))
+def _truthy(value):
+    """A raw boolean parameter value (True, 1, "true", "yes"); an expression counts as unknown."""
+    if isinstance(value, str):
+        return value.strip().lower() in ("1", "true", "yes", "on")
+    if isinstance(value, (QgsProperty, QVariant)) or value is None:
+        return False
+    return bool(value)
+
+
+def _static_output(value):
+    """The path a raw destination value names (str, QgsProcessingOutputLayerDefinition or a static
+    QgsProperty), or None when it is empty or an expression."""
+    if isinstance(value, QgsProcessingOutputLayerDefinition):
+        value = value.sink
+    if isinstance(value, QgsProperty):
+        if value.propertyType() != QgsProperty.StaticProperty:
+            return None
+        value = value.staticValue()
+    return value.strip() if isinstance(value, str) and value.strip() else None
+
+
+def _enum_words(raw, options):
+    """A multiple-choice value (indexes, CLI words, or a comma-separated string of either) as the
+    CLI words in the options' order; None when unset or an expression; ValueError for a bad item."""
+    words = [v for v, _ in options]
+    if not _is_set(raw):
+        return None
+    if isinstance(raw, str):
+        items = raw.split(",")
+    elif isinstance(raw, (list, tuple)):
+        items = list(raw)
+    elif isinstance(raw, int) and not isinstance(raw, bool):
+        items = [raw]
+    else:
+        return None
+    chosen = set()
+    for item in items:
+        if isinstance(item, str):
+            text = item.strip().lower()
+            if not text:
+                continue
+            if text in words:
+                chosen.add(text)
+                continue
+            if not text.isdigit():
+                raise ValueError(f"'{item.strip()}' is not one of {', '.join(words)}")
+            item = int(text)
+        if isinstance(item, int) and not isinstance(item, bool) and 0 <= item < len(words):
+            chosen.add(words[item])
+        else:
+            raise ValueError(f"{item!r} is not one of {', '.join(words)} (or 0 to {len(words) - 1})")
+    return [w for w in words if w in chosen]
+
+
+def _forced(summary):
+    """Whether a refused run's result was written anyway (``--force``)."""
+    verdict = summary.get("verdict") if isinstance(summary, dict) else None
+    if not isinstance(verdict, dict):
+        return False
+    return bool((verdict.get("evidence") or {}).get("forced")) or verdict.get("applied") == "fitted"
 
 
 def _mtime(path):
@@ -520,83 +777,3 @@ def _mtime(path):
         return os.stat(path).st_mtime_ns if path and os.path.isfile(path) else None
     except OSError:
         return None
-
-
-#: per-parameter help (the dialog's tooltips); the quality options of the engine (docs/trust.md)
-_PARAM_HELP = {
-    "MOVING_QA": "The quality band of the moving product (Landsat-8 BQA, Landsat Collection 2 "
-                 "QA_PIXEL, Sentinel-2 SCL or QA60). Pixels it flags as cloud, cloud shadow, cirrus "
-                 "or snow are not used for matching (ufm-coreg --moving-qa).",
-    "MOVING_QA_TYPE": "The layout of the moving quality band; auto recognises it from the file name "
-                      "(and, for Landsat-8 BQA, the MTL file next to it) (--moving-qa-type).",
-    "REFERENCE_QA": "The quality band of the reference product, as for the moving raster "
-                    "(--reference-qa).",
-    "REFERENCE_QA_TYPE": "The layout of the reference quality band (--reference-qa-type).",
-    "CLOUD_SCREEN": "For optical data without a quality band: masks bright (cloud-like) pixels, and "
-                    "dark low-texture water on NIR/SWIR bands, of both images before matching. It "
-                    "also flags other very bright surfaces (snow, sand, roofs) and ignores cloud "
-                    "shadows; use a quality band when the product has one (--cloud-screen).",
-    "STRICT": "Refuse the result when the quality verdict has any warning (few or clustered tie "
-              "points, uneven residuals, ...): only a plain 'aligned' verdict writes a raster "
-              "(--strict).",
-}
-
-_SHORT_HELP = """
-<p>Aligns the <b>moving</b> raster onto the <b>reference</b> raster. Tie points are found
-automatically between the two images, even of different sensors (SAR &harr; optical, NIR, SWIR,
-thermal, maps, night-time imagery), a transform is fitted to them and the moving raster is
-resampled onto the reference grid.</p>
-<p>The work runs in the separate <i>ufm-coreg</i> engine (a Python package installed outside QGIS).
-Set its location in <i>Settings &gt; Options &gt; Processing &gt; Providers &gt; UFM
-co-registration</i>, or set the environment variable UFM_COREG_EXECUTABLE.</p>
-<h3>Parameters</h3>
-<dl>
-<dt>Moving raster / Moving band</dt><dd>the raster whose georeferencing is wrong, and the band
-(1-based) used for matching. All bands are written to the output.</dd>
-<dt>Reference raster / Reference band</dt><dd>the raster whose georeferencing is trusted; the output
-is written on its grid and in its CRS.</dd>
-<dt>Modality</dt><dd>what each image shows (optical, sar, nir, swir, thermal, infrared, depth, map,
-night); <i>auto</i> guesses from the data and file name. Setting it helps the learned matcher.</dd>
-<dt>Transform</dt><dd><i>shift</i> (translation), <i>affine</i>, <i>polynomial 2/3</i> or
-<i>thin-plate spline</i> (local distortions, needs many tie points). <i>auto</i> picks the
-simplest one that cross-validation supports.</dd>
-<dt>Resampling</dt><dd>how output pixel values are interpolated: nearest (class maps), bilinear,
-cubic (default) or lanczos.</dd>
-<dt>Matcher (advanced)</dt><dd><i>ufm</i> is the learned multi-modal matcher, <i>classical</i> a
-fast phase-correlation matcher for same-sensor images, <i>auto</i> chooses from the modalities.</dd>
-<dt>Tile size / Maximum tiles (advanced)</dt><dd>the overlap is matched tile by tile; larger tiles
-tolerate larger misregistration, more tiles give more tie points but take longer. 0 keeps the
-engine's defaults.</dd>
-<dt>Device (advanced)</dt><dd>cpu, cuda (NVIDIA GPU) or auto.</dd>
-<dt>Quality bands (advanced)</dt><dd>the QA band of each product (Landsat BQA or QA_PIXEL,
-Sentinel-2 SCL or QA60) and its layout (<i>auto</i>: from the file name); clouds, cloud shadows,
-cirrus and snow are then left out of the matching.</dd>
-<dt>Built-in cloud screen (advanced)</dt><dd>for optical data without a QA band: masks bright,
-cloud-like pixels (and water on NIR/SWIR bands). It cannot tell snow, sand or roofs from clouds.</dd>
-<dt>Strict (advanced)</dt><dd>refuse the result on any quality warning; only a plain
-<i>aligned</i> verdict writes a raster.</dd>
-</dl>
-<h3>Quality verdict</h3>
-<p>Every run ends with a verdict: <i>aligned</i>, <i>aligned-with-warnings</i> (the raster is
-written; the warnings say what to check) or <i>refused</i> (the tie points do not support a
-trustworthy correction: the algorithm fails with the reason and writes no raster, no tie points and
-no .points file; a report you asked for is still written, with a per-tile map
-<code>&lt;report&gt;.tiles.geojson</code> showing where matching failed). When the fitted correction
-is not significant the rasters are <i>already aligned</i>: the identity is applied and the pixels
-are unchanged. The log lists the verdict, its reasons, warnings and suggested next steps.</p>
-<h3>Outputs</h3>
-<dl>
-<dt>Aligned raster</dt><dd>GeoTIFF of the moving raster on the reference grid.</dd>
-<dt>Tie points (optional)</dt><dd>a point layer (GeoPackage) with one point per GCP and its
-residual, to inspect where the fit is good or bad.</dd>
-<dt>.points file (optional)</dt><dd>the GCPs in the QGIS Georeferencer format, to review or edit
-them there.</dd>
-<dt>Report (optional)</dt><dd>the JSON report: transform, residual statistics and quality verdict.
-</dd>
-</dl>
-<p>The verdict, transform, number of GCPs and residual RMSE are printed in the log and returned as
-outputs (VERDICT, VERDICT_REASONS, VERDICT_WARNINGS, ALREADY_ALIGNED, APPLIED, TRANSFORM, N_GCPS,
-RMSE_PX, SHIFT_X_PX, SHIFT_Y_PX, and TILE_MAP when a tile map was written). In scripts the choice
-parameters also accept the command-line words, e.g.
-<code>{'MATCHER': 'classical', 'TRANSFORM': 'shift'}</code>.</p>
-"""

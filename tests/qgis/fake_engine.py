@@ -9,8 +9,12 @@ by the environment variable FAKE_UFM_MODE:
   already       like ok, but the verdict says "already aligned" (identity applied; the reason is also
                 sent as an info event, as the engine does)
   refused       a refused verdict (exit 1): writes a partial -o OUTPUT and --gcps file (which the
-                bridge must remove), the --report and its <stem>.tiles.geojson (which it must keep),
-                the error event + one-line message and the failure --json summary with the verdict
+                bridge must remove), the --report and its <stem>.tiles.geojson, or the --tile-map
+                (which it must keep), the error event + one-line message and the failure --json
+                summary with the verdict
+  forced        a refused verdict with --force (exit 1, as the engine): writes every output, warns
+                "forced: ...", prints the summary (status "refused", applied "fitted") and no error
+                line (the real engine sends none in this case), only a plain-text warning line
   error         the engine's no-overlap error: JSON error event + one-line message, exit 2
   fail          a co-registration failure (exit 1) with only the plain one-line message
   crash         a Python traceback and exit 1 (no JSON error event)
@@ -30,7 +34,8 @@ import time
 ALREADY_REASON = "already aligned: the fitted correction is not significant; the identity is applied"
 REFUSED_REASONS = ["fake: no match in 9 tiles", "fake: the GCPs cover 1 % of the overlap"]
 REFUSED_SUGGESTIONS = ["fake: try another band (--moving-band / --reference-band)",
-                       "fake: give --max-shift and set the modalities (--moving-modality)"]
+                       "fake: give --tile-overlap and set the modalities (--moving-modality)"]
+FORCED_REASON = "warnings are not accepted (--strict): only 8 independent GCPs"
 
 
 def emit(obj):
@@ -40,6 +45,18 @@ def emit(obj):
 
 def opt(argv, name):
     return argv[argv.index(name) + 1] if name in argv else None
+
+
+def write_tile_map(argv, report=None):
+    """The --tile-map, else <report stem>.tiles.geojson when a report is given (as the engine)."""
+    path = opt(argv, "--tile-map")
+    if path is None and report:
+        stem = os.path.basename(report)
+        stem = stem[:-len(".report.json")] if stem.endswith(".report.json") else os.path.splitext(stem)[0]
+        path = os.path.join(os.path.dirname(report), stem + ".tiles.geojson")
+    if path:
+        with open(path, "w") as f:
+            json.dump({"type": "FeatureCollection", "features": []}, f)
 
 
 def main(argv):
@@ -72,6 +89,7 @@ def main(argv):
             if opt(argv, name):
                 with open(opt(argv, name), "w") as f:
                     f.write("{}" if name == "--report" else "x")
+        write_tile_map(argv)  # a plain "aligned" verdict: only an explicit --tile-map
         already = mode == "already"
         print(json.dumps({"status": "aligned", "output": output, "report": opt(argv, "--report"),
                           "transform": "shift", "n_gcps": 12, "rmse_px": 0.25,
@@ -97,16 +115,35 @@ def main(argv):
         if report:
             with open(report, "w") as f:
                 json.dump({"status": "refused", "verdict": verdict}, f)
-            stem = os.path.basename(report)
-            stem = stem[:-len(".report.json")] if stem.endswith(".report.json") else os.path.splitext(stem)[0]
-            with open(os.path.join(os.path.dirname(report), stem + ".tiles.geojson"), "w") as f:
-                json.dump({"type": "FeatureCollection", "features": []}, f)
+        write_tile_map(argv, report)
         msg = "refused: " + REFUSED_REASONS[0] + "; next: " + REFUSED_SUGGESTIONS[0]
         emit({"event": "error", "message": msg, "exit_code": 1})
         sys.stderr.write("ufm-coreg: error: " + msg + "\n")
         print(json.dumps({"status": "failed", "output": None, "report": report, "transform": None,
                           "n_gcps": 0, "rmse_px": None, "shift_px": None, "verdict": verdict,
                           "error": msg, "exit_code": 1}))
+        return 1
+    if mode == "forced":
+        emit({"event": "progress", "progress": 0, "message": "opening rasters"})
+        sys.stderr.write("ufm-coreg: WARNING: only 8 independent GCPs\n")
+        emit({"event": "warning", "message": "only 8 independent GCPs"})
+        emit({"event": "warning", "message": "forced: the output is written although the verdict is "
+                                              "refused (--force)"})
+        for name in ("-o", "--points", "--gcps", "--report"):
+            if opt(argv, name):
+                with open(opt(argv, name), "w") as f:
+                    f.write("forced")
+        write_tile_map(argv, opt(argv, "--report"))
+        emit({"event": "progress", "progress": 100, "message": "done"})
+        verdict = {"status": "refused", "reasons": [FORCED_REASON],
+                   "warnings": ["only 8 independent GCPs", "forced: the output is written although the "
+                                "verdict is refused (--force)"],
+                   "already_aligned": False, "applied": "fitted",
+                   "suggestions": ["review the warnings above; run without --strict to accept them"],
+                   "evidence": {"forced": True}}
+        print(json.dumps({"status": "refused", "output": output, "report": opt(argv, "--report"),
+                          "transform": "shift", "n_gcps": 8, "rmse_px": 0.01, "shift_px": [2.3, -1.6],
+                          "verdict": verdict, "applied": "fitted"}))
         return 1
     if mode == "error":
         msg = ("the rasters do not overlap: moving.tif and reference.tif share no area; "

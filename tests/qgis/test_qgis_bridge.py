@@ -127,11 +127,175 @@ def test_quality_options_reach_the_command_line(fake_engine, pair, tmp_path):
 
     fb = RecordingFeedback()
     _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "b.tif"),
-          "REFERENCE_QA_TYPE": 5}, fb)  # a type without a band: ignored, with a warning
+          "REFERENCE_QA_TYPE": 5, "QA_CLASSES": "water"}, fb)  # without a band: ignored, with a warning
     argv = fake_engine.calls()[-1]["argv"]
-    for flag in ("--moving-qa", "--reference-qa", "--reference-qa-type", "--cloud-screen", "--strict"):
+    for flag in ("--moving-qa", "--reference-qa", "--reference-qa-type", "--cloud-screen", "--strict",
+                 "--qa-classes"):
         assert flag not in argv, flag
     assert any("REFERENCE_QA_TYPE" in w and "ignored" in w for w in fb.warnings), fb.warnings
+    assert any("QA_CLASSES" in w and "ignored" in w for w in fb.warnings), fb.warnings
+
+
+GT = (500000.0, 10.0, 0.0, 4000000.0, 0.0, -10.0)
+#: what every run ends with: the paths were confirmed in QGIS; progress and summary as JSON
+TAIL = ["--overwrite", "--progress", "json", "--json"]
+
+
+def test_every_option_maps_to_its_cli_flag(fake_engine, pair, tmp_path):
+    """The exact command line for every parameter set (ufm-coreg coregister --help's flags)."""
+    fake_engine.mode("ok")
+    moving, reference = pair
+    mask = write_tif(tmp_path / "moving_mask.tif", np.ones((64, 64), np.uint8), GT)
+    ref_mask = write_tif(tmp_path / "reference_mask.tif", np.ones((64, 64), np.uint8), GT)
+    qa = write_tif(tmp_path / "LC08_QA_PIXEL.TIF", np.zeros((64, 64), np.uint16), GT)
+    scl = write_tif(tmp_path / "T33UUP_SCL_20m.tif", np.zeros((64, 64), np.uint8), GT)
+    out = {k: str(tmp_path / "out" / name) for k, name in (
+        ("OUTPUT", "a.tif"), ("GCPS", "a_gcps.gpkg"), ("POINTS", "a.points"), ("REPORT", "a.report.json"),
+        ("TILE_MAP", "a_tiles.geojson"))}
+    res = _run({"MOVING": moving, "REFERENCE": reference, "MOVING_BAND": 1, "REFERENCE_BAND": 1,
+                "MOVING_MODALITY": "sar", "REFERENCE_MODALITY": "optical", "TRANSFORM": "affine",
+                "RESAMPLING": "bilinear", "MATCHER": "akaze", "TILE_SIZE": 256, "MAX_TILES": 9,
+                "MAX_SHIFT": 40, "WORK_RESOLUTION": 12.5, "DEVICE": "cpu",
+                "MOVING_MASK": mask, "REFERENCE_MASK": ref_mask,
+                "MOVING_QA": qa, "MOVING_QA_TYPE": "landsat-qa-pixel", "REFERENCE_QA": scl,
+                "REFERENCE_QA_TYPE": 5, "QA_CLASSES": ["water", "cloud"], "CLOUD_SCREEN": True,
+                "MIN_QUALITY": "aligned", "STRICT": True, "MIN_CORRECTION": 0, "FORCE": True, **out})
+    argv = fake_engine.calls()[-1]["argv"]
+    assert argv == [
+        "coregister", moving, reference, "-o", out["OUTPUT"],
+        "--moving-band", "1", "--reference-band", "1",
+        "--moving-modality", "sar", "--reference-modality", "optical",
+        "--transform", "affine", "--resampling", "bilinear", "--matcher", "akaze", "--device", "cpu",
+        "--tile-size", "256", "--max-tiles", "9", "--max-shift", "40", "--work-resolution", "12.5",
+        "--moving-mask", mask, "--reference-mask", ref_mask,
+        "--moving-qa", qa, "--moving-qa-type", "landsat-qa-pixel",
+        "--reference-qa", scl, "--reference-qa-type", "s2-scl",
+        "--qa-classes", "cloud,water", "--cloud-screen", "--min-quality", "aligned", "--strict",
+        "--min-correction", "0", "--force",
+        "--report", out["REPORT"], "--points", out["POINTS"], "--gcps", out["GCPS"],
+        "--tile-map", out["TILE_MAP"]] + TAIL
+    assert res["TILE_MAP"] == out["TILE_MAP"] and os.path.isfile(out["TILE_MAP"])
+
+
+@pytest.mark.parametrize("given,expected", [
+    ({"QA_CLASSES": "snow, cirrus"}, ["--qa-classes", "cirrus,snow"]),
+    ({"QA_CLASSES": [1, 0]}, ["--qa-classes", "cloud,cloud_shadow"]),
+    ({"QA_CLASSES": "4"}, ["--qa-classes", "water"]),
+    ({"MIN_QUALITY": 0}, ["--min-quality", "aligned-with-warnings"]),
+    ({"MAX_SHIFT": 7.25, "MIN_CORRECTION": 0.35}, ["--max-shift", "7.25", "--min-correction", "0.35"]),
+    ({"WORK_RESOLUTION": 20}, ["--work-resolution", "20"]),
+    ({"MATCHER": 3}, []),  # sift: the matcher is always given, see below
+])
+def test_option_values_in_other_forms(fake_engine, pair, tmp_path, given, expected):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    qa = write_tif(tmp_path / "LC08_QA_PIXEL.TIF", np.zeros((64, 64), np.uint16), GT)
+    params = {"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif"), **given}
+    if "QA_CLASSES" in given:
+        params["MOVING_QA"] = qa
+    _run(params)
+    argv = fake_engine.calls()[-1]["argv"]
+    base = argv.index("--device") + 2  # after the always-given options
+    extra = argv[base:len(argv) - len(TAIL)]
+    if "QA_CLASSES" in given:
+        assert extra[:2] == ["--moving-qa", qa]
+        extra = extra[2:]
+    assert extra == expected, argv
+    if "MATCHER" in given:
+        assert argv[argv.index("--matcher") + 1] == "sift"
+
+
+def test_empty_optional_parameters_add_no_flag(fake_engine, pair, tmp_path):
+    """Every optional parameter given as empty (None, "", []) or at its default: the minimal command
+    line, so that the engine's own defaults apply."""
+    fake_engine.mode("ok")
+    moving, reference = pair
+    output = str(tmp_path / "a.tif")
+    empty = {"MOVING_BAND": None, "REFERENCE_BAND": None, "TILE_SIZE": 0, "MAX_TILES": 0,
+             "MAX_SHIFT": None, "WORK_RESOLUTION": None, "MOVING_MASK": None, "REFERENCE_MASK": "",
+             "MOVING_QA": None, "REFERENCE_QA": "", "MOVING_QA_TYPE": 0, "REFERENCE_QA_TYPE": "auto",
+             "QA_CLASSES": [], "CLOUD_SCREEN": False, "MIN_QUALITY": None, "STRICT": False,
+             "MIN_CORRECTION": None, "FORCE": False, "GCPS": None, "POINTS": None, "REPORT": None,
+             "TILE_MAP": None}
+    minimal = ["coregister", moving, reference, "-o", output,
+               "--moving-band", "1", "--reference-band", "1",
+               "--moving-modality", "auto", "--reference-modality", "auto", "--transform", "auto",
+               "--resampling", "cubic", "--matcher", "auto", "--device", "auto"] + TAIL
+    fb = RecordingFeedback()
+    res = _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": output, **empty}, fb)
+    assert fake_engine.calls()[-1]["argv"] == minimal
+    assert not [w for w in fb.warnings if "ignored" in w], fb.warnings
+    assert "TILE_MAP" not in res
+    # the same when the optional parameters are left out altogether
+    _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": output})
+    assert fake_engine.calls()[-1]["argv"] == minimal
+
+
+def test_temporary_tile_map_is_geojson_and_loads(fake_engine, pair, tmp_path):
+    import processing
+    from qgis.core import QgsProcessingContext, QgsProcessingOutputLayerDefinition, QgsProject
+
+    fake_engine.mode("ok")
+    moving, reference = pair
+    context = QgsProcessingContext()
+    context.setProject(QgsProject.instance())
+    res = processing.run("ufm:coregister", {
+        "MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif"),
+        "TILE_MAP": QgsProcessingOutputLayerDefinition("TEMPORARY_OUTPUT", QgsProject.instance())},
+        feedback=RecordingFeedback(), context=context)
+    argv = fake_engine.calls()[-1]["argv"]
+    tile_map = argv[argv.index("--tile-map") + 1]
+    assert tile_map.endswith(".geojson"), tile_map  # not the provider's default .gpkg
+    assert res["TILE_MAP"] == tile_map and os.path.isfile(tile_map)
+    # "open output file after running" follows the path the engine wrote
+    assert context.willLoadLayerOnCompletion(tile_map)
+    assert not [p for p in context.layersToLoadOnCompletion() if p.endswith(".gpkg")]
+
+
+def test_refused_run_keeps_an_explicit_tile_map(fake_engine, pair, tmp_path):
+    fake_engine.mode("refused")
+    moving, reference = pair
+    out = tmp_path / "out"
+    out.mkdir()
+    fb = RecordingFeedback()
+    with pytest.raises(QgsProcessingException, match="^refused: "):
+        _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(out / "a.tif"),
+              "GCPS": str(out / "a_gcps.gpkg"), "TILE_MAP": str(out / "tiles.geojson")}, fb)
+    assert sorted(os.listdir(out)) == ["tiles.geojson"]
+    assert f"Kept for inspection: {out / 'tiles.geojson'}" in fb.infos, fb.infos
+
+
+@pytest.mark.parametrize("with_report", [True, False])
+def test_forced_refusal_keeps_the_written_result_and_fails(fake_engine, pair, tmp_path, with_report):
+    from fake_engine import FORCED_REASON
+
+    fake_engine.mode("forced")
+    moving, reference = pair
+    out = tmp_path / "out"
+    out.mkdir()
+    params = {"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(out / "a.tif"),
+              "GCPS": str(out / "a_gcps.gpkg"), "POINTS": str(out / "a.points"), "STRICT": True,
+              "FORCE": True}
+    if with_report:
+        params["REPORT"] = str(out / "a.report.json")
+    fb = RecordingFeedback()
+    with pytest.raises(QgsProcessingException) as info:
+        _run(params, fb)
+    message = str(info.value)
+    assert message == (f"refused: {FORCED_REASON} (Force: the result was written anyway to "
+                       f"{out / 'a.tif'}; check it before use)"), message
+    expected = ["a.points", "a.tif", "a_gcps.gpkg"]
+    if with_report:
+        expected = ["a.points", "a.report.json", "a.tif", "a.tiles.geojson", "a_gcps.gpkg"]
+    assert sorted(os.listdir(out)) == expected
+    for name in expected:
+        assert f"Written because Force is set: {out / name}" in fb.infos, fb.infos
+    assert "--force" in fake_engine.calls()[-1]["argv"]
+    assert any(i.startswith("ufm-coreg: verdict refused, transform shift, 8 GCPs") for i in fb.infos), fb.infos
+    assert ("ufm-coreg: forced: the verdict is refused, but the fitted shift was applied and written "
+            "(Force)") in fb.warnings, fb.warnings
+    assert not [i for i in fb.infos if "no correction applied" in i], fb.infos
+    assert 'ufm-coreg: reason: warnings are not accepted ("Strict"): only 8 independent GCPs' in fb.infos
 
 
 @pytest.mark.parametrize("with_report", [True, False])
@@ -160,7 +324,7 @@ def test_refused_run_keeps_the_report_and_tile_map_only(fake_engine, pair, tmp_p
     assert REFUSED_SUGGESTIONS[0].endswith("(--moving-band / --reference-band)")
     assert ('ufm-coreg: suggestion: fake: try another band ("Moving band" / "Reference band")'
             in fb.infos), fb.infos
-    assert ('ufm-coreg: suggestion: fake: give --max-shift and set the modalities ("Moving modality")'
+    assert ('ufm-coreg: suggestion: fake: give --tile-overlap and set the modalities ("Moving modality")'
             in fb.infos), fb.infos
     assert "ufm-coreg: fake: clustered GCPs" in fb.warnings, fb.warnings
     assert any(i.startswith("ufm-coreg: verdict refused, 0 GCPs") for i in fb.infos), fb.infos

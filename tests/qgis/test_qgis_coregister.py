@@ -334,3 +334,131 @@ def test_quality_band_types_match_the_engine(real_engine):
     assert [v for v, _ in QA_TYPES] == ["auto"] + engine_types
     for flag in ("--reference-qa-type", "--cloud-screen", "--strict"):
         assert flag in proc.stdout, flag
+
+
+# ---------------------------------------------------------------- the advanced options, end to end
+
+SYNTHETIC_SHIFT = (2.3, -1.6)
+
+
+@pytest.fixture(scope="module")
+def masked_pair(tmp_path_factory):
+    """A textured reference, the moving image displaced by SYNTHETIC_SHIFT (same grid), and a mask
+    of the moving image whose right half (columns 128-255) is 0 = masked."""
+    folder = tmp_path_factory.mktemp("masked")
+    ref = smooth_field(256, seed=1)
+    mov = fourier_shift(ref, *SYNTHETIC_SHIFT).astype(np.float32)
+    mask = np.ones(ref.shape, np.uint8)
+    mask[:, 128:] = 0
+    return {"reference": write_tif(folder / "texture_reference.tif", ref, GRID),
+            "moving": write_tif(folder / "texture_moving.tif", mov, GRID),
+            "mask": write_tif(folder / "moving_mask.tif", mask, GRID)}
+
+
+def test_mask_and_advanced_options_reach_the_real_engine(plugin, use_engine, real_engine, masked_pair,
+                                                         tmp_path):
+    use_engine(real_engine)
+    fb = RecordingFeedback()
+    paths = {"OUTPUT": str(tmp_path / "aligned.tif"), "GCPS": str(tmp_path / "gcps.gpkg"),
+             "REPORT": str(tmp_path / "run.report.json"), "TILE_MAP": str(tmp_path / "where.geojson")}
+    res = _run({"MOVING": masked_pair["moving"], "REFERENCE": masked_pair["reference"],
+                "MOVING_MASK": masked_pair["mask"], "MATCHER": "classical", "TRANSFORM": "shift",
+                "TILE_SIZE": 128, "MAX_TILES": 16, "DEVICE": "cpu", "MAX_SHIFT": 8,
+                "WORK_RESOLUTION": 30, "MIN_CORRECTION": 0.1, "MIN_QUALITY": "aligned-with-warnings",
+                **paths}, fb)
+    # half of the moving image is masked: fewer tie points, so warnings are allowed, not a refusal
+    assert res["VERDICT"] in ("aligned", "aligned-with-warnings"), (res, fb.errors)
+    assert abs(res["SHIFT_X_PX"] - SYNTHETIC_SHIFT[0]) < 0.1 and abs(res["SHIFT_Y_PX"] - SYNTHETIC_SHIFT[1]) < 0.1
+    with open(paths["REPORT"], encoding="utf-8") as f:
+        report = json.load(f)
+    # the report records the mask: the file, its meaning and the share of the work grid it masks
+    sources = report["masks"]["moving"]["sources"]
+    assert [s["kind"] for s in sources] == ["mask file"], sources
+    assert os.path.samefile(sources[0]["path"], masked_pair["mask"]), sources
+    assert 0.45 < report["masks"]["moving"]["masked_fraction"] < 0.6, report["masks"]
+    assert "reference" not in report["masks"] or not report["masks"]["reference"].get("sources")
+    config = report["config"]
+    assert os.path.samefile(config["masks"]["moving_mask"], masked_pair["mask"])
+    assert config["masks"]["reference_mask"] is None
+    # the other options arrived as given (and the ones left empty kept the engine's defaults)
+    assert config["matching"]["max_shift"] == 8 and config["input"]["work_resolution"] == 30
+    assert config["quality"]["min_correction_px"] == 0.1
+    assert config["quality"]["min_quality"] == "aligned-with-warnings" and config["quality"]["force"] is False
+    assert config["masks"]["qa_classes"] == ["cloud", "cloud_shadow", "cirrus", "snow"]
+    assert config["masks"]["cloud_screen"] == "none"
+
+    # no tie point on the masked half (x of the reference position < the grid's middle column)
+    layer = QgsVectorLayer(paths["GCPS"], "gcps", "ogr")
+    try:
+        assert layer.isValid() and layer.featureCount() == res["N_GCPS"] > 0
+        middle_x = GRID[0] + 128 * GRID[1]
+        xs = [f.geometry().asPoint().x() for f in layer.getFeatures()]
+        assert max(xs) < middle_x, (max(xs), middle_x)
+    finally:
+        del layer
+
+    # the per-tile map went where it was asked, as a polygon layer QGIS reads
+    assert res["TILE_MAP"] == paths["TILE_MAP"]
+    tiles = QgsVectorLayer(paths["TILE_MAP"], "tiles", "ogr")
+    try:
+        assert tiles.isValid()
+        assert QgsWkbTypes.geometryType(tiles.wkbType()) == QgsWkbTypes.PolygonGeometry
+        kept = [f["n_kept"] for f in tiles.getFeatures()]
+        assert any(k > 0 for k in kept) and any(k == 0 for k in kept), kept  # the masked half gave none
+    finally:
+        del tiles
+    assert any(i.startswith("ufm-coreg: verdict ") for i in fb.infos), fb.infos
+
+
+def test_force_writes_a_refused_result_and_still_fails(plugin, use_engine, real_engine, masked_pair,
+                                                       tmp_path):
+    """Two tiles give 8 tie points: a warning, which Strict turns into a refusal; Force writes the
+    result anyway. The run fails (the engine exits 1), the files stay, the log says why."""
+    use_engine(real_engine)
+    fb = RecordingFeedback()
+    paths = {"OUTPUT": str(tmp_path / "forced.tif"), "REPORT": str(tmp_path / "forced.report.json"),
+             "POINTS": str(tmp_path / "forced.points")}
+    with pytest.raises(QgsProcessingException) as info:
+        _run({"MOVING": masked_pair["moving"], "REFERENCE": masked_pair["reference"],
+              "MATCHER": "classical", "TRANSFORM": "shift", "TILE_SIZE": 128, "MAX_TILES": 2,
+              "DEVICE": "cpu", "STRICT": True, "FORCE": True, **paths}, fb)
+    message = str(info.value)
+    assert message.startswith("refused: warnings are not accepted (--strict)"), message
+    assert f"Force: the result was written anyway to {paths['OUTPUT']}" in message, message
+    assert "exit status" not in message and "WARNING" not in message, message
+    for path in paths.values():
+        assert os.path.isfile(path), path
+        assert f"Written because Force is set: {path}" in fb.infos, fb.infos
+    with open(paths["REPORT"], encoding="utf-8") as f:
+        report = json.load(f)
+    assert report["verdict"]["status"] == "refused" and report["verdict"]["evidence"]["forced"] is True
+    aligned, gt, _ = read_band(paths["OUTPUT"])
+    assert np.allclose(gt, GRID) and np.isfinite(aligned).all()
+    assert any("forced: the verdict is refused, but the fitted shift was applied" in w for w in fb.warnings), \
+        fb.warnings
+    assert not [i for i in fb.infos if "no correction applied" in i], fb.infos
+
+
+def test_engine_choices_and_options_match_the_dialog(real_engine):
+    """Every option the algorithm writes exists in the engine, with the same choices."""
+    from ufm_coreg_qgis.algorithm import MATCHERS, MIN_QUALITIES, QA_CLASSES
+
+    proc = subprocess.run([real_engine, "coregister", "--help"], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "COLUMNS": "200"})
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
+
+    def choices(flag):
+        found = re.search(re.escape(flag) + r"\s+\[([^\]]+)\]", text)
+        assert found, flag
+        return [c.strip() for c in re.sub(r"\s+", "", found.group(1)).split("|")]
+
+    assert choices("--matcher") == [v for v, _ in MATCHERS]
+    assert sorted(choices("--min-quality")) == sorted(v for v, _ in MIN_QUALITIES)
+    classes = re.search(r"--qa-classes LIST.*?\(([a-z_,]+);", text, re.S)
+    assert classes, text
+    assert classes.group(1).split(",") == [v for v, _ in QA_CLASSES]
+    for flag in ("--moving-mask", "--reference-mask", "--moving-qa", "--reference-qa", "--qa-classes",
+                 "--cloud-screen", "--min-quality", "--strict", "--force", "--min-correction",
+                 "--tile-map", "--max-shift", "--work-resolution", "--tile-size", "--max-tiles"):
+        assert re.search(r"(?m)^\s+" + re.escape(flag) + r"\b", text), flag

@@ -103,3 +103,18 @@ app.exitQgis()
                           cwd=str(tmp_path))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "LOADED-OK" in proc.stdout
+
+
+def test_release_build_requires_the_upload_keys(tmp_path):
+    """metadata.txt gives no invented email or repository URL: the zip builds (with a note), and
+    ``--release`` (what plugins.qgis.org would need) refuses until they are filled in."""
+    meta = _build_zip_module().read_metadata()
+    assert not {"email", "repository", "tracker", "homepage"} & set(meta), meta
+    proc = subprocess.run([sys.executable, str(BUILD_ZIP), "-o", str(tmp_path / "p.zip")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and "plugins.qgis.org would reject it" in proc.stderr, proc.stderr
+    proc = subprocess.run([sys.executable, str(BUILD_ZIP), "--release", "-o", str(tmp_path / "r.zip")],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0, proc.stdout
+    assert "metadata.txt lacks email, repository, which plugins.qgis.org requires" in proc.stderr, proc.stderr
+    assert not (tmp_path / "r.zip").exists()

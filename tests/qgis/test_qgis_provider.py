@@ -86,15 +86,31 @@ def test_parameters(plugin):
     assert set(params) == {
         "MOVING", "MOVING_BAND", "MOVING_MODALITY", "REFERENCE", "REFERENCE_BAND",
         "REFERENCE_MODALITY", "TRANSFORM", "RESAMPLING", "MATCHER", "TILE_SIZE", "MAX_TILES",
-        "DEVICE", "MOVING_QA", "MOVING_QA_TYPE", "REFERENCE_QA", "REFERENCE_QA_TYPE", "CLOUD_SCREEN",
-        "STRICT", "OUTPUT", "GCPS", "POINTS", "REPORT"}
-    quality = {"MOVING_QA", "MOVING_QA_TYPE", "REFERENCE_QA", "REFERENCE_QA_TYPE", "CLOUD_SCREEN", "STRICT"}
+        "MAX_SHIFT", "WORK_RESOLUTION", "DEVICE", "MOVING_MASK", "REFERENCE_MASK", "MOVING_QA",
+        "MOVING_QA_TYPE", "REFERENCE_QA", "REFERENCE_QA_TYPE", "QA_CLASSES", "CLOUD_SCREEN",
+        "MIN_QUALITY", "STRICT", "MIN_CORRECTION", "FORCE", "OUTPUT", "GCPS", "POINTS", "REPORT",
+        "TILE_MAP"}
+    quality = {"MOVING_MASK", "REFERENCE_MASK", "MOVING_QA", "MOVING_QA_TYPE", "REFERENCE_QA",
+               "REFERENCE_QA_TYPE", "QA_CLASSES", "CLOUD_SCREEN", "MIN_QUALITY", "STRICT",
+               "MIN_CORRECTION", "FORCE"}
     advanced = {n for n, p in params.items() if p.flags() & QgsProcessingParameterDefinition.FlagAdvanced}
-    assert advanced == {"MATCHER", "TILE_SIZE", "MAX_TILES", "DEVICE"} | quality
+    assert advanced == {"MATCHER", "TILE_SIZE", "MAX_TILES", "MAX_SHIFT", "WORK_RESOLUTION", "DEVICE"} | quality
     optional = {n for n, p in params.items() if p.flags() & QgsProcessingParameterDefinition.FlagOptional}
-    assert optional == {"GCPS", "POINTS", "REPORT", "MOVING_BAND", "REFERENCE_BAND", "MOVING_QA", "REFERENCE_QA"}
-    for name in quality:  # each new option explains itself in the dialog
-        assert len(params[name].help()) > 40, name
+    # every new option may stay empty, and then passes nothing to the engine (its default applies)
+    assert optional == {"GCPS", "POINTS", "REPORT", "TILE_MAP", "MOVING_BAND", "REFERENCE_BAND",
+                        "MOVING_QA", "REFERENCE_QA", "MOVING_MASK", "REFERENCE_MASK", "QA_CLASSES",
+                        "MIN_QUALITY", "MAX_SHIFT", "WORK_RESOLUTION", "MIN_CORRECTION"}
+    for name in ("MAX_SHIFT", "WORK_RESOLUTION", "MIN_QUALITY", "MIN_CORRECTION", "QA_CLASSES"):
+        assert params[name].defaultValue() is None, name
+    for name in quality | {"MATCHER", "MAX_SHIFT", "WORK_RESOLUTION", "TILE_MAP"}:
+        assert len(params[name].help()) > 40, name  # each option explains itself in the dialog
+    assert isinstance(params["MOVING_MASK"], QgsProcessingParameterRasterLayer)
+    assert isinstance(params["QA_CLASSES"], QgsProcessingParameterEnum) and params["QA_CLASSES"].allowMultiple()
+    assert params["FORCE"].defaultValue() is False
+    assert isinstance(params["TILE_MAP"], QgsProcessingParameterVectorDestination)
+    assert not params["TILE_MAP"].createByDefault()
+    assert [o.split(" ")[0] for o in params["MATCHER"].options()] == [
+        "auto", "ufm", "classical", "sift", "orb", "akaze"]
     assert isinstance(params["MOVING_QA"], QgsProcessingParameterRasterLayer)
     assert isinstance(params["STRICT"], QgsProcessingParameterBoolean) and params["STRICT"].defaultValue() is False
     assert params["CLOUD_SCREEN"].defaultValue() is False
@@ -136,6 +152,61 @@ def test_cli_words_accepted_and_bad_words_rejected(plugin, tmp_path):
     assert ok, msg
     ok, msg = alg.checkParameterValues({**base, "TRANSFORM": "spline-ish"}, ctx)
     assert not ok and "spline-ish" in msg and "tps" in msg
+
+
+@pytest.mark.parametrize("given,message", [
+    ({"MAX_SHIFT": 0}, "Maximum shift (MAX_SHIFT) must be positive"),
+    ({"WORK_RESOLUTION": 0.0}, "Work resolution (WORK_RESOLUTION) must be positive"),
+    ({"MIN_CORRECTION": -0.5}, "MIN_CORRECTION"),
+    ({"STRICT": True, "MIN_QUALITY": "aligned-with-warnings"}, "Strict refuses any warning"),
+    ({"STRICT": True, "MIN_QUALITY": 0}, "Strict refuses any warning"),
+    ({"TILE_MAP": "{tmp}/tiles.gpkg"}, "the engine writes GeoJSON; give a file name ending in .geojson"),
+    ({"REPORT": "{tmp}/o.tif"}, "OUTPUT and REPORT are the same file"),
+    ({"TILE_MAP": "{tmp}/r.geojson", "GCPS": "{tmp}/r.geojson"}, "GCPS and TILE_MAP are the same file"),
+    ({"QA_CLASSES": "cloud,fog"}, "QA_CLASSES: 'fog' is not one of cloud, cloud_shadow, cirrus, snow, water"),
+    ({"QA_CLASSES": [7]}, "QA_CLASSES: 7 is not one of"),
+    ({"MIN_QUALITY": "good"}, "MIN_QUALITY: 'good' is not one of aligned-with-warnings, aligned"),
+    ({"MATCHER": "superglue"}, "MATCHER: 'superglue' is not one of auto, ufm, classical, sift, orb, akaze"),
+    ({"FORCE": True, "OUTPUT": None}, "Force writes the aligned raster even when the verdict is refused"),
+])
+def test_check_parameter_values_rejects_what_the_engine_would(plugin, tmp_path, given, message):
+    from qgis.core import QgsProcessingContext
+
+    from qgis_helpers import write_tif
+    import numpy as np
+
+    ref = write_tif(tmp_path / "r.tif", np.zeros((8, 8), np.uint8), (0, 1, 0, 8, 0, -1))
+    alg = QgsApplication.processingRegistry().createAlgorithmById("ufm:coregister")
+    params = {"MOVING": ref, "REFERENCE": ref, "OUTPUT": str(tmp_path / "o.tif")}
+    params.update({k: v.format(tmp=tmp_path) if isinstance(v, str) else v for k, v in given.items()})
+    ok, msg = alg.checkParameterValues(params, QgsProcessingContext())
+    assert not ok and message in msg, msg
+
+
+@pytest.mark.parametrize("given", [
+    {"MAX_SHIFT": 5, "WORK_RESOLUTION": 10.5, "MIN_CORRECTION": 0},
+    {"STRICT": True, "MIN_QUALITY": "aligned"},
+    {"MIN_QUALITY": 1},
+    {"TILE_MAP": "{tmp}/tiles.geojson"},
+    {"TILE_MAP": "TEMPORARY_OUTPUT", "GCPS": "TEMPORARY_OUTPUT", "REPORT": "TEMPORARY_OUTPUT"},
+    {"QA_CLASSES": "cloud, water"},
+    {"QA_CLASSES": [0, 4]},
+    {"QA_CLASSES": ["snow"]},
+    {"FORCE": True, "MATCHER": "orb"},
+    {"MOVING_MASK": "{tmp}/r.tif", "REFERENCE_MASK": None, "MAX_SHIFT": None},
+])
+def test_check_parameter_values_accepts_valid_options(plugin, tmp_path, given):
+    from qgis.core import QgsProcessingContext
+
+    from qgis_helpers import write_tif
+    import numpy as np
+
+    ref = write_tif(tmp_path / "r.tif", np.zeros((8, 8), np.uint8), (0, 1, 0, 8, 0, -1))
+    alg = QgsApplication.processingRegistry().createAlgorithmById("ufm:coregister")
+    params = {"MOVING": ref, "REFERENCE": ref, "OUTPUT": str(tmp_path / "o.tif")}
+    params.update({k: v.format(tmp=tmp_path) if isinstance(v, str) else v for k, v in given.items()})
+    ok, msg = alg.checkParameterValues(params, QgsProcessingContext())
+    assert ok, msg
 
 
 def test_can_execute_reports_missing_engine(plugin, use_engine, monkeypatch, tmp_path):
