@@ -449,13 +449,13 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
 
     masks = trust.prepare_masks(cfg.masks, grid, {"moving": (mov.path, mov_bands.bands, mod_m),
                                                    "reference": (ref.path, ref_bands.bands, mod_r)}, scratch)
-    mask_paths = (masks.path("moving"), masks.path("reference")) if masks else (None, None)
     min_valid_of = trust.task_min_valid(masks, selected, tcfg.min_valid)
     timer.lap("masks")
 
     # 4. match tiles through the executor ---------------------------------------------------------
     tasks = [TileTask(t, (mov.path, mov_bands.bands), (ref.path, ref_bands.bands), grid, (mod_m, mod_r), spec,
-                      min_valid_of[t.id], "bilinear", cfg.input.gdal_cache_mb, mask_paths) for t in selected]
+                      min_valid_of[t.id], "bilinear", cfg.input.gdal_cache_mb, trust.task_masks(masks, t))
+             for t in selected]
     if executor is not None:
         try:  # a bare dask.distributed.Client becomes a DaskExecutor (ufm_coreg.execute.dask)
             from .execute.dask import coerce_executor

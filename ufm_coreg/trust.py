@@ -2,7 +2,8 @@
 
 - :func:`prepare_masks`: work-grid masks of both sides (mask files, QA bands, the built-in cloud
   screen; :mod:`ufm_coreg.geo.masks`) and :func:`task_min_valid`, so that masked pixels do not count
-  against ``--min-valid`` (that threshold is about the rasters' own data).
+  against ``--min-valid`` (that threshold is about the rasters' own data); :func:`task_masks`, the
+  mask windows every tile task carries (remote workers cannot read this process's temporary files).
 - :func:`drop_masked`: no GCP on a masked pixel, whatever the matcher did with the masks.
 - :func:`similarity_samples`: image similarity before/after the fitted warp on a few tiles.
 - :func:`judge`: the verdict (:func:`ufm_coreg.geo.quality.assess`) with next steps, and
@@ -23,8 +24,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["prepare_masks", "task_min_valid", "drop_masked", "similarity_samples", "judge", "refused",
-           "refusal_message", "gcp_fields", "tile_map_path", "stage_tile_map", "write_evidence"]
+__all__ = ["prepare_masks", "task_min_valid", "task_masks", "drop_masked", "similarity_samples", "judge",
+           "refused", "refusal_message", "gcp_fields", "tile_map_path", "stage_tile_map", "write_evidence"]
 
 
 def prepare_masks(mask_cfg, grid, sides: dict, scratch):
@@ -54,6 +55,18 @@ def task_min_valid(masks, tiles, min_valid: float) -> dict:
                 free &= read_mask_window(p, t.window)
         out[t.id] = float(min_valid * free.mean())
     return out
+
+
+def task_masks(masks, tile) -> tuple:
+    """``(moving, reference)`` masks a tile task carries: the tile's window of each side's work-grid
+    mask as a :class:`~ufm_coreg.geo.masks.MaskWindow` (None where a side has no mask), so a worker
+    on another machine never needs the temporary mask rasters of this process."""
+    if masks is None or not masks.any():
+        return (None, None)
+    from .geo.masks import MaskWindow
+
+    return tuple(MaskWindow.from_file(masks.path(role), tile.window) if masks.path(role) else None
+                 for role in ("moving", "reference"))
 
 
 def drop_masked(gcps, masks):

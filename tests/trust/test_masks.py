@@ -193,3 +193,84 @@ def test_cloud_screen_finds_a_bright_blob_and_dark_water_only_in_nir():
     assert wa[core_w].mean() > 0.98 and wa[water].mean() > 0.7 and wa[~water].mean() < 0.02
     _, wa_opt = cloud_screen(img, valid, stats, "optical", cloud_k=2.0)
     assert not wa_opt.any()
+
+
+def test_a_mask_window_travels_with_the_task(tmp_path, raster):
+    """The tile's window of a work-grid mask, compressed into the task: read without the file."""
+    import pickle
+
+    from rasterio.windows import Window
+
+    from ufm_coreg.geo.masks import MaskWindow, mask_valid
+
+    valid = np.ones((300, 400), np.uint8)
+    valid[40:90, 100:330] = 0
+    path = raster("m.tif", valid)
+    win = Window(64, 32, 256, 128)
+    mw = pickle.loads(pickle.dumps(MaskWindow.from_file(path, win)))
+    assert len(mw.bits) < 600  # 32 768 pixels in a few hundred bytes
+    inner = Window(80, 40, 100, 60)
+    np.testing.assert_array_equal(mw.read(win), valid[32:160, 64:320] > 0)
+    np.testing.assert_array_equal(mw.read(inner), read_mask_window(path, inner))
+    np.testing.assert_array_equal(mask_valid(mw, inner), mask_valid(path, inner))
+    wider = Window(0, 0, 400, 300)
+    np.testing.assert_array_equal(mw.read(wider), valid > 0)  # outside its window: the source, where readable
+    import os
+
+    os.remove(path)
+    np.testing.assert_array_equal(mw.read(inner), valid[40:100, 80:180] > 0)  # the file is not needed
+    with pytest.raises(ValueError, match="cannot be read here"):
+        mw.read(wider)
+
+
+class _RemoteLikeExecutor:
+    """Runs every tile task on a pickled copy, where the work-grid mask rasters of the calling
+    process cannot be read (as on a Dask worker on another machine)."""
+
+    name = "remote-like"
+
+    def __init__(self, monkeypatch):
+        self.monkeypatch, self.sizes = monkeypatch, []
+
+    def map(self, fn, tasks):
+        import pickle
+
+        from ufm_coreg.geo import masks as M
+
+        def no_access(path, window):
+            raise OSError(f"{path}: not on this machine")
+
+        for task in tasks:
+            blob = pickle.dumps(task)
+            self.sizes.append(len(blob))
+            with self.monkeypatch.context() as mp:
+                mp.setattr(M, "read_mask_window", no_access)
+                result = fn(pickle.loads(blob))
+            yield result
+
+    def close(self):
+        pass
+
+
+def test_masks_reach_workers_that_cannot_read_the_mask_rasters(tmp_path, monkeypatch):
+    """Same GCPs and transform as in-process when every worker lacks the temporary mask files."""
+    from _trust_data import write_array
+
+    from ufm_coreg.api import coregister
+
+    size = 384
+    img = texture_image(size, seed=6, noise=0.003)
+    ref = write_array(tmp_path / "ref.tif", img)
+    mov = write_array(tmp_path / "mov.tif", texture_image(size, seed=6, shift=(1.3, -0.6), noise=0.003))
+    qa = np.full((size, size), 20480, np.uint16)
+    qa[: size // 3] = 53248  # cloud (pre-collection BQA)
+    q = write_array(tmp_path / "x_BQA.tif", qa)
+    kw = dict(matcher="classical", transform="shift", moving_qa=q, reference_qa=q, tile_size=128, tile_overlap=0)
+    local = coregister(mov, ref, **kw)
+    ex = _RemoteLikeExecutor(monkeypatch)
+    remote = coregister(mov, ref, executor=ex, **kw)
+    assert len(ex.sizes) > 1 and max(ex.sizes) < 20000
+    assert not [t for t in remote.report["tiles"]["items"] if str(t["status"]).startswith("failed")]
+    assert len(remote.gcps) == len(local.gcps) > 0
+    np.testing.assert_allclose(remote.transform.shift, local.transform.shift, atol=1e-9)
+    assert remote.gcps.ref_xy[:, 1].min() > size / 3  # the cloud band still gave no GCP

@@ -76,12 +76,69 @@ def test_significance_tells_noise_from_a_real_shift():
     zero = lattice_gcps(shift=(0.0, 0.0), noise=0.3, seed=2)
     T0 = fit_transform("shift", zero.ref_xy, zero.mov_xy, zero.weights())
     s0 = significance(T0, zero, VALID, FACTOR)
-    assert s0["p_value"] > 0.001 and s0["z_max"] < 3.0 and s0["correction_rms_px"] < 0.1
+    assert s0["p_value"] > 0.001 and s0["z_rms"] < 3.0 and s0["z_mean"] < 3.0 and s0["correction_rms_px"] < 0.1
     real = lattice_gcps(shift=(0.5, 0.0), noise=0.05, seed=2)
     T1 = fit_transform("shift", real.ref_xy, real.mov_xy, real.weights())
     s1 = significance(T1, real, VALID, FACTOR)
-    assert s1["p_value"] < 1e-10 and s1["z_max"] > 20 and s1["correction_rms_px"] == pytest.approx(0.5, abs=0.02)
-    assert 0 < s1["se_rms_px"] < 0.02
+    assert s1["p_value"] < 1e-10 and s1["z_rms"] > 20 and s1["correction_rms_px"] == pytest.approx(0.5, abs=0.02)
+    # a shift's standard error: 0.05 px per axis over 144 GCPs -> about 0.05·√2/12 = 0.006 px
+    assert 0.003 < s1["se_rms_px"] < 0.02 and s1["se_sandwich_rms_px"] == pytest.approx(0.0059, rel=0.3)
+
+
+def test_null_corrections_stay_within_three_standard_errors():
+    """Pure noise (independent, 0.3 px): the fitted correction of every kind is estimation noise,
+    z_rms ≈ 1 (the z_max of the old rule was often ≥ 3 for the polynomials)."""
+    rng = np.random.default_rng(11)
+    for kind in ("shift", "affine", "poly2", "poly3"):
+        zs = []
+        for _ in range(8):
+            ref = rng.uniform(10, 500, (150, 2))
+            mov = ref + rng.normal(0, 0.3, ref.shape)
+            g = GCPSet(ref, mov, np.full(150, 0.8), np.full(150, 0.09), np.zeros(150, int))
+            s = significance(fit_transform(kind, g.ref_xy, g.mov_xy, g.weights()), g, VALID, FACTOR)
+            zs.append(max(s["z_rms"], s["z_mean"]))
+        assert max(zs) < 3.0 and 0.3 < np.median(zs) < 2.0, (kind, zs)
+
+
+def haze_strips(seed=0, shift=(0.0, 0.0)):
+    """The Landsat-8 B2 -> B3 geometry: a dense strip of clear ground (aligned to 0.07 px) and a strip
+    of thin haze whose parallax moves the content by up to 1.2 px along one direction, coherently over
+    ~200 px (low confidence), the middle of the overlap masked (clouds)."""
+    rng = np.random.default_rng(seed)
+    xs = np.arange(16, 512, 32.0)
+    top = np.stack(np.meshgrid(xs, [24.0, 56.0]), -1).reshape(-1, 2)
+    bot = np.stack(np.meshgrid(xs, [360.0, 392.0, 424.0, 456.0, 488.0]), -1).reshape(-1, 2)
+    ref = np.concatenate([top, bot])
+    amp = 1.2 * np.sin(2 * np.pi * top[:, 0] / 380.0 + 0.7)
+    d_top = amp[:, None] * np.array([-0.38, 0.92]) + rng.normal(0, 0.08, top.shape)
+    d_bot = rng.normal(0, 0.015, bot.shape) + [0.03, 0.06]
+    mov = ref + np.concatenate([d_top, d_bot]) + np.asarray(shift, float)
+    conf = np.concatenate([np.full(len(top), 0.4), np.full(len(bot), 0.9)])
+    s2 = np.concatenate([np.full(len(top), 0.015), np.full(len(bot), 0.003)])
+    return GCPSet(ref, mov, conf, s2, (ref[:, 1] > 256).astype(int))
+
+
+def test_a_poly3_that_follows_regional_apparent_motion_is_not_applied():
+    """The fixed floor off (min_correction_px = 0): only the measured uncertainty decides. The poly3
+    follows the haze strip (0.35 px RMS, F test p < 1e-20, 3 pointwise standard errors somewhere:
+    the old rule applied it); against its block-bootstrap standard error it is noise -> already
+    aligned. A real (2, -1) px shift on top is measured (its mean) and applied."""
+    cfg = QualityConfig(min_correction_px=0.0)
+    g = haze_strips()
+    T = fit_transform("poly3", g.ref_xy, g.mov_xy, g.weights())
+    v = assess(g, T, cfg, valid=VALID, factor=FACTOR)
+    s, h = v.evidence["significance"], v.evidence["do_no_harm"]
+    assert s["correction_rms_px"] > 0.3 and s["p_value"] < 1e-20 and s["z_max"] >= 3.0  # the old rule: apply
+    assert s["z_rms"] < 1.5 and s["z_mean"] < 1.5
+    assert v.status == "aligned" and v.already_aligned and v.applied == "identity"
+    assert h["decided_by"] == "uncertainty" and h["measured"] is False and h["min_correction_px"] == 0.0
+    assert "standard errors of zero" in v.reasons[0]
+    moved = haze_strips(shift=(2.0, -1.0))
+    Tm = fit_transform("poly3", moved.ref_xy, moved.mov_xy, moved.weights())
+    vm = assess(moved, Tm, cfg, valid=VALID, factor=FACTOR)
+    hm = vm.evidence["do_no_harm"]
+    assert not vm.already_aligned and vm.applied == "fitted" and hm["measured"] and hm["z_mean"] > 5
+    assert hm["decided_by"] is None
 
 
 def test_verdict_aligned_already_aligned_and_refusals():
@@ -104,6 +161,7 @@ def test_verdict_aligned_already_aligned_and_refusals():
     vt = assess(t, Tt, cfg, valid=VALID, factor=FACTOR, modalities=("optical", "nir"))
     assert vt.evidence["significance"]["p_value"] < 1e-6 and vt.already_aligned
     assert "systematic floor" in vt.reasons[0]
+    assert vt.evidence["do_no_harm"]["measured"] and vt.evidence["do_no_harm"]["decided_by"] == "min_correction"
     vt0 = assess(t, Tt, QualityConfig(min_correction_px=0.0), valid=VALID, factor=FACTOR)
     assert not vt0.already_aligned and vt0.applied == "fitted"
     # unrelated images: GCPs that agree on nothing
@@ -209,5 +267,7 @@ def test_config_checks_and_floors():
         QualityConfig(min_independent_gcps=2.5)
     with pytest.raises(ConfigError, match="significance_alpha"):
         QualityConfig(significance_alpha=1.5)
+    with pytest.raises(ConfigError, match="significance_z"):
+        QualityConfig(significance_z=-1.0)
     assert systematic_floor(("optical", "nir")) == 0.35 and systematic_floor(("optical", "optical")) == 0.35
     assert systematic_floor(("sar", "optical")) == 0.5

@@ -280,8 +280,9 @@ def trust_options(f):
         click.option("--force", is_flag=True, default=None,
                      help="Write the output even when the verdict is refused (the exit code is still 1)."),
         click.option("--min-correction", type=float, default=None, metavar="PX",
-                     help="Corrections whose RMS is below this (work px) are not applied: 'already aligned' "
-                     "(default 0.35 optical bands, 0.5 cross-modal)."),
+                     help="Smallest correction applied (RMS, work px); a correction must also exceed 3 of its "
+                     "measured standard errors. Below: 'already aligned' (default 0.35 optical bands, 0.5 "
+                     "cross-modal; 0: the uncertainty alone decides)."),
         click.option("--tile-map", type=click.Path(path_type=str), default=None,
                      help="GeoJSON of where matching worked (default: next to the report when the verdict is "
                      "not a plain 'aligned')."),

@@ -1,9 +1,10 @@
 """The executor protocol: how tile tasks are run (in this process, a local pool, later Dask).
 
 An executor maps a picklable, module-level function over a list of small picklable tasks and yields
-the results **in task order**. Tasks carry raster *paths* and window specs, never pixels: workers
-read their own windows and return only matches, so what crosses a process (or network) boundary
-stays small. The engine hands tasks over in batches and checks progress/cancellation between them.
+the results **in task order**. Tasks carry raster *paths* and window specs, never image pixels (only
+their mask windows, as compressed bits): workers read their own windows and return only matches, so
+what crosses a process (or network) boundary stays small. The engine hands tasks over in batches
+and checks progress/cancellation between them.
 
 A Dask executor plugs in by implementing the same two methods (``client.map`` + ``client.gather``).
 """

@@ -8,10 +8,10 @@ Three ways to get one::
 
 ``ufm_coreg.coregister(..., executor=client)`` accepts a bare ``Client`` too (see
 :func:`coerce_executor`). Tile tasks (:class:`~ufm_coreg.execute.tasks.TileTask`) carry raster
-*paths* and windows: every worker opens the rasters itself (so it needs read access to the same
-paths, e.g. a shared file system or URLs GDAL reads such as ``/vsis3/...``), builds its matcher once
-per process (the per-process cache of :mod:`ufm_coreg.execute.tasks`, keyed by the matcher spec)
-and returns only matches. The fit and the write happen once, in the calling process.
+*paths* and windows (work-grid masks travel inside the task, as compressed bits): every worker opens
+the rasters itself (so it needs read access to the same paths, e.g. a shared file system or URLs
+GDAL reads such as ``/vsis3/...``), builds its matcher once per process (the per-process cache of
+:mod:`ufm_coreg.execute.tasks`, keyed by the matcher spec) and returns only matches. The fit and the write happen once, in the calling process.
 
 Worker processes run one task at a time: a process-wide lock guards the per-process matcher and
 raster caches, so a worker started with several threads is still correct (just not faster; start

@@ -44,8 +44,9 @@ class MatcherSpec:
 class TileTask:
     """Match one tile. ``moving``/``reference``: (path, bands tuple); ``grid``: the work
     :class:`~ufm_coreg.geo.grid.GridSpec`; ``tile``: a :class:`~ufm_coreg.geo.tiling.Tile`;
-    ``masks``: (moving, reference) paths of work-grid mask rasters (:mod:`ufm_coreg.geo.masks`,
-    0 = masked) or None: masked pixels are invalid for the matcher."""
+    ``masks``: (moving, reference) work-grid masks, each a :class:`~ufm_coreg.geo.masks.MaskWindow`
+    (the tile's window, carried with the task), the path of a work-grid mask raster (0 = masked), or
+    None: masked pixels are invalid for the matcher."""
 
     tile: Any
     moving: tuple
@@ -184,9 +185,9 @@ def read_tile_pair(task: TileTask):
         src, vrt = _reader(path, task.grid, task.resampling)
         img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win, src, task.grid)
         if mask:
-            from ..geo.masks import read_mask_window
+            from ..geo.masks import mask_valid
 
-            valid &= read_mask_window(mask, win)
+            valid &= mask_valid(mask, win)
         out += [img, valid]
     return tuple(out)
 

@@ -24,8 +24,10 @@ Every invalid area is grown by ``mask_buffer_px`` work pixels (cloud edges carry
 gradients, and their parallax is what biases a fit).
 
 :func:`build_work_masks` writes one uint8 GeoTIFF per masked side **on the work grid** (1 = valid,
-0 = masked), block by block; tile workers read their window of it (:func:`read_mask_window`) and the
-engine drops any GCP that falls on a masked pixel (:func:`valid_at`).
+0 = masked), block by block, into a temporary folder of the calling process; every tile task carries
+its own window of it as a :class:`MaskWindow` (zlib-compressed bits, ~1 bit per pixel before
+compression), so workers on other machines (Dask) need no access to that folder; the engine drops
+any GCP that falls on a masked pixel (:func:`valid_at`).
 """
 from __future__ import annotations
 
@@ -33,6 +35,7 @@ import logging
 import math
 import os
 import re
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Mapping
@@ -53,8 +56,10 @@ __all__ = [
     "cloud_screen",
     "screen_stats",
     "WorkMasks",
+    "MaskWindow",
     "build_work_masks",
     "read_mask_window",
+    "mask_valid",
     "valid_at",
 ]
 
@@ -526,6 +531,53 @@ def read_mask_window(path, window) -> np.ndarray:
     with rasterio.open(path) as src:
         data = src.read(1, window=window, boundless=True, fill_value=1)
     return data > 0
+
+
+@dataclass(frozen=True)
+class MaskWindow:
+    """One tile's window (``col``, ``row``, ``width``, ``height`` on the work grid) of a work-grid mask,
+    carried inside the tile task: ``bits`` = zlib of ``np.packbits(valid)`` (row-major). ``source``:
+    the mask raster in the temporary folder of the process that built it, read only for a window
+    this one does not cover (the similarity check reads tiles with a margin, in that process)."""
+
+    col: int
+    row: int
+    width: int
+    height: int
+    bits: bytes
+    source: str | None = None
+
+    @classmethod
+    def from_file(cls, path, window) -> "MaskWindow":
+        valid = read_mask_window(path, window)
+        h, w = valid.shape
+        return cls(int(window.col_off), int(window.row_off), int(w), int(h),
+                   zlib.compress(np.packbits(valid, axis=None).tobytes(), 6), str(path))
+
+    def valid(self) -> np.ndarray:
+        """(height, width) bool: True = valid."""
+        n = self.width * self.height
+        bits = np.unpackbits(np.frombuffer(zlib.decompress(self.bits), np.uint8), count=n)
+        return bits.astype(bool).reshape(self.height, self.width)
+
+    def read(self, window) -> np.ndarray:
+        """(H, W) bool valid of ``window`` (a rasterio Window of the work grid)."""
+        c0, r0 = int(window.col_off), int(window.row_off)
+        w, h = int(window.width), int(window.height)
+        if c0 >= self.col and r0 >= self.row and c0 + w <= self.col + self.width and r0 + h <= self.row + self.height:
+            return self.valid()[r0 - self.row: r0 - self.row + h, c0 - self.col: c0 - self.col + w]
+        if self.source and os.path.exists(self.source):
+            return read_mask_window(self.source, window)
+        raise ValueError(f"the mask carried by this task covers ({self.col}, {self.row}, {self.width}×{self.height}), "
+                         f"not the window ({c0}, {r0}, {w}×{h}), and its source {self.source} cannot be read here")
+
+
+def mask_valid(mask, window) -> np.ndarray:
+    """(H, W) bool valid of ``window`` from ``mask``: a :class:`MaskWindow` or the path of a
+    work-grid mask raster."""
+    if isinstance(mask, MaskWindow):
+        return mask.read(window)
+    return read_mask_window(mask, window)
 
 
 def valid_at(path, xy: np.ndarray, block: int = 512) -> np.ndarray:

@@ -13,12 +13,18 @@ threshold is a :class:`QualityConfig` field, documented with its measurements in
 - **inliers**: the share of the matcher's raw matches that survive every filter.
 - **spatial coverage**: convex hull of the GCPs as a share of the valid overlap, GCPs per quadrant.
 - **agreement between tiles**: each tile's median residual against the global fit.
-- **significance** (:func:`significance`): an F test of the fitted model against the identity
-  (weighted residual sums of squares, ``2N - p`` degrees of freedom) and a spatial block bootstrap of
-  the correction field ``T(p) - p`` on a lattice over the overlap (its standard error). A correction
-  that is not significant (p ≥ ``significance_alpha``, or nowhere ≥ 3 standard errors) or whose RMS
-  over the overlap is below the systematic floor ``min_correction_px`` means **already aligned**: the
-  identity is applied (do no harm).
+- **significance** (:func:`ufm_coreg.geo.significance.significance`): the correction field
+  ``T(q) - q`` at check points ``q`` (a lattice over the valid overlap, where GCPs support it)
+  against its measured standard error: a spatial block bootstrap (cells of GCPs resampled, the
+  model refitted: errors that are correlated over a cloud or a field count as one) and, for the
+  polynomial kinds, the heteroscedasticity-robust (sandwich) covariance of the least-squares fit
+  from the GCP residuals; the larger of the two per check point. The correction is applied only
+  when it is *measured* (its RMS over the check points, or its mean, reaches ``significance_z``
+  standard errors), an F test against the identity gives p < ``significance_alpha``, and its RMS
+  reaches ``min_correction_px``; otherwise the run is **already aligned** and the identity is
+  applied (do no harm: no correction smaller than its measured uncertainty). ``min_correction_px``
+  is the documented, settable minimum: the systematic band-to-band error that the GCPs of one pair
+  cannot measure (:func:`systematic_floor`).
 - **plausibility** (:func:`plausibility`): a model that mirrors the image, or rotates / scales it
   beyond ``max_rotation_deg`` / ``max_scale_change``, is a refusal (wrong matches between georeferenced
   rasters, e.g. a rotated or flipped image).
@@ -47,6 +53,8 @@ import numpy as np
 
 from ..errors import ConfigError, TooFewGCPsError
 from .gcps import SIGMA2_FLOOR, GCPSet
+from .significance import _block_size, _cells, _fit, _lattice, _n_params  # shared fitting helpers
+from .significance import do_no_harm_evidence, significance  # noqa: F401 (re-exported)
 from .similarity import image_similarity, similarity_change, similarity_kind  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
@@ -65,6 +73,7 @@ __all__ = [
     "similarity_change",
     "gcp_sigma",
     "systematic_floor",
+    "do_no_harm_evidence",
     "assess",
     "refused_verdict",
     "similarity_kind",
@@ -77,9 +86,6 @@ STATUSES = ("aligned", "aligned-with-warnings", "refused")
 _SIM_KINDS = ("auto", "ncc", "gradient", "orientation", "none")
 #: optical-family modalities: band-to-band pairs among them share geometry and most edges
 _OPTICAL_FAMILY = ("optical", "nir", "swir", "infrared")
-_NPARAMS = {"identity": 0, "shift": 2, "affine": 6, "poly2": 12, "poly3": 20}
-
-
 def _num(name, v, lo=0.0, allow_none=False, integer=False):
     if v is None and allow_none:
         return
@@ -106,17 +112,19 @@ class QualityConfig:
     min_hull_fraction / warn_hull_fraction: refuse (non-shift models) / warn below this convex-hull
         share of the valid overlap.
     max_tile_disagreement_px: warn when a tile's median residual exceeds this.
-    significance_alpha: the F test's level; the correction must also reach 3 bootstrap standard errors.
-    min_correction_px: corrections whose RMS over the overlap is below this are not applied; None =
-        by modality pair (:func:`systematic_floor`: 0.35 between optical-family bands, 0.5 when
-        SAR, thermal or other modalities are involved).
+    significance_alpha: the F test's level (the fitted model against the identity).
+    significance_z: the correction's RMS over the check points (or its mean) must reach this many of
+        its standard errors (block bootstrap or sandwich, the larger) to be applied.
+    min_correction_px: the settable minimum: corrections whose RMS over the check points is below
+        this are not applied however significant; None = by modality pair (:func:`systematic_floor`:
+        0.35 between optical-family bands, 0.5 when SAR, thermal or other modalities are involved).
     similarity: ``auto`` | ``ncc`` | ``gradient`` | ``orientation`` | ``none``; similarity_tiles: tiles
         sampled; similarity_tol: largest tolerated drop; similarity_min_shift_px: smallest mean
         correction the similarity test judges; min_similarity: warn below this after the warp.
     max_rotation_deg / max_scale_change: refuse a model that rotates the image by more than this
         or scales it by more than this fraction anywhere, or mirrors it (implausible between
         georeferenced rasters: such fits come from wrong matches).
-    bootstrap: bootstrap replicates for the standard error of the correction (0 = off).
+    bootstrap: bootstrap replicates for the standard error of the correction (0 = off; TPS: at most 6).
     """
 
     min_quality: str = "aligned-with-warnings"
@@ -133,6 +141,7 @@ class QualityConfig:
     warn_hull_fraction: float = 0.1
     max_tile_disagreement_px: float = 1.0
     significance_alpha: float = 0.001
+    significance_z: float = 3.0
     min_correction_px: float | None = None
     similarity: str = "auto"
     similarity_tiles: int = 4
@@ -141,7 +150,7 @@ class QualityConfig:
     min_similarity: float = 0.02
     max_rotation_deg: float = 10.0
     max_scale_change: float = 0.2
-    bootstrap: int = 40
+    bootstrap: int = 100
 
     def __post_init__(self):
         if self.min_quality not in ("aligned", "aligned-with-warnings"):
@@ -151,7 +160,7 @@ class QualityConfig:
         for name in ("duplicate_radius_px", "max_cv_rmse_px", "warn_cv_rmse_px", "min_inlier_ratio",
                      "warn_inlier_ratio", "min_hull_fraction", "warn_hull_fraction", "max_tile_disagreement_px",
                      "similarity_tol", "similarity_min_shift_px", "min_similarity", "max_rotation_deg",
-                     "max_scale_change"):
+                     "max_scale_change", "significance_z"):
             _num(name, getattr(self, name))
         _num("min_correction_px", self.min_correction_px, allow_none=True)
         for name in ("min_independent_gcps", "warn_independent_gcps", "similarity_tiles", "bootstrap"):
@@ -221,27 +230,6 @@ def independent_gcps(gcps: GCPSet, radius_px: float = 1.0) -> tuple[GCPSet, dict
     sizes = np.bincount(label)
     info.update(n_out=int(keep.sum()), out=int(keep.sum()), n_clusters_merged=int((sizes > 1).sum()))
     return gcps.subset(keep), info
-
-
-def _fit(kind, ref, mov, w, tps_opts=None):
-    from .transforms import ShiftTransform, fit_transform
-
-    if kind == "identity":
-        return ShiftTransform(np.zeros(2))
-    if kind == "tps":
-        return fit_transform("tps", ref, mov, w, **(tps_opts or {}))
-    return fit_transform(kind, ref, mov, w)
-
-
-def _cells(ref_xy: np.ndarray, cell_px: float) -> np.ndarray:
-    c = np.floor(ref_xy / cell_px).astype(np.int64)
-    _, label = np.unique(c[:, 0] * (1 << 32) + c[:, 1], return_inverse=True)
-    return label.reshape(-1)
-
-
-def _block_size(ref_xy: np.ndarray, n_blocks: int = 16, lo: float = 16.0, hi: float = 128.0) -> float:
-    ext = np.ptp(ref_xy, axis=0).max() if len(ref_xy) else 1.0
-    return float(np.clip(ext / math.sqrt(n_blocks), lo, hi))
 
 
 def cross_validate(kind: str, gcps: GCPSet, folds: int = 5, seed: int = 0, block_px: float | None = None,
@@ -340,115 +328,6 @@ def tile_agreement(T, gcps: GCPSet, min_points: int = 3) -> dict:
     worst = max(mags, key=mags.get)
     return {"n_tiles": len(per), "max_px": mags[worst], "rms_px": float(np.sqrt(np.mean(np.square(list(mags.values()))))),
             "per_tile": {str(t): [float(v[0]), float(v[1])] for t, v in per.items()}, "worst_tile": worst}
-
-
-def _n_params(T) -> float:
-    if T.kind == "tps":
-        dof = getattr(T, "effective_dof", float("nan"))
-        return 2.0 * dof if math.isfinite(dof) and dof > 0 else float(T.n_params)
-    return float(_NPARAMS.get(T.kind, getattr(T, "n_params", 2)))
-
-
-def _lattice(valid: np.ndarray, factor: float, n: int = 21) -> np.ndarray:
-    """Points of an n×n lattice over the valid overlap (work px)."""
-    h, w = valid.shape
-    xs = (np.linspace(0, w - 1, n) + 0.5) * factor - 0.5
-    ys = (np.linspace(0, h - 1, n) + 0.5) * factor - 0.5
-    gx, gy = np.meshgrid(xs, ys)
-    ci = np.clip(np.floor((gx + 0.5) / factor).astype(int), 0, w - 1)
-    ri = np.clip(np.floor((gy + 0.5) / factor).astype(int), 0, h - 1)
-    keep = valid[ri, ci]
-    pts = np.stack([gx[keep], gy[keep]], 1)
-    return pts if len(pts) else np.stack([gx.ravel(), gy.ravel()], 1)
-
-
-def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: int = 40, seed: int = 0,
-                 block_px: float | None = None) -> dict:
-    """Is the fitted correction different from doing nothing?
-
-    F test: ``F = ((RSS0 - RSS1) / p) / (RSS1 / (2N - p))`` with RSS0 = Σ w |mov - ref|² (identity),
-    RSS1 = Σ w |T(ref) - mov|², weights normalised to mean 1, p = the model's parameters (TPS: twice
-    its effective degrees of freedom). Bootstrap: spatial cells (``block_px``) resampled with
-    replacement, the model refitted, the correction field ``T(q) - q`` on a lattice over the valid
-    overlap recorded; its standard error per lattice point.
-
-    The correction is measured where the GCPs support it: lattice points within ``support_px`` of a
-    GCP (twice the median GCP spacing, at least 32 px). ``correction_rms_px`` is its RMS there;
-    ``unsupported_fraction`` the share of the overlap farther from every GCP and
-    ``extrapolated_max_px`` the largest correction there (a polynomial between two strips of clear
-    ground can invent a large one).
-
-    Returns ``{"f_stat", "p_value", "dof", "correction_rms_px", "correction_max_px", "correction_mean_px",
-    "correction_rms_all_px", "unsupported_fraction", "extrapolated_max_px", "support_px", "se_rms_px",
-    "z_max", "bootstrap", "sigma_point_px"}``.
-    """
-    from scipy import stats
-
-    n = len(gcps)
-    q = _lattice(valid, factor)
-    corr = T(q) - q
-    mag = np.hypot(corr[:, 0], corr[:, 1])
-    supported = np.ones(len(q), bool)
-    support_px = None
-    if n >= 2:
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(gcps.ref_xy)
-        spacing = float(np.median(tree.query(gcps.ref_xy, k=2)[0][:, 1]))
-        support_px = max(32.0, 2.0 * spacing)
-        supported = tree.query(q, k=1)[0] <= support_px
-        if not supported.any():
-            supported[:] = True
-    ms = mag[supported]
-    out = {"correction_rms_px": float(np.sqrt((ms ** 2).mean())), "correction_max_px": float(ms.max()),
-           "correction_mean_px": corr[supported].mean(0).tolist(),
-           "correction_rms_all_px": float(np.sqrt((mag ** 2).mean())),
-           "unsupported_fraction": round(float(1.0 - supported.mean()), 4),
-           "extrapolated_max_px": float(mag[~supported].max()) if (~supported).any() else 0.0,
-           "support_px": support_px, "f_stat": None, "p_value": None, "dof": None,
-           "se_rms_px": None, "z_max": None, "bootstrap": 0, "sigma_point_px": None}
-    if n == 0:
-        return out
-    w = gcps.weights()
-    w = w / w.mean()
-    d = gcps.mov_xy - gcps.ref_xy
-    r = T(gcps.ref_xy) - gcps.mov_xy
-    rss0 = float((w * (d ** 2).sum(1)).sum())
-    rss1 = float((w * (r ** 2).sum(1)).sum())
-    p = _n_params(T)
-    dof2 = 2.0 * n - p
-    out["sigma_point_px"] = float(1.4826 * np.median(np.abs(r))) if n else None
-    if dof2 >= 1 and p > 0:
-        s2 = max(rss1 / dof2, 1e-12)
-        f = max(rss0 - rss1, 0.0) / p / s2
-        out.update(f_stat=float(f), p_value=float(stats.f.sf(f, p, dof2)), dof=[float(p), float(dof2)])
-    if bootstrap and n >= 3:
-        block_px = block_px or _block_size(gcps.ref_xy)
-        cells = _cells(gcps.ref_xy, block_px)
-        n_cells = int(cells.max()) + 1
-        members = [np.flatnonzero(cells == c) for c in range(n_cells)]
-        rng = np.random.default_rng(seed)
-        tps_opts = None
-        reps = int(bootstrap)
-        if T.kind == "tps":
-            tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 100}
-            reps = min(reps, 6)
-        fields = []
-        for _ in range(reps):
-            pick = rng.integers(0, n_cells, n_cells) if n_cells > 1 else None
-            idx = np.concatenate([members[c] for c in pick]) if pick is not None else rng.integers(0, n, n)
-            try:
-                t = _fit(T.kind, gcps.ref_xy[idx], gcps.mov_xy[idx], gcps.weights()[idx], tps_opts)
-            except (TooFewGCPsError, np.linalg.LinAlgError, ValueError):
-                continue
-            fields.append(t(q) - q)
-        if len(fields) >= 5 or (T.kind == "tps" and len(fields) >= 4):
-            f = np.stack(fields)  # (B, M, 2)
-            se = np.sqrt(f.var(axis=0, ddof=1).sum(axis=1))[supported]  # radial SE per lattice point
-            out["se_rms_px"] = float(np.sqrt((se ** 2).mean()))
-            out["z_max"] = float((ms / np.maximum(se, 1e-9)).max())
-            out["bootstrap"] = len(fields)
-    return out
 
 
 def plausibility(T, valid: np.ndarray, factor: float) -> dict:
@@ -633,16 +512,23 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
                     f"(no GCP within {sig['support_px']:.0f} px), where it reaches {sig['extrapolated_max_px']:.2f} px "
                     f"against {sig['correction_max_px']:.2f} px near the GCPs")
     already = False
+    harm = do_no_harm_evidence(sig, cfg, floor)
+    ev["do_no_harm"] = harm
     if cfg.do_no_harm and n >= cfg.min_independent_gcps and not refuse:
         why = []
-        if sig.get("p_value") is not None and sig["p_value"] >= cfg.significance_alpha:
+        rms = sig.get("correction_rms_px")
+        if harm["f_test_passed"] is False:
             why.append(f"the fitted correction is not significant (F test p = {sig['p_value']:.3g} ≥ "
                        f"{cfg.significance_alpha:g})")
-        if sig.get("z_max") is not None and sig["z_max"] < 3.0:
-            why.append(f"the fitted correction stays within {sig['z_max']:.1f} standard errors of zero")
-        if sig.get("correction_rms_px") is not None and sig["correction_rms_px"] < floor:
-            why.append(f"the fitted correction, {sig['correction_rms_px']:.3f} px RMS where GCPs support it, is below "
-                       f"the {floor:g} px systematic floor of this modality pair (min_correction_px)")
+        if harm["measured"] is False:
+            why.append(f"the fitted correction, {rms:.3f} px RMS at {sig['n_check']} check points (mean "
+                       f"{np.hypot(*sig['correction_mean_px']):.3f} px), is within {cfg.significance_z:g} standard "
+                       f"errors of zero (SE {sig['se_rms_px']:.3f} px RMS, z = {sig['z_rms']:.2f}; mean: SE "
+                       f"{sig['se_mean_px']:.3f} px, z = {sig['z_mean']:.2f}): the GCPs do not measure it")
+        if harm["below_minimum"]:
+            why.append(f"the fitted correction, {rms:.3f} px RMS where GCPs support it, is below "
+                       f"the {floor:g} px minimum correction of this modality pair (the systematic floor, "
+                       "min_correction_px)")
         if why:
             already = True
             notes.append("already aligned: " + "; ".join(why) + "; the identity is applied")

@@ -10,7 +10,7 @@ model, CV table, reason), ``accuracy`` (residual RMSE in px and map units, CE90,
 ``verdict`` (:class:`ufm_coreg.geo.quality.Verdict`, docs/trust.md) = ``{"status": "aligned" |
 "aligned-with-warnings" | "refused", "reasons": [...], "warnings": [...], "already_aligned": bool,
 "applied": "fitted" | "identity" | "none", "suggestions": [...], "evidence": {"gcps", "cross_validation",
-"coverage", "plausibility", "tiles", "significance", "similarity", "thresholds"}}``; the top-level
+"coverage", "plausibility", "tiles", "significance", "do_no_harm", "similarity", "thresholds"}}``; the top-level
 ``status`` repeats ``verdict["status"]``.
 
 ``solution`` holds everything :func:`ufm_coreg.api.apply_solution` needs to warp another band or
