@@ -183,3 +183,16 @@ def test_unknown_set():
 
     with pytest.raises(ConfigError, match="unknown evaluation set"):
         make_pair_set("hpatches")
+
+
+def test_categories_filter_same_grid_and_cli(shared_data, tmp_path):
+    cat = "SAR-Optical (S1 VV / S2 red)"
+    specs = make_pair_set("same-grid", root=shared_data, limit=1, categories=[cat])
+    assert specs and {s.category for s in specs} == {cat}
+    from click.testing import CliRunner
+
+    from ufm_coreg.cli.evaluate import evaluate
+
+    r = CliRunner().invoke(evaluate, ["--set", "srif-product", "--categories", "No-Such", "--matchers", "classical",
+                                      "--data", str(shared_data), "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "in categories ['No-Such']" in r.output and "--categories" in r.output

@@ -19,13 +19,16 @@ from ..errors import UfmError
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder for results.json, results.md and mma_*.png.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N pairs per category.")
+@click.option("--categories", default=None,
+              help="Comma-separated SRIF categories to keep (e.g. Optical-SAR); default: all.")
 @click.option("--rotation-search", is_flag=True, help="Also match image1 rotated by 90/180/270° and keep the best.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic warps.")
 @click.option("--data", "data_root", default=None, type=click.Path(file_okay=False, exists=True),
               help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")
 @click.option("--no-plots", is_flag=True, help="Skip the MMA-curve PNGs.")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def evaluate(set_name, matchers, weights, device, out_dir, limit, rotation_search, seed, data_root, no_plots, verbose):
+def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, rotation_search, seed, data_root, no_plots,
+             verbose):
     """Evaluate matchers on pairs with known ground truth and write results.json, results.md and
     MMA-curve plots into OUT; the markdown table is printed.
 
@@ -57,13 +60,16 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, rotation_searc
                 click.echo(f"skipping ufm: {exc}", err=True)
         if not built:
             raise UfmError("no matcher could be built; name at least one of classical, sift, orb, akaze")
-        specs = make_pair_set(set_name, root=root, limit=limit, seed=seed)
+        cats = [c.strip() for c in categories.split(",") if c.strip()] if categories else None
+        specs = make_pair_set(set_name, root=root, limit=limit, seed=seed, categories=cats)
         if not specs:
-            raise UfmError(f"no evaluation pairs found for --set {set_name} under {root}; check --data")
+            raise UfmError(f"no evaluation pairs found for --set {set_name} under {root}"
+                           + (f" in categories {cats}" if cats else "") + "; check --data and --categories")
         click.echo(f"evaluating {', '.join(built)} on {len(specs)} pairs ({set_name})", err=True)
         results = run_evaluation(built, specs, rotation_search=rotation_search)
         results["config"].update({"set": set_name, "limit": limit, "seed": seed,
-                                  "command": _command_line(set_name, names, weights, limit, rotation_search, seed)})
+                                  "categories": cats,
+                                  "command": _command_line(set_name, names, weights, limit, rotation_search, seed, cats)})
         written = write_results(results, out_dir, plots=not no_plots)
     except UfmError as exc:
         click.echo(f"ufm-coreg: error: {exc}", err=True)
@@ -72,8 +78,10 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, rotation_searc
     click.echo("wrote " + ", ".join(str(p) for p in written.values()), err=True)
 
 
-def _command_line(set_name, names, weights, limit, rotation_search, seed) -> str:
+def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None) -> str:
     parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
+    if categories:
+        parts.append(f"--categories {','.join(categories)}")
     if weights:
         parts.append(f"--weights {weights}")
     if limit:

@@ -430,7 +430,8 @@ def same_grid_pairs(root=None, limit: int | None = None, seed: int = 0) -> list[
 
 def make_pair_set(name: str, root=None, limit: int | None = None, seed: int = 0, categories=None) -> list[PairSpec]:
     """Pair set by name: ``srif-product``, ``srif-published``, ``same-grid`` or ``all``.
-    ``limit``: at most this many pairs per category; ``categories``: SRIF categories to keep."""
+    ``limit``: at most this many pairs per category; ``categories``: category names to keep (SRIF
+    categories, or same-grid ones such as ``"SAR-Optical (S1 VV / S2 red)"``)."""
     from ..errors import ConfigError
 
     if name == "all":
@@ -440,5 +441,6 @@ def make_pair_set(name: str, root=None, limit: int | None = None, seed: int = 0,
     if name == "srif-published":
         return srif_published_pairs(root, categories, limit)
     if name == "same-grid":
-        return same_grid_pairs(root, limit, seed)
+        specs = same_grid_pairs(root, limit, seed)
+        return [s for s in specs if s.category in categories] if categories else specs
     raise ConfigError(f"unknown evaluation set {name!r}; use one of {', '.join(PAIR_SETS)} or all")
