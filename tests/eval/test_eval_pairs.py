@@ -196,3 +196,20 @@ def test_categories_filter_same_grid_and_cli(shared_data, tmp_path):
     r = CliRunner().invoke(evaluate, ["--set", "srif-product", "--categories", "No-Such", "--matchers", "classical",
                                       "--data", str(shared_data), "--out", str(tmp_path / "o")])
     assert r.exit_code != 0 and "in categories ['No-Such']" in r.output and "--categories" in r.output
+
+
+def test_rotation_step_sets_the_searched_angles(shared_data, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from ufm_coreg.cli.evaluate import evaluate
+
+    r = CliRunner().invoke(evaluate, ["--set", "srif-published", "--categories", "Optical-Depth", "--limit", "1",
+                                      "--matchers", "classical", "--rotation-search", "--rotation-step", "120",
+                                      "--no-plots", "--data", str(shared_data), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert res["config"]["rotation_angles"] == [0.0, 120.0, 240.0]
+    assert "--rotation-search --rotation-step 120" in res["config"]["command"]
+    assert "image1 at 0/120/240°" in (tmp_path / "o" / "results.md").read_text()

@@ -5,6 +5,7 @@ import logging
 import sys
 
 import click
+import numpy as np
 
 from ..errors import UfmError
 
@@ -21,14 +22,17 @@ from ..errors import UfmError
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N pairs per category.")
 @click.option("--categories", default=None,
               help="Comma-separated SRIF categories to keep (e.g. Optical-SAR); default: all.")
-@click.option("--rotation-search", is_flag=True, help="Also match image1 rotated by 90/180/270° and keep the best.")
+@click.option("--rotation-search", is_flag=True, help="Also match image1 rotated in steps of --rotation-step and keep "
+              "the rotation whose fit has the most inliers.")
+@click.option("--rotation-step", type=click.FloatRange(min=1.0, max=180.0), default=90.0, show_default=True,
+              help="Angle step of the rotation search (degrees): 90 tries 0/90/180/270, 30 tries 12 angles.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic warps.")
 @click.option("--data", "data_root", default=None, type=click.Path(file_okay=False, exists=True),
               help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")
 @click.option("--no-plots", is_flag=True, help="Skip the MMA-curve PNGs.")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, rotation_search, seed, data_root, no_plots,
-             verbose):
+def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, rotation_search, rotation_step, seed,
+             data_root, no_plots, verbose):
     """Evaluate matchers on pairs with known ground truth and write results.json, results.md and
     MMA-curve plots into OUT; the markdown table is printed.
 
@@ -66,10 +70,12 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
             raise UfmError(f"no evaluation pairs found for --set {set_name} under {root}"
                            + (f" in categories {cats}" if cats else "") + "; check --data and --categories")
         click.echo(f"evaluating {', '.join(built)} on {len(specs)} pairs ({set_name})", err=True)
-        results = run_evaluation(built, specs, rotation_search=rotation_search)
+        angles = tuple(float(a) for a in np.arange(0.0, 360.0 - 1e-6, rotation_step))
+        results = run_evaluation(built, specs, rotation_search=rotation_search, rotation_angles=angles)
         results["config"].update({"set": set_name, "limit": limit, "seed": seed,
                                   "categories": cats,
-                                  "command": _command_line(set_name, names, weights, limit, rotation_search, seed, cats)})
+                                  "command": _command_line(set_name, names, weights, limit, rotation_search, seed, cats,
+                                                          rotation_step)})
         written = write_results(results, out_dir, plots=not no_plots)
     except UfmError as exc:
         click.echo(f"ufm-coreg: error: {exc}", err=True)
@@ -78,7 +84,7 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
     click.echo("wrote " + ", ".join(str(p) for p in written.values()), err=True)
 
 
-def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None) -> str:
+def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None, rotation_step=90.0) -> str:
     parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
     if categories:
         parts.append(f"--categories {','.join(categories)}")
@@ -87,7 +93,7 @@ def _command_line(set_name, names, weights, limit, rotation_search, seed, catego
     if limit:
         parts.append(f"--limit {limit}")
     if rotation_search:
-        parts.append("--rotation-search")
+        parts.append("--rotation-search" + (f" --rotation-step {rotation_step:g}" if rotation_step != 90.0 else ""))
     if seed:
         parts.append(f"--seed {seed}")
     return " ".join(parts) + " --out OUT"

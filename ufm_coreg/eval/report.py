@@ -71,7 +71,7 @@ def markdown_table(results: dict) -> str:
     lines.append(
         f"Corner error of the MAGSAC homography ({cfg.get('ransac_threshold_px', 3)} px) fitted on each "
         f"matcher's putative matches; success = corner error < {cfg.get('success_px', 10)} px; AUC in percent; "
-        f"rotation search: {'on' if cfg.get('rotation_search') else 'off'}."
+        f"rotation search: {_angles(cfg) if cfg.get('rotation_search') else 'off'}."
     )
     for note in results.get("notes", []):
         lines.append("")
@@ -147,3 +147,8 @@ def write_results(results: dict, out_dir, plots: bool = True) -> dict:
         for s in sets:
             written[f"mma:{s}"] = plot_mma(results, s, out / f"mma_{_slug(s)}.png")
     return written
+
+
+def _angles(cfg: dict) -> str:
+    angles = cfg.get("rotation_angles") or []
+    return "on, image1 at " + "/".join(f"{a:g}" for a in angles) + "°" if angles else "on"
