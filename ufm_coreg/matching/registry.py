@@ -22,8 +22,8 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
 
     Without shipped default weights: ``classical``. With them: ``ufm`` for a cross-modal pair (or when
     the modalities are unknown), and ``classical`` for a same-modality pair (optical-optical,
-    SAR-SAR, ...), where sub-pixel phase correlation is the more precise tool (measured in
-    docs/MODEL.md: hundredths of a pixel against UFM's tenths). Reads only
+    SAR-SAR, ...), where sub-pixel phase correlation reaches hundredths of a pixel end to end
+    (docs/benchmarks.md, scene benchmark) and a learned matcher's sub-pixel stage does not. Reads only
     ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
     from ..model.weights import REGISTRY_PATH, default_weights_available
 
