@@ -24,9 +24,11 @@ not perfectly co-registered (a few tenths of a pixel), which the ``none`` rows s
 
 Methods: ``engine:<matcher>`` (``ufm_coreg.coregister``, the whole engine, ``--transform auto``
 unless ``--engine-transform`` is given; ``ufm`` is added when trained default weights are
-installed), ``sift-magsac`` (OpenCV SIFT over the whole overlap, ratio test, cv2.USAC_MAGSAC
-homography at 3 px), ``phasecorr`` (phase correlation over the whole overlap, Hann window,
-upsampled-DFT sub-pixel peak as in scikit-image: a shift only), ``arosics-global`` /
+installed; scored with the transform it applied, i.e. the identity when its verdict says "already
+aligned", and with the fitted one when it refused), ``sift-magsac`` (OpenCV SIFT over the whole
+overlap, ratio test, cv2.USAC_MAGSAC homography at 3 px), ``phasecorr`` (phase correlation over
+the whole overlap, Hann window, upsampled-DFT sub-pixel peak as in scikit-image: a shift only),
+``arosics-global`` /
 ``arosics-local`` (AROSICS COREG and COREG_LOCAL, run by ``benchmarks/arosics_runner.py`` in a separate Python with GDAL's bindings: ``--arosics-python`` or
 ``UFM_COREG_AROSICS_PYTHON``; reported as unavailable, with the reason, when missing).
 
@@ -382,10 +384,15 @@ def run_engine(prep: Prepared, matcher: str, transform: str = "auto", weights: s
     if res is None or res.transform is None:
         return out
     W = GridSpec.from_dict(res.report["work_grid"])
-    T = res.transform
-    out.update(F=lambda X: W.to_map(T(W.to_pixel(X))), model=T.kind, n_points=int(len(res.gcps)),
-               verdict=res.report.get("verdict", {}).get("status"), applied=res.report.get("verdict", {}).get("applied"),
+    verdict = res.report.get("verdict", {})
+    # score what the engine wrote: the identity when it said "already aligned"; the fitted T of a
+    # refused run (marked as such in the tables: what it would have written)
+    T = res.applied_transform if status == "ok" and res.applied_transform is not None else res.transform
+    out.update(F=lambda X: W.to_map(T(W.to_pixel(X))), model=res.transform.kind, n_points=int(len(res.gcps)),
+               verdict=verdict.get("status"), applied=verdict.get("applied"),
                tiles=res.report.get("tiles", {}).get("n_selected"))
+    if verdict.get("applied") == "identity":
+        out["note"] = (f"already aligned: identity applied ({res.transform.kind} fitted) " + out["note"]).strip()
     return out
 
 

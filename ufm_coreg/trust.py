@@ -5,7 +5,8 @@
   against ``--min-valid`` (that threshold is about the rasters' own data); :func:`task_masks`, the
   mask windows every tile task carries (remote workers cannot read this process's temporary files).
 - :func:`drop_masked`: no GCP on a masked pixel, whatever the matcher did with the masks.
-- :func:`similarity_samples`: image similarity before/after the fitted warp on a few tiles.
+- :func:`similarity_samples`: image similarity before/after the fitted warp on a few tiles, and
+  on windows of those tiles where the similarity peaks around the warp (the content check).
 - :func:`judge`: the verdict (:func:`ufm_coreg.geo.quality.assess`) with next steps, and
   :func:`refusal_message`, the one-line error of a refused run.
 - :func:`gcp_fields`: per-GCP uncertainty and weight for the exports.
@@ -24,8 +25,8 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["prepare_masks", "task_min_valid", "task_masks", "drop_masked", "similarity_samples", "judge",
-           "refused", "refusal_message", "gcp_fields", "tile_map_path", "stage_tile_map", "write_evidence"]
+__all__ = ["prepare_masks", "task_min_valid", "task_masks", "drop_masked", "similarity_samples", "peak_search_px",
+           "judge", "refused", "refusal_message", "gcp_fields", "tile_map_path", "stage_tile_map", "write_evidence"]
 
 
 def prepare_masks(mask_cfg, grid, sides: dict, scratch):
@@ -95,9 +96,12 @@ def _spread_pick(tasks_with_counts, k: int):
     return [tasks_with_counts[i][0] for i in idx]
 
 
-def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int = 4, kind: str = "auto") -> list:
+def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int = 4, kind: str = "auto",
+                       search: bool = True) -> list:
     """Image similarity before/after ``T`` on up to ``n_tiles`` matched tiles (those holding final
-    GCPs, spread over the overlap), each read with a margin that covers the correction."""
+    GCPs, spread over the overlap), each read with a margin that covers the correction; with
+    ``search``, also the content check's windows (:func:`~ufm_coreg.geo.similarity.window_peaks`:
+    where the similarity peaks around the warp, within :func:`peak_search_px`)."""
     if n_tiles <= 0 or kind == "none" or not len(gcps):
         return []
     from .execute.tasks import read_tile_pair
@@ -111,7 +115,9 @@ def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int 
         t = task.tile
         corners = np.array([[t.col, t.row], [t.col + t.width - 1, t.row], [t.col, t.row + t.height - 1],
                             [t.col + t.width - 1, t.row + t.height - 1], list(t.centre)], float)
-        m = int(math.ceil(float(np.abs(T(corners) - corners).max()))) + 3
+        corr = float(np.abs(T(corners) - corners).max())
+        search_px = peak_search_px(corr) if search else 0
+        m = int(math.ceil(corr)) + 3 + search_px
         c0, r0 = max(0, t.col - m), max(0, t.row - m)
         c1, r1 = min(grid.width, t.col + t.width + m), min(grid.height, t.row + t.height + m)
         big = Tile(t.id, c0, r0, c1 - c0, r1 - r0)
@@ -123,11 +129,17 @@ def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int 
         dr, dc = t.row - r0, t.col - c0
         ref_c = ref[dr: dr + t.height, dc: dc + t.width]
         rv_c = rv[dr: dr + t.height, dc: dc + t.width]
-        s = similarity_change(mov, mv, (c0, r0), ref_c, rv_c, (t.col, t.row), T, modalities, kind)
+        s = similarity_change(mov, mv, (c0, r0), ref_c, rv_c, (t.col, t.row), T, modalities, kind, search_px)
         if s is not None:
             s["tile_id"] = int(t.id)
             out.append(s)
     return out
+
+
+def peak_search_px(correction_px: float, lo: int = 8, hi: int = 48) -> int:
+    """Radius of the similarity-peak search around the warp: the largest correction in the tile plus
+    4 px, so that the unwarped position is always a candidate, within ``lo``-``hi`` px."""
+    return int(min(hi, max(lo, math.ceil(correction_px) + 4)))
 
 
 def judge(gcps, T, quality_cfg, coverage, modalities, n_raw, dedup, similarity, warnings, context,

@@ -104,3 +104,20 @@ def test_tables_and_document_render(bs, shift_rows, tmp_path):
 def test_unknown_warp_is_rejected(bs):
     with pytest.raises(ValueError, match="unknown warp"):
         bs.warp_fn("spiral", 10, 10)
+
+
+@pytest.mark.data
+def test_real_cases_score_what_the_engine_wrote(bs, shared_data, tmp_path):
+    """Two real cases of the full benchmark. Landsat-8 thermal B10 -> red B4 (clouds masked, not the
+    cirrus/haze): the classical matcher follows the cloud texture in the top strip and the GCPs of
+    the two clear strips disagree by ~12 px, which an affine bridges; it was written as
+    "aligned-with-warnings" 7.4 px off, it must be refused. Pan B8 (15 m) -> red B4, unwarped: the
+    engine says "already aligned" and writes the identity, so the benchmark must score 0, not the
+    poly3 it fitted and did not apply (0.63 px)."""
+    cases = {c.name: c for c in bs.CASES}
+    th = bs.run_case(cases["l8-thermal-red"], "shift", ["engine:classical"], shared_data, tmp_path)[0]
+    assert th["status"] == "refused" and th["verdict"] == "refused" and th["applied"] == "none", th
+    assert "content contradicts" in th["note"], th["note"]
+    pan = bs.run_case(cases["l8-pan-red"], "none", ["engine:classical"], shared_data, tmp_path)[0]
+    assert pan["status"] == "ok" and pan["applied"] == "identity", pan
+    assert pan["after"]["rmse_px"] <= 0.1 and "already aligned" in pan["note"], pan

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from ufm_coreg.errors import ConfigError
 from ufm_coreg.geo.gcps import GCPSet
-from ufm_coreg.geo.quality import (QualityConfig, assess, coverage_evidence, cross_validate, gcp_sigma,
-                                   image_similarity, independent_gcps, significance, similarity_change,
-                                   systematic_floor, tile_map, write_tile_map)
+from ufm_coreg.geo.quality import (QualityConfig, assess, content_check, coverage_evidence, cross_validate,
+                                   gcp_sigma, image_similarity, independent_gcps, significance,
+                                   similarity_change, systematic_floor, tile_map, write_tile_map)
+from ufm_coreg.geo.similarity import warp_peak
 from ufm_coreg.geo.transforms import ShiftTransform, fit_transform
 
 VALID = np.ones((64, 64), bool)  # a 512² overlap on a coarse grid of 8 px cells
@@ -229,6 +230,85 @@ def test_similarity_change_rewards_the_true_shift_and_punishes_a_wrong_one():
     cross = similarity_change(mov, mok, (-20, -20), 2 * ref.max() - ref, ok, (0, 0),
                               ShiftTransform(np.array(d, float)), modalities=("sar", "optical"))
     assert cross["kind"] == "orientation" and cross["after"] > 0.95 and cross["gain"] > 0.5
+
+
+def _displaced_pair(d=(3, -2)):
+    """A 256² reference tile (work px 0..255) and a 336² moving window (origin (-40, -40)) whose
+    content is displaced by ``d``: the true ``T(p) = p + d``."""
+    F = rough_field(400, 3)  # F[i, j] = the field at work px (j - 72, i - 72)
+    ref = F[72:328, 72:328]
+    mov = F[32 - d[1]: 368 - d[1], 32 - d[0]: 368 - d[0]]
+    return mov, np.ones(mov.shape, bool), ref, np.ones(ref.shape, bool)
+
+
+def test_warp_peak_finds_the_offset_that_aligns_the_content():
+    d = np.array([3.0, -2.0])
+    mov, mok, ref, ok = _displaced_pair(tuple(int(v) for v in d))
+    right = warp_peak(mov, mok, (-40, -40), ref, ok, (0, 0), lambda q: q + d, 10)
+    assert right["offset_px"] == [0.0, 0.0] and right["at_warp"] > 0.95 and right["peak_z"] > 10
+    # T wrong by (+5, +4): the content is aligned by the warp moved by (-5, -4)
+    wrong = warp_peak(mov, mok, (-40, -40), ref, ok, (0, 0), lambda q: q + d + [5.0, 4.0], 10)
+    assert wrong["offset_px"] == [-5.0, -4.0] and not wrong["on_border"]
+    assert wrong["best"] > 0.95 and wrong["at_warp"] < 0.3 and wrong["distance_px"] == pytest.approx(np.hypot(5, 4))
+    # beyond the search radius the best offset lies on its border: no located peak
+    far = warp_peak(mov, mok, (-40, -40), ref, ok, (0, 0), lambda q: q + d + [9.0, 0.0], 6)
+    assert far["on_border"] or far["best"] < 0.5
+
+
+def test_content_check_refuses_a_warp_that_is_wrong_in_part_of_the_tile():
+    """A warp right in the bottom half of the tile and 8 px wrong in the top half (two groups of GCPs
+    that an affine bridges, one of them on clouds): the bottom windows agree with it, the top ones
+    find the content aligned 8 px away; the similarity gain against the (misaligned) input is positive."""
+    d = np.array([3.0, -2.0])
+    mov, mok, ref, ok = _displaced_pair((3, -2))
+
+    def T_wrong(q):
+        q = np.asarray(q, float)
+        return q + d + np.where(q[:, 1:2] < 128, [0.0, 8.0], [0.0, 0.0])
+
+    bad = similarity_change(mov, mok, (-40, -40), ref, ok, (0, 0), T_wrong, search_px=14)
+    good = similarity_change(mov, mok, (-40, -40), ref, ok, (0, 0), lambda q: np.asarray(q, float) + d, search_px=14)
+    assert len(bad["windows"]) == 4 and bad["gain"] > 0  # the input is 3.6 px off: "before" is worse
+    cfg = QualityConfig()
+    cb, cg = content_check([bad], cfg), content_check([good], cfg)
+    assert cg["n_windows"] == 4 and cg["n_contradicted"] == 0
+    assert cb["n_windows"] == 4 and cb["n_contradicted"] == 2 and cb["share"] == 0.5
+    assert {tuple(w["offset_px"]) for w in cb["contradicted"]} == {(0.0, -8.0)}
+    assert all(w["window"][1] == 0 for w in cb["contradicted"])  # the top windows
+    g = lattice_gcps(shift=(3.0, -2.0), noise=0.05)
+    T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
+    v = assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=[bad])
+    assert v.status == "refused" and v.applied == "none"
+    assert "content contradicts the warp in 2 of 4" in v.reasons[0] and v.evidence["content"]["n_contradicted"] == 2
+    assert assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=[good]).status == "aligned"
+
+
+def _window(offset, at_warp=0.1, best=0.6, peak_z=8.0, on_border=False, n_px=10000):
+    return {"window": [0, 0, 128, 128], "offset_px": list(offset), "distance_px": float(np.hypot(*offset)),
+            "at_warp": at_warp, "best": best, "peak_z": peak_z, "on_border": on_border, "n_px": n_px, "search_px": 12}
+
+
+def test_content_check_counts_only_distinct_located_peaks_away_from_the_warp():
+    cfg = QualityConfig()
+    wins = [_window((0, 0), at_warp=0.6),           # agrees
+            _window((2, 0)),                        # too close to the warp (sub-window disagreement)
+            _window((6, 0), on_border=True),        # a maximum on the search border: no located peak
+            _window((6, 0), peak_z=3.0),            # no distinct peak (changed content, one straight edge)
+            _window((6, 0), at_warp=0.55),          # hardly better than the warp
+            _window((6, 0), n_px=2000),             # too few valid pixels: not judged
+            _window((-5, 7))]                       # contradicts
+    c = content_check([{"windows": wins}], cfg)
+    assert c["n_windows"] == 6 and c["n_contradicted"] == 1 and c["contradicted"][0]["offset_px"] == [-5, 7]
+    g = lattice_gcps(shift=(3.0, -2.0), noise=0.05)
+    T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
+    sim = [{"kind": "orientation", "before": 0.3, "after": 0.6, "gain": 0.3, "n_px": 1000, "mean_correction_px": 3.6,
+            "windows": wins}]
+    v = assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=sim)  # one window of six: a warning
+    assert v.status == "aligned-with-warnings" and any("content contradicts" in w for w in v.warnings)
+    sim[0]["windows"] = wins + [_window((-5, 7))]  # two of seven (29 %): refused
+    assert assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=sim).status == "refused"
+    with pytest.raises(ConfigError, match="contradiction_z"):
+        QualityConfig(contradiction_z=-1)
 
 
 def test_gcp_sigma_is_calibrated_by_the_residuals():

@@ -195,3 +195,81 @@ def test_sen1floods11_offset_is_measured_not_invented(shared_data, tmp_path):
     print(f"Sen1Floods11 with (+2, -1) px added: recovered {d.round(3).tolist()}")
     np.testing.assert_allclose(d, [2.0, -1.0], atol=0.15)
     assert pert.report["verdict"]["applied"] == "fitted"
+
+
+def _applied_error(res, shift, shape, fitted=False) -> float:
+    """:func:`_recovered_error` of the transform the output was written with (or of the fitted one)."""
+    h, w = shape
+    xs, ys = np.meshgrid(np.linspace(0.1 * w, 0.9 * w, 9), np.linspace(0.1 * h, 0.9 * h, 9))
+    q = np.stack([xs.ravel(), ys.ravel()], 1)
+    e = (res.transform if fitted else res.applied_transform)(q) - q - np.asarray(shift)
+    return float(np.sqrt((e ** 2).sum(1).mean()))
+
+
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (2.37, -1.61)])
+def test_landsat_thermal_to_red_on_the_cloud_field_is_refused(landsat, tmp_path, shift):
+    """Thermal B10 (100 m, delivered at 30 m) -> red B4 without a cloud mask: the matcher follows the
+    cumulus field, whose texture appears about (-5, +11) px away from the ground between the two
+    bands, and fits a model 12 px off the truth. Before the content check the verdict said "aligned"
+    (no warning) and wrote it; the GCP statistics cannot see it (the GCPs agree with each other),
+    nor can the similarity gain against an input that is itself misaligned. The windows of the
+    sampled tiles find the ground aligned elsewhere: refused, nothing written."""
+    from ufm_coreg.errors import CoregistrationError
+
+    m = _crop(landsat / "l8_B10.tif", tmp_path / "m.tif", shift_px=shift)
+    out = tmp_path / "o.tif"
+    with pytest.raises(CoregistrationError) as ei:
+        coregister(m, str(landsat / "l8_B4.tif"), output=out, matcher="classical", moving_modality="thermal",
+                   reference_modality="optical")
+    res = ei.value.result
+    v = res.report["verdict"]
+    c = v["evidence"]["content"]
+    off = _applied_error(res, shift, (603, 627), fitted=True)
+    print(f"L8 B10->B4 + {shift}, no mask: {v['status']}, {res.transform.kind} fitted {off:.2f} px off, "
+          f"content {c['n_contradicted']}/{c['n_windows']}, e.g. {c['contradicted'][0]}")
+    assert v["status"] == "refused" and v["applied"] == "none"
+    assert "content contradicts the warp" in v["reasons"][0]
+    assert c["n_contradicted"] >= 2 and c["share"] >= 0.15
+    assert not out.exists()
+
+
+def test_landsat_thermal_to_red_with_the_bqa_is_recovered(landsat, tmp_path):
+    """The same pair with the BQA masks (clouds and cirrus): the GCPs lie on the ground, a known
+    georeferencing error is recovered to < 0.1 px and no window contradicts the warp."""
+    shift = (2.37, -1.61)
+    m = _crop(landsat / "l8_B10.tif", tmp_path / "m.tif", shift_px=shift)
+    mq = _crop(landsat / "l8_BQA.tif", tmp_path / "m_BQA.tif", shift_px=shift)
+    res = coregister(m, str(landsat / "l8_B4.tif"), matcher="classical", moving_modality="thermal",
+                     reference_modality="optical", moving_qa=mq, reference_qa=str(landsat / "l8_BQA.tif"),
+                     moving_qa_type="landsat-bqa-pre", reference_qa_type="landsat-bqa-pre")
+    v = res.report["verdict"]
+    err = _applied_error(res, shift, (603, 627))
+    c = v["evidence"]["content"]
+    print(f"L8 B10->B4 + {shift}, BQA: {v['status']}, {res.transform.kind}, error {err:.3f} px, "
+          f"content {c['n_contradicted']}/{c['n_windows']}")
+    assert v["status"] != "refused" and v["applied"] == "fitted"
+    assert err <= 0.1 and c["n_contradicted"] == 0
+
+
+def test_landsat_pan_15m_onto_the_30m_red_grid(landsat, tmp_path):
+    """Pan B8 (15 m; its pixel centres include every 30 m centre, the GeoTIFF origin is 7.5 m up and
+    left of the 30 m one) read onto the 30 m work grid: the bilinear read equals the exact area
+    average, so the unperturbed pair is already aligned (or within 0.1 px), and a known shift of the
+    pan georeferencing is recovered to 0.1 px (BQA masks: the haze strip above the cumulus field,
+    rows 0-160, moves the pan content by up to 1.3 px against red and is what a poly3 follows)."""
+    qa = str(landsat / "l8_BQA.tif")
+    kw = dict(matcher="classical", reference_qa=qa, moving_qa_type="landsat-bqa-pre",
+              reference_qa_type="landsat-bqa-pre")
+    ref = str(landsat / "l8_B4.tif")
+    out = tmp_path / "o.tif"
+    res = coregister(str(landsat / "l8_B8.tif"), ref, output=out, moving_qa=qa, **kw)
+    assert res.report["work_grid"]["res"] == 30.0
+    _check_do_no_harm(res, str(landsat / "l8_B8.tif"), out, "L8 B8 (15 m) -> B4 (BQA)")
+    shift = (2.37, -1.61)  # 30 m pixels: twice that in pan pixels
+    m = _crop(landsat / "l8_B8.tif", tmp_path / "m.tif", shift_px=(2 * shift[0], 2 * shift[1]))
+    mq = _crop(landsat / "l8_BQA.tif", tmp_path / "m_BQA.tif", shift_px=shift)
+    moved = coregister(m, ref, moving_qa=mq, **kw)
+    err = _applied_error(moved, shift, (603, 627))
+    print(f"L8 B8 -> B4 + {shift} (30 m px): {moved.report['verdict']['status']}, {moved.transform.kind}, "
+          f"error {err:.3f} px")
+    assert moved.report["verdict"]["applied"] == "fitted" and err <= 0.1

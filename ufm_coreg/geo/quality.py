@@ -33,6 +33,13 @@ threshold is a :class:`QualityConfig` field, documented with its measurements in
   NCC of intensities for same-modality pairs, gradient-orientation agreement (sign-invariant
   ``Σ Re(g0² ḡ1²) / Σ |g0|²|g1|²`` of complex gradients ``g = gx + i·gy``) otherwise. A correction of
   ``similarity_min_shift_px`` or more that makes the images less similar is a refusal.
+- **content check** (:func:`content_check`): on windows of about 128² px of the same tiles, the
+  gradient-orientation similarity of the warp moved by every integer offset around it
+  (:func:`ufm_coreg.geo.similarity.window_peaks`). Windows whose content is aligned at a distinct
+  peak ``contradiction_offset_px`` or more away from the warp contradict it: GCPs that agree with
+  each other but follow something else (cloud texture), bridged by a model. At least
+  ``max_contradicted_share`` of the windows (and two) is a refusal; one is a warning. The
+  similarity gain cannot see this when the input itself is misaligned.
 
 Per-GCP uncertainty (:func:`gcp_sigma`): the a-priori variance ``sigma2 / confidence`` of each GCP
 (the matcher's fine-level variance and confidence, the inverse of the fit weight), scaled by the
@@ -77,6 +84,7 @@ __all__ = [
     "assess",
     "refused_verdict",
     "similarity_kind",
+    "content_check",
     "suggest",
     "tile_map",
     "write_tile_map",
@@ -121,6 +129,13 @@ class QualityConfig:
     similarity: ``auto`` | ``ncc`` | ``gradient`` | ``orientation`` | ``none``; similarity_tiles: tiles
         sampled; similarity_tol: largest tolerated drop; similarity_min_shift_px: smallest mean
         correction the similarity test judges; min_similarity: warn below this after the warp.
+    contradiction_offset_px / contradiction_gain / contradiction_z / max_contradicted_share: the
+        content check (:func:`content_check`): a window of a sampled tile contradicts the warp when
+        the warp moved by ``contradiction_offset_px`` or more reaches a gradient-orientation
+        similarity higher by ``contradiction_gain`` or more, at a distinct peak (``contradiction_z``
+        robust standard deviations above the window's similarity surface, inside the search);
+        refuse when contradicted windows are at least ``max_contradicted_share`` of the judged ones
+        (and at least two), warn for one.
     max_rotation_deg / max_scale_change: refuse a model that rotates the image by more than this
         or scales it by more than this fraction anywhere, or mirrors it (implausible between
         georeferenced rasters: such fits come from wrong matches).
@@ -148,6 +163,10 @@ class QualityConfig:
     similarity_tol: float = 0.005
     similarity_min_shift_px: float = 0.5
     min_similarity: float = 0.02
+    contradiction_offset_px: float = 3.0
+    contradiction_gain: float = 0.1
+    contradiction_z: float = 5.0
+    max_contradicted_share: float = 0.15
     max_rotation_deg: float = 10.0
     max_scale_change: float = 0.2
     bootstrap: int = 100
@@ -160,7 +179,8 @@ class QualityConfig:
         for name in ("duplicate_radius_px", "max_cv_rmse_px", "warn_cv_rmse_px", "min_inlier_ratio",
                      "warn_inlier_ratio", "min_hull_fraction", "warn_hull_fraction", "max_tile_disagreement_px",
                      "similarity_tol", "similarity_min_shift_px", "min_similarity", "max_rotation_deg",
-                     "max_scale_change", "significance_z"):
+                     "max_scale_change", "significance_z", "contradiction_offset_px", "contradiction_gain",
+                     "contradiction_z", "max_contradicted_share"):
             _num(name, getattr(self, name))
         _num("min_correction_px", self.min_correction_px, allow_none=True)
         for name in ("min_independent_gcps", "warn_independent_gcps", "similarity_tiles", "bootstrap"):
@@ -398,6 +418,37 @@ def _summarise_similarity(items: Sequence[dict] | None) -> dict | None:
             "per_tile": [{k: s[k] for k in ("tile_id", "before", "after", "gain") if k in s} for s in items]}
 
 
+def content_check(items: Sequence[dict] | None, cfg: QualityConfig) -> dict | None:
+    """Does the image content agree with the warp where the similarity tiles were sampled?
+
+    ``items``: :func:`similarity_change` results with ``"windows"`` (:func:`window_peaks`: per window
+    of about 128² px, the gradient-orientation similarity of the warp and of the warp moved by every
+    integer offset within the search radius). A window is *judged* when a quarter of its pixels are
+    valid, and *contradicts* the warp when an offset of ``contradiction_offset_px`` or more reaches a
+    similarity higher by ``contradiction_gain`` or more, and that offset is a located, distinct peak
+    (inside the search, ``peak_z`` ≥ ``contradiction_z``: a window whose content changed between the
+    dates, or that holds one straight edge, has a flat or ridged surface whose maximum means
+    nothing). There the GCPs followed something other than the content that dominates the images
+    (cloud texture above the ground, a repeated pattern, wrong matches that agree with each other),
+    and a model that bridges such groups is wrong there. The similarity gain against the unwarped
+    input cannot see this when the input is misaligned too.
+    Returns ``{"n_windows", "n_contradicted", "share", "contradicted": [...worst 8], "search_px"}``
+    or None without windows.
+    """
+    wins = [w for s in (items or []) if s for w in (s.get("windows") or [])]
+    if not wins:
+        return None
+    judged = [w for w in wins if w["n_px"] >= 0.25 * w["window"][2] * w["window"][3]]
+    bad = [w for w in judged if w["distance_px"] >= cfg.contradiction_offset_px and not w["on_border"]
+           and w["peak_z"] >= cfg.contradiction_z and w["best"] - w["at_warp"] >= cfg.contradiction_gain]
+    bad.sort(key=lambda w: w["best"] - w["at_warp"], reverse=True)
+    keep = ("window", "offset_px", "at_warp", "best", "peak_z")
+    return {"n_windows": len(judged), "n_contradicted": len(bad),
+            "share": round(len(bad) / len(judged), 4) if judged else 0.0,
+            "contradicted": [{k: w[k] for k in keep} for w in bad[:8]],
+            "search_px": max(int(w["search_px"]) for w in wins)}
+
+
 #: filter stages that remove *wrong* matches; thinning, the fit cap, duplicate merging and masking
 #: remove good points too and must not count against the inlier ratio
 OUTLIER_STAGES = ("confidence", "tile consistency", "global model", "neighbour consistency", "model rejection")
@@ -541,6 +592,20 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
                           f"{sim['after']:.3f}): it would misalign the images")
         elif sim["after"] < cfg.min_similarity:
             warn.append(f"the images are barely similar after the warp ({sim['kind']} {sim['after']:.3f})")
+    content = content_check(similarity, cfg)
+    ev["content"] = content
+    if content is not None and content["n_contradicted"] and not already and not refuse:
+        w0 = content["contradicted"][0]
+        where = (f"e.g. the window at column {w0['window'][0]}, row {w0['window'][1]}: moved by "
+                 f"({w0['offset_px'][0]:+.0f}, {w0['offset_px'][1]:+.0f}) px, orientation similarity "
+                 f"{w0['at_warp']:.2f} -> {w0['best']:.2f}")
+        msg = (f"the image content contradicts the warp in {content['n_contradicted']} of {content['n_windows']} "
+               f"checked windows ({where})")
+        if content["n_contradicted"] >= 2 and content["share"] >= cfg.max_contradicted_share:
+            refuse.append(msg + ": the GCPs there follow something other than the ground (clouds, a repeated "
+                          "pattern, wrong matches), and the warp would misalign it")
+        else:
+            warn.append(msg)
 
     status = "refused" if refuse else ("aligned-with-warnings" if warn else "aligned")
     if status == "aligned-with-warnings" and cfg.min_quality == "aligned":
