@@ -39,6 +39,19 @@ def _gradients(img: np.ndarray):
     return gx, gy
 
 
+def _inner(valid: np.ndarray) -> np.ndarray:
+    """The valid pixels whose 7×7 neighbourhood is valid (gradients there ignore the fill)."""
+    import cv2
+
+    return cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+
+
+def _filled_gradients(img: np.ndarray, valid: np.ndarray):
+    """Gradients of ``img`` with its invalid pixels filled by the valid mean (0 when none is valid)."""
+    fill = float(img[valid].mean()) if valid.any() else 0.0
+    return _gradients(np.where(valid, img, fill).astype(np.float32))
+
+
 def image_similarity(a: np.ndarray, b: np.ndarray, valid: np.ndarray, kind: str) -> float | None:
     """Similarity of two (H, W) float images over ``valid`` pixels.
 
@@ -46,8 +59,6 @@ def image_similarity(a: np.ndarray, b: np.ndarray, valid: np.ndarray, kind: str)
     ``orientation``: ``Σ Re(g_a² conj(g_b²)) / Σ |g_a|² |g_b|²`` (1 = all edges parallel, 0 = unrelated,
     insensitive to contrast inversion). Pixels next to invalid ones are left out of the gradients.
     """
-    import cv2
-
     valid = np.asarray(valid, bool)
     if valid.sum() < 64:
         return None
@@ -59,12 +70,11 @@ def image_similarity(a: np.ndarray, b: np.ndarray, valid: np.ndarray, kind: str)
         y -= y.mean()
         den = math.sqrt((x * x).sum() * (y * y).sum())
         return float((x * y).sum() / den) if den > 0 else None
-    inner = cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    inner = _inner(valid)
     if inner.sum() < 64:
         return None
-    ma, mb = float(a[valid].mean()), float(b[valid].mean())
-    ax, ay = _gradients(np.where(valid, a, ma).astype(np.float32))
-    bx, by = _gradients(np.where(valid, b, mb).astype(np.float32))
+    ax, ay = _filled_gradients(a, valid)
+    bx, by = _filled_gradients(b, valid)
     if kind == "gradient":
         return image_similarity(np.hypot(ax, ay), np.hypot(bx, by), inner, "ncc")
     ga = (ax + 1j * ay)[inner].astype(np.complex128)
@@ -169,12 +179,9 @@ def window_peaks(mov_norm, mov_valid, mov_origin, ref_norm, ref_valid, ref_origi
 def _orientation_terms(img: np.ndarray, valid: np.ndarray):
     """``(g² · inner, |g|² · inner, inner)`` of :func:`image_similarity`'s orientation measure: the
     complex gradient squared and its energy, zero outside the valid pixels eroded by 3 px."""
-    import cv2
-
     valid = np.asarray(valid, bool)
-    inner = cv2.erode(valid.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    fill = float(img[valid].mean()) if valid.any() else 0.0
-    gx, gy = _gradients(np.where(valid, img, fill).astype(np.float32))
+    inner = _inner(valid)
+    gx, gy = _filled_gradients(img, valid)
     g = (gx.astype(np.float64) + 1j * gy.astype(np.float64)) * inner
     return g * g, np.abs(g) ** 2, inner.astype(np.float64)
 
