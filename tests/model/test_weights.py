@@ -167,3 +167,27 @@ def test_get_matcher_names():
     assert get_matcher("sift", max_shift=5.0).name == "sift"
     with pytest.raises(ConfigError, match="unknown matcher"):
         get_matcher("superglue")
+
+
+def test_register_weights(registry, tmp_path, trained_like):
+    from ufm_coreg.cli.weights import weights
+
+    digest = save_weights(tmp_path / "ufm-tiny-default.pt", trained_like, meta={"stage": "stage3", "steps": 7})
+    r = CliRunner().invoke(weights, ["register", str(tmp_path / "ufm-tiny-default.pt")])
+    assert r.exit_code == 0, r.output
+    assert f"sha256={digest}" in r.output
+    entry = json.loads((tmp_path / "registry.json").read_text())["default"]
+    assert entry["file"] == "ufm-tiny-default.pt" and entry["sha256"] == digest and entry["steps"] == 7
+    assert W.default_weights_available() and load_weights("default").cfg == trained_like.cfg
+    # outside the package folder, too large, or not a weights file: refused with one line, registry unchanged
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    save_weights(other / "w.pt", trained_like)
+    r = CliRunner().invoke(weights, ["register", str(other / "w.pt"), "--name", "x"])
+    assert r.exit_code == 2 and "not in the package's weights folder" in r.output and "\n" == r.output[-1]
+    with pytest.raises(WeightsError, match="over the 0.001 MB"):
+        W.register_weights(tmp_path / "ufm-tiny-default.pt", "y", max_mb=0.001)
+    (tmp_path / "junk.pt").write_bytes(b"abc")
+    with pytest.raises(WeightsError):
+        W.register_weights(tmp_path / "junk.pt", "z")
+    assert set(json.loads((tmp_path / "registry.json").read_text())) == {"default"}

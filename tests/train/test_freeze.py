@@ -92,6 +92,15 @@ def test_stage3_schedule(synth_root):
     assert not bufs
 
 
+def test_stage3_with_frozen_attention(synth_root):
+    tr, changed, bufs, groups = _run(make_cfg(synth_root, "stage3", OPT_SAR, schedule={"frozen": ["attention"]}))
+    trainable = {"assistant:optical", "assistant:sar", "pair:optical__sar"}
+    _check(changed, groups, trainable, sorted(trainable))
+    assert not any(groups[n] == "attention" for n in changed)
+    with pytest.raises(ConfigError, match="unknown frozen group 'attn'"):
+        trainable_groups("stage3", pairs=["optical-sar"], frozen=["attn"])
+
+
 def test_finetune_schedule(synth_root):
     tr, changed, bufs, groups = _run(make_cfg(synth_root, "finetune", OPT_SAR))
     trainable = {"assistant:optical", "assistant:sar", "pair:optical__sar"}

@@ -151,6 +151,9 @@ def _execute(cfg, resume: bool, data_root, progress, verbose, quiet, json_summar
                    f"after {summary['minutes']:.1f} min")
         click.echo(f"validation: {_val_line(summary.get('validation'))}")
         if "export" in summary:
+            if summary.get("best"):
+                b = summary["best"]
+                click.echo(f"kept the best validation: {b['metric']} {b['value']:.1f} at step {b['step']}")
             click.echo(f"weights: {summary['export']}")
             click.echo(f"sha256: {summary['sha256']}")
         click.echo(f"resume checkpoint: {summary['resume']}")

@@ -1,4 +1,4 @@
-"""``ufm-coreg weights``: list the registered UFM weights, hash a weights file."""
+"""``ufm-coreg weights``: list the registered UFM weights, hash a weights file, register one (maintainers)."""
 from __future__ import annotations
 
 import sys
@@ -47,3 +47,20 @@ def hash_weights(path):
         f"format {payload['format_version']}; layers {cfg.get('n_layers')} (pair layers {cfg.get('n_pair_layers')}), "
         f"hidden {cfg.get('d_model')}; modalities {', '.join(payload['modalities'])}; {len(payload['pairs'])} pairs"
     )
+
+
+@weights.command("register")
+@click.argument("path", type=click.Path(exists=True, dir_okay=False))
+@click.option("--name", default="default", show_default=True, help="Registered name (default: the shipped default).")
+def register(path, name):
+    """Register PATH (a weights file inside the package's weights folder) under NAME in the package's
+    registry.json with its SHA-256 -- the release step that makes it the offline default."""
+    from ..errors import WeightsError
+    from ..model.weights import REGISTRY_PATH, register_weights
+
+    try:
+        entry = register_weights(path, name)
+    except WeightsError as exc:
+        click.echo(f"ufm-coreg: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    click.echo(f"registered {name!r} -> {entry['file']} sha256={entry['sha256']} ({entry['size_mb']} MB) in {REGISTRY_PATH}")

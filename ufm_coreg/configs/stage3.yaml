@@ -1,27 +1,37 @@
-# Stage 3 of the default-weights recipe (paper §3.3): the X-Y (cross-modal pair) assistants, with the
-# shared attention unfrozen and the X-X, Y-Y and X-Y FFNs of each pair trained together; generic FFN,
-# backbone and fine stage frozen. Starts from the stage-2 export. A little optical-optical data is
-# replayed so that the unfrozen attention keeps its same-modal skill. The export of this stage is the
-# default weights file (ufm_coreg/weights/ufm-tiny-default.pt); the command prints its SHA-256.
-#   ufm-coreg train --stage 3 --config stage3
+# Stage 3 of the default-weights recipe (paper §3.3): the X-Y (cross-modal pair) assistants and the X-X
+# assistants of the pairs' modalities, coarse and fine stage. Starts from the stage-2 export. The
+# shared attention, generic FFN, backbone and fine projections stay frozen (schedule.frozen): a first
+# run with the attention unfrozen (lr 5e-4, 2026-12-17) collapsed -- the SRIF cross-modal pairs, which
+# the stage-2 network cannot match at all, pulled the shared layers towards uniform predictions and the
+# validation AUC@10 fell from 30.5 to 25.0 (docs/MODEL.md; its log is stage3-collapsed.log.jsonl).
+# The mix leans on the georeferenced same-grid pairs (S1<->S2 chips, Landsat/S2 band pairs) that the
+# stage-2 network already half matches; the SRIF categories keep a smaller share (SRIF Optical-SAR
+# is left out, see below). Early stopping:
+# the export is the checkpoint of the best validation AUC@10 (validation.keep_best), step 0 included.
+# The export of this stage is the default weights file (ufm_coreg/weights/ufm-tiny-default.pt); the
+# command prints its SHA-256.
+#   ufm-coreg train --stage 3 --config stage3 --threads 1
 # Validation split: see stage1.yaml -- never read here.
 stage: 3
 model:
   init: ufm_coreg/weights/training/stage2.pt
+schedule:
+  frozen: [attention]
 data:
   crop: 192
   batch_size: 4
   sources:
     # --- optical-sar
-    - {name: srif-optical-sar, kind: srif, categories: [Optical-SAR], split: train, weight: 3}
+    # SRIF Optical-SAR is left out: its ground truth does not describe many of its pairs (e.g. pair 145:
+    # the file says 18 deg / scale 1.00, the images need 40 deg / scale 1.30; docs/MODEL.md, GT audit)
     - name: sen1floods11-red-vv
       kind: same_grid
       a: {path: s1s2/sen1floods11/S2/*_S2Hand.tif, bands: [4], modality: optical, zero_is_nodata: true}
       b: {path: s1s2/sen1floods11/S1/*_S1Hand.tif, bands: [1], modality: sar}
       regions: [{rows: [0.0, 0.74]}]
-      weight: 1.5
+      weight: 3
     - {name: bigearthnet-red-vv, kind: bigearthnet, a: {band: B04, modality: optical}, b: {band: VV, modality: sar},
-       patches: train, crop: 112, weight: 1}
+       patches: train, crop: 112, weight: 2}
     - name: gefolki-s2-s1
       kind: same_grid
       a: {path: more/gefolki_onera_eval/S1S2/S2_patch11_opt.tif, modality: optical}
@@ -35,10 +45,10 @@ data:
     - {name: liaoyun-opt-sar, kind: name_offsets, path: liaoyun_opt_sar, prefix_a: opt, prefix_b: sar,
        modalities: [optical, sar], weight: 0.5}
     # --- the other SRIF cross-modal categories
-    - {name: srif-optical-infrared, kind: srif, categories: [Optical-Infrared], split: train, weight: 2}
-    - {name: srif-optical-depth, kind: srif, categories: [Optical-Depth], split: train, weight: 2}
-    - {name: srif-optical-map, kind: srif, categories: [Optical-Map], split: train, weight: 2}
-    - {name: srif-night-thermal, kind: srif, categories: [Nighttime], split: train, weight: 2}
+    - {name: srif-optical-infrared, kind: srif, categories: [Optical-Infrared], split: train, weight: 0.75}
+    - {name: srif-optical-depth, kind: srif, categories: [Optical-Depth], split: train, weight: 0.75}
+    - {name: srif-optical-map, kind: srif, categories: [Optical-Map], split: train, weight: 0.75}
+    - {name: srif-night-thermal, kind: srif, categories: [Nighttime], split: train, weight: 0.75}
     # --- band pairs of one product (real cross-modal pairs on one grid)
     - name: landsat-red-nir
       kind: same_grid
@@ -83,7 +93,7 @@ data:
       weight: 0.5
     - {name: roadscene-vis-ir, kind: file_pairs, a: more/roadscene_ir_vis/vis/*.jpg, b: more/roadscene_ir_vis/ir/*.jpg,
        modalities: [optical, thermal], weight: 0.5}   # registered to about 1 px by the RoadScene authors
-    # --- replay of same-modal optical pairs (keeps the unfrozen attention's optical skill)
+    # --- replay of same-modal optical pairs (the optical X-X assistant trains here too)
     - {name: srif-optical-optical, kind: srif, categories: [Optical-Optical], split: train, weight: 1}
 augment:
   rel_rotation_deg: 5
@@ -95,7 +105,7 @@ augment:
   mask_fraction: [0.2, 0.4]
 loss: {alpha: 1.0, beta: 1.0, coarse_balance: balanced, weighting: detached, max_fine_per_pair: 128}
 optim:
-  lr: 5.0e-4   # half of stage 1: the pre-trained attention is unfrozen here (not measured)
+  lr: 3.0e-4   # assistants only (zero-initialised output layers); below stage 2's 1e-3 (not measured)
   betas: [0.9, 0.98]
   weight_decay: 0.01
   warmup_steps: 100
@@ -104,8 +114,8 @@ optim:
   grad_clip: 1.0
 run:
   seed: 2
-  threads: 2
-  max_minutes: 55
+  threads: 1
+  max_minutes: 80
   log_every: 10
   checkpoint_every_steps: 100
   checkpoint_every_minutes: 5
@@ -113,7 +123,8 @@ run:
   resume: ufm_coreg/weights/training/stage3.resume.pt
   export: ufm_coreg/weights/ufm-tiny-default.pt
 validation:
-  every_steps: 500
+  every_steps: 250
   sets: [srif-product, same-grid]
-  limit: 2
+  limit: 3
+  keep_best: auc@10
   max_size: 320

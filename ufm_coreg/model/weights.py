@@ -107,6 +107,34 @@ def load_registry() -> dict:
     return data
 
 
+def register_weights(path, name: str = "default", max_mb: float = 15.0) -> dict:
+    """Register the weights file ``path`` as ``name`` in the package's ``registry.json`` (a maintainer
+    step before a release: the file must lie in the package's weights folder, load cleanly and be at
+    most ``max_mb``). Writes the entry {file, sha256, preset, size_mb, stages, steps} atomically and
+    returns it."""
+    path = Path(path).resolve()
+    if path.parent != WEIGHTS_DIR.resolve():
+        raise WeightsError(f"{path} is not in the package's weights folder {WEIGHTS_DIR}; copy it there first "
+                           f"(only files inside the package ship with it)")
+    size_mb = path.stat().st_size / 1e6
+    if size_mb > max_mb:
+        raise WeightsError(f"{path.name} is {size_mb:.1f} MB, over the {max_mb:g} MB a shipped file may have; "
+                           f"use a smaller preset")
+    payload = read_weights_file(path)
+    meta = payload.get("meta") or {}
+    entry = {
+        "file": path.name, "sha256": sha256_file(path), "preset": meta.get("config", {}).get("model", {}).get("preset")
+        or "tiny", "size_mb": round(size_mb, 2), "stage": meta.get("stage"), "steps": meta.get("steps"),
+        "train_minutes": meta.get("train_minutes"), "init": meta.get("init"),
+    }
+    registry = load_registry()
+    registry[str(name)] = entry
+    tmp = REGISTRY_PATH.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(registry, indent=2) + "\n")
+    os.replace(tmp, REGISTRY_PATH)
+    return entry
+
+
 def default_weights_available() -> bool:
     """True when ``default`` is registered and its file is present (no hashing, no torch)."""
     entry = load_registry().get("default")

@@ -38,6 +38,8 @@ class ScheduleSection:
     modalities: tuple = ()  #: X-X assistants to train (stage2/finetune); empty: from the data
     pairs: tuple = ()  #: X-Y assistants to train (stage3/finetune), keys "a-b"; empty: from the data
     extra: tuple = ()  #: extra groups to train (attention, generic_ffn, backbone, fine, other)
+    #: groups kept frozen although the schedule trains them (e.g. ``[attention]`` in stage 3)
+    frozen: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,9 @@ class ValidationSection:
     auc_thresholds: tuple = (3, 5, 10)
     #: coarse match threshold for validation (None: the model's own, i.e. the inference default)
     threshold: float | None = None
+    #: early stopping: a validation metric (e.g. ``auc@10``, ``same-grid/auc@10``); the export is the
+    #: weights of the validation with the highest value (the step-0 one included), not the last step's
+    keep_best: str | None = None
 
 
 @dataclass(frozen=True)
@@ -144,7 +149,7 @@ _SECTIONS = {
     "model": ModelSection, "schedule": ScheduleSection, "data": DataSection, "augment": AugmentConfig,
     "loss": LossConfig, "optim": OptimSection, "run": RunSection, "validation": ValidationSection,
 }
-_TUPLE_FIELDS = {"modalities", "pairs", "extra", "sources", "betas", "sets", "categories", "mma_thresholds",
+_TUPLE_FIELDS = {"modalities", "pairs", "extra", "frozen", "sources", "betas", "sets", "categories", "mma_thresholds",
                  "auc_thresholds", "zoom", "gamma", "noise_std", "mask_fraction", "sar_looks"}
 
 

@@ -25,7 +25,7 @@ running statistics do not drift):
   receives a gradient.
 - ``stage3``: attention + the X-X, Y-Y assistants and the X-Y pair assistants of the given pairs,
   trained together; generic FFN, backbone, fine, other frozen (``extra`` may add groups, e.g.
-  ``backbone``, when a recipe measures it helps).
+  ``backbone``, when a recipe measures it helps; ``frozen`` may keep a group out, e.g. ``attention``).
 - ``finetune``: only the assistants relevant to the given modalities/pairs (attention and generic
   FFN frozen), as in §3.4.
 """
@@ -83,7 +83,7 @@ def _pair_module_key(p: str) -> str:
 
 
 def trainable_groups(schedule: str, modalities: Sequence[str] = (), pairs: Sequence[str] = (),
-                     extra: Iterable[str] = ()) -> set[str]:
+                     extra: Iterable[str] = (), frozen: Iterable[str] = ()) -> set[str]:
     """The set of groups a schedule trains. ``pairs`` are canonical keys ``"a-b"`` (or ``"a__b"``)."""
     if schedule not in SCHEDULES:
         raise ConfigError(f"unknown schedule {schedule!r}; use one of {', '.join(SCHEDULES)}")
@@ -110,17 +110,21 @@ def trainable_groups(schedule: str, modalities: Sequence[str] = (), pairs: Seque
         if e not in allowed_extra:
             raise ConfigError(f"unknown extra trainable group {e!r}; use some of {sorted(allowed_extra)}")
         g.add(e)
+    for f in frozen:
+        if f not in allowed_extra:
+            raise ConfigError(f"unknown frozen group {f!r}; use some of {sorted(allowed_extra)}")
+        g.discard(f)
     return g
 
 
 def apply_schedule(model, schedule: str, modalities: Sequence[str] = (), pairs: Sequence[str] = (),
-                   extra: Iterable[str] = ()) -> list:
+                   extra: Iterable[str] = (), frozen: Iterable[str] = ()) -> list:
     """Set ``requires_grad`` by schedule; returns the trainable parameters (the optimiser's list).
 
     Raises ConfigError when a requested assistant does not exist in the model (e.g. a pair the
     model was built without) or when nothing would train.
     """
-    groups = trainable_groups(schedule, modalities, pairs, extra)
+    groups = trainable_groups(schedule, modalities, pairs, extra, frozen)
     present = {param_group(n) for n, _ in model.named_parameters()}
     missing = sorted(g for g in groups if (g.startswith("assistant:") or g.startswith("pair:")) and g not in present)
     if missing:

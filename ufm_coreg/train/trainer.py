@@ -102,6 +102,8 @@ class Trainer:
         self.last_val: dict | None = None
         self.last_val_step: int | None = None
         self._validator = None
+        #: early stopping (validation.keep_best): {"metric", "value", "step", "sha256"} of the best export
+        self.best: dict | None = None
         # seed before the model is built: its initialisation draws from torch's global generator
         import random
 
@@ -120,7 +122,7 @@ class Trainer:
         self.model.to(self.device)
         self.schedule_modalities, self.schedule_pairs = self._schedule_targets()
         self.params = apply_schedule(self.model, cfg.schedule.name, self.schedule_modalities,
-                                     self.schedule_pairs, cfg.schedule.extra)
+                                     self.schedule_pairs, cfg.schedule.extra, cfg.schedule.frozen)
         o = cfg.optim
         self.optimizer = torch.optim.AdamW(self.params, lr=o.lr, betas=tuple(o.betas), weight_decay=o.weight_decay)
         #: cosine horizon for total_steps "auto" (None until known; see _maybe_fix_horizon)
@@ -189,6 +191,7 @@ class Trainer:
             "last_val": json.dumps(self.last_val),
             "last_val_step": self.last_val_step,
             "horizon": -1 if self.horizon is None else int(self.horizon),
+            "best": json.dumps(self.best),
         }
 
     def _restore(self, state: dict) -> None:
@@ -199,6 +202,7 @@ class Trainer:
         self.elapsed = float(state["elapsed"])
         self.last_val = json.loads(state.get("last_val") or "null")
         self.last_val_step = state.get("last_val_step")
+        self.best = json.loads(state.get("best") or "null")
         h = int(state.get("horizon", -1))
         if h > 0:
             self.horizon = h
@@ -358,6 +362,22 @@ class Trainer:
         self.last_val, self.last_val_step = res, self.step
         return res
 
+    def _consider_best(self, res: dict) -> dict | None:
+        """validation.keep_best: export now when ``res`` beats the best validation so far; returns the
+        new best record (None when it did not improve or keep_best is off)."""
+        metric = self.cfg.validation.keep_best
+        if not metric:
+            return None
+        if metric not in res:
+            raise ConfigError(f"validation.keep_best {metric!r} is not a validation metric; use one of "
+                              f"{', '.join(sorted(k for k in res if isinstance(res[k], (int, float))))}")
+        value = float(res[metric])
+        if self.best is not None and value <= float(self.best["value"]):
+            return None
+        _, sha = self.export()
+        self.best = {"metric": metric, "value": value, "step": self.step, "sha256": sha}
+        return self.best
+
     def _maybe_fix_horizon(self) -> None:
         """For total_steps "auto" with a time budget: once warm-up is over, horizon = the step reached
         when the remaining minutes are spent at the median step time measured so far (fixed once)."""
@@ -409,9 +429,14 @@ class Trainer:
             if callback is not None:
                 callback(rec)
 
+        def validated(res):
+            emit({"event": "val", "step": self.step, **res})
+            best = self._consider_best(res)
+            if best is not None:
+                emit({"event": "best", "path": str(self.export_path), **best})
+
         if v.at_start and self.step == 0 and self._budget_reason() is None:
-            res = self.validate()
-            emit({"event": "val", "step": 0, **res})
+            validated(self.validate())
         reason = None
         try:
             while True:
@@ -434,7 +459,7 @@ class Trainer:
                 if v.every_steps and self.step % v.every_steps == 0:
                     res = self.validate()
                     self.elapsed = base + (time.time() - t_start)
-                    emit({"event": "val", "step": self.step, **res})
+                    validated(res)
                 due = (r.checkpoint_every_steps and self.step - last_ckpt_step >= r.checkpoint_every_steps) or \
                       (r.checkpoint_every_minutes and time.time() - last_ckpt_t >= 60.0 * r.checkpoint_every_minutes)
                 if due:
@@ -450,11 +475,17 @@ class Trainer:
                          "resume": str(self.resume_path)}
         if reason != "stopped" and export:
             if self.last_val is None or self.last_val_step != self.step:
-                res = self.validate()
-                emit({"event": "val", "step": self.step, **res})
-            path, sha = self.export()
-            summary.update(export=str(path), sha256=sha)
-            emit({"event": "export", "step": self.step, "path": str(path), "sha256": sha})
+                validated(self.validate())
+            if v.keep_best and self.best is not None:
+                # the export already holds the best validation's weights (written when it was measured)
+                path, sha = self.export_path, self.best["sha256"]
+                summary.update(export=str(path), sha256=sha, best=dict(self.best))
+                emit({"event": "export", "step": int(self.best["step"]), "path": str(path), "sha256": sha,
+                      "kept_best": True})
+            else:
+                path, sha = self.export()
+                summary.update(export=str(path), sha256=sha)
+                emit({"event": "export", "step": self.step, "path": str(path), "sha256": sha})
         summary["validation"] = self.last_val
         self.save_checkpoint()
         emit({"event": "done", **{k: summary[k] for k in ("reason", "step", "minutes")}})
