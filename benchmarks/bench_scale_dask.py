@@ -19,9 +19,12 @@ What it does, all in one run (printed numbers, not a timed test):
 4. Peak RSS of the in-process run on 2,500², 5,000² and 10,000² crops of the optical pair (flat).
 
     python benchmarks/bench_scale_dask.py [--size 10980] [--sweep 2500 5000 10000] [--keep DIR] [--json OUT]
+    python benchmarks/bench_scale_dask.py --sar-matcher ufm --weights ufm_coreg/weights/training/stage2.pt
 
-No trained UFM weights exist yet, so the matcher is the classical one (phase correlation); the load
-average of the machine is printed with every number (shared machines make timings noisy).
+The SAR -> optical pair uses ``--sar-matcher`` (default ``auto``: UFM once default weights are
+shipped, else the classical matcher) with ``--weights``; the optical -> optical pair and the sweep use
+the classical matcher (what ``auto`` picks for a same-modality pair). The load average of the machine
+is printed with every number (shared machines make timings noisy).
 """
 from __future__ import annotations
 
@@ -219,12 +222,15 @@ def main(argv=None):
     ap.add_argument("--no-sar", action="store_true", help="skip the SAR -> optical pair")
     ap.add_argument("--keep", type=Path, default=None, help="keep the rasters in this folder")
     ap.add_argument("--json", type=Path, default=None, help="write every measurement to this JSON file")
+    ap.add_argument("--sar-matcher", default="auto", help="matcher of the SAR -> optical pair (default auto)")
+    ap.add_argument("--weights", default=None, help="UFM weights (name or file) for --sar-matcher ufm")
     args = ap.parse_args(argv)
 
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ufm-bench-dask-"))
     root.mkdir(parents=True, exist_ok=True)
     n = args.size
-    log = {"size": n, "shift": SHIFT, "uptime_start": _uptime(), "runs": []}
+    log = {"size": n, "shift": SHIFT, "uptime_start": _uptime(), "runs": [], "sar_matcher": args.sar_matcher,
+           "weights": args.weights}
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -242,7 +248,8 @@ def main(argv=None):
             if not mov.exists():
                 write_scene(mov, n, "sar", SHIFT)
             say(f"SAR moving written in {time.perf_counter() - t:.0f} s")
-            pairs.append(("sar->optical", mov, {"moving_modality": "sar", "reference_modality": "optical"}))
+            pairs.append(("sar->optical", mov, {"moving_modality": "sar", "reference_modality": "optical",
+                                                "matcher": args.sar_matcher, **({"weights": args.weights} if args.weights else {})}))
         if not args.no_optical:
             mov = root / "optical_moving.tif"
             t = time.perf_counter()
@@ -321,8 +328,9 @@ def _uptime() -> str:
 
 def _print(log: dict) -> None:
     n = log["size"]
-    print(f"\nscene {n}² px ({n * n / 1e6:.0f} Mpx), known shift {log['shift']} px, matcher: classical "
-          "(no trained UFM weights exist yet)")
+    print(f"\nscene {n}² px ({n * n / 1e6:.0f} Mpx), known shift {log['shift']} px; SAR -> optical matcher "
+          f"{log.get('sar_matcher', 'classical')}" + (f" (weights {log['weights']})" if log.get("weights") else "")
+          + "; optical -> optical and the sweep: classical")
     print(f"machine at start: {log['uptime_start']}")
     print(f"options: {log.get('options')}")
     print(f"{'pair':<17} {'run':<31} {'status':<22} {'wall s':>7} {'plan s':>7} {'match s':>8} {'fit s':>6} "

@@ -6,11 +6,15 @@ and the tables.
     python benchmarks/run_all.py --quick         # fewer cases, sizes and pairs: checks that it all works
     python benchmarks/run_all.py --out DIR       # keep every JSON/markdown/PNG in DIR
     python benchmarks/run_all.py --skip eval     # leave a part out (scenes, speed, eval)
+    python benchmarks/run_all.py --out DIR --reuse --skip scenes speed --ufm-weights W
+                                                 # rerun only the evaluation (UFM with weights W joins it);
+                                                 # the skipped parts come from DIR's earlier run, with its dates
 
 Each part runs in its own process with this Python; a part that fails is reported in the document with
 its exit code and the tail of its error output, and run_all exits 1. AROSICS joins the scene benchmark
 when ``UFM_COREG_AROSICS_PYTHON`` (or ``--arosics-python``) names a Python that has it (the recipe is
-in the document); UFM joins every part when trained default weights are installed.
+in the document); UFM joins every part when trained default weights are installed, and the pair-level
+evaluation when ``--ufm-weights`` names a weights file (e.g. a training checkpoint before it is registered).
 """
 from __future__ import annotations
 
@@ -186,11 +190,13 @@ def plan(args, out: Path, ufm: bool) -> dict:
              *map(str, args.sizes or ([1000] if args.quick else [1000, 2500, 5000, 10000]))]
     if args.device:
         speed += ["--device", args.device]
-    matchers = ("ufm," if ufm else "") + "classical,sift,orb,akaze"
+    matchers = ("ufm," if ufm or args.ufm_weights else "") + "classical,sift,orb,akaze"
     cli = str(Path(py).with_name("ufm-coreg"))
     if not Path(cli).is_file():
         cli = "ufm-coreg"
     ev = [cli, "evaluate", "--set", "all", "--matchers", matchers, "--out", str(out / "eval")]
+    if args.ufm_weights:
+        ev += ["--weights", str(args.ufm_weights)]
     if args.quick:
         ev += ["--limit", "1"]
     if args.device:
@@ -226,8 +232,15 @@ def render(meta: dict, parts: dict, out: Path) -> str:
           f"{m.get('gdal')}), OpenCV {m.get('opencv')}, torch {m.get('torch')}" + (f", GPU {m['cuda']}" if m.get("cuda") else ", no GPU"),
           f"- UFM default weights: " + (f"`{meta['weights']['default'].get('file')}` (sha256 "
                                        f"`{str(meta['weights']['default'].get('sha256'))[:12]}…`)"
-                                       if meta["weights"]["default_available"] else "not installed (UFM rows absent)"),
+                                       if meta["weights"]["default_available"] else "not installed")
+          + (f"; the pair-level evaluation's `ufm` rows use `{meta['ufm_weights']}`" if meta.get("ufm_weights")
+             else ("" if meta["weights"]["default_available"] else " (UFM rows absent)")),
           ""]
+    reused = {k: v for k, v in parts.items() if v.get("reused_from")}
+    if reused:
+        L += ["Parts taken from an earlier run in the same output folder (`--reuse`): "
+              + "; ".join(f"{k} (run of {v['reused_from']} UTC, commit `{str(v.get('reused_commit'))[:10]}`)"
+                          for k, v in reused.items()) + ". The date above is the latest part's.", ""]
     if meta.get("note"):
         L += [meta["note"], ""]
     L += ["Commands (from the repository root, in this order):", "", "```bash"]
@@ -274,7 +287,13 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default=None, help="device for UFM (auto|cpu|cuda)")
     ap.add_argument("--arosics-python", default=None, help="Python with arosics (default: $UFM_COREG_AROSICS_PYTHON)")
     ap.add_argument("--note", default=None, help="a line to add under the run's details (e.g. what else ran)")
+    ap.add_argument("--ufm-weights", default=None,
+                    help="UFM weights file for the pair-level evaluation (default: the registered default, if any)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="take the skipped parts from the earlier run in --out (its run_all.json and outputs)")
     args = ap.parse_args(argv)
+    if args.reuse and not args.out:
+        ap.error("--reuse needs --out DIR (the folder of the earlier run)")
 
     out = args.out or Path(tempfile.mkdtemp(prefix="ufm-bench-all-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -282,9 +301,21 @@ def main(argv=None) -> int:
     meta = {"date": dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M"), "quick": args.quick,
             "machine": machine_info(), "git": git_info(), "weights": weights_info(), "note": args.note}
     parts = {}
+    if args.reuse:
+        prev_path = out / "run_all.json"
+        if not prev_path.is_file():
+            ap.error(f"--reuse: {prev_path} does not exist; run the parts into {out} first")
+        prev = json.loads(prev_path.read_text())
+        for name in ("scenes", "speed", "eval"):
+            if name in args.skip and name in prev["parts"]:
+                parts[name] = dict(prev["parts"][name], reused_from=prev["meta"]["date"],
+                                   reused_commit=prev["meta"]["git"].get("commit"))
+        meta["reused_seconds"] = sum(p["seconds"] for p in parts.values())
     for name, cmd in plan(args, out, meta["weights"]["default_available"]).items():
         parts[name] = _run(name, cmd, out / f"{name}.log")
-    meta["seconds"] = time.perf_counter() - t0
+    parts = {k: parts[k] for k in ("scenes", "speed", "eval") if k in parts}
+    meta["ufm_weights"] = args.ufm_weights
+    meta["seconds"] = time.perf_counter() - t0 + meta.get("reused_seconds", 0.0)
     (out / "run_all.json").write_text(json.dumps({"meta": meta, "parts": parts}, indent=1))
     doc = render(meta, parts, out)
     args.doc.parent.mkdir(parents=True, exist_ok=True)

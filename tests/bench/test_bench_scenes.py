@@ -99,6 +99,12 @@ def test_tables_and_document_render(bs, shift_rows, tmp_path):
     doc = ra.render(meta, parts, tmp_path)
     assert "Quick run" in doc and "test cpu" in doc and "| tiny | shift | 2.865 |" in doc
     assert "**speed failed** (exit 2)" in doc and "boom" in doc and "libgdal-dev" in doc
+    assert "(UFM rows absent)" in doc and "--reuse" not in doc
+    # a part reused from an earlier run says so, and UFM weights given for the evaluation are named
+    parts["scenes"].update(reused_from="2025-12-31 10:00", reused_commit="0123456789abcdef")
+    doc = ra.render(dict(meta, ufm_weights="stage2.pt"), parts, tmp_path)
+    assert "scenes (run of 2025-12-31 10:00 UTC, commit `0123456789`)" in doc
+    assert "the pair-level evaluation's `ufm` rows use `stage2.pt`" in doc and "UFM rows absent" not in doc
 
 
 def test_unknown_warp_is_rejected(bs):
@@ -121,3 +127,26 @@ def test_real_cases_score_what_the_engine_wrote(bs, shared_data, tmp_path):
     pan = bs.run_case(cases["l8-pan-red"], "none", ["engine:classical"], shared_data, tmp_path)[0]
     assert pan["status"] == "ok" and pan["applied"] == "identity", pan
     assert pan["after"]["rmse_px"] <= 0.1 and "already aligned" in pan["note"], pan
+
+
+def test_plan_and_reuse(bs, shift_rows, tmp_path):
+    """--ufm-weights puts UFM into the evaluation; --reuse renders the skipped parts of an earlier run."""
+    import argparse
+    import json
+
+    ra = _load("run_all")
+    args = argparse.Namespace(quick=True, arosics_python=None, sizes=None, device=None, skip=["scenes", "speed"],
+                              ufm_weights="w.pt")
+    ev = ra.plan(args, tmp_path, ufm=False)["eval"]
+    assert ev[ev.index("--matchers") + 1] == "ufm,classical,sift,orb,akaze" and ev[ev.index("--weights") + 1] == "w.pt"
+    (tmp_path / "scenes.json").write_text(json.dumps({"rows": shift_rows, "arosics": {"python": None, "info": "x"}}))
+    prev = {"meta": {"date": "2025-12-31 10:00", "git": {"commit": "feedbeef00"}},
+            "parts": {"scenes": {"name": "scenes", "command": "python benchmarks/bench_scenes.py", "exit_code": 0,
+                                 "seconds": 120.0, "load_after": [1.0]}}}
+    (tmp_path / "run_all.json").write_text(json.dumps(prev))
+    doc_path = tmp_path / "doc.md"
+    assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "--doc", str(doc_path)]) == 0
+    doc = doc_path.read_text()
+    assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc and "| tiny | shift | 2.865 |" in doc
+    with pytest.raises(SystemExit):
+        ra.main(["--reuse", "--skip", "eval"])  # --reuse without --out
