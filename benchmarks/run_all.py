@@ -197,8 +197,8 @@ def plan(args, out: Path, ufm: bool) -> dict:
     ev = [cli, "evaluate", "--set", "all", "--matchers", matchers, "--out", str(out / "eval")]
     if args.ufm_weights:
         ev += ["--weights", str(args.ufm_weights)]
-    if args.quick:
-        ev += ["--limit", "1"]
+    if args.quick or args.eval_limit:
+        ev += ["--limit", str(1 if args.quick else args.eval_limit)]
     if args.device:
         ev += ["--device", args.device]
     steps = {"scenes": scenes, "speed": speed, "eval": ev}
@@ -289,6 +289,7 @@ def main(argv=None) -> int:
     ap.add_argument("--note", default=None, help="a line to add under the run's details (e.g. what else ran)")
     ap.add_argument("--ufm-weights", default=None,
                     help="UFM weights file for the pair-level evaluation (default: the registered default, if any)")
+    ap.add_argument("--eval-limit", type=int, default=None, help="pairs per category in the evaluation (default all)")
     ap.add_argument("--reuse", action="store_true",
                     help="take the skipped parts from the earlier run in --out (its run_all.json and outputs)")
     args = ap.parse_args(argv)

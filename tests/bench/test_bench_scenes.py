@@ -136,8 +136,12 @@ def test_plan_and_reuse(bs, shift_rows, tmp_path):
 
     ra = _load("run_all")
     args = argparse.Namespace(quick=True, arosics_python=None, sizes=None, device=None, skip=["scenes", "speed"],
-                              ufm_weights="w.pt")
+                              ufm_weights="w.pt", eval_limit=None)
     ev = ra.plan(args, tmp_path, ufm=False)["eval"]
+    assert ev[ev.index("--limit") + 1] == "1"  # --quick
+    args.quick, args.eval_limit = False, 7
+    ev = ra.plan(args, tmp_path, ufm=False)["eval"]
+    assert ev[ev.index("--limit") + 1] == "7"
     assert ev[ev.index("--matchers") + 1] == "ufm,classical,sift,orb,akaze" and ev[ev.index("--weights") + 1] == "w.pt"
     (tmp_path / "scenes.json").write_text(json.dumps({"rows": shift_rows, "arosics": {"python": None, "info": "x"}}))
     prev = {"meta": {"date": "2025-12-31 10:00", "git": {"commit": "feedbeef00"}},

@@ -97,6 +97,9 @@ def test_stage3_with_frozen_attention(synth_root):
     trainable = {"assistant:optical", "assistant:sar", "pair:optical__sar"}
     _check(changed, groups, trainable, sorted(trainable))
     assert not any(groups[n] == "attention" for n in changed)
+    tr, changed, bufs, groups = _run(make_cfg(synth_root, "stage3", OPT_SAR,
+                                              schedule={"frozen": ["attention", "assistants"]}))
+    _check(changed, groups, {"pair:optical__sar"}, ["pair:optical__sar"])
     with pytest.raises(ConfigError, match="unknown frozen group 'attn'"):
         trainable_groups("stage3", pairs=["optical-sar"], frozen=["attn"])
 

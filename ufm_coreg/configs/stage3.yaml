@@ -1,9 +1,11 @@
-# Stage 3 of the default-weights recipe (paper §3.3): the X-Y (cross-modal pair) assistants and the X-X
-# assistants of the pairs' modalities, coarse and fine stage. Starts from the stage-2 export. The
-# shared attention, generic FFN, backbone and fine projections stay frozen (schedule.frozen): a first
-# run with the attention unfrozen (lr 5e-4, 2026-12-17) collapsed -- the SRIF cross-modal pairs, which
-# the stage-2 network cannot match at all, pulled the shared layers towards uniform predictions and the
-# validation AUC@10 fell from 30.5 to 25.0 (docs/MODEL.md; its log is stage3-collapsed.log.jsonl).
+# Stage 3 of the default-weights recipe (paper §3.3): the X-Y (cross-modal pair) assistants of the
+# coarse and fine stages. Starts from the stage-2 export; everything else stays frozen
+# (schedule.frozen), so same-modal pairs and the first L-M layers keep their stage-2 behaviour and a
+# cross-modal pair starts exactly where stage 2 left it (the pair assistants' outputs start at zero).
+# Earlier runs (docs/MODEL.md, logs next to the checkpoints) trained more and lost ground: the shared
+# attention unfrozen (lr 5e-4) collapsed, validation AUC@10 30.5 -> 25.0 (stage3-collapsed.log.jsonl);
+# attention frozen but the X-X assistants of the pairs' modalities trained (lr 3e-4): 25.2 -> 21.6 and
+# 25.2 -> 22.6, the matches per pair halved (stage3-frozen-attention*.log.jsonl).
 # The mix leans on the georeferenced same-grid pairs (S1<->S2 chips, Landsat/S2 band pairs) that the
 # stage-2 network already half matches; the SRIF categories keep a smaller share (SRIF Optical-SAR
 # is left out, see below). Early stopping:
@@ -16,7 +18,7 @@ stage: 3
 model:
   init: ufm_coreg/weights/training/stage2.pt
 schedule:
-  frozen: [attention]
+  frozen: [attention, assistants]   # only the X-Y pair assistants (coarse and fine) train
 data:
   crop: 192
   batch_size: 4
@@ -115,7 +117,7 @@ optim:
 run:
   seed: 2
   threads: 1
-  max_minutes: 80
+  max_minutes: 45
   log_every: 10
   checkpoint_every_steps: 100
   checkpoint_every_minutes: 5

@@ -25,7 +25,7 @@ running statistics do not drift):
   receives a gradient.
 - ``stage3``: attention + the X-X, Y-Y assistants and the X-Y pair assistants of the given pairs,
   trained together; generic FFN, backbone, fine, other frozen (``extra`` may add groups, e.g.
-  ``backbone``, when a recipe measures it helps; ``frozen`` may keep a group out, e.g. ``attention``).
+  ``backbone``, when a recipe measures it helps; ``frozen`` may keep a group out, e.g. ``attention``, or ``assistants``: all X-X assistants).
 - ``finetune``: only the assistants relevant to the given modalities/pairs (attention and generic
   FFN frozen), as in §3.4.
 """
@@ -111,9 +111,13 @@ def trainable_groups(schedule: str, modalities: Sequence[str] = (), pairs: Seque
             raise ConfigError(f"unknown extra trainable group {e!r}; use some of {sorted(allowed_extra)}")
         g.add(e)
     for f in frozen:
-        if f not in allowed_extra:
-            raise ConfigError(f"unknown frozen group {f!r}; use some of {sorted(allowed_extra)}")
-        g.discard(f)
+        if f == "assistants":  # every same-modal (X-X) assistant: only the pair assistants train
+            g = {x for x in g if not x.startswith("assistant:")}
+        elif f in allowed_extra or f.startswith("assistant:") or f.startswith("pair:"):
+            g.discard(f)
+        else:
+            raise ConfigError(f"unknown frozen group {f!r}; use some of {sorted(allowed_extra)}, assistants, "
+                              "assistant:<modality> or pair:<a>__<b>")
     return g
 
 
