@@ -138,6 +138,11 @@ def test_registered_name_with_hash(registry, tmp_path, trained_like):
     assert name == "ufm" and "cross-modal pair (sar-optical)" in reason
     name, reason = resolve_auto_matcher(("optical", "optical"))
     assert name == "classical" and "same-modality pair" in reason and "--matcher ufm" in reason
+    name, reason = resolve_auto_matcher(("nir", "optical"))
+    assert name == "classical" and "reflective optical bands (nir-optical)" in reason
+    assert resolve_auto_matcher(("swir", "nir"))[0] == "classical"
+    for pair in (("thermal", "optical"), ("optical", "sar"), ("sar", "nir"), ("map", "optical")):
+        assert resolve_auto_matcher(pair)[0] == "ufm", pair
     matcher = get_matcher("auto", device="cpu")
     assert matcher.name == "ufm"
     # CLI: list shows the entries, hash prints the digest and a summary

@@ -15,16 +15,20 @@ __all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
 log = logging.getLogger(__name__)
 
 MATCHER_NAMES = ("auto", "ufm", "classical", "sift", "orb", "akaze")
+#: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
+REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
 
 
 def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str, str]:
     """``(name, reason)`` for ``--matcher auto``.
 
-    Without shipped default weights: ``classical``. With them: ``ufm`` for a cross-modal pair (or when
-    the modalities are unknown), and ``classical`` for a same-modality pair (optical-optical,
-    SAR-SAR, ...), where sub-pixel phase correlation reaches hundredths of a pixel end to end
-    (docs/benchmarks.md, scene benchmark) and a learned matcher's sub-pixel stage does not. Reads only
-    ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
+    Without shipped default weights: ``classical``. With them: ``classical`` for a same-modality pair
+    (optical-optical, SAR-SAR, ...) and for a pair of reflective optical bands (optical, NIR, SWIR:
+    e.g. Sentinel-2 NIR -> red, Landsat SWIR -> red), where sub-pixel phase correlation on gradient
+    images reaches hundredths to a few tenths of a pixel end to end (docs/benchmarks.md, scene
+    benchmark) and a learned matcher's sub-pixel stage does not; ``ufm`` for every other cross-modal
+    pair (SAR, thermal, infrared, depth, map, night against anything else) and when the modalities are
+    unknown. Reads only ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
     from ..model.weights import REGISTRY_PATH, default_weights_available
 
     if not default_weights_available():
@@ -36,6 +40,11 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
         return "classical", (
             f"same-modality pair ({modalities[0]}-{modalities[1]}): sub-pixel phase correlation is more precise "
             f"than UFM there (pass --matcher ufm to use UFM anyway)"
+        )
+    if modalities is not None and set(modalities) <= REFLECTIVE_BANDS:
+        return "classical", (
+            f"reflective optical bands ({modalities[0]}-{modalities[1]}): sub-pixel phase correlation on gradient "
+            f"images is more precise than UFM there (pass --matcher ufm to use UFM anyway)"
         )
     if modalities is not None:
         return "ufm", f"cross-modal pair ({modalities[0]}-{modalities[1]}) and trained UFM default weights are installed"
