@@ -34,6 +34,8 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
+PARTS = ("scenes", "speed", "eval")  #: the parts, in the order they run and appear
+
 AROSICS_RECIPE = """\
 AROSICS needs GDAL's Python bindings, built against the system GDAL, in an environment of its own
 (nothing of it goes into this repository, and `.ci/run` does not need it). On Debian 12 (GDAL 3.6.2):
@@ -282,7 +284,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer cases, sizes and pairs (a check that it works)")
     ap.add_argument("--out", type=Path, default=None, help="folder for the parts' outputs (default: a temporary one)")
     ap.add_argument("--doc", type=Path, default=REPO / "docs" / "benchmarks.md", help="the document to regenerate")
-    ap.add_argument("--skip", nargs="*", default=[], choices=["scenes", "speed", "eval"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=PARTS)
     ap.add_argument("--sizes", type=int, nargs="+", default=None, help="scene sizes for the speed part")
     ap.add_argument("--device", default=None, help="device for UFM (auto|cpu|cuda)")
     ap.add_argument("--arosics-python", default=None, help="Python with arosics (default: $UFM_COREG_AROSICS_PYTHON)")
@@ -307,14 +309,14 @@ def main(argv=None) -> int:
         if not prev_path.is_file():
             ap.error(f"--reuse: {prev_path} does not exist; run the parts into {out} first")
         prev = json.loads(prev_path.read_text())
-        for name in ("scenes", "speed", "eval"):
+        for name in PARTS:
             if name in args.skip and name in prev["parts"]:
                 parts[name] = dict(prev["parts"][name], reused_from=prev["meta"]["date"],
                                    reused_commit=prev["meta"]["git"].get("commit"))
         meta["reused_seconds"] = sum(p["seconds"] for p in parts.values())
     for name, cmd in plan(args, out, meta["weights"]["default_available"]).items():
         parts[name] = _run(name, cmd, out / f"{name}.log")
-    parts = {k: parts[k] for k in ("scenes", "speed", "eval") if k in parts}
+    parts = {k: parts[k] for k in PARTS if k in parts}
     meta["ufm_weights"] = args.ufm_weights
     meta["seconds"] = time.perf_counter() - t0 + meta.get("reused_seconds", 0.0)
     (out / "run_all.json").write_text(json.dumps({"meta": meta, "parts": parts}, indent=1))

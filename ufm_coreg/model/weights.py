@@ -83,15 +83,21 @@ def save_weights(path, model, meta: dict | None = None) -> str:
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _replace_atomically(path, lambda tmp: torch.save(payload, tmp))
+    return sha256_file(path)
+
+
+def _replace_atomically(path: Path, write_fn) -> None:
+    """``write_fn(tmp)`` for a temporary file next to ``path``, then rename it over ``path`` (an
+    error leaves ``path`` as it was and no temporary file)."""
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=path.suffix, dir=path.parent)
     os.close(fd)
     try:
-        torch.save(payload, tmp)
+        write_fn(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return sha256_file(path)
 
 
 def load_registry() -> dict:
@@ -110,8 +116,8 @@ def load_registry() -> dict:
 def register_weights(path, name: str = "default", max_mb: float = 15.0) -> dict:
     """Register the weights file ``path`` as ``name`` in the package's ``registry.json`` (a maintainer
     step before a release: the file must lie in the package's weights folder, load cleanly and be at
-    most ``max_mb``). Writes the entry {file, sha256, preset, size_mb, stages, steps} atomically and
-    returns it."""
+    most ``max_mb``). Writes the entry {file, sha256, preset, size_mb, stage, steps, train_minutes,
+    init} (from the file's training meta; None where it has none) atomically and returns it."""
     path = Path(path).resolve()
     if path.parent != WEIGHTS_DIR.resolve():
         raise WeightsError(f"{path} is not in the package's weights folder {WEIGHTS_DIR}; copy it there first "
@@ -123,15 +129,13 @@ def register_weights(path, name: str = "default", max_mb: float = 15.0) -> dict:
     payload = read_weights_file(path)
     meta = payload.get("meta") or {}
     entry = {
-        "file": path.name, "sha256": sha256_file(path), "preset": meta.get("config", {}).get("model", {}).get("preset")
-        or "tiny", "size_mb": round(size_mb, 2), "stage": meta.get("stage"), "steps": meta.get("steps"),
+        "file": path.name, "sha256": sha256_file(path), "preset": meta.get("config", {}).get("model", {}).get("preset"),
+        "size_mb": round(size_mb, 2), "stage": meta.get("stage"), "steps": meta.get("steps"),
         "train_minutes": meta.get("train_minutes"), "init": meta.get("init"),
     }
     registry = load_registry()
     registry[str(name)] = entry
-    tmp = REGISTRY_PATH.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(registry, indent=2) + "\n")
-    os.replace(tmp, REGISTRY_PATH)
+    _replace_atomically(REGISTRY_PATH, lambda tmp: Path(tmp).write_text(json.dumps(registry, indent=2) + "\n"))
     return entry
 
 
