@@ -58,7 +58,7 @@ def main():
             with rasterio.open(args["moving"]) as src, rasterio.open(args["reference"]) as ref:
                 prof = dict(driver="GTiff", width=ref.width, height=ref.height, count=1, dtype=src.dtypes[0],
                             crs=ref.crs, transform=ref.transform, tiled=True, blockxsize=512, blockysize=512,
-                            compress="DEFLATE", BIGTIFF="IF_SAFER")
+                            compress="DEFLATE", BIGTIFF="IF_SAFER", num_threads="ALL_CPUS")
                 sx, sy = args["shift"]
                 a = src.transform
                 shifted = a * Affine.translation(sx, sy)  # the corrected georeferencing: pixel q lies at reference px q + shift

@@ -240,8 +240,14 @@ def _round16(n: int) -> int:
     return max(16, int(n) // 16 * 16)
 
 
+#: GDAL compresses the blocks of the output on all cores (GTiff and COG ``NUM_THREADS``); a user's
+#: ``--co NUM_THREADS=1`` wins
+_NUM_THREADS = "ALL_CPUS"
+
+
 def _final_options(fmt: str, creation_options: dict, block: int) -> dict:
     co = {k.upper(): v for k, v in (creation_options or {}).items()}
+    co.setdefault("NUM_THREADS", _NUM_THREADS)
     if fmt == "COG":
         co.setdefault("COMPRESS", "DEFLATE")
         co.setdefault("BLOCKSIZE", str(block))
@@ -407,7 +413,7 @@ def write_aligned(moving_path: str, out_grid: GridSpec, work_grid: GridSpec, T, 
         prof = _gtiff_profile(src.count, out_dtype, out_grid.crs_wkt, out_grid.affine, out_grid.width,
                               out_grid.height, nodata, block_size)
         if fmt == "COG":
-            prof.update(compress="DEFLATE", zlevel=1)
+            prof.update(compress="DEFLATE", zlevel=1, num_threads=co["NUM_THREADS"])
         else:
             prof.update({k.lower(): v for k, v in co.items()})
         wins = list(_windows(out_grid.width, out_grid.height, block_size))
@@ -446,7 +452,7 @@ def write_no_resample(moving_path: str, corrected, target: Path, outputs: Atomic
         prof = _gtiff_profile(src.count, out_dtype, src.crs.to_wkt(), corrected, src.width, src.height,
                               src.nodata, block_size)
         if fmt == "COG":
-            prof.update(compress="DEFLATE", zlevel=1)
+            prof.update(compress="DEFLATE", zlevel=1, num_threads=co["NUM_THREADS"])
         else:
             prof.update({k.lower(): v for k, v in co.items()})
         wins = list(_windows(src.width, src.height, block_size))
