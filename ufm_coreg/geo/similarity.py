@@ -188,10 +188,17 @@ def _orientation_terms(img: np.ndarray, valid: np.ndarray):
 
 def _correlate_valid(big: np.ndarray, small: np.ndarray) -> np.ndarray:
     """``out[i, j] = Σ_uv big[i + u, j + v] · conj(small[u, v])`` for every placement of ``small``
-    inside ``big`` (FFT)."""
-    from scipy.signal import fftconvolve
+    inside ``big`` (FFT cross-correlation on a padded grid, so the valid placements never wrap;
+    scipy.fft rather than scipy.signal, whose import alone costs about a second)."""
+    import scipy.fft
 
-    return fftconvolve(big, np.conj(small)[::-1, ::-1], mode="valid")
+    H, W = big.shape
+    h, w = small.shape
+    shape = (scipy.fft.next_fast_len(H), scipy.fft.next_fast_len(W))
+    F = scipy.fft.fft2(big, s=shape)
+    G = scipy.fft.fft2(small, s=shape)
+    out = scipy.fft.ifft2(F * np.conj(G))[: H - h + 1, : W - w + 1]
+    return out if np.iscomplexobj(big) or np.iscomplexobj(small) else out.real
 
 
 def warp_peak(mov_norm, mov_valid, mov_origin, ref_norm, ref_valid, ref_origin, T, search_px: int) -> dict | None:
