@@ -109,11 +109,22 @@ def read_coverage(moving_path: str, moving_bands, reference_path: str, reference
     from rasterio.windows import Window
 
     win = Window(0, 0, coarse.width, coarse.height)
-    valids = []
-    for path, bands in ((moving_path, moving_bands), (reference_path, reference_bands)):
-        with rasterio.open(path) as src, warped_vrt(src, coarse, "nearest") as vrt:
-            _, valid = read_on_grid(vrt, bands, win, src, coarse)
-        valids.append(valid)
+
+    try:  # the caller's GDAL options (rasterio keeps them per thread): the reading threads get them too
+        options = dict(rasterio.env.getenv())
+    except Exception:  # no rasterio.Env active
+        options = {}
+
+    def validity(path, bands):
+        with rasterio.Env(**options), rasterio.open(path) as src, warped_vrt(src, coarse, "nearest") as vrt:
+            return read_on_grid(vrt, bands, win, src, coarse)[1]
+
+    # both rasters at once: without overviews GDAL decodes every block of each whole scene here, and
+    # it releases the GIL while it does (one dataset handle per thread)
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        valids = list(pool.map(validity, (moving_path, reference_path), (moving_bands, reference_bands)))
     both = valids[0] & valids[1]
     return Coverage(both, factor, float(valids[0].mean()), float(valids[1].mean()))
 
