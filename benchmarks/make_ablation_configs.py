@@ -35,11 +35,7 @@ def load(stage: int) -> dict:
 
 def common(cfg: dict, arm: str, name: str, steps: int, init: str | None) -> dict:
     cfg = copy.deepcopy(cfg)
-    cfg.setdefault("model", {})
-    if init:
-        cfg["model"] = {"init": init}
-    else:
-        cfg["model"] = {"preset": "tiny"}
+    cfg["model"] = {"init": init} if init else {"preset": "tiny"}
     run = cfg["run"]
     run.update(max_steps=steps, max_minutes=600, threads=1, out=f"{RUNS}/{arm}/{name}",
                resume=f"{RUNS}/{arm}/{name}.resume.pt", export=f"{RUNS}/{arm}/{name}.pt", seed=0)
@@ -49,9 +45,8 @@ def common(cfg: dict, arm: str, name: str, steps: int, init: str | None) -> dict
 
 
 def no_assistant(cfg: dict, stage: int) -> dict:
-    overrides = {"use_assistant_ffn": False}
-    if "preset" in cfg["model"]:
-        cfg["model"]["overrides"] = overrides
+    if "preset" in cfg["model"]:  # a fresh model (stage 1); later stages inherit it from their init
+        cfg["model"]["overrides"] = {"use_assistant_ffn": False}
     if stage > 1:  # no assistants to train: the shared network trains on this stage's data
         cfg["stage"] = 1
         cfg.pop("schedule", None)
@@ -69,8 +64,6 @@ def main() -> None:
         for s in (1, 2, 3):
             c = common(stages[s], arm, f"stage{s}", STEPS[s], prev)
             if arm == "no-assistant":
-                if s == 1:
-                    c["model"]["overrides"] = {"use_assistant_ffn": False}
                 c = no_assistant(c, s)
             (OUT / f"{arm}-stage{s}.yaml").write_text(header + yaml.safe_dump(c, sort_keys=False))
             prev = c["run"]["export"]

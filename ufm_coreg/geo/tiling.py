@@ -112,7 +112,7 @@ def read_coverage(moving_path: str, moving_bands, reference_path: str, reference
 
     try:  # the caller's GDAL options (rasterio keeps them per thread): the reading threads get them too
         options = dict(rasterio.env.getenv())
-    except Exception:  # no rasterio.Env active
+    except rasterio.errors.EnvError:  # no rasterio.Env active
         options = {}
 
     def validity(path, bands):

@@ -257,6 +257,14 @@ def _final_options(fmt: str, creation_options: dict, block: int) -> dict:
     return co
 
 
+def _scratch_options(fmt: str, co: dict) -> dict:
+    """Creation options of the GTiff written block by block: the final options themselves for GTiff;
+    for COG a fast DEFLATE scratch file (the COG copy at the end applies ``co``)."""
+    if fmt == "COG":
+        return {"compress": "DEFLATE", "zlevel": 1, "num_threads": co["NUM_THREADS"]}
+    return {k.lower(): v for k, v in co.items()}
+
+
 def _copy_metadata(src, dst) -> None:
     for i in range(1, src.count + 1):
         desc = src.descriptions[i - 1]
@@ -412,10 +420,7 @@ def write_aligned(moving_path: str, out_grid: GridSpec, work_grid: GridSpec, T, 
         per_band = nodata is not None
         prof = _gtiff_profile(src.count, out_dtype, out_grid.crs_wkt, out_grid.affine, out_grid.width,
                               out_grid.height, nodata, block_size)
-        if fmt == "COG":
-            prof.update(compress="DEFLATE", zlevel=1, num_threads=co["NUM_THREADS"])
-        else:
-            prof.update({k.lower(): v for k, v in co.items()})
+        prof.update(_scratch_options(fmt, co))
         wins = list(_windows(out_grid.width, out_grid.height, block_size))
         with rasterio.Env(GDAL_TIFF_INTERNAL_MASK=True):  # nested in the caller's gdal_env
             with rasterio.open(scratch, "w", **prof) as dst:
@@ -451,10 +456,7 @@ def write_no_resample(moving_path: str, corrected, target: Path, outputs: Atomic
         )
         prof = _gtiff_profile(src.count, out_dtype, src.crs.to_wkt(), corrected, src.width, src.height,
                               src.nodata, block_size)
-        if fmt == "COG":
-            prof.update(compress="DEFLATE", zlevel=1, num_threads=co["NUM_THREADS"])
-        else:
-            prof.update({k.lower(): v for k, v in co.items()})
+        prof.update(_scratch_options(fmt, co))
         wins = list(_windows(src.width, src.height, block_size))
         with rasterio.Env(GDAL_TIFF_INTERNAL_MASK=True):  # nested in the caller's gdal_env
             with rasterio.open(scratch, "w", **prof) as dst:
