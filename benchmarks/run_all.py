@@ -192,7 +192,7 @@ def plan(args, out: Path, ufm: bool) -> dict:
              *map(str, args.sizes or ([1000] if args.quick else [1000, 2500, 5000, 10000]))]
     if args.device:
         speed += ["--device", args.device]
-    matchers = ("ufm," if ufm or args.ufm_weights else "") + "classical,sift,orb,akaze"
+    matchers = ("ufm," if ufm or args.ufm_weights else "") + "classical,structural,sift,orb,akaze"
     cli = str(Path(py).with_name("ufm-coreg"))
     if not Path(cli).is_file():
         cli = "ufm-coreg"

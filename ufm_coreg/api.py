@@ -210,8 +210,9 @@ def _cap_gcps(gcps, max_points: int, grid) -> tuple[Any, dict | None]:
                                "max_points": max_points}
 
 
-def _fit(gcps, fit_cfg, warnings: list) -> tuple[Any, dict]:
-    """Fit ``T`` on the kept GCPs; returns ``(T, fit report)``."""
+def _fit(gcps, fit_cfg, warnings: list, support_px: float = 0.0) -> tuple[Any, dict]:
+    """Fit ``T`` on the kept GCPs; returns ``(T, fit report)``. ``support_px``: the matcher's patch or
+    template side, the least spatial-CV buffer (matches closer than it share pixels)."""
     from .geo.transforms import MIN_POINTS, fit_transform, select_transform
 
     w = gcps.weights()
@@ -225,8 +226,10 @@ def _fit(gcps, fit_cfg, warnings: list) -> tuple[Any, dict]:
                 "a lower --min-valid, another --matcher, or --fallback shift"
             )
         if kind == "auto":
-            T, rep = select_transform(gcps.ref_xy, gcps.mov_xy, w, candidates=fit_cfg.candidates)
+            T, rep = select_transform(gcps.ref_xy, gcps.mov_xy, w, candidates=fit_cfg.candidates,
+                                      min_buffer_px=support_px)
             rep = dict(rep)
+            rep["cv"] = {**rep.get("cv", {}), "matcher_support_px": support_px or None}
         else:
             T = fit_transform(kind, gcps.ref_xy, gcps.mov_xy, w)
             rep = {"chosen": kind, "reason": "set by the user", "cv_rmse_px": {}, "n_points": n}
@@ -572,7 +575,8 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         kept, cap = _cap_gcps(kept, fit_cfg.max_points, grid)
         if cap:
             stages.append(cap)
-        T, fit_rep = _fit(kept, fit_cfg, warnings)
+        support = max([float(r.extras.get("support_px") or 0.0) for r in results.values()] + [0.0])
+        T, fit_rep = _fit(kept, fit_cfg, warnings, support)
     except TooFewGCPsError as exc:
         # refused before any fit: the evidence (tile map, counts) still goes to an explicit report
         rows = tile_rows_for(GCPSet.empty())

@@ -66,7 +66,7 @@ TRANSFORMS = [
 RESAMPLINGS = [("nearest", "nearest"), ("bilinear", "bilinear"), ("cubic", "cubic"), ("lanczos", "lanczos")]
 MATCHERS = [("auto", "auto"), ("ufm", "ufm (learned)"), ("classical", "classical (phase correlation)"),
             ("sift", "sift (OpenCV keypoints)"), ("orb", "orb (OpenCV keypoints)"),
-            ("akaze", "akaze (OpenCV keypoints)")]
+            ("akaze", "akaze (OpenCV keypoints)"), ("structural", "structural (oriented-gradient channels, SAR)")]
 DEVICES = [("auto", "auto"), ("cpu", "cpu"), ("cuda", "cuda")]
 #: layouts of a product's quality band (the engine's --moving-qa-type / --reference-qa-type)
 QA_TYPES = [

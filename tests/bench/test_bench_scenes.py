@@ -142,7 +142,7 @@ def test_plan_and_reuse(bs, shift_rows, tmp_path):
     args.quick, args.eval_limit = False, 7
     ev = ra.plan(args, tmp_path, ufm=False)["eval"]
     assert ev[ev.index("--limit") + 1] == "7"
-    assert ev[ev.index("--matchers") + 1] == "ufm,classical,sift,orb,akaze" and ev[ev.index("--weights") + 1] == "w.pt"
+    assert ev[ev.index("--matchers") + 1] == "ufm,classical,structural,sift,orb,akaze" and ev[ev.index("--weights") + 1] == "w.pt"
     (tmp_path / "scenes.json").write_text(json.dumps({"rows": shift_rows, "arosics": {"python": None, "info": "x"}}))
     prev = {"meta": {"date": "2025-12-31 10:00", "git": {"commit": "feedbeef00"}},
             "parts": {"scenes": {"name": "scenes", "command": "python benchmarks/bench_scenes.py", "exit_code": 0,

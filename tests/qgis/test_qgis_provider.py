@@ -110,7 +110,7 @@ def test_parameters(plugin):
     assert isinstance(params["TILE_MAP"], QgsProcessingParameterVectorDestination)
     assert not params["TILE_MAP"].createByDefault()
     assert [o.split(" ")[0] for o in params["MATCHER"].options()] == [
-        "auto", "ufm", "classical", "sift", "orb", "akaze"]
+        "auto", "ufm", "classical", "sift", "orb", "akaze", "structural"]
     assert isinstance(params["MOVING_QA"], QgsProcessingParameterRasterLayer)
     assert isinstance(params["STRICT"], QgsProcessingParameterBoolean) and params["STRICT"].defaultValue() is False
     assert params["CLOUD_SCREEN"].defaultValue() is False

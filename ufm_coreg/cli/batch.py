@@ -15,6 +15,7 @@ import json
 
 import click
 
+from ..config import MATCHERS
 from ..modalities import known_modalities
 from .options import (cli_executor, executor_options, parse_creation_options, progress_option, run_command,
                       verbosity_options)
@@ -47,7 +48,7 @@ def _fmt_row(r: dict) -> str:
 @click.option("--moving-modality", type=click.Choice(_MODALITIES), default=None, help="Moving modality (default auto).")
 @click.option("--reference-modality", type=click.Choice(_MODALITIES), default=None,
               help="Reference modality (default auto).")
-@click.option("--matcher", type=click.Choice(["auto", "ufm", "classical", "sift", "orb", "akaze"]), default=None)
+@click.option("--matcher", type=click.Choice(list(MATCHERS)), default=None)
 @click.option("--weights", default=None, help="UFM weights: a registered name or a file path.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
 @click.option("--transform", type=click.Choice(["auto", "shift", "affine", "poly2", "poly3", "tps"]), default=None)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import click
 
+from ..config import MATCHERS
 from ..modalities import known_modalities
 from .options import (cli_executor, executor_options, output_options, parse_creation_options, print_summary,
                       progress_option, run_command, trust_options, trust_overrides, verbosity_options)
@@ -47,7 +48,7 @@ def human_summary(summary: dict) -> str:
 @click.option("--reference-rgb", is_flag=True, default=None, help="Match the reference RGB composite (bands 1-3).")
 @click.option("--moving-modality", type=click.Choice(_MODALITIES), default=None, help="Moving modality (default auto: guessed).")
 @click.option("--reference-modality", type=click.Choice(_MODALITIES), default=None, help="Reference modality (default auto).")
-@click.option("--matcher", type=click.Choice(["auto", "ufm", "classical", "sift", "orb", "akaze"]), default=None,
+@click.option("--matcher", type=click.Choice(list(MATCHERS)), default=None,
               help="Tile matcher (default auto).")
 @click.option("--weights", default=None, help="UFM weights: a registered name or a file path.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Device for learned matchers.")

@@ -8,13 +8,14 @@ import click
 import numpy as np
 
 from ..errors import UfmError
+from ..eval.matchers import MATCHER_NAMES
 
 
 @click.command("evaluate")
 @click.option("--set", "set_name", type=click.Choice(["srif-product", "srif-published", "same-grid", "all"]),
               default="srif-product", show_default=True, help="Evaluation pair set.")
-@click.option("--matchers", default="ufm,classical,sift,orb,akaze", show_default=True,
-              help="Comma-separated matcher names (ufm, classical, sift, orb, akaze).")
+@click.option("--matchers", default=",".join(MATCHER_NAMES), show_default=True,
+              help=f"Comma-separated matcher names ({', '.join(MATCHER_NAMES)}).")
 @click.option("--weights", default=None, help="UFM weights name or path (default: the shipped default weights).")
 @click.option("--device", default="auto", show_default=True, help="auto|cpu|cuda for UFM.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),

@@ -3,7 +3,9 @@
 ``sift``, ``orb``, ``akaze``: :mod:`ufm_coreg.matching.opencv`; ``classical``: the engine's matcher
 (:class:`ufm_coreg.matching.classical.ClassicalMatcher`) with a search range wide enough for the
 evaluation sets (``max_shift`` 64 px: the product regime leaves up to 30 px of shift plus the
-displacement of a 5° rotation at the image edges); ``ufm``: the learned matcher, through the matcher
+displacement of a 5° rotation at the image edges); ``structural``: the engine's oriented-gradient
+(CFOG) template matcher (:class:`ufm_coreg.matching.structural.StructuralMatcher`), same search range;
+``ufm``: the learned matcher, through the matcher
 registry when it exists.
 """
 from __future__ import annotations
@@ -16,7 +18,7 @@ __all__ = ["MATCHER_NAMES", "build_matcher"]
 
 log = logging.getLogger(__name__)
 
-MATCHER_NAMES = ("ufm", "classical", "sift", "orb", "akaze")
+MATCHER_NAMES = ("ufm", "classical", "structural", "sift", "orb", "akaze")
 
 
 def build_matcher(name: str, weights: str | None = None, device: str = "auto", classical_max_shift: float = 64.0):
@@ -42,6 +44,10 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
         from ..matching.classical import ClassicalMatcher
 
         return ClassicalMatcher(max_shift=classical_max_shift)
+    if key == "structural":
+        from ..matching.structural import StructuralMatcher
+
+        return StructuralMatcher(max_shift=classical_max_shift)
     if key == "ufm":
         return _build_ufm(weights, device)
     raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES)}")

@@ -33,7 +33,7 @@ MMA_THRESHOLDS = tuple(range(1, 11))
 AUC_THRESHOLDS = (3, 5, 10)
 #: matchers that need both tiles on one grid (same size): image pairs of different sizes are padded
 #: at the bottom/right with invalid pixels for them (pixel coordinates do not change)
-SAME_SIZE_MATCHERS = {"classical"}
+SAME_SIZE_MATCHERS = {"classical", "structural"}
 
 
 def _pad_to(image: np.ndarray, mask: np.ndarray | None, shape: tuple[int, int]):

@@ -150,16 +150,19 @@ class Neighbourhoods:
         return len(self.idx)
 
 
-def cv_buffer_px(ref_xy: np.ndarray) -> float:
-    """Default spatial-CV buffer (px): twice the mean GCP spacing ``√(area / N)``, at most a fifth of
-    the extent. Neighbouring matches share image content (overlapping correlation patches, the same
-    feature seen by overlapping tiles), so their errors are correlated over about twice their
-    spacing; held-out points closer than that to a training point would reward fitting the noise."""
+def cv_buffer_px(ref_xy: np.ndarray, min_px: float = 0.0) -> float:
+    """Default spatial-CV buffer (px): ``CV_BUFFER_SPACINGS`` mean GCP spacings ``√(area / N)``, or
+    ``min_px`` when larger (the matcher's support: the side of its correlation patches or templates),
+    at most a fifth of the extent. Neighbouring matches share image content (overlapping correlation
+    patches, the same feature seen by overlapping tiles), so their errors are correlated over the
+    larger of their spacing and their support; held-out points closer than that to a training point
+    would reward fitting the noise."""
     ref = np.asarray(ref_xy, dtype=np.float64).reshape(-1, 2)
     n = max(len(ref), 1)
     ext = np.ptp(ref, axis=0) if len(ref) else np.ones(2)
     area = max(float(ext[0]), 1.0) * max(float(ext[1]), 1.0)
-    return float(max(1.0, min(CV_BUFFER_SPACINGS * np.sqrt(area / n), max(float(ext.max()), 1.0) / 5.0)))
+    want = max(CV_BUFFER_SPACINGS * np.sqrt(area / n), float(min_px or 0.0))
+    return float(max(1.0, min(want, max(float(ext.max()), 1.0) / 5.0)))
 
 
 def cv_rmse(res: np.ndarray) -> tuple[float, int]:

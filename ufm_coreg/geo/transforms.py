@@ -560,11 +560,13 @@ def select_transform(
     folds: int | None = None,
     seed: int | None = None,
     buffer_px: float | None = None,
+    min_buffer_px: float = 0.0,
 ) -> tuple[Transform, dict]:
     """Choose the transform kind by spatial cross-validation and fit it on all points.
 
     **Spatial CV** (h-block leave-one-out): every GCP is predicted by a fit from which all GCPs
-    within ``buffer_px`` of it (default :func:`cv_buffer_px`, 1.5 mean GCP spacings) are left out,
+    within ``buffer_px`` of it (default :func:`cv_buffer_px`: 1.5 mean GCP spacings, or
+    ``min_buffer_px``, the matcher's support, when larger) are left out,
     so no training point is a near neighbour of the predicted one. Random K-fold CV let neighbouring
     GCPs, whose errors are correlated (overlapping correlation patches, the same content seen by
     overlapping tiles), predict each other, and a near-interpolating TPS won by fitting that
@@ -605,7 +607,7 @@ def select_transform(
     tps_info: dict = {}
     blocks = None
     if n >= 2:
-        buffer = float(buffer_px) if buffer_px else cv_buffer_px(ref)
+        buffer = float(buffer_px) if buffer_px else cv_buffer_px(ref, min_buffer_px)
         blocks = Neighbourhoods(ref, buffer)
         centre, scale = _normalisation(ref)
         uv = (ref - centre) / scale

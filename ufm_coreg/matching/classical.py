@@ -534,6 +534,7 @@ class ClassicalMatcher:
                 "global_shift": [float(d_glob[0]), float(d_glob[1])],
                 "global_distinctiveness": g_dist,
                 "n_patches": int(len(centres)),
+                "support_px": self.patch_size,
                 "seconds": 0.0,
             },
         )

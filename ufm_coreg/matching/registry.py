@@ -1,4 +1,4 @@
-"""Matchers by name: ``ufm``, ``classical``, ``sift``, ``orb``, ``akaze`` and ``auto``.
+"""Matchers by name: ``ufm``, ``classical``, ``structural``, ``sift``, ``orb``, ``akaze`` and ``auto``.
 
 Every implementation is imported only when asked for, so this module is light (no torch, no cv2).
 ``auto`` means UFM when trained default weights are shipped, else the classical matcher; the choice
@@ -14,7 +14,7 @@ __all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
 
 log = logging.getLogger(__name__)
 
-MATCHER_NAMES = ("auto", "ufm", "classical", "sift", "orb", "akaze")
+MATCHER_NAMES = ("auto", "ufm", "classical", "structural", "sift", "orb", "akaze")
 #: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
 REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
 
@@ -67,6 +67,10 @@ def get_matcher(name: str, weights: str | None = None, device: str = "auto", **k
         from .classical import ClassicalMatcher
 
         return ClassicalMatcher(**kw)
+    if key == "structural":
+        from .structural import StructuralMatcher
+
+        return StructuralMatcher(**kw)
     if key in ("sift", "orb", "akaze"):
         from . import opencv
 

@@ -1,0 +1,381 @@
+"""The structural matcher: dense oriented-gradient channels (CFOG) and template NCC, for SAR ↔ optical.
+
+Gradient phase correlation (:mod:`ufm_coreg.matching.classical`) assumes that the two images share
+their edges up to sign and contrast. Between a SAR backscatter image and an optical band they do not:
+speckle, layover and the different physics give each image edges the other lacks, and the shared
+structure (field and parcel boundaries, roads, shores, built-up blocks) shows with unrelated
+contrast. The structural matcher compares the *shape* of the local gradient distribution instead, as
+CFOG does (Ye, Bruzzone, Shan, Bovolo & Zhu, "Fast and robust matching for multimodal remote sensing
+image registration", IEEE TGRS 57(11), 2019):
+
+1. **Normalise** each tile (:func:`ufm_coreg.modalities.normalize`; SAR is matched in dB, so a
+   difference of neighbouring pixels is a log ratio, which is what speckle-robust SAR edge detectors
+   use); invalid pixels are filled with the valid mean, and the features are zero within a margin of
+   them.
+2. **Channels of oriented gradients**: for ``orientations`` directions θ_k in [0°, 180°) the channel
+   ``|cos θ_k·gx + sin θ_k·gy|`` (unsigned: a contrast inversion between the images changes nothing),
+   each smoothed by a Gaussian of ``cell_sigma`` px, then by [1, 2, 1] across neighbouring
+   orientations, then normalised to unit length per pixel (the absolute gradient strength, which the
+   two sensors do not share, drops out).
+3. **Global shift**: whole-tile correlation of the feature stacks (summed over channels, whitened),
+   peak within ``max_shift``.
+4. **Local templates** on a regular lattice of the reference tile (``template_size`` 96 px, ``step``
+   32): the normalised cross-correlation of all channels at once over a search window of ±
+   ``search_radius`` px around the global shift (FFT; the search window's local energy from box sums),
+   integer peak and a parabolic vertex per axis for the sub-pixel part.
+5. **Confidence** = NCC at the peak × distinctiveness (1 − best NCC outside ±3 px / peak), rescaled so
+   that the engine's default threshold (0.2) separates the two populations measured on real
+   Sentinel-1/Sentinel-2 tiles (see :data:`CONFIDENCE_SCALE`). **sigma2** from the peak's curvature
+   and height (``(1 − ncc) / curvature`` × a factor calibrated on the same tiles).
+
+Measured on the Sen1Floods11 S1 VV ↔ S2 red chip (``benchmarks/bench_structural.py``, a known
+sub-pixel shift, 96-px templates): per-template scatter about the chip's own S1/S2 offset 0.4 px
+(median), 96 % of the templates within 1 px of it; the same offset, (−0.45, −0.70) px, is found for
+every applied shift, so it belongs to the data (its provenance says ≤ 1 px), not to the method.
+Sub-pixel locking ≤ 0.07 px over a sweep of fractional shifts.
+
+Output: like the classical matcher, one match per retained template, ``keypoints1`` = template centre
+in the reference tile, ``keypoints0`` = centre + displacement in the moving tile (x = column,
+y = row, 0-based pixel centres). Deterministic. Tiles must have the same size (one work grid).
+"""
+from __future__ import annotations
+
+import logging
+import time
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..modalities import normalize
+from .base import MatchResult, drop_invalid, valid_mask
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StructuralMatcher", "cfog_features"]
+
+#: confidence = clip(ncc × distinctiveness × CONFIDENCE_SCALE, 0, 1); see the module doc
+CONFIDENCE_SCALE = 5.0
+#: sigma2 = SIGMA2_SCALE × (1 - ncc) / curvature, curvature = mean negative second difference of the
+#: NCC surface at its peak (per px²)
+SIGMA2_SCALE = 0.005
+#: the second peak is searched outside ± this many px of the first
+_EXCLUDE_PX = 3
+#: templates processed per FFT batch (bounds the memory to ~30 MB per batch at the defaults)
+_BATCH = 32
+
+
+def cfog_features(
+    img: np.ndarray, valid: np.ndarray | None = None, orientations: int = 9, sigma: float = 0.5,
+    cell_sigma: float = 0.8,
+) -> np.ndarray:
+    """Channel features of oriented gradients, (orientations, H, W) float32, unit length per pixel.
+
+    ``img``: a normalised 2-D image; ``valid``: True where usable (None = all). Invalid pixels are
+    filled with the valid mean, and the features are zero within ``3 × (sigma + cell_sigma) + 2`` px
+    of them (there they depend on the fill).
+    """
+    import cv2
+
+    img = np.asarray(img, dtype=np.float32)
+    if img.ndim != 2:
+        raise ValueError(f"cfog_features needs a 2-D image, got shape {img.shape}")
+    all_valid = valid is None or bool(np.all(valid))
+    if not all_valid:
+        img = img.copy()
+        img[~valid] = float(img[valid].mean()) if valid.any() else 0.0
+    sd = float(img.std())
+    img = (img - float(img.mean())) / (sd if sd > 0 else 1.0)
+    b = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
+    gx = cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    n = int(orientations)
+    feats = np.empty((n,) + img.shape, np.float32)
+    for k in range(n):
+        t = np.pi * k / n
+        ch = np.abs(np.float32(np.cos(t)) * gx + np.float32(np.sin(t)) * gy)
+        feats[k] = cv2.GaussianBlur(ch, (0, 0), cell_sigma) if cell_sigma > 0 else ch
+    feats = (np.roll(feats, 1, 0) + 2.0 * feats + np.roll(feats, -1, 0)) * np.float32(0.25)
+    norm = np.sqrt((feats * feats).sum(0))
+    floor = 0.01 * float(norm.mean()) + 1e-6  # flat areas stay near zero instead of amplified noise
+    feats /= (norm + floor)[None]
+    if not all_valid:
+        margin = int(np.ceil(3.0 * (sigma + cell_sigma))) + 2
+        bad = cv2.dilate((~valid).astype(np.uint8), np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)) > 0
+        feats[:, bad] = 0.0
+    return feats
+
+
+def _box(c: np.ndarray, t: int) -> np.ndarray:
+    """Sums over t×t windows from a zero-padded 2-D cumulative sum ``c`` (..., n+1, n+1)."""
+    return c[..., t:, t:] - c[..., :-t, t:] - c[..., t:, :-t] + c[..., :-t, :-t]
+
+
+def _cumsum2(x: np.ndarray) -> np.ndarray:
+    c = np.zeros(x.shape[:-2] + (x.shape[-2] + 1, x.shape[-1] + 1), np.float64)
+    c[..., 1:, 1:] = np.cumsum(np.cumsum(x, -1, dtype=np.float64), -2)
+    return c
+
+
+class StructuralMatcher:
+    """CFOG template matcher for cross-modal tiles on one work grid (see the module doc).
+
+    Parameters
+    ----------
+    template_size: side of the reference templates (px, even ≥ 16); 96 default (64 measured less
+        reliable on SAR: 47 % of the templates within 1 px on the Sen1Floods11 chip against 57 %).
+    step: spacing of the template centres (px); default 32.
+    max_shift: largest displacement searched by the global estimate (px, capped at half the tile).
+    search_radius: local search radius around the global shift (px); default 8.
+    orientations: number of gradient orientations in [0°, 180°).
+    sigma: Gaussian pre-smoothing before the gradients (px).
+    cell_sigma: Gaussian smoothing of each orientation channel (px).
+    min_confidence: matches below it are dropped (the engine's filter has its own threshold too).
+    min_valid: smallest fraction of valid pixels in the template and in its search window.
+    """
+
+    name = "structural"
+
+    def __init__(
+        self,
+        template_size: int = 96,
+        step: int | None = 32,
+        max_shift: float = 16.0,
+        search_radius: int = 8,
+        orientations: int = 9,
+        sigma: float = 0.5,
+        cell_sigma: float = 0.8,
+        min_confidence: float = 0.05,
+        min_valid: float = 0.9,
+    ):
+        template_size = int(template_size)
+        if template_size < 16 or template_size % 2:
+            raise ConfigError(f"template_size must be an even number ≥ 16, got {template_size}")
+        if max_shift < 0:
+            raise ConfigError(f"max_shift must be ≥ 0, got {max_shift}")
+        if int(search_radius) < 2:
+            raise ConfigError(f"search_radius must be ≥ 2, got {search_radius}")
+        if int(orientations) < 3:
+            raise ConfigError(f"orientations must be ≥ 3, got {orientations}")
+        if sigma < 0 or cell_sigma < 0:
+            raise ConfigError(f"sigma and cell_sigma must be ≥ 0, got {sigma} and {cell_sigma}")
+        self.template_size = template_size
+        self.step = int(step) if step else template_size // 3
+        if self.step < 1:
+            raise ConfigError(f"step must be ≥ 1, got {step}")
+        self.max_shift = float(max_shift)
+        self.search_radius = int(search_radius)
+        self.orientations = int(orientations)
+        self.sigma = float(sigma)
+        self.cell_sigma = float(cell_sigma)
+        self.min_confidence = float(min_confidence)
+        self.min_valid = float(min_valid)
+
+    def __repr__(self) -> str:
+        return (
+            f"StructuralMatcher(template_size={self.template_size}, step={self.step}, max_shift={self.max_shift}, "
+            f"search_radius={self.search_radius})"
+        )
+
+    # ---------------------------------------------------------------------------------------------
+    def match(
+        self,
+        image0: np.ndarray,
+        image1: np.ndarray,
+        modalities: Sequence[str] = ("optical", "optical"),
+        mask0: np.ndarray | None = None,
+        mask1: np.ndarray | None = None,
+    ) -> MatchResult:
+        """Match moving ``image0`` to reference ``image1`` (same size, roughly aligned)."""
+        t0 = time.perf_counter()
+        m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
+        v0 = valid_mask(image0, mask0)
+        v1 = valid_mask(image1, mask1)
+        if v0.shape != v1.shape:
+            raise ValueError(
+                f"the structural matcher needs tiles of the same size, got {v0.shape} and {v1.shape}; "
+                "read both tiles onto the same work grid"
+            )
+        h, w = v1.shape
+        t, r = self.template_size, self.search_radius
+        if h < t + 2 * r or w < t + 2 * r or v0.mean() < self.min_valid * 0.25 or v1.mean() < self.min_valid * 0.25:
+            return MatchResult.empty(reason="tile too small or mostly invalid", seconds=time.perf_counter() - t0)
+        f0 = cfog_features(normalize(image0, m0, v0), v0, self.orientations, self.sigma, self.cell_sigma)
+        f1 = cfog_features(normalize(image1, m1, v1), v1, self.orientations, self.sigma, self.cell_sigma)
+
+        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, v0, v1, min(self.max_shift, min(h, w) / 2 - 2))
+        off = np.rint(d_glob).astype(int)
+        ys, xs = self._grid(h, w, off, v0, v1)
+        if not len(ys):
+            return MatchResult.empty(
+                reason="no template with enough valid pixels", global_shift=d_glob.tolist(),
+                seconds=time.perf_counter() - t0,
+            )
+        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off)
+        conf = np.clip(np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) * CONFIDENCE_SCALE, 0.0, 1.0)
+        sig2 = np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
+        centres = np.stack([xs + (t - 1) / 2.0, ys + (t - 1) / 2.0], axis=1).astype(np.float64)
+        kp0 = centres + disp
+        ok = np.isfinite(kp0).all(1) & (conf >= self.min_confidence)
+        res = MatchResult(
+            kp0[ok], centres[ok], conf[ok], sig2[ok],
+            {
+                "matcher": "structural",
+                "global_shift": [float(d_glob[0]), float(d_glob[1])],
+                "global_distinctiveness": g_dist,
+                "global_method": g_how,
+                "n_patches": int(len(ys)),
+                "support_px": self.template_size,
+                "seconds": 0.0,
+            },
+        )
+        res = drop_invalid(res, v0, v1)
+        res.extras["seconds"] = time.perf_counter() - t0
+        return res
+
+    def match_batch(
+        self,
+        pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+        modalities: Sequence[str] = ("optical", "optical"),
+        masks: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
+    ) -> list[MatchResult]:
+        masks = masks if masks is not None else [(None, None)] * len(pairs)
+        return [self.match(a, b, modalities, ma, mb) for (a, b), (ma, mb) in zip(pairs, masks)]
+
+    # ---------------------------------------------------------------------------------------------
+    def _coarse_shift(self, f0, f1, v0, v1, max_shift):
+        """The tile's displacement before the local search: ``(d, agreement, method)``.
+
+        Templates on a coarser lattice (step = half the template size) search ± ``max_shift`` px; the median
+        of the integer peaks of the confident ones (CONFIDENCE_SCALE × ncc × distinctiveness ≥ 0.2)
+        is the estimate, ``agreement`` the share of them within 2 px of it. With fewer than three
+        confident templates (or ``max_shift`` within the local search radius) the whole-tile
+        correlation of the features decides (:func:`_global_shift`)."""
+        h, w = v1.shape
+        zero = np.zeros(2, int)
+        R = int(np.floor(max_shift))
+        if R > self.search_radius:
+            ys, xs = self._grid(h, w, zero, v0, v1, r=R, step=max(self.step, self.template_size // 2))
+            if len(ys) >= 3:
+                disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, r=R)
+                ok = np.isfinite(disp).all(1) & (CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) >= 0.2)
+                if ok.sum() >= 3:
+                    d = np.median(np.rint(disp[ok]), axis=0)
+                    agree = float((np.abs(disp[ok] - d).max(1) <= 2.0).mean())
+                    return d, agree, "template vote"
+        d, distinct = _global_shift(f0, f1, max_shift)
+        return d, distinct, "tile correlation"
+
+    def _grid(self, h, w, off, v0, v1, r=None, step=None):
+        """Template top-left corners (ys, xs) in the reference tile whose search window (± ``r`` px at
+        ``off``) lies inside the moving tile, both valid enough."""
+        t = self.template_size
+        r = self.search_radius if r is None else int(r)
+        s = self.step if step is None else int(step)
+        n = t + 2 * r
+
+        def starts(size):
+            # a fixed lattice in the reference tile, centred, independent of the global shift
+            k = (size - t) // s
+            return ((size - t) - k * s) // 2 + s * np.arange(k + 1)
+
+        ys, xs = np.meshgrid(starts(h), starts(w), indexing="ij")
+        ys, xs = ys.ravel(), xs.ravel()
+        sy, sx = ys + off[1] - r, xs + off[0] - r  # search-window corners in the moving tile
+        inside = (sy >= 0) & (sy + n <= h) & (sx >= 0) & (sx + n <= w)
+        ys, xs, sy, sx = ys[inside], xs[inside], sy[inside], sx[inside]
+        keep = np.ones(len(ys), bool)
+        for v, y0, x0, q in ((v1, ys, xs, t), (v0, sy, sx, n)):
+            c = _cumsum2(v.astype(np.float64))
+            tot = c[y0 + q, x0 + q] - c[y0, x0 + q] - c[y0 + q, x0] + c[y0, x0]
+            keep &= tot / (q * q) >= self.min_valid
+        return ys[keep], xs[keep]
+
+    def _local(self, f0, f1, ys, xs, off, r=None):
+        """Per template: displacement (x, y), NCC at the peak, distinctiveness, peak curvature;
+        the search window is ± ``r`` (default ``search_radius``) px around ``off``."""
+        from scipy import fft as sfft
+
+        t = self.template_size
+        r = self.search_radius if r is None else int(r)
+        n, k = t + 2 * r, 2 * r + 1
+        view1 = np.lib.stride_tricks.sliding_window_view(f1, (t, t), axis=(1, 2))
+        view0 = np.lib.stride_tricks.sliding_window_view(f0, (n, n), axis=(1, 2))
+        disp = np.full((len(ys), 2), np.nan)
+        ncc = np.zeros(len(ys))
+        dist = np.zeros(len(ys))
+        curv = np.zeros(len(ys))
+        yy, xx = np.mgrid[0:k, 0:k]
+        for a in range(0, len(ys), _BATCH):
+            sl = slice(a, a + _BATCH)
+            T = np.ascontiguousarray(view1[:, ys[sl], xs[sl]].transpose(1, 0, 2, 3))  # (B, C, t, t)
+            S = np.ascontiguousarray(
+                view0[:, ys[sl] + off[1] - r, xs[sl] + off[0] - r].transpose(1, 0, 2, 3)
+            )  # (B, C, n, n)
+            T = T - T.mean(axis=(2, 3), keepdims=True)
+            e_t = (T.astype(np.float64) ** 2).sum(axis=(1, 2, 3))
+            FT = sfft.rfft2(T, s=(n, n), workers=-1)
+            FS = sfft.rfft2(S, workers=-1)
+            cov = sfft.irfft2((FS * np.conj(FT)).sum(1), s=(n, n), workers=-1)[:, :k, :k].astype(np.float64)
+            e_s = _box(_cumsum2((S.astype(np.float64) ** 2).sum(1)), t)
+            e_s -= (_box(_cumsum2(S), t) ** 2).sum(1) / (t * t)
+            surf = cov / np.sqrt(np.maximum(e_s, 1e-12) * np.maximum(e_t, 1e-12)[:, None, None])
+            flat = surf.reshape(len(surf), -1)
+            idx = flat.argmax(1)
+            iy, ix = np.unravel_index(idx, (k, k))
+            pk = flat[np.arange(len(flat)), idx]
+            far = (np.abs(yy[None] - iy[:, None, None]) > _EXCLUDE_PX) | (np.abs(xx[None] - ix[:, None, None]) > _EXCLUDE_PX)
+            sec = np.where(far, surf, -np.inf).reshape(len(surf), -1).max(1)
+            for j in range(len(surf)):
+                y, x = int(iy[j]), int(ix[j])
+                if not (0 < y < k - 1 and 0 < x < k - 1):
+                    continue  # peak on the border of the search window: no vertex, no match
+                p = surf[j]
+                cx = p[y, x - 1] - 2 * p[y, x] + p[y, x + 1]
+                cy = p[y - 1, x] - 2 * p[y, x] + p[y + 1, x]
+                if cx >= 0 or cy >= 0:
+                    continue
+                dx = 0.5 * (p[y, x - 1] - p[y, x + 1]) / cx
+                dy = 0.5 * (p[y - 1, x] - p[y + 1, x]) / cy
+                g = a + j
+                disp[g] = (x - r + off[0] + dx, y - r + off[1] + dy)
+                ncc[g] = pk[j]
+                dist[g] = 1.0 - max(float(sec[j]), 0.0) / pk[j] if pk[j] > 0 else 0.0
+                curv[g] = -0.5 * (cx + cy)
+        return disp, ncc, dist, curv
+
+
+def _global_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float) -> tuple[np.ndarray, float]:
+    """Displacement (x, y) of the moving features ``f0`` relative to ``f1`` by whitened whole-tile
+    correlation summed over channels (integer peak + parabolic vertex), and its distinctiveness."""
+    from scipy import fft as sfft
+
+    c, h, w = f1.shape
+    wy = np.hanning(h).astype(np.float32)
+    wx = np.hanning(w).astype(np.float32)
+    win = np.outer(wy, wx)
+    a = (f0 - f0.mean(axis=(1, 2), keepdims=True)) * win
+    b = (f1 - f1.mean(axis=(1, 2), keepdims=True)) * win
+    cross = (sfft.rfft2(a, workers=-1) * np.conj(sfft.rfft2(b, workers=-1))).sum(0)
+    mag = np.abs(cross)
+    cross /= mag + 0.1 * float(mag.mean()) + 1e-12
+    surf = np.fft.fftshift(sfft.irfft2(cross, s=(h, w), workers=-1))
+    cy, cx = h // 2, w // 2
+    m = int(np.floor(max_shift))
+    region = surf[cy - m: cy + m + 1, cx - m: cx + m + 1]
+    iy, ix = np.unravel_index(int(region.argmax()), region.shape)
+    pk = float(region[iy, ix])
+    d = np.array([ix - m, iy - m], np.float64)
+    if 0 < ix < region.shape[1] - 1 and 0 < iy < region.shape[0] - 1:
+        l, rr = region[iy, ix - 1], region[iy, ix + 1]
+        u, dd = region[iy - 1, ix], region[iy + 1, ix]
+        den_x, den_y = l - 2 * pk + rr, u - 2 * pk + dd
+        if den_x < 0:
+            d[0] += 0.5 * (l - rr) / den_x
+        if den_y < 0:
+            d[1] += 0.5 * (u - dd) / den_y
+    far = region.copy()
+    far[max(0, iy - _EXCLUDE_PX): iy + _EXCLUDE_PX + 1, max(0, ix - _EXCLUDE_PX): ix + _EXCLUDE_PX + 1] = -np.inf
+    sec = float(far.max()) if np.isfinite(far).any() else 0.0
+    distinct = 1.0 - max(sec, 0.0) / pk if pk > 0 else 0.0
+    return d, float(distinct)
