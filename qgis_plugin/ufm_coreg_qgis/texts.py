@@ -51,7 +51,8 @@ PARAM_HELP = {
               "points, uneven residuals, ...): only a plain 'aligned' verdict writes a raster "
               "(--strict).",
     "MATCHER": "ufm: the learned multi-modal matcher; classical: sub-pixel phase correlation "
-               "(same-sensor images); sift, orb, akaze: OpenCV keypoint matchers; auto: chosen from "
+               "(same-sensor images and optical bands); structural: oriented-gradient templates "
+               "(SAR, thermal and other cross-sensor pairs); sift, orb, akaze: OpenCV keypoint matchers; auto: chosen from "
                "the modalities (--matcher).",
     "MAX_SHIFT": "The largest displacement searched, in work pixels; give it when the rasters are "
                  "known to be far apart, or to keep the search small. Empty: the engine's default "
@@ -105,7 +106,9 @@ simplest one that cross-validation supports.</dd>
 <dt>Resampling</dt><dd>how output pixel values are interpolated: nearest (class maps), bilinear,
 cubic (default) or lanczos.</dd>
 <dt>Matcher (advanced)</dt><dd><i>ufm</i> is the learned multi-modal matcher, <i>classical</i> a
-fast phase-correlation matcher for same-sensor images, <i>sift</i>, <i>orb</i> and <i>akaze</i>
+fast phase-correlation matcher for same-sensor images and optical bands, <i>structural</i> an
+oriented-gradient template matcher for SAR &harr; optical and other cross-sensor pairs, <i>sift</i>,
+<i>orb</i> and <i>akaze</i>
 OpenCV keypoint matchers, <i>auto</i> chooses from the modalities.</dd>
 <dt>Tile size / Maximum tiles (advanced)</dt><dd>the overlap is matched tile by tile; larger tiles
 tolerate larger misregistration, more tiles give more tie points but take longer. 0 keeps the

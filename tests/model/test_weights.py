@@ -120,6 +120,11 @@ def test_default_without_weights_is_an_error(registry):
 
     name, reason = resolve_auto_matcher()
     assert name == "classical" and "no trained UFM default weights" in reason
+    for pair in (("sar", "optical"), ("optical", "thermal"), ("depth", "optical"), ("sar", "nir")):
+        name, reason = resolve_auto_matcher(pair)
+        assert name == "structural" and f"cross-modal pair ({pair[0]}-{pair[1]})" in reason, pair
+    for pair in (("optical", "optical"), ("nir", "optical"), ("swir", "nir"), ("sar", "sar")):
+        assert resolve_auto_matcher(pair)[0] == "classical", pair
     with pytest.raises(WeightsError, match="neither a file nor a registered name"):
         load_weights("no-such-name")
 

@@ -655,7 +655,7 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
         res = context.get("work_res")
         out.append("cross-modal pairs match better at a coarser grid: try --work-resolution "
                    + (f"{2 * res:g}" if res else "twice the pixel size") + (
-                       "; or --matcher ufm" if context.get("matcher") == "classical" else ""))
+                       "; or --matcher structural" if context.get("matcher") == "classical" else ""))
     if not context.get("masks") and ("optical" in mods or "nir" in mods or "swir" in mods):
         ev = verdict.evidence or {}
         if ev.get("tiles", {}).get("max_px") or ev.get("coverage", {}).get("empty_quadrants"):

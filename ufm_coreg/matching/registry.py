@@ -1,8 +1,10 @@
 """Matchers by name: ``ufm``, ``classical``, ``structural``, ``sift``, ``orb``, ``akaze`` and ``auto``.
 
 Every implementation is imported only when asked for, so this module is light (no torch, no cv2).
-``auto`` means UFM when trained default weights are shipped, else the classical matcher; the choice
-and its reason come from :func:`resolve_auto_matcher` so the engine can report it.
+``auto`` picks by the modality pair: the classical matcher for same-modality and reflective band
+pairs, UFM for the other cross-modal pairs when trained default weights are shipped, else the
+structural (CFOG) matcher there; the choice and its reason come from :func:`resolve_auto_matcher` so
+the engine can report it.
 """
 from __future__ import annotations
 
@@ -22,16 +24,25 @@ REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
 def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str, str]:
     """``(name, reason)`` for ``--matcher auto``.
 
-    Without shipped default weights: ``classical``. With them: ``classical`` for a same-modality pair
-    (optical-optical, SAR-SAR, ...) and for a pair of reflective optical bands (optical, NIR, SWIR:
-    e.g. Sentinel-2 NIR -> red, Landsat SWIR -> red), where sub-pixel phase correlation on gradient
-    images reaches hundredths to a few tenths of a pixel end to end (docs/benchmarks.md, scene
-    benchmark) and a learned matcher's sub-pixel stage does not; ``ufm`` for every other cross-modal
-    pair (SAR, thermal, infrared, depth, map, night against anything else) and when the modalities are
-    unknown. Reads only ``ufm_coreg/weights/registry.json`` (no torch import, no hashing)."""
+    ``classical`` for a same-modality pair (optical-optical, SAR-SAR, ...) and for a pair of
+    reflective optical bands (optical, NIR, SWIR: e.g. Sentinel-2 NIR -> red, Landsat SWIR -> red),
+    where sub-pixel phase correlation on gradient images reaches hundredths to a few tenths of a pixel
+    end to end (docs/benchmarks.md, scene benchmark). For every other cross-modal pair (SAR, thermal,
+    infrared, depth, map, night against anything else): ``ufm`` when trained default weights are
+    shipped, else ``structural``, the oriented-gradient template matcher, which is measured ahead of
+    the classical matcher on every such category of the evaluation (docs/benchmarks.md) and aligns the
+    Sentinel-1 -> Sentinel-2 check within 1 px (docs/MODEL.md). Unknown modalities: ``ufm`` with
+    weights, else ``classical``. Reads only ``ufm_coreg/weights/registry.json`` (no torch import, no
+    hashing)."""
     from ..model.weights import REGISTRY_PATH, default_weights_available
 
     if not default_weights_available():
+        if modalities is not None and len(set(modalities)) > 1 and not set(modalities) <= REFLECTIVE_BANDS:
+            return "structural", (
+                f"cross-modal pair ({modalities[0]}-{modalities[1]}) and no trained UFM default weights are shipped "
+                f"({REGISTRY_PATH.name} 'default' is empty): the structural (oriented-gradient) matcher "
+                f"(pass --matcher ufm --weights PATH to use your own UFM weights)"
+            )
         return "classical", (
             f"no trained UFM default weights are shipped ({REGISTRY_PATH.name} 'default' is empty); "
             f"using the classical matcher (pass --matcher ufm --weights PATH to use your own UFM weights)"

@@ -197,21 +197,22 @@ class StructuralMatcher:
                 "read both tiles onto the same work grid"
             )
         h, w = v1.shape
-        t, r = self.template_size, self.search_radius
-        if h < t + 2 * r or w < t + 2 * r or v0.mean() < self.min_valid * 0.25 or v1.mean() < self.min_valid * 0.25:
+        # a template at most half the tile's smaller side (so that short strips get two rows of them)
+        t = int(min(self.template_size, max(16, (min(h, w) // 2) // 2 * 2)))
+        if h < t or w < t or v0.mean() < self.min_valid * 0.25 or v1.mean() < self.min_valid * 0.25:
             return MatchResult.empty(reason="tile too small or mostly invalid", seconds=time.perf_counter() - t0)
         f0 = cfog_features(normalize(image0, m0, v0), v0, self.orientations, self.sigma, self.cell_sigma)
         f1 = cfog_features(normalize(image1, m1, v1), v1, self.orientations, self.sigma, self.cell_sigma)
 
-        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, v0, v1, min(self.max_shift, min(h, w) / 2 - 2))
+        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, v0, v1, min(self.max_shift, min(h, w) / 2 - 2), t)
         off = np.rint(d_glob).astype(int)
-        ys, xs = self._grid(h, w, off, v0, v1)
+        ys, xs = self._grid(h, w, off, v0, v1, t)
         if not len(ys):
             return MatchResult.empty(
                 reason="no template with enough valid pixels", global_shift=d_glob.tolist(),
                 seconds=time.perf_counter() - t0,
             )
-        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off)
+        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t)
         conf = np.clip(np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) * CONFIDENCE_SCALE, 0.0, 1.0)
         sig2 = np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
         centres = np.stack([xs + (t - 1) / 2.0, ys + (t - 1) / 2.0], axis=1).astype(np.float64)
@@ -225,7 +226,7 @@ class StructuralMatcher:
                 "global_distinctiveness": g_dist,
                 "global_method": g_how,
                 "n_patches": int(len(ys)),
-                "support_px": self.template_size,
+                "support_px": t,
                 "seconds": 0.0,
             },
         )
@@ -243,7 +244,7 @@ class StructuralMatcher:
         return [self.match(a, b, modalities, ma, mb) for (a, b), (ma, mb) in zip(pairs, masks)]
 
     # ---------------------------------------------------------------------------------------------
-    def _coarse_shift(self, f0, f1, v0, v1, max_shift):
+    def _coarse_shift(self, f0, f1, v0, v1, max_shift, t):
         """The tile's displacement before the local search: ``(d, agreement, method)``.
 
         Templates on a coarser lattice (step = half the template size) search ± ``max_shift`` px; the median
@@ -255,9 +256,9 @@ class StructuralMatcher:
         zero = np.zeros(2, int)
         R = int(np.floor(max_shift))
         if R > self.search_radius:
-            ys, xs = self._grid(h, w, zero, v0, v1, r=R, step=max(self.step, self.template_size // 2))
+            ys, xs = self._grid(h, w, zero, v0, v1, t, step=max(self.step, t // 2))
             if len(ys) >= 3:
-                disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, r=R)
+                disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, t, r=R)
                 ok = np.isfinite(disp).all(1) & (CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) >= 0.2)
                 if ok.sum() >= 3:
                     d = np.median(np.rint(disp[ok]), axis=0)
@@ -266,13 +267,12 @@ class StructuralMatcher:
         d, distinct = _global_shift(f0, f1, max_shift)
         return d, distinct, "tile correlation"
 
-    def _grid(self, h, w, off, v0, v1, r=None, step=None):
-        """Template top-left corners (ys, xs) in the reference tile whose search window (± ``r`` px at
-        ``off``) lies inside the moving tile, both valid enough."""
-        t = self.template_size
-        r = self.search_radius if r is None else int(r)
+    def _grid(self, h, w, off, v0, v1, t, step=None):
+        """Template top-left corners (ys, xs) in the reference tile: the template valid enough, and the
+        moving window it should match (the template moved by ``off``) inside the moving tile and valid
+        enough too. The search window (± ``r`` px around that window) may leave the tile: it is cut
+        from zero-padded features (:meth:`_local`), which match nothing."""
         s = self.step if step is None else int(step)
-        n = t + 2 * r
 
         def starts(size):
             # a fixed lattice in the reference tile, centred, independent of the global shift
@@ -281,26 +281,29 @@ class StructuralMatcher:
 
         ys, xs = np.meshgrid(starts(h), starts(w), indexing="ij")
         ys, xs = ys.ravel(), xs.ravel()
-        sy, sx = ys + off[1] - r, xs + off[0] - r  # search-window corners in the moving tile
-        inside = (sy >= 0) & (sy + n <= h) & (sx >= 0) & (sx + n <= w)
-        ys, xs, sy, sx = ys[inside], xs[inside], sy[inside], sx[inside]
+        my, mx = ys + int(off[1]), xs + int(off[0])
+        inside = (my >= 0) & (my + t <= h) & (mx >= 0) & (mx + t <= w)
+        ys, xs = ys[inside], xs[inside]
         keep = np.ones(len(ys), bool)
-        for v, y0, x0, q in ((v1, ys, xs, t), (v0, sy, sx, n)):
+        for v, oy, ox in ((v1, 0, 0), (v0, int(off[1]), int(off[0]))):
             c = _cumsum2(v.astype(np.float64))
-            tot = c[y0 + q, x0 + q] - c[y0, x0 + q] - c[y0 + q, x0] + c[y0, x0]
-            keep &= tot / (q * q) >= self.min_valid
+            y0, x0 = ys + oy, xs + ox
+            tot = c[y0 + t, x0 + t] - c[y0, x0 + t] - c[y0 + t, x0] + c[y0, x0]
+            keep &= tot / (t * t) >= self.min_valid
         return ys[keep], xs[keep]
 
-    def _local(self, f0, f1, ys, xs, off, r=None):
+    def _local(self, f0, f1, ys, xs, off, t, r=None):
         """Per template: displacement (x, y), NCC at the peak, distinctiveness, peak curvature;
         the search window is ± ``r`` (default ``search_radius``) px around ``off``."""
         from scipy import fft as sfft
 
-        t = self.template_size
         r = self.search_radius if r is None else int(r)
         n, k = t + 2 * r, 2 * r + 1
         view1 = np.lib.stride_tricks.sliding_window_view(f1, (t, t), axis=(1, 2))
-        view0 = np.lib.stride_tricks.sliding_window_view(f0, (n, n), axis=(1, 2))
+        # search windows may reach beyond the moving tile (by r + t at most, see _grid): zero features
+        pad = r + t + int(np.abs(off).max())
+        view0 = np.lib.stride_tricks.sliding_window_view(
+            np.pad(f0, ((0, 0), (pad, pad), (pad, pad))), (n, n), axis=(1, 2))
         disp = np.full((len(ys), 2), np.nan)
         ncc = np.zeros(len(ys))
         dist = np.zeros(len(ys))
@@ -310,7 +313,7 @@ class StructuralMatcher:
             sl = slice(a, a + _BATCH)
             T = np.ascontiguousarray(view1[:, ys[sl], xs[sl]].transpose(1, 0, 2, 3))  # (B, C, t, t)
             S = np.ascontiguousarray(
-                view0[:, ys[sl] + off[1] - r, xs[sl] + off[0] - r].transpose(1, 0, 2, 3)
+                view0[:, ys[sl] + off[1] - r + pad, xs[sl] + off[0] - r + pad].transpose(1, 0, 2, 3)
             )  # (B, C, n, n)
             T = T - T.mean(axis=(2, 3), keepdims=True)
             e_t = (T.astype(np.float64) ** 2).sum(axis=(1, 2, 3))
