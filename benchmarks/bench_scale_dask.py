@@ -5,9 +5,9 @@ What it does, all in one run (printed numbers, not a timed test):
 1. Writes a synthetic scene pair as tiled GeoTIFFs in a temporary folder, block by block (never the
    whole scene in memory): an *optical* reference (uint16, the project's terrain-like texture,
    :mod:`ufm_coreg.demo`) and a *SAR-like* moving image of the same texture displaced by a known
-   sub-pixel shift (backscatter ``0.03 + 0.5 t²``, 4-look Gamma speckle, in dB, float32). With
-   ``--optical`` (default on) also an *optical* moving image (another radiometry, noise) with the
-   same shift, because the classical matcher is not built for SAR -> optical.
+   sub-pixel shift (backscatter ``0.03 + 0.5 t²``, 4-look Gamma speckle, in dB, float32). Unless
+   ``--no-optical``, also an *optical* moving image (another radiometry, noise) with the same shift
+   (the classical matcher's case).
 2. Co-registers each pair in a fresh child process with the in-process executor and with a Dask
    ``LocalCluster`` of 1 and 2 worker processes (``threads_per_worker=1``), writing the aligned scene
    (GTiff, DEFLATE, cubic) on the reference grid. The parent samples the resident memory of the
@@ -22,7 +22,7 @@ What it does, all in one run (printed numbers, not a timed test):
     python benchmarks/bench_scale_dask.py --sar-matcher ufm --weights ufm_coreg/weights/training/stage2.pt
 
 The SAR -> optical pair uses ``--sar-matcher`` (default ``auto``: UFM once default weights are
-shipped, else the classical matcher) with ``--weights``; the optical -> optical pair and the sweep use
+shipped, else the structural matcher) with ``--weights``; the optical -> optical pair and the sweep use
 the classical matcher (what ``auto`` picks for a same-modality pair). The load average of the machine
 is printed with every number (shared machines make timings noisy).
 """

@@ -41,6 +41,7 @@ y = row, 0-based pixel centres). Deterministic. Tiles must have the same size (o
 from __future__ import annotations
 
 import logging
+import os
 import time
 from typing import Sequence
 
@@ -106,8 +107,19 @@ def cfog_features(
     return feats
 
 
-def _box(c: np.ndarray, t: int) -> np.ndarray:
-    """Sums over t×t windows from a zero-padded 2-D cumulative sum ``c`` (..., n+1, n+1)."""
+def _fft_workers() -> int:
+    """Threads for scipy.fft: ``OMP_NUM_THREADS`` when set (Dask workers set it to their thread
+    count, so N worker processes on N cores do not each start N threads), else all cores."""
+    try:
+        n = int(os.environ.get("OMP_NUM_THREADS", "0"))
+    except ValueError:
+        n = 0
+    return n if n > 0 else -1
+
+
+def _box_sums(x: np.ndarray, t: int) -> np.ndarray:
+    """Sums over every t×t window of the last two axes (float64): shape (..., H - t + 1, W - t + 1)."""
+    c = _cumsum2(x)
     return c[..., t:, t:] - c[..., :-t, t:] - c[..., t:, :-t] + c[..., :-t, :-t]
 
 
@@ -247,7 +259,7 @@ class StructuralMatcher:
     def _coarse_shift(self, f0, f1, v0, v1, max_shift, t):
         """The tile's displacement before the local search: ``(d, agreement, method)``.
 
-        Templates on a coarser lattice (step = half the template size) search ± ``max_shift`` px; the median
+        Templates on a coarser lattice (step = the template size) search ± ``max_shift`` px; the median
         of the integer peaks of the confident ones (CONFIDENCE_SCALE × ncc × distinctiveness ≥ 0.2)
         is the estimate, ``agreement`` the share of them within 2 px of it. With fewer than three
         confident templates (or ``max_shift`` within the local search radius) the whole-tile
@@ -256,7 +268,7 @@ class StructuralMatcher:
         zero = np.zeros(2, int)
         R = int(np.floor(max_shift))
         if R > self.search_radius:
-            ys, xs = self._grid(h, w, zero, v0, v1, t, step=max(self.step, t // 2))
+            ys, xs = self._grid(h, w, zero, v0, v1, t, step=max(self.step, t))
             if len(ys) >= 3:
                 disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, t, r=R)
                 ok = np.isfinite(disp).all(1) & (CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) >= 0.2)
@@ -300,28 +312,33 @@ class StructuralMatcher:
         r = self.search_radius if r is None else int(r)
         n, k = t + 2 * r, 2 * r + 1
         view1 = np.lib.stride_tricks.sliding_window_view(f1, (t, t), axis=(1, 2))
-        # search windows may reach beyond the moving tile (by r + t at most, see _grid): zero features
-        pad = r + t + int(np.abs(off).max())
-        view0 = np.lib.stride_tricks.sliding_window_view(
-            np.pad(f0, ((0, 0), (pad, pad), (pad, pad))), (n, n), axis=(1, 2))
+        # the moving window at ``off`` lies inside the tile (_grid), so a search window leaves it by at
+        # most r px: zero features there, which match nothing
+        f0p = np.pad(f0, ((0, 0), (r, r), (r, r)))
+        view0 = np.lib.stride_tricks.sliding_window_view(f0p, (n, n), axis=(1, 2))
+        # t×t box sums of every channel and of the summed squares at every position, once per tile:
+        # the search windows' energies about their per-channel means
+        box_c = _box_sums(f0p, t)  # (C, H', W')
+        box_q = _box_sums((f0p * f0p).sum(0), t)  # (H', W')
+        win_c = np.lib.stride_tricks.sliding_window_view(box_c, (k, k), axis=(1, 2))
+        win_q = np.lib.stride_tricks.sliding_window_view(box_q, (k, k))
         disp = np.full((len(ys), 2), np.nan)
         ncc = np.zeros(len(ys))
         dist = np.zeros(len(ys))
         curv = np.zeros(len(ys))
         yy, xx = np.mgrid[0:k, 0:k]
+        workers = _fft_workers()
         for a in range(0, len(ys), _BATCH):
             sl = slice(a, a + _BATCH)
+            sy, sx = ys[sl] + off[1], xs[sl] + off[0]  # search-window corners in the padded features
             T = np.ascontiguousarray(view1[:, ys[sl], xs[sl]].transpose(1, 0, 2, 3))  # (B, C, t, t)
-            S = np.ascontiguousarray(
-                view0[:, ys[sl] + off[1] - r + pad, xs[sl] + off[0] - r + pad].transpose(1, 0, 2, 3)
-            )  # (B, C, n, n)
+            S = np.ascontiguousarray(view0[:, sy, sx].transpose(1, 0, 2, 3))  # (B, C, n, n)
             T = T - T.mean(axis=(2, 3), keepdims=True)
             e_t = (T.astype(np.float64) ** 2).sum(axis=(1, 2, 3))
-            FT = sfft.rfft2(T, s=(n, n), workers=-1)
-            FS = sfft.rfft2(S, workers=-1)
-            cov = sfft.irfft2((FS * np.conj(FT)).sum(1), s=(n, n), workers=-1)[:, :k, :k].astype(np.float64)
-            e_s = _box(_cumsum2((S.astype(np.float64) ** 2).sum(1)), t)
-            e_s -= (_box(_cumsum2(S), t) ** 2).sum(1) / (t * t)
+            FT = sfft.rfft2(T, s=(n, n), workers=workers)
+            FS = sfft.rfft2(S, workers=workers)
+            cov = sfft.irfft2((FS * np.conj(FT)).sum(1), s=(n, n), workers=workers)[:, :k, :k].astype(np.float64)
+            e_s = win_q[sy, sx] - (win_c[:, sy, sx] ** 2).sum(0) / (t * t)
             surf = cov / np.sqrt(np.maximum(e_s, 1e-12) * np.maximum(e_t, 1e-12)[:, None, None])
             flat = surf.reshape(len(surf), -1)
             idx = flat.argmax(1)
@@ -359,10 +376,10 @@ def _global_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float) -> tuple[np.
     win = np.outer(wy, wx)
     a = (f0 - f0.mean(axis=(1, 2), keepdims=True)) * win
     b = (f1 - f1.mean(axis=(1, 2), keepdims=True)) * win
-    cross = (sfft.rfft2(a, workers=-1) * np.conj(sfft.rfft2(b, workers=-1))).sum(0)
+    cross = (sfft.rfft2(a, workers=_fft_workers()) * np.conj(sfft.rfft2(b, workers=_fft_workers()))).sum(0)
     mag = np.abs(cross)
     cross /= mag + 0.1 * float(mag.mean()) + 1e-12
-    surf = np.fft.fftshift(sfft.irfft2(cross, s=(h, w), workers=-1))
+    surf = np.fft.fftshift(sfft.irfft2(cross, s=(h, w), workers=_fft_workers()))
     cy, cx = h // 2, w // 2
     m = int(np.floor(max_shift))
     region = surf[cy - m: cy + m + 1, cx - m: cx + m + 1]
