@@ -572,6 +572,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         stages = ([mstage] if mstage else []) + (list(filt.get("stages", [])) if isinstance(filt, dict) else [])
         kept, dedup = independent_gcps(kept, qcfg.duplicate_radius_px)
         stages.append(dedup)
+        uncapped = kept
         kept, cap = _cap_gcps(kept, fit_cfg.max_points, grid)
         if cap:
             stages.append(cap)
@@ -613,7 +614,8 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
     rows = tile_rows_for(final)
     prior = list(warnings)
     verdict = trust.judge(final, T, qcfg, coverage, (mod_m, mod_r), n_raw, dedup, sims, prior,
-                          {**context, "tiles": rows}, inlier_ratio=outlier_survival(stages))
+                          {**context, "tiles": rows}, inlier_ratio=outlier_survival(stages),
+                          tile_gcps=uncapped if len(uncapped) > len(kept) else None)
     for w in verdict.warnings[len(prior):]:
         log.warning(w)
         reporter.warning(w)

@@ -143,14 +143,14 @@ def peak_search_px(correction_px: float, lo: int = 8, hi: int = 48) -> int:
 
 
 def judge(gcps, T, quality_cfg, coverage, modalities, n_raw, dedup, similarity, warnings, context,
-          inlier_ratio=None):
+          inlier_ratio=None, tile_gcps=None):
     """The :class:`~ufm_coreg.geo.quality.Verdict` of a fitted run, with ``suggestions`` when it is
     not a plain ``aligned``. ``coverage``: the run's :class:`~ufm_coreg.geo.tiling.Coverage`."""
     from .geo.quality import assess, suggest
 
     v = assess(gcps, T, quality_cfg, valid=coverage.valid, factor=coverage.factor, modalities=modalities,
                n_raw=n_raw, dedup=dedup, similarity=similarity, prior_warnings=warnings,
-               inlier_ratio=inlier_ratio)
+               inlier_ratio=inlier_ratio, tile_gcps=tile_gcps)
     if v.status != "aligned":
         v.suggestions = suggest(v, context)
     return v

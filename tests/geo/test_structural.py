@@ -163,16 +163,25 @@ def _bench_e2e():
     return mod
 
 
-def test_engine_aligns_s1_to_s2_with_the_structural_matcher(shared_data, tmp_path):
+def test_engine_default_aligns_s1_to_s2_within_a_pixel(shared_data, tmp_path):
     """Issue #5's end-to-end case (shift + affine + mild polynomial, 4.35 px RMSE before) through the
-    engine with the structural matcher and an affine fit: within 1 px at 81 check points, where the
-    classical matcher is refused (the chip's own S1/S2 offset of ~0.85 px is part of the error)."""
+    engine with default settings: ``auto`` picks the structural matcher for SAR -> optical (no UFM
+    default weights), the spatial CV leaves out the templates' 96-px support, and the fit is within
+    1 px at 81 check points, where the classical matcher is refused (the chip's own S1/S2 offset of
+    ~0.85 px is part of the error)."""
     from ufm_coreg import coregister
+    from ufm_coreg.errors import CoregistrationError
 
     bench = _bench_e2e()
     mov, ref, S, w, h = bench.make_case(Path(shared_data), tmp_path)
-    res = coregister(mov, ref, tmp_path / "aligned.tif", {"matcher": "structural", "transform": "affine"})
+    res = coregister(mov, ref, tmp_path / "aligned.tif")
+    assert res.report["matcher"]["name"] == "structural" and "cross-modal pair (sar-optical)" in res.report["matcher"]["reason"]
     assert res.status == "aligned" and (tmp_path / "aligned.tif").exists()
     rmse, _ = bench.check_rmse(S, res.transform, w, h)
     assert rmse < 1.0, rmse
     assert res.report["gcps"]["n_final"] >= 60
+    cv = res.report["fit"]["cv"]
+    assert cv["matcher_support_px"] == 96 and cv["buffer_px"] >= 64
+    with pytest.raises(CoregistrationError):
+        coregister(mov, ref, tmp_path / "classical.tif", {"matcher": "classical"})
+    assert not (tmp_path / "classical.tif").exists()

@@ -345,3 +345,19 @@ def test_tps_wins_only_where_it_predicts_held_out_points_better():
     assert 6 < rep["tps"]["effective_dof"] < 0.5 * len(ref)
     q = np.random.default_rng(5).uniform(100, 1180, (500, 2))
     assert rmse(T(q) - bump(q)) < 0.05
+
+
+def test_cv_buffer_is_at_least_the_matcher_support():
+    """The spatial-CV buffer: 1.5 mean GCP spacings, or the matcher's patch/template side when larger
+    (matches closer than it share pixels), never more than a fifth of the extent."""
+    from ufm_coreg.geo.spatial_cv import cv_buffer_px
+
+    g = np.stack(np.meshgrid(np.arange(0, 1000, 32.0), np.arange(0, 1000, 32.0)), -1).reshape(-1, 2)
+    base = cv_buffer_px(g)
+    assert base == pytest.approx(1.5 * 992 / 32, rel=0.05)  # 1.5 spacings of a 32-px lattice
+    assert cv_buffer_px(g, 96.0) == 96.0
+    assert cv_buffer_px(g, 10.0) == base
+    assert cv_buffer_px(g, 500.0) == pytest.approx(992 / 5)
+    mov = g + np.array([1.5, -0.5])
+    _, rep = select_transform(g, mov, candidates=("shift", "affine"), min_buffer_px=96.0)
+    assert rep["cv"]["buffer_px"] == 96.0

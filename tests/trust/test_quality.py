@@ -351,3 +351,29 @@ def test_config_checks_and_floors():
         QualityConfig(significance_z=-1.0)
     assert systematic_floor(("optical", "nir")) == 0.35 and systematic_floor(("optical", "optical")) == 0.35
     assert systematic_floor(("sar", "optical")) == 0.5
+
+
+def test_tile_agreement_rests_on_every_filtered_gcp_when_the_fit_used_a_capped_subset():
+    """A tile whose few kept GCPs miss the fit by > 1 px by chance warns; measured on all the tile's
+    filtered GCPs (what the engine passes as ``tile_gcps`` when the fit cap thinned them) it does not,
+    while a tile that is really off still does."""
+    g = lattice_gcps(shift=(2.0, -1.0), noise=0.05, n_side=24)
+    T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
+    tile0 = np.flatnonzero(g.tile_id == 0)
+    capped = np.zeros(len(g), bool)
+    capped[::6] = True  # the fit cap keeps one GCP in six, and four in tile 0
+    few = tile0[capped[tile0]][:4]
+    capped[tile0] = False
+    capped[few] = True
+    unlucky = GCPSet(g.ref_xy, g.mov_xy.copy(), g.confidence, g.sigma2, g.tile_id)
+    unlucky.mov_xy[few] += np.array([-1.2, 0.5])  # the tile's kept points miss by 1.3 px
+    kept = unlucky.subset(capped)
+    v = assess(kept, T, QualityConfig(), valid=VALID, factor=FACTOR)
+    assert any("tile 0 disagrees with the fit" in w for w in v.warnings)
+    v_all = assess(kept, T, QualityConfig(), valid=VALID, factor=FACTOR, tile_gcps=unlucky)
+    assert not any("disagrees with the fit" in w for w in v_all.warnings)
+    assert v_all.evidence["tiles"]["max_px"] < 0.2
+    off = GCPSet(g.ref_xy, g.mov_xy.copy(), g.confidence, g.sigma2, g.tile_id)
+    off.mov_xy[tile0] += np.array([-1.2, 0.5])  # the whole tile is off
+    v_off = assess(off.subset(capped), T, QualityConfig(), valid=VALID, factor=FACTOR, tile_gcps=off)
+    assert any("tile 0 disagrees with the fit by 1.30 px" in w for w in v_off.warnings)

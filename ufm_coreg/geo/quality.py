@@ -475,7 +475,8 @@ def outlier_survival(stages: Sequence[dict]) -> float | None:
 def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.ndarray, factor: float = 1.0,
            modalities: Sequence[str] = ("optical", "optical"), n_raw: int | None = None,
            dedup: dict | None = None, similarity: Sequence[dict] | None = None,
-           prior_warnings: Sequence[str] = (), inlier_ratio: float | None = None) -> Verdict:
+           prior_warnings: Sequence[str] = (), inlier_ratio: float | None = None,
+           tile_gcps: GCPSet | None = None) -> Verdict:
     """The verdict for the final (independent) GCPs and the fitted ``T``.
 
     valid/factor: the valid overlap on a coarse grid (``factor`` work px per cell), for coverage and
@@ -484,6 +485,9 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
     used, which is only right when nothing thinned or capped the GCPs. dedup: the
     :func:`independent_gcps` info. similarity: :func:`similarity_change` results (one per sampled
     tile, or None). prior_warnings: warnings the pipeline already raised (kept in the verdict).
+    tile_gcps: the GCPs the per-tile agreement is measured on (default ``gcps``): the engine passes
+    every filtered GCP when the fit used a spatially capped subset, so that a tile's median rests on
+    all its points rather than on the few the cap kept (4 noisy SAR GCPs can miss by 1 px by chance).
     The verdict does not change ``T``: when ``already_aligned`` the caller applies the identity.
     """
     cfg = config or QualityConfig()
@@ -550,7 +554,7 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
             refuse.append(f"the fitted {T.kind} model scales the image by {pl['min_scale']:.2f}-{pl['max_scale']:.2f} "
                           f"(maximum change {cfg.max_scale_change:.0%}): implausible between georeferenced rasters")
 
-    ta = tile_agreement(T, gcps)
+    ta = tile_agreement(T, gcps if tile_gcps is None else tile_gcps)
     ev["tiles"] = ta
     if ta["n_tiles"] >= 2 and ta["max_px"] is not None and ta["max_px"] > cfg.max_tile_disagreement_px:
         warn.append(f"tile {ta['worst_tile']} disagrees with the fit by {ta['max_px']:.2f} px (median residual)")
