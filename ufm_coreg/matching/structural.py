@@ -62,6 +62,8 @@ CONFIDENCE_SCALE = 5.0
 SIGMA2_SCALE = 0.005
 #: the second peak is searched outside ± this many px of the first
 _EXCLUDE_PX = 3
+#: most templates in the coarse vote of a tile
+_MAX_VOTES = 36
 #: templates processed per FFT batch (bounds the memory to ~30 MB per batch at the defaults)
 _BATCH = 32
 
@@ -259,7 +261,8 @@ class StructuralMatcher:
     def _coarse_shift(self, f0, f1, v0, v1, max_shift, t):
         """The tile's displacement before the local search: ``(d, agreement, method)``.
 
-        Templates on a coarser lattice (step = the template size) search ± ``max_shift`` px; the median
+        Templates on a coarser lattice (step = half the template size, at most ``_MAX_VOTES`` of
+        them, evenly picked) search ± ``max_shift`` px; the median
         of the integer peaks of the confident ones (CONFIDENCE_SCALE × ncc × distinctiveness ≥ 0.2)
         is the estimate, ``agreement`` the share of them within 2 px of it. With fewer than three
         confident templates (or ``max_shift`` within the local search radius) the whole-tile
@@ -268,7 +271,10 @@ class StructuralMatcher:
         zero = np.zeros(2, int)
         R = int(np.floor(max_shift))
         if R > self.search_radius:
-            ys, xs = self._grid(h, w, zero, v0, v1, t, step=max(self.step, t))
+            ys, xs = self._grid(h, w, zero, v0, v1, t, step=max(self.step, t // 2))
+            if len(ys) > _MAX_VOTES:  # evenly thinned: enough for a median, bounded cost per tile
+                pick = np.unique(np.linspace(0, len(ys) - 1, _MAX_VOTES).round().astype(int))
+                ys, xs = ys[pick], xs[pick]
             if len(ys) >= 3:
                 disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, t, r=R)
                 ok = np.isfinite(disp).all(1) & (CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) >= 0.2)
