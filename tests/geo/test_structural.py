@@ -107,6 +107,11 @@ def test_shift_recovered_across_inverted_contrast_and_speckle():
     assert (err[conf] < 1.0).mean() >= 0.9
     assert ((r.confidence >= 0) & (r.confidence <= 1)).all() and (r.sigma2 > 0).all()
     assert r.extras["global_method"] == "template vote"
+    # a 3-band reference (an RGB composite) is averaged to one band, as for every matcher
+    rgb = np.stack([ref, 0.8 * ref + 0.1, ref ** 1.2], axis=2)
+    r3 = StructuralMatcher().match(sar_db, rgb, ("sar", "optical"))
+    err3 = np.hypot(*(r3.keypoints0 - r3.keypoints1 - d).T)
+    assert len(r3) >= 30 and np.median(err3[r3.confidence >= 0.2]) < 0.25
 
 
 def test_large_shift_found_by_the_template_vote_and_masks_respected():
