@@ -32,7 +32,7 @@ __all__ = [
     "OUTPUT_FORMATS",
 ]
 
-MATCHERS = ("auto", "ufm", "classical", "structural", "sift", "orb", "akaze")
+MATCHERS = ("auto", "ufm", "classical", "sift", "orb", "akaze", "structural")  # the QGIS enum keeps this order
 TRANSFORMS = ("auto", "shift", "affine", "poly2", "poly3", "tps")
 RESAMPLINGS = ("nearest", "bilinear", "cubic", "lanczos")
 OUTPUT_FORMATS = ("COG", "GTiff")

@@ -64,7 +64,7 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
                     raise
                 click.echo(f"skipping ufm: {exc}", err=True)
         if not built:
-            raise UfmError("no matcher could be built; name at least one of classical, sift, orb, akaze")
+            raise UfmError("no matcher could be built; name at least one of classical, structural, sift, orb, akaze")
         cats = [c.strip() for c in categories.split(",") if c.strip()] if categories else None
         specs = make_pair_set(set_name, root=root, limit=limit, seed=seed, categories=cats)
         if not specs:

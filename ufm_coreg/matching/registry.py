@@ -16,7 +16,7 @@ __all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
 
 log = logging.getLogger(__name__)
 
-MATCHER_NAMES = ("auto", "ufm", "classical", "structural", "sift", "orb", "akaze")
+MATCHER_NAMES = ("auto", "ufm", "classical", "sift", "orb", "akaze", "structural")
 #: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
 REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
 
