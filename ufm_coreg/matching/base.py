@@ -10,7 +10,7 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-__all__ = ["MatchResult", "BaseMatcher", "drop_invalid", "valid_mask"]
+__all__ = ["MatchResult", "BaseMatcher", "PerPairBatch", "drop_invalid", "lattice_starts", "same_grid_masks", "valid_mask"]
 
 
 @dataclass
@@ -118,3 +118,37 @@ def valid_mask(image: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
             raise ValueError(f"mask shape {mask.shape} does not match image shape {ok.shape}")
         ok &= mask
     return ok
+
+
+def same_grid_masks(name: str, image0, image1, mask0=None, mask1=None) -> tuple[np.ndarray, np.ndarray]:
+    """The valid masks of two tiles that must lie on one grid (same size), else a ValueError naming
+    the matcher ``name``."""
+    v0 = valid_mask(image0, mask0)
+    v1 = valid_mask(image1, mask1)
+    if v0.shape != v1.shape:
+        raise ValueError(
+            f"the {name} matcher needs tiles of the same size, got {v0.shape} and {v1.shape}; "
+            "read both tiles onto the same work grid"
+        )
+    return v0, v1
+
+
+class PerPairBatch:
+    """``match_batch`` as one ``match`` per pair, for matchers with nothing to share between pairs."""
+
+    def match_batch(
+        self,
+        pairs: Sequence[tuple[np.ndarray, np.ndarray]],
+        modalities: Sequence[str] = ("optical", "optical"),
+        masks: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
+    ) -> list[MatchResult]:
+        masks = masks if masks is not None else [(None, None)] * len(pairs)
+        return [self.match(a, b, modalities, ma, mb) for (a, b), (ma, mb) in zip(pairs, masks)]
+
+
+def lattice_starts(n: int, size: int, step: int) -> np.ndarray:
+    """Start offsets of windows of ``size`` every ``step`` px along an axis of ``n`` px, the lattice
+    centred: fixed by the tile alone (not by any estimate), so that repeated runs and overlapping tiles
+    measure at the same places. Empty when ``size > n``."""
+    k = (n - size) // step
+    return ((n - size) - k * step) // 2 + step * np.arange(k + 1)

@@ -67,7 +67,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..modalities import normalize
-from .base import MatchResult, drop_invalid, valid_mask
+from .base import MatchResult, PerPairBatch, drop_invalid, lattice_starts, same_grid_masks
 
 log = logging.getLogger(__name__)
 
@@ -393,7 +393,7 @@ def global_shift(
 # --------------------------------------------------------------------------------------------------
 
 
-class ClassicalMatcher:
+class ClassicalMatcher(PerPairBatch):
     """Phase/gradient-orientation correlation matcher with sub-pixel refinement (see module doc).
 
     Parameters
@@ -495,13 +495,7 @@ class ClassicalMatcher:
         """Match moving ``image0`` to reference ``image1`` (same size, roughly aligned)."""
         t0 = time.perf_counter()
         m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
-        v0 = valid_mask(image0, mask0)
-        v1 = valid_mask(image1, mask1)
-        if v0.shape != v1.shape:
-            raise ValueError(
-                f"the classical matcher needs tiles of the same size, got {v0.shape} and {v1.shape}; "
-                "read both tiles onto the same work grid"
-            )
+        v0, v1 = same_grid_masks("classical", image0, image1, mask0, mask1)
         h, w = v1.shape
         p = self.patch_size
         if h < p or w < p or v0.mean() < self.min_valid * 0.25 or v1.mean() < self.min_valid * 0.25:
@@ -542,17 +536,6 @@ class ClassicalMatcher:
         res.extras["seconds"] = time.perf_counter() - t0
         return res
 
-    def match_batch(
-        self,
-        pairs: Sequence[tuple[np.ndarray, np.ndarray]],
-        modalities: Sequence[str] = ("optical", "optical"),
-        masks: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
-    ) -> list[MatchResult]:
-        masks = masks if masks is not None else [(None, None)] * len(pairs)
-        return [
-            self.match(a, b, modalities, ma, mb) for (a, b), (ma, mb) in zip(pairs, masks)
-        ]
-
     # ---------------------------------------------------------------------------------------------
     def _grid(self, h, w, off, v0, v1):
         """Patch top-left corners (ys, xs) in the reference tile with the moving patch inside too."""
@@ -560,14 +543,7 @@ class ClassicalMatcher:
 
         p, s = self.patch_size, self.step
 
-        def starts(n):
-            # a fixed lattice in the reference tile, centred, independent of the global shift, so
-            # repeated runs and overlapping tiles measure at the same places
-            k = (n - p) // s
-            first = ((n - p) - k * s) // 2
-            return first + s * np.arange(k + 1)
-
-        sy, sx = starts(h), starts(w)
+        sy, sx = lattice_starts(h, p, s), lattice_starts(w, p, s)
         if h < p or w < p:
             return np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int)
         ys, xs = np.meshgrid(sy, sx, indexing="ij")

@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from ..modalities import normalize
-from .base import MatchResult, drop_invalid, valid_mask
+from .base import MatchResult, PerPairBatch, drop_invalid, valid_mask
 
 __all__ = ["OpenCVMatcher", "SiftMatcher", "OrbMatcher", "AkazeMatcher", "to_uint8"]
 
@@ -28,7 +28,7 @@ def to_uint8(image: np.ndarray, modality: str, valid: np.ndarray | None = None) 
     return np.round(normalize(image, modality, valid) * 255.0).astype(np.uint8)
 
 
-class OpenCVMatcher:
+class OpenCVMatcher(PerPairBatch):
     """Shared detect / describe / match logic; subclasses provide :meth:`_create`.
 
     Parameters
@@ -139,10 +139,6 @@ class OpenCVMatcher:
         res = drop_invalid(res, valid_mask(image0, mask0), valid_mask(image1, mask1))
         order = np.argsort(-res.confidence, kind="stable")
         return res.subset(order)
-
-    def match_batch(self, pairs, modalities=("optical", "optical"), masks=None) -> list[MatchResult]:
-        masks = masks if masks is not None else [(None, None)] * len(pairs)
-        return [self.match(a, b, modalities, m0, m1) for (a, b), (m0, m1) in zip(pairs, masks)]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(max_keypoints={self.max_keypoints}, ratio={self.ratio}, mutual={self.mutual})"

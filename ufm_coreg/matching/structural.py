@@ -49,7 +49,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..modalities import normalize
-from .base import MatchResult, drop_invalid, valid_mask
+from .base import MatchResult, PerPairBatch, drop_invalid, lattice_starts, same_grid_masks
 
 log = logging.getLogger(__name__)
 
@@ -131,7 +131,7 @@ def _cumsum2(x: np.ndarray) -> np.ndarray:
     return c
 
 
-class StructuralMatcher:
+class StructuralMatcher(PerPairBatch):
     """CFOG template matcher for cross-modal tiles on one work grid (see the module doc).
 
     Parameters
@@ -203,13 +203,7 @@ class StructuralMatcher:
         """Match moving ``image0`` to reference ``image1`` (same size, roughly aligned)."""
         t0 = time.perf_counter()
         m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
-        v0 = valid_mask(image0, mask0)
-        v1 = valid_mask(image1, mask1)
-        if v0.shape != v1.shape:
-            raise ValueError(
-                f"the structural matcher needs tiles of the same size, got {v0.shape} and {v1.shape}; "
-                "read both tiles onto the same work grid"
-            )
+        v0, v1 = same_grid_masks("structural", image0, image1, mask0, mask1)
         h, w = v1.shape
         # a template at most half the tile's smaller side (so that short strips get two rows of them)
         t = int(min(self.template_size, max(16, (min(h, w) // 2) // 2 * 2)))
@@ -248,15 +242,6 @@ class StructuralMatcher:
         res.extras["seconds"] = time.perf_counter() - t0
         return res
 
-    def match_batch(
-        self,
-        pairs: Sequence[tuple[np.ndarray, np.ndarray]],
-        modalities: Sequence[str] = ("optical", "optical"),
-        masks: Sequence[tuple[np.ndarray | None, np.ndarray | None]] | None = None,
-    ) -> list[MatchResult]:
-        masks = masks if masks is not None else [(None, None)] * len(pairs)
-        return [self.match(a, b, modalities, ma, mb) for (a, b), (ma, mb) in zip(pairs, masks)]
-
     # ---------------------------------------------------------------------------------------------
     def _coarse_shift(self, f0, f1, v0, v1, max_shift, t):
         """The tile's displacement before the local search: ``(d, agreement, method)``.
@@ -292,12 +277,7 @@ class StructuralMatcher:
         from zero-padded features (:meth:`_local`), which match nothing."""
         s = self.step if step is None else int(step)
 
-        def starts(size):
-            # a fixed lattice in the reference tile, centred, independent of the global shift
-            k = (size - t) // s
-            return ((size - t) - k * s) // 2 + s * np.arange(k + 1)
-
-        ys, xs = np.meshgrid(starts(h), starts(w), indexing="ij")
+        ys, xs = np.meshgrid(lattice_starts(h, t, s), lattice_starts(w, t, s), indexing="ij")
         ys, xs = ys.ravel(), xs.ravel()
         my, mx = ys + int(off[1]), xs + int(off[0])
         inside = (my >= 0) & (my + t <= h) & (mx >= 0) & (mx + t <= w)
