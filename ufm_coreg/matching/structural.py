@@ -28,11 +28,15 @@ image registration", IEEE TGRS 57(11), 2019):
    Sentinel-1/Sentinel-2 tiles (see :data:`CONFIDENCE_SCALE`). **sigma2** from the peak's curvature
    and height (``(1 − ncc) / curvature`` × a factor calibrated on the same tiles).
 
-Measured on the Sen1Floods11 S1 VV ↔ S2 red chip (``benchmarks/bench_structural.py``, a known
-sub-pixel shift, 96-px templates): per-template scatter about the chip's own S1/S2 offset 0.4 px
-(median), 96 % of the templates within 1 px of it; the same offset, (−0.45, −0.70) px, is found for
-every applied shift, so it belongs to the data (its provenance says ≤ 1 px), not to the method.
-Sub-pixel locking ≤ 0.07 px over a sweep of fractional shifts.
+Measured (``python benchmarks/bench_structural.py``: the S1 band shifted by (3.37, −2.61) px and
+matched against the S2 band, one tile): on the Sen1Floods11 S1 VV ↔ S2 red chip the displacements
+deviate from shift + the pair's own offset by 0.43 px (median) and 96 % of 169 templates lie within
+1 px (classical matcher: 38 matches, 42 %); GeFolki S1/S2 0.54 px, 83 % of 121; the two SEN12MS-CR
+samples (256²) 0.43 and 0.64 px, 100 % and 71 % of 23 and 21 (classical: 25 % and 0 % of 4 and 2).
+The pair's own offset — Sen1Floods11 (−0.41, −0.73) px, measured on the unshifted pair — is the
+same for every applied shift, so it belongs to the data (its provenance says ≤ 1 px), not to the
+method. Sub-pixel locking, each template against itself unshifted over a sweep of fractional shifts:
+≤ 0.026 px.
 
 Output: like the classical matcher, one match per retained template, ``keypoints1`` = template centre
 in the reference tile, ``keypoints0`` = centre + displacement in the moving tile (x = column,
@@ -137,7 +141,9 @@ class StructuralMatcher(PerPairBatch):
     Parameters
     ----------
     template_size: side of the reference templates (px, even ≥ 16); 96 default (64 measured less
-        reliable on SAR: 47 % of the templates within 1 px on the Sen1Floods11 chip against 57 %).
+        reliable on SAR: 73 % of the templates within 1 px on the Sen1Floods11 chip against 96 %,
+        ``benchmarks/bench_structural.py --template-size 64``); tiles smaller than twice it use
+        half the tile's smaller side.
     step: spacing of the template centres (px); default 32.
     max_shift: largest displacement searched by the global estimate (px, capped at half the tile).
     search_radius: local search radius around the global shift (px); default 8.
