@@ -22,7 +22,8 @@ an independent check point X (1000 random points inside 10 % of the borders of B
 the radial error) are reported. The truth is the nominal ``S⁻¹``: different bands of one product are
 not perfectly co-registered (a few tenths of a pixel), which the ``none`` rows show per method.
 
-Methods: ``engine:<matcher>`` (``ufm_coreg.coregister``, the whole engine, ``--transform auto``
+Methods: ``engine:<matcher>`` (``ufm_coreg.coregister``, the whole engine, ``--transform auto``; by
+default the classical and the structural matcher,
 unless ``--engine-transform`` is given; ``ufm`` is added when trained default weights are
 installed; scored with the transform it applied, i.e. the identity when its verdict says "already
 aligned", and with the fitted one when it refused), ``sift-magsac`` (OpenCV SIFT over the whole
@@ -550,7 +551,7 @@ def run_arosics(prep: Prepared, mode: str, python: str | None, reason: str, per_
 def default_engine_matchers() -> list[str]:
     from ufm_coreg.model.weights import default_weights_available
 
-    return ["ufm", "classical"] if default_weights_available() else ["classical"]
+    return (["ufm"] if default_weights_available() else []) + ["classical", "structural"]
 
 
 def run_case(case: Case, warp: str, methods: list[str], root: Path | None, workdir: Path,
@@ -631,7 +632,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--cases", nargs="+", default=None, help=f"case names (default all: {' '.join(c.name for c in CASES)})")
     ap.add_argument("--warps", nargs="+", default=None, choices=WARPS, help="default: all")
     ap.add_argument("--matchers", default=None,
-                    help="engine matchers, comma-separated (default: classical, plus ufm when default weights exist)")
+                    help="engine matchers, comma-separated (default: classical and structural, plus ufm when default weights exist)")
     ap.add_argument("--peers", default=",".join(PEERS), help="peer methods, comma-separated ('' for none)")
     ap.add_argument("--engine-transform", default="auto", help="the engine's --transform (default auto)")
     ap.add_argument("--weights", default=None, help="UFM weights name or path (default: the shipped default)")

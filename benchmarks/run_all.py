@@ -311,8 +311,9 @@ def main(argv=None) -> int:
         prev = json.loads(prev_path.read_text())
         for name in PARTS:
             if name in args.skip and name in prev["parts"]:
-                parts[name] = dict(prev["parts"][name], reused_from=prev["meta"]["date"],
-                                   reused_commit=prev["meta"]["git"].get("commit"))
+                old = prev["parts"][name]  # a part reused before keeps its own run's date and commit
+                parts[name] = dict(old, reused_from=old.get("reused_from") or prev["meta"]["date"],
+                                   reused_commit=old.get("reused_commit") or prev["meta"]["git"].get("commit"))
         meta["reused_seconds"] = sum(p["seconds"] for p in parts.values())
     for name, cmd in plan(args, out, meta["weights"]["default_available"]).items():
         parts[name] = _run(name, cmd, out / f"{name}.log")

@@ -152,5 +152,9 @@ def test_plan_and_reuse(bs, shift_rows, tmp_path):
     assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "--doc", str(doc_path)]) == 0
     doc = doc_path.read_text()
     assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc and "| tiny | shift | 2.865 |" in doc
+    # reused a second time, the part keeps its own run's date and commit, not those of the run that reused it
+    assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "--doc", str(doc_path)]) == 0
+    assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc_path.read_text()
+    assert json.loads((tmp_path / "run_all.json").read_text())["parts"]["scenes"]["reused_commit"] == "feedbeef00"
     with pytest.raises(SystemExit):
         ra.main(["--reuse", "--skip", "eval"])  # --reuse without --out
