@@ -64,7 +64,8 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
                     raise
                 click.echo(f"skipping ufm: {exc}", err=True)
         if not built:
-            raise UfmError("no matcher could be built; name at least one of classical, structural, sift, orb, akaze")
+            others = ", ".join(n for n in MATCHER_NAMES if n != "ufm")
+            raise UfmError(f"no matcher could be built; name at least one of {others}")
         cats = [c.strip() for c in categories.split(",") if c.strip()] if categories else None
         specs = make_pair_set(set_name, root=root, limit=limit, seed=seed, categories=cats)
         if not specs:

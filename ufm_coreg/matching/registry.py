@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import logging
 
+from ..config import MATCHERS
 from ..errors import ConfigError
 
 __all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
 
 log = logging.getLogger(__name__)
 
-MATCHER_NAMES = ("auto", "ufm", "classical", "sift", "orb", "akaze", "structural")
+MATCHER_NAMES = MATCHERS  # one list for the config, the CLI, the QGIS enum and this registry
 #: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
 REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
 

@@ -113,6 +113,11 @@ def cfog_features(
     return feats
 
 
+def _confidence(ncc: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """CONFIDENCE_SCALE × NCC at the peak × distinctiveness, in [0, 1]."""
+    return np.clip(CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1), 0.0, 1.0)
+
+
 def _fft_workers() -> int:
     """Threads for scipy.fft: ``OMP_NUM_THREADS`` when set (Dask workers set it to their thread
     count, so N worker processes on N cores do not each start N threads), else all cores."""
@@ -218,16 +223,18 @@ class StructuralMatcher(PerPairBatch):
         f0 = cfog_features(normalize(image0, m0, v0), v0, self.orientations, self.sigma, self.cell_sigma)
         f1 = cfog_features(normalize(image1, m1, v1), v1, self.orientations, self.sigma, self.cell_sigma)
 
-        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, v0, v1, min(self.max_shift, min(h, w) / 2 - 2), t)
+        # integral images of both validity masks, for the valid share of every template window
+        c0, c1 = _cumsum2(v0.astype(np.float64)), _cumsum2(v1.astype(np.float64))
+        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, c0, c1, min(self.max_shift, min(h, w) / 2 - 2), t)
         off = np.rint(d_glob).astype(int)
-        ys, xs = self._grid(h, w, off, v0, v1, t)
+        ys, xs = self._grid(off, c0, c1, t)
         if not len(ys):
             return MatchResult.empty(
                 reason="no template with enough valid pixels", global_shift=d_glob.tolist(),
                 seconds=time.perf_counter() - t0,
             )
         disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t)
-        conf = np.clip(np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) * CONFIDENCE_SCALE, 0.0, 1.0)
+        conf = _confidence(ncc, dist)
         sig2 = np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
         centres = np.stack([xs + (t - 1) / 2.0, ys + (t - 1) / 2.0], axis=1).astype(np.float64)
         kp0 = centres + disp
@@ -249,7 +256,7 @@ class StructuralMatcher(PerPairBatch):
         return res
 
     # ---------------------------------------------------------------------------------------------
-    def _coarse_shift(self, f0, f1, v0, v1, max_shift, t):
+    def _coarse_shift(self, f0, f1, c0, c1, max_shift, t):
         """The tile's displacement before the local search: ``(d, agreement, method)``.
 
         Templates on a coarser lattice (step = half the template size, at most ``_MAX_VOTES`` of
@@ -258,17 +265,16 @@ class StructuralMatcher(PerPairBatch):
         is the estimate, ``agreement`` the share of them within 2 px of it. With fewer than three
         confident templates (or ``max_shift`` within the local search radius) the whole-tile
         correlation of the features decides (:func:`_global_shift`)."""
-        h, w = v1.shape
         zero = np.zeros(2, int)
         R = int(np.floor(max_shift))
         if R > self.search_radius:
-            ys, xs = self._grid(h, w, zero, v0, v1, t, step=max(self.step, t // 2))
+            ys, xs = self._grid(zero, c0, c1, t, step=max(self.step, t // 2))
             if len(ys) > _MAX_VOTES:  # evenly thinned: enough for a median, bounded cost per tile
                 pick = np.unique(np.linspace(0, len(ys) - 1, _MAX_VOTES).round().astype(int))
                 ys, xs = ys[pick], xs[pick]
             if len(ys) >= 3:
                 disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, t, r=R)
-                ok = np.isfinite(disp).all(1) & (CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1) >= 0.2)
+                ok = np.isfinite(disp).all(1) & (_confidence(ncc, dist) >= 0.2)
                 if ok.sum() >= 3:
                     d = np.median(np.rint(disp[ok]), axis=0)
                     agree = float((np.abs(disp[ok] - d).max(1) <= 2.0).mean())
@@ -276,12 +282,14 @@ class StructuralMatcher(PerPairBatch):
         d, distinct = _global_shift(f0, f1, max_shift)
         return d, distinct, "tile correlation"
 
-    def _grid(self, h, w, off, v0, v1, t, step=None):
+    def _grid(self, off, c0, c1, t, step=None):
         """Template top-left corners (ys, xs) in the reference tile: the template valid enough, and the
         moving window it should match (the template moved by ``off``) inside the moving tile and valid
-        enough too. The search window (± ``r`` px around that window) may leave the tile: it is cut
-        from zero-padded features (:meth:`_local`), which match nothing."""
+        enough too (``c0``/``c1``: :func:`_cumsum2` of the moving/reference validity). The search
+        window (± ``r`` px around that window) may leave the tile: it is cut from zero-padded
+        features (:meth:`_local`), which match nothing."""
         s = self.step if step is None else int(step)
+        h, w = c1.shape[0] - 1, c1.shape[1] - 1
 
         ys, xs = np.meshgrid(lattice_starts(h, t, s), lattice_starts(w, t, s), indexing="ij")
         ys, xs = ys.ravel(), xs.ravel()
@@ -289,8 +297,7 @@ class StructuralMatcher(PerPairBatch):
         inside = (my >= 0) & (my + t <= h) & (mx >= 0) & (mx + t <= w)
         ys, xs = ys[inside], xs[inside]
         keep = np.ones(len(ys), bool)
-        for v, oy, ox in ((v1, 0, 0), (v0, int(off[1]), int(off[0]))):
-            c = _cumsum2(v.astype(np.float64))
+        for c, oy, ox in ((c1, 0, 0), (c0, int(off[1]), int(off[0]))):
             y0, x0 = ys + oy, xs + ox
             tot = c[y0 + t, x0 + t] - c[y0, x0 + t] - c[y0 + t, x0] + c[y0, x0]
             keep &= tot / (t * t) >= self.min_valid
@@ -368,10 +375,11 @@ def _global_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float) -> tuple[np.
     win = np.outer(wy, wx)
     a = (f0 - f0.mean(axis=(1, 2), keepdims=True)) * win
     b = (f1 - f1.mean(axis=(1, 2), keepdims=True)) * win
-    cross = (sfft.rfft2(a, workers=_fft_workers()) * np.conj(sfft.rfft2(b, workers=_fft_workers()))).sum(0)
+    workers = _fft_workers()
+    cross = (sfft.rfft2(a, workers=workers) * np.conj(sfft.rfft2(b, workers=workers))).sum(0)
     mag = np.abs(cross)
     cross /= mag + 0.1 * float(mag.mean()) + 1e-12
-    surf = np.fft.fftshift(sfft.irfft2(cross, s=(h, w), workers=_fft_workers()))
+    surf = np.fft.fftshift(sfft.irfft2(cross, s=(h, w), workers=workers))
     cy, cx = h // 2, w // 2
     m = int(np.floor(max_shift))
     region = surf[cy - m: cy + m + 1, cx - m: cx + m + 1]
