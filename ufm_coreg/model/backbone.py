@@ -1,8 +1,8 @@
-"""CNN + FPN backbone: one-band image -> coarse (1/8) and fine (1/2) feature maps.
+"""CNN + FPN backbone: one-band image (or its structure channels) -> coarse (1/8) and fine (1/2) feature maps.
 
 A small ResNet-style encoder (1/2, 1/4, 1/8) and a top-down FPN (1/8 -> 1/4 -> 1/2), as in LoFTR's
 ResNetFPN-8-2, with the widths taken from :class:`~ufm_coreg.model.config.UFMConfig`.
-Input [B, 1, H, W] in [0, 1] with H, W multiples of 8; outputs ``coarse`` [B, d_model, H/8, W/8] and
+Input [B, in_channels, H, W] (the image in [0, 1], or :class:`~ufm_coreg.model.structure.StructureInput`'s channels) with H, W multiples of 8; outputs ``coarse`` [B, d_model, H/8, W/8] and
 ``fine`` [B, fine_dim, H/2, W/2].
 """
 from __future__ import annotations
@@ -40,10 +40,10 @@ class Backbone(nn.Module):
     because they dominate the cost."""
 
     def __init__(self, dims=(16, 32, 64), fpn_dim: int = 32, d_model: int = 64, fine_dim: int = 32,
-                 blocks_coarse: int = 1) -> None:
+                 blocks_coarse: int = 1, in_channels: int = 1) -> None:
         super().__init__()
         c1, c2, c3 = dims
-        self.stem = conv_bn(1, c1, 3, 2)  # 1/2
+        self.stem = conv_bn(in_channels, c1, 3, 2)  # 1/2
         self.layer1 = conv_bn(c1, c1, 3)  # 1/2
         self.layer2 = ResBlock(c1, c2, 2)  # 1/4
         self.layer3 = nn.Sequential(ResBlock(c2, c3, 2), *[ResBlock(c3, c3) for _ in range(blocks_coarse - 1)])

@@ -12,9 +12,10 @@ from typing import Any
 from ..errors import ConfigError
 from ..modalities import all_pair_keys, get_modality, known_modalities, pair_key
 
-__all__ = ["UFMConfig", "PRESETS", "ATTENTION_KINDS"]
+__all__ = ["UFMConfig", "PRESETS", "ATTENTION_KINDS", "INPUT_FEATURES"]
 
 ATTENTION_KINDS = ("linear", "sdpa")
+INPUT_FEATURES = ("intensity", "structure")
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,10 @@ class UFMConfig:
     # --- modalities (assistant sets)
     modalities: tuple = tuple(known_modalities())
     pairs: tuple | None = None
+    # --- input: "intensity" (the normalised image) or "structure" (its CFOG orientation channels,
+    #     ufm_coreg.model.structure: a modality-invariant start for cross-sensor pairs)
+    input_features: str = "intensity"
+    structure_orientations: int = 9
     # --- backbone: CNN channels at 1/2, 1/4, 1/8; FPN width at 1/4
     backbone_dims: tuple = (16, 32, 64)
     fpn_dim: int = 32
@@ -81,6 +86,12 @@ class UFMConfig:
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if len(self.backbone_dims) != 3:
             raise ConfigError("UFMConfig.backbone_dims needs three channel counts (1/2, 1/4, 1/8)")
+        if self.input_features not in INPUT_FEATURES:
+            raise ConfigError(
+                f"UFMConfig.input_features must be one of {INPUT_FEATURES}, got {self.input_features!r}"
+            )
+        if self.structure_orientations < 2:
+            raise ConfigError(f"UFMConfig.structure_orientations must be >= 2, got {self.structure_orientations}")
         for att in ("attention", "fine_attention"):
             if getattr(self, att) not in ATTENTION_KINDS:
                 raise ConfigError(f"UFMConfig.{att} must be one of {ATTENTION_KINDS}, got {getattr(self, att)!r}")
@@ -125,6 +136,11 @@ class UFMConfig:
         return cls(**kw)
 
     # ------------------------------------------------------------------ derived
+    @property
+    def input_channels(self) -> int:
+        """Channels the backbone's stem reads: 1 for intensity, the orientations for structure."""
+        return self.structure_orientations if self.input_features == "structure" else 1
+
     def pair_layer_start(self, fine: bool = False) -> int:
         """Index of the first layer that uses the X-Y pair assistant (layers ``L-M .. L-1``)."""
         return (self.fine_layers - self.fine_pair_layers) if fine else (self.n_layers - self.n_pair_layers)

@@ -35,6 +35,7 @@ from .coarse import cell_centers, coarse_matches_blockwise, dual_softmax, sine_p
 from .config import UFMConfig
 from .fine import expectation, gather_windows
 from .mia import MIATransformer
+from .structure import StructureInput
 
 __all__ = ["UFM", "normalise_pairs", "top_per_item"]
 
@@ -77,7 +78,9 @@ class UFM(nn.Module):
         super().__init__()
         cfg = cfg if cfg is not None else UFMConfig.preset("tiny")
         self.cfg = cfg
-        self.backbone = Backbone(cfg.backbone_dims, cfg.fpn_dim, cfg.d_model, cfg.fine_dim, cfg.blocks_coarse)
+        self.structure = StructureInput(cfg.structure_orientations) if cfg.input_features == "structure" else None
+        self.backbone = Backbone(cfg.backbone_dims, cfg.fpn_dim, cfg.d_model, cfg.fine_dim, cfg.blocks_coarse,
+                                 cfg.input_channels)
         self.coarse_mia = MIATransformer(
             cfg.d_model, cfg.n_heads, cfg.n_layers, cfg.n_pair_layers, cfg.ffn_dim, cfg.assistant_dim,
             cfg.attention, cfg.modalities, cfg.pairs, cfg.use_generic_ffn, cfg.use_assistant_ffn,
@@ -118,7 +121,10 @@ class UFM(nn.Module):
             if img.dim() != 4 or img.shape[1] != 1 or img.shape[2] % 8 or img.shape[3] % 8:
                 raise ValueError(f"{name} must be [B, 1, H, W] with H, W multiples of 8, got {tuple(img.shape)}")
         pairs = normalise_pairs(modalities, b)
-        # 1. backbone (both images in one call when their sizes agree)
+        # 1. backbone (both images in one call when their sizes agree), on the structure channels
+        #    when cfg.input_features == "structure"
+        if self.structure is not None:
+            img0, img1 = self.structure(img0), self.structure(img1)
         if img0.shape == img1.shape:
             c, f = self.backbone(torch.cat([img0, img1], 0))
             c0, c1, f0, f1 = c[:b], c[b:], f[:b], f[b:]
