@@ -67,7 +67,7 @@ class FakeUFM(torch.nn.Module):
 
 def test_matcher_maps_network_pixels_back_with_resize():
     fake = FakeUFM()
-    m = Matcher(fake, device="cpu", max_side=32)
+    m = Matcher(fake, refine=None, device="cpu", max_side=32)
     img0 = np.random.default_rng(1).random((64, 48))  # -> 32 x 24 (scale 0.5)
     img1 = np.random.default_rng(2).random((32, 32))  # unchanged
     r = m.match(img0, img1, ("optical", "sar"))
@@ -87,15 +87,15 @@ def test_matcher_drops_keypoints_on_invalid_pixels_and_large_shifts():
     img[3, 3] = np.nan  # keypoint0 (3.5, 3.5) rounds to pixel (4, 4); make that one invalid instead
     mask0 = np.ones((32, 32), bool)
     mask0[4, 4] = False
-    r = Matcher(fake, device="cpu").match(img, np.ones((32, 32)), ("optical", "sar"), mask0=mask0)
+    r = Matcher(fake, refine=None, device="cpu").match(img, np.ones((32, 32)), ("optical", "sar"), mask0=mask0)
     np.testing.assert_allclose(r.keypoints0, [[11.5, 19.5]])
-    r = Matcher(fake, device="cpu", max_shift=2.0).match(np.ones((32, 32)), np.ones((32, 32)), ("optical", "sar"))
+    r = Matcher(fake, refine=None, device="cpu", max_shift=2.0).match(np.ones((32, 32)), np.ones((32, 32)), ("optical", "sar"))
     assert len(r) == 0  # every displacement is sqrt(5) > 2
 
 
 def test_match_batch_groups_by_size():
     fake = FakeUFM()
-    m = Matcher(fake, device="cpu", batch_size=8)
+    m = Matcher(fake, refine=None, device="cpu", batch_size=8)
     a, b = np.ones((32, 32)), np.ones((40, 40))
     out = m.match_batch([(a, a), (b, b), (a, a)], ("optical", "sar"))
     assert [c[:2] for c in fake.calls] == [((2, 1, 32, 32), (2, 1, 32, 32)), ((1, 1, 40, 40), (1, 1, 40, 40))]
@@ -106,7 +106,7 @@ def test_match_batch_groups_by_size():
 
 def test_real_tiny_model_end_to_end_deterministic():
     torch.manual_seed(0)
-    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0)
+    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0, refine=None)
     rng = np.random.default_rng(0)
     img0 = (rng.random((70, 90, 3)) * 255).astype(np.uint8)
     img1 = rng.normal(-12, 3, (64, 64)).astype(np.float32)
@@ -143,7 +143,7 @@ def test_max_matches_keeps_the_most_confident():
 
 def test_inference_under_deterministic_algorithms():
     torch.manual_seed(0)
-    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0)
+    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0, refine=None)
     img = np.random.default_rng(3).random((40, 48)).astype(np.float32)
     before = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
@@ -166,3 +166,50 @@ def test_registry_and_config_import_without_torch():
             "assert 'torch' not in sys.modules, 'torch imported'")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+class RoughUFM(torch.nn.Module):
+    """A network that finds the right correspondences only to within ± 2 px (as UFM's fine stage
+    does on SAR): moving points on a lattice, reference points = truth + a fixed error pattern."""
+
+    modalities = ["optical", "sar"]
+
+    def __init__(self, shift):
+        super().__init__()
+        self.shift = torch.tensor(shift)
+
+    def match(self, img0, img1, modalities, mask0, mask1, threshold=None, max_matches=None):
+        ys, xs = torch.meshgrid(torch.arange(36.0, 130, 16), torch.arange(36.0, 130, 16), indexing="ij")
+        k0 = torch.stack([xs.flatten(), ys.flatten()], 1)
+        err = torch.stack([torch.sin(k0[:, 0]), torch.cos(k0[:, 1])], 1) * 2.0
+        k1 = k0 - self.shift + err
+        n = len(k0)
+        return {"kpts0": k0, "kpts1": k1, "conf": torch.full((n,), 0.5), "sigma2": torch.ones(n),
+                "b_ids": torch.zeros(n, dtype=torch.long)}
+
+
+@pytest.mark.parametrize("invert", [False, True])
+def test_structure_refinement_gives_sub_pixel_positions(invert):
+    """refine='structure' (the default) moves rough network matches to within 0.1 px of a known
+    sub-pixel shift, also when the moving image's contrast is inverted (SAR vs optical edges); the
+    extras say how many were refined and the template's support; refine=None keeps the ± 2 px."""
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(3)
+    ref = cv2.GaussianBlur(rng.random((168, 168)).astype(np.float32), (0, 0), 2.5)
+    shift = (2.3, -1.6)  # moving = reference moved by +shift: moving(x + dx, y + dy) = ref(x, y)
+    mov = cv2.warpAffine(ref, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (168, 168),
+                         flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    if invert:
+        mov = 1.0 - mov
+    net = RoughUFM(shift)
+    res = Matcher(net, device="cpu").match(mov, ref, ("sar", "optical"))
+    assert res.extras["refine"] == "structure" and res.extras["support_px"] == 48
+    assert res.extras["n_refined"] == len(res) >= 30  # border matches without a full template dropped
+    err = res.keypoints0 - res.keypoints1 - np.array(shift)
+    assert np.abs(err).max() < 0.1, np.abs(err).max()
+    assert np.all(res.sigma2 > 0) and np.all(res.sigma2 < 1.0)
+    raw = Matcher(net, device="cpu", refine=None).match(mov, ref, ("sar", "optical"))
+    raw_err = raw.keypoints0 - raw.keypoints1 - np.array(shift)
+    assert np.abs(raw_err).max() > 1.5 and "refine" not in raw.extras
+    with pytest.raises(Exception, match="refine must be"):
+        Matcher(net, device="cpu", refine="phase")

@@ -79,7 +79,7 @@ def test_cuda_free_bytes_counts_the_allocators_unused_cache(mocked_cuda):
 
 def test_auto_batch_probes_one_pair_then_fills_the_free_memory(mocked_cuda):
     fake = FakeUFM()
-    m = Matcher(fake, device="cpu")  # no GPU here: pretend the CUDA auto path is on
+    m = Matcher(fake, refine=None, device="cpu")  # no GPU here: pretend the CUDA auto path is on
     assert m.batch_size == CPU_BATCH_SIZE and not m.auto_batch
     m.auto_batch = True
     img = np.ones((32, 32), np.float32)
@@ -96,13 +96,13 @@ def test_auto_batch_probes_one_pair_then_fills_the_free_memory(mocked_cuda):
 
 def test_out_of_gpu_memory_halves_the_batch_and_retries():
     fake = FakeUFM(oom_above=2)
-    m = Matcher(fake, device="cpu", batch_size=8)
+    m = Matcher(fake, refine=None, device="cpu", batch_size=8)
     img = np.ones((32, 32), np.float32)
     out = m.match_batch([(img, img)] * 5, ("optical", "sar"))
     assert fake.batches == [2, 2, 1] and len(out) == 5 and all(len(r) == 2 for r in out)
     single = FakeUFM(oom_above=0)
     with pytest.raises(torch.cuda.OutOfMemoryError):
-        Matcher(single, device="cpu", batch_size=4).match(img, img, ("optical", "sar"))
+        Matcher(single, refine=None, device="cpu", batch_size=4).match(img, img, ("optical", "sar"))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -57,7 +57,7 @@ from .base import MatchResult, PerPairBatch, drop_invalid, lattice_starts, same_
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StructuralMatcher", "cfog_features"]
+__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences"]
 
 #: confidence = clip(ncc × distinctiveness × CONFIDENCE_SCALE, 0, 1); see the module doc
 CONFIDENCE_SCALE = 5.0
@@ -305,10 +305,12 @@ class StructuralMatcher(PerPairBatch):
 
     def _local(self, f0, f1, ys, xs, off, t, r=None):
         """Per template: displacement (x, y), NCC at the peak, distinctiveness, peak curvature;
-        the search window is ± ``r`` (default ``search_radius``) px around ``off``."""
+        the search window is ± ``r`` (default ``search_radius``) px around ``off``: one (x, y) offset
+        for all templates or one per template ((N, 2) integers)."""
         from scipy import fft as sfft
 
         r = self.search_radius if r is None else int(r)
+        off = np.broadcast_to(np.asarray(off, dtype=int).reshape(-1, 2), (len(ys), 2))
         n, k = t + 2 * r, 2 * r + 1
         view1 = np.lib.stride_tricks.sliding_window_view(f1, (t, t), axis=(1, 2))
         # the moving window at ``off`` lies inside the tile (_grid), so a search window leaves it by at
@@ -329,7 +331,7 @@ class StructuralMatcher(PerPairBatch):
         workers = _fft_workers()
         for a in range(0, len(ys), _BATCH):
             sl = slice(a, a + _BATCH)
-            sy, sx = ys[sl] + off[1], xs[sl] + off[0]  # search-window corners in the padded features
+            sy, sx = ys[sl] + off[sl, 1], xs[sl] + off[sl, 0]  # search-window corners in the padded features
             T = np.ascontiguousarray(view1[:, ys[sl], xs[sl]].transpose(1, 0, 2, 3))  # (B, C, t, t)
             S = np.ascontiguousarray(view0[:, sy, sx].transpose(1, 0, 2, 3))  # (B, C, n, n)
             T = T - T.mean(axis=(2, 3), keepdims=True)
@@ -357,11 +359,50 @@ class StructuralMatcher(PerPairBatch):
                 dx = 0.5 * (p[y, x - 1] - p[y, x + 1]) / cx
                 dy = 0.5 * (p[y - 1, x] - p[y + 1, x]) / cy
                 g = a + j
-                disp[g] = (x - r + off[0] + dx, y - r + off[1] + dy)
+                disp[g] = (x - r + off[g, 0] + dx, y - r + off[g, 1] + dy)
                 ncc[g] = pk[j]
                 dist[g] = 1.0 - max(float(sec[j]), 0.0) / pk[j] if pk[j] > 0 else 0.0
                 curv[g] = -0.5 * (cx + cy)
         return disp, ncc, dist, curv
+
+
+def refine_correspondences(
+    f0: np.ndarray, f1: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, template_size: int = 48,
+    radius: int = 4,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel re-localisation of given correspondences by CFOG template NCC.
+
+    ``f0``/``f1``: :func:`cfog_features` of the moving and the reference image (their own sizes);
+    ``kp0``/``kp1``: (N, 2) matching points (x, y), pixel centres. A ``template_size`` template of
+    ``f1`` centred at the rounded ``kp1`` is searched in ``f0`` within ± ``radius`` px of the rounded
+    ``kp0`` (the same NCC, vertex and distinctiveness as the structural matcher). Returns
+    ``(index, kp0_refined, kp1_template_centre, ncc, sigma2)`` for the correspondences that could be
+    refined: template and search window inside the images, the peak inside the search window with a
+    vertex (``index`` says which of the inputs they are)."""
+    kp0 = np.asarray(kp0, np.float64).reshape(-1, 2)
+    kp1 = np.asarray(kp1, np.float64).reshape(-1, 2)
+    t = int(template_size)
+    z = np.zeros(0)
+    if not len(kp0):
+        return z.astype(int), z.reshape(0, 2), z.reshape(0, 2), z, z
+    (h0, w0), (h1, w1) = f0.shape[1:], f1.shape[1:]
+    half = (t - 1) / 2.0
+    ys = np.rint(kp1[:, 1] - half).astype(int)
+    xs = np.rint(kp1[:, 0] - half).astype(int)
+    off = np.rint(kp0 - kp1).astype(int)
+    my, mx = ys + off[:, 1], xs + off[:, 0]
+    inside = (ys >= 0) & (xs >= 0) & (ys + t <= h1) & (xs + t <= w1)
+    inside &= (my >= 0) & (mx >= 0) & (my + t <= h0) & (mx + t <= w0)
+    idx = np.flatnonzero(inside)
+    if not len(idx):
+        return z.astype(int), z.reshape(0, 2), z.reshape(0, 2), z, z
+    disp, ncc, _, curv = StructuralMatcher(search_radius=int(radius))._local(
+        f0, f1, ys[idx], xs[idx], off[idx], t
+    )
+    centres = np.stack([xs[idx] + half, ys[idx] + half], axis=1)
+    ok = np.isfinite(disp).all(1)
+    sig2 = np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
+    return idx[ok], (centres + disp)[ok], centres[ok], ncc[ok], sig2[ok]
 
 
 def _global_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float) -> tuple[np.ndarray, float]:

@@ -52,6 +52,7 @@ class Prepared:
     valid: np.ndarray
     scale: tuple[float, float]
     size: tuple[int, int]
+    valid_net: np.ndarray | None = None  #: [h, w] validity at the network's scale (unpadded)
 
 
 def to_input_pixels(kpts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
@@ -100,7 +101,7 @@ def prepare_image(image: np.ndarray, modality: str, mask: np.ndarray | None = No
     vpad = np.zeros((hp, wp), np.float32)
     vpad[:hh, :ww] = vf
     cells = vpad.reshape(hp // 8, 8, wp // 8, 8).mean(axis=(1, 3)) >= 0.5
-    return Prepared(pad, cells, valid, (sx, sy), (h, w))
+    return Prepared(pad, cells, valid, (sx, sy), (h, w), vf >= 0.5)
 
 
 def pick_device(device: str = "auto") -> str:
@@ -169,6 +170,12 @@ class Matcher:
     one pair and measures its peak memory, later calls take as many pairs as fit in 60 % of the free
     GPU memory (:func:`auto_batch_size`); a batch that runs out of GPU memory is halved and retried;
     amp: mixed precision on CUDA (the model computes its similarity and fine softmax in float32);
+    refine: ``"structure"`` re-localises every match by CFOG template NCC (the structural matcher's
+    oriented-gradient features and peak, a ``refine_template`` px template of the reference searched
+    ± ``refine_radius`` px around the network's match; :func:`~ufm_coreg.matching.structural.refine_correspondences`):
+    the network finds the correspondence, the template gives it sub-pixel precision and its sigma²;
+    matches that cannot be refined (near the border, peak on the search window's edge) are dropped;
+    ``None`` keeps the network's fine-stage positions;
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -177,8 +184,17 @@ class Matcher:
 
     def __init__(self, model, device: str = "auto", max_side: int | None = None, threshold: float | None = None,
                  max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
-                 amp: bool = True, threads: int | None = None):
+                 amp: bool = True, threads: int | None = None, refine: str | None = "structure",
+                 refine_template: int = 48, refine_radius: int = 4):
         import torch
+
+        if refine not in (None, "none", "structure"):
+            raise ConfigError(f"refine must be 'structure' or None, got {refine!r}")
+        self.refine = None if refine in (None, "none") else refine
+        self.refine_template = int(refine_template)
+        self.refine_radius = int(refine_radius)
+        if self.refine_template < 8 or self.refine_radius < 1:
+            raise ConfigError("refine_template must be >= 8 px and refine_radius >= 1 px")
 
         self.device = pick_device(device)
         self.model = model.to(self.device).eval()
@@ -309,12 +325,32 @@ class Matcher:
         results = []
         for b, (p0, p1) in enumerate(items):
             sel = out["b_ids"] == b
-            k0 = to_input_pixels(out["kpts0"][sel], p0.scale)
-            k1 = to_input_pixels(out["kpts1"][sel], p1.scale)
-            s2 = out["sigma2"][sel] / (p1.scale[0] * p1.scale[1])
-            res = MatchResult(k0, k1, np.clip(out["conf"][sel], 0.0, 1.0), s2,
-                              {"n_coarse": int(sel.sum()), "scale0": list(p0.scale), "scale1": list(p1.scale)})
+            n0, n1 = out["kpts0"][sel], out["kpts1"][sel]
+            conf, s2 = np.clip(out["conf"][sel], 0.0, 1.0), out["sigma2"][sel]
+            extras = {"n_coarse": int(sel.sum()), "scale0": list(p0.scale), "scale1": list(p1.scale)}
+            if self.refine is not None:
+                n0, n1, conf, s2 = self._refine(p0, p1, mods[b], n0, n1, conf)
+                extras.update(refine=self.refine, n_refined=int(len(n0)), support_px=self.refine_template)
+            k0 = to_input_pixels(n0, p0.scale)
+            k1 = to_input_pixels(n1, p1.scale)
+            s2 = s2 / (p1.scale[0] * p1.scale[1])
+            res = MatchResult(k0, k1, conf, s2, extras)
             if self.max_shift is not None:
                 res = res.subset(np.linalg.norm(res.keypoints1 - res.keypoints0, axis=1) <= self.max_shift)
             results.append(drop_invalid(res, p0.valid, p1.valid))
         return results
+
+    def _refine(self, p0: Prepared, p1: Prepared, mods, n0, n1, conf):
+        """CFOG template refinement of one pair's matches, in network pixels (see ``refine``)."""
+        from .structural import cfog_features, refine_correspondences
+
+        feats = []
+        for p in (p0, p1):
+            h, w = p.valid_net.shape
+            feats.append(cfog_features(p.image[:h, :w], p.valid_net))
+        idx, r0, r1, _, sig2 = refine_correspondences(
+            feats[0], feats[1], n0, n1, self.refine_template, self.refine_radius
+        )
+        # the network's correspondence moved to the template centre in the reference (integer pixel)
+        return r0, r1, conf[idx], sig2
+
