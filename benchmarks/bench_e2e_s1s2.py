@@ -107,7 +107,8 @@ def main(argv=None) -> int:
     before, _ = check_rmse(S, lambda q: q, w, h)
     out = {"options": extra, "exit_code": r.exit_code, "seconds": round(seconds, 1),
            "matcher": rep.get("matcher", {}).get("name"), "status": rep.get("status"),
-           "reasons": rep.get("verdict", {}).get("reasons"), "gcps_raw": rep.get("gcps", {}).get("n_raw"),
+           "reasons": rep.get("verdict", {}).get("reasons"),
+           "warnings": rep.get("verdict", {}).get("warnings"), "gcps_raw": rep.get("gcps", {}).get("n_raw"),
            "gcps_final": rep.get("gcps", {}).get("n_final"), "rmse_before_px": round(before, 3)}
     if rep.get("solution"):
         T = load_solution(rep).T()

@@ -168,24 +168,30 @@ def _bench_e2e():
     return mod
 
 
-def test_engine_default_aligns_s1_to_s2_within_a_pixel(shared_data, tmp_path):
+def test_engine_default_and_structural_align_s1_to_s2_within_a_pixel(shared_data, tmp_path):
     """Issue #5's end-to-end case (shift + affine + mild polynomial, 4.35 px RMSE before) through the
-    engine with default settings: ``auto`` picks the structural matcher for SAR -> optical (no UFM
-    default weights), the spatial CV leaves out the templates' 96-px support, and the fit is within
-    1 px at 81 check points, where the classical matcher is refused (the chip's own S1/S2 offset of
-    ~0.85 px is part of the error)."""
+    engine: with default settings ``auto`` picks UFM with the shipped default weights for SAR ->
+    optical (its matches refined by 48-px CFOG templates, which the spatial CV leaves out), and so
+    does ``--matcher structural`` (96-px templates): both within 1 px at 81 check points, where the
+    classical matcher is refused (the chip's own S1/S2 offset of ~0.8 px is part of the error)."""
     from ufm_coreg import coregister
     from ufm_coreg.errors import CoregistrationError
 
     bench = _bench_e2e()
     mov, ref, S, w, h = bench.make_case(Path(shared_data), tmp_path)
     res = coregister(mov, ref, tmp_path / "aligned.tif")
-    assert res.report["matcher"]["name"] == "structural" and "cross-modal pair (sar-optical)" in res.report["matcher"]["reason"]
-    assert res.status == "aligned" and (tmp_path / "aligned.tif").exists()
+    assert res.report["matcher"]["name"] == "ufm" and "cross-modal pair (sar-optical)" in res.report["matcher"]["reason"]
+    assert res.status in ("aligned", "aligned-with-warnings") and (tmp_path / "aligned.tif").exists()
     rmse, _ = bench.check_rmse(S, res.transform, w, h)
     assert rmse < 1.0, rmse
-    assert res.report["gcps"]["n_final"] >= 60
-    cv = res.report["fit"]["cv"]
+    assert res.report["gcps"]["n_final"] >= 30
+    assert res.report["fit"]["cv"]["matcher_support_px"] == 48
+    st = coregister(mov, ref, tmp_path / "structural.tif", {"matcher": "structural"})
+    assert st.status == "aligned"
+    rmse, _ = bench.check_rmse(S, st.transform, w, h)
+    assert rmse < 1.0, rmse
+    assert st.report["gcps"]["n_final"] >= 60
+    cv = st.report["fit"]["cv"]
     assert cv["matcher_support_px"] == 96 and cv["buffer_px"] >= 64
     with pytest.raises(CoregistrationError):
         coregister(mov, ref, tmp_path / "classical.tif", {"matcher": "classical"})

@@ -204,7 +204,10 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
     net = RoughUFM(shift)
     res = Matcher(net, device="cpu").match(mov, ref, ("sar", "optical"))
     assert res.extras["refine"] == "structure" and res.extras["support_px"] == 48
-    assert res.extras["n_refined"] == len(res) >= 30  # border matches without a full template dropped
+    # border matches without a full template dropped; one match per 24-px cell (half the template)
+    assert res.extras["n_refined"] == len(res) >= 9
+    cells = np.floor(res.keypoints1 / 24).astype(int)
+    assert len({tuple(c) for c in cells}) == len(res)
     err = res.keypoints0 - res.keypoints1 - np.array(shift)
     assert np.abs(err).max() < 0.1, np.abs(err).max()
     assert np.all(res.sigma2 > 0) and np.all(res.sigma2 < 1.0)

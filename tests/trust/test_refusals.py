@@ -1,8 +1,8 @@
 """Pairs that cannot be matched are refused, with a reason, and nothing is written: 24 constructed
 cases (tests/trust/_unmatchable.py: unrelated places and sensors, noise, featureless and cloud-covered
-images, rotated and mirrored copies), each with the classical matcher, the structural matcher (what
-``auto`` uses for SAR and the other cross-sensor pairs) and SIFT, whose many spurious matches
-exercise the verdict rather than the matcher."""
+images, rotated and mirrored copies), each with UFM and the shipped default weights (what ``auto``
+uses for SAR, depth, map and night pairs), the classical matcher, the structural matcher (thermal and
+infrared pairs) and SIFT, whose many spurious matches exercise the verdict rather than the matcher."""
 from __future__ import annotations
 
 import json
@@ -34,7 +34,7 @@ def test_there_are_at_least_twenty_cases():
     assert len(CASES) >= 20
 
 
-@pytest.mark.parametrize("matcher", ["classical", "structural", "sift"])
+@pytest.mark.parametrize("matcher", ["ufm", "classical", "structural", "sift"])
 @pytest.mark.parametrize("name", list(CASES))
 def test_unmatchable_pair_is_refused_and_nothing_is_written(pairs, tmp_path, name, matcher):
     mov, ref, mods = pairs[name]

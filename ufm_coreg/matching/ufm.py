@@ -174,7 +174,9 @@ class Matcher:
     oriented-gradient features and peak, a ``refine_template`` px template of the reference searched
     ± ``refine_radius`` px around the network's match; :func:`~ufm_coreg.matching.structural.refine_correspondences`):
     the network finds the correspondence, the template gives it sub-pixel precision and its sigma²;
-    matches that cannot be refined (near the border, peak on the search window's edge) are dropped;
+    matches that cannot be refined (near the border, peak on the search window's edge) are dropped, and
+    of the refined ones the best-correlated per cell of half the template side is kept (closer
+    templates share most pixels: their errors are not independent);
     ``None`` keeps the network's fine-stage positions;
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
@@ -348,9 +350,18 @@ class Matcher:
         for p in (p0, p1):
             h, w = p.valid_net.shape
             feats.append(cfog_features(p.image[:h, :w], p.valid_net))
-        idx, r0, r1, _, sig2 = refine_correspondences(
+        idx, r0, r1, ncc, sig2 = refine_correspondences(
             feats[0], feats[1], n0, n1, self.refine_template, self.refine_radius
         )
-        # the network's correspondence moved to the template centre in the reference (integer pixel)
-        return r0, r1, conf[idx], sig2
+        # the network's correspondence moved to the template centre in the reference (integer pixel);
+        # templates closer than half their side share most pixels, so their errors are correlated:
+        # one match (the best-correlated) per cell of half the template side
+        cell = max(1, self.refine_template // 2)
+        keys = np.floor(r1 / cell).astype(np.int64)
+        order = np.lexsort((-ncc, keys[:, 1], keys[:, 0]))
+        k = keys[order]
+        first = np.ones(len(order), bool)
+        first[1:] = np.any(k[1:] != k[:-1], axis=1)
+        keep = np.sort(order[first])
+        return r0[keep], r1[keep], conf[idx][keep], sig2[keep]
 

@@ -14,7 +14,7 @@
 # stage-2 network already half matches; the SRIF categories keep a smaller share (SRIF Optical-SAR
 # is left out, see below). Early stopping:
 # the export is the checkpoint of the best validation AUC@10 (validation.keep_best), step 0 included.
-# The export of this stage is the default weights file (ufm_coreg/weights/ufm-tiny-default.pt); the
+# The export of this stage goes to ufm_coreg/weights/training/ (registering a file as the shipped default is a separate step: ufm-coreg weights register); the
 # command prints its SHA-256.
 #   ufm-coreg train --stage 3 --config stage3 --threads 1
 # Validation split: see stage1.yaml -- never read here.
