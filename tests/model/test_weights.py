@@ -205,3 +205,18 @@ def test_register_weights(registry, tmp_path, trained_like):
     with pytest.raises(WeightsError):
         W.register_weights(tmp_path / "junk.pt", "z")
     assert set(json.loads((tmp_path / "registry.json").read_text())) == {"default"}
+
+
+def test_shipped_default_weights_are_registered_small_and_load_offline():
+    """The package ships its default weights: registered with the file's SHA-256, at most 15 MB,
+    the structure-input tiny model, and ``Matcher.from_pretrained()`` loads them (hash checked)."""
+    reg = json.loads(W.REGISTRY_PATH.read_text())
+    entry = reg["default"]
+    path = W.WEIGHTS_DIR / entry["file"]
+    assert path.is_file() and path.stat().st_size <= 15 * 2**20
+    assert W.sha256_file(path) == entry["sha256"]
+    from ufm_coreg import Matcher
+
+    m = Matcher.from_pretrained(device="cpu")
+    assert m.model.cfg.input_features == "structure" and m.refine == "structure"
+    assert {"optical", "sar", "nir", "swir", "thermal"} <= set(m.model.modalities)
