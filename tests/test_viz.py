@@ -370,10 +370,10 @@ def test_summary_figure_missing_inputs_says_so():
 
 
 def test_training_log(tmp_path):
-    """Records as ufm-coreg train/finetune write them into OUT/log.jsonl."""
-    recs = [{"event": "val", "step": 0, "n_pairs": 3, "mma@1": 0.0, "mma@3": 0.1, "mma@5": 0.2}]
+    """Records as ufm-coreg train/finetune write them into OUT/log.jsonl (validation in percent)."""
+    recs = [{"event": "val", "step": 0, "n_pairs": 3, "mma@1": 0.0, "mma@3": 10.0, "mma@5": 20.0}]
     recs += [{"event": "train", "step": s, "loss": 10 - s, "loss_c": 8 - s, "loss_f": 2.0} for s in (1, 5, 10)]
-    recs += [{"event": "val", "step": 10, "n_pairs": 3, "mma@1": 0.2, "mma@3": 0.4, "mma@5": 0.5},
+    recs += [{"event": "val", "step": 10, "n_pairs": 3, "mma@1": 20.0, "mma@3": 40.0, "mma@5": 64.3},
              {"event": "export", "path": "x.pt", "sha256": "0"}]
     (tmp_path / "log.jsonl").write_text("\n".join(json.dumps(r) for r in recs) + "\n")
     fig = viz.plot_training_log(tmp_path, path=tmp_path / "log.png")  # the run folder works too
@@ -382,7 +382,9 @@ def test_training_log(tmp_path):
     np.testing.assert_allclose(ax_l.lines[0].get_xdata(), [1, 5, 10])
     np.testing.assert_allclose(ax_l.lines[1].get_ydata(), [7, 3, -2])
     assert [ln.get_label() for ln in ax_v.lines] == ["mma@1", "mma@3", "mma@5"]
-    np.testing.assert_allclose(ax_v.lines[2].get_ydata(), [0.2, 0.5])
+    np.testing.assert_allclose(ax_v.lines[2].get_ydata(), [20.0, 64.3])
+    lo, hi = ax_v.get_ylim()  # the percent values are inside the axis, not off the chart
+    assert lo <= 0.0 and hi >= 100.0 and ax_v.get_ylabel() == "validation (%)"
     assert "3 pairs" in ax_v.get_title() and ax_l.get_xlabel() == "optimiser step"
     _assert_png(tmp_path / "log.png")
     with pytest.raises(InputError, match="not found"):

@@ -122,7 +122,8 @@ def plot_training_log(
 
     ``log``: the run's ``log.jsonl`` (or its folder), or the records themselves: dicts with
     ``event`` = ``"train"`` (``step`` and the ``losses`` keys) or ``"val"`` (``step`` and the
-    ``metrics`` keys, fractions in [0, 1]). One Line2D per loss and per metric found.
+    ``metrics`` keys, in percent as the trainer's validation writes them). One Line2D per loss and
+    per metric found.
     """
     recs = _log_records(log)
     train = [r for r in recs if r.get("event") == "train"]
@@ -148,9 +149,9 @@ def plot_training_log(
         if pts:
             s, v = zip(*pts)
             ax_v.plot(s, v, marker="s", ms=4, label=k)
-    ax_v.set_ylim(0, 1.02)
+    ax_v.set_ylim(0, 102)
     ax_v.set_xlabel("optimiser step")
-    ax_v.set_ylabel("validation (fraction)")
+    ax_v.set_ylabel("validation (%)")
     n = val[-1].get("n_pairs") if val else None
     ax_v.set_title(f"validation{f' on {n} pairs' if n else ''}", fontsize=10)
     ax_v.grid(alpha=0.3)
