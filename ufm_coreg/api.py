@@ -188,24 +188,18 @@ def _reject(T, gcps, k):
 def _cap_gcps(gcps, max_points: int, grid) -> tuple[Any, dict | None]:
     """At most ``max_points`` GCPs: the best (``confidence / sigma2``) per cell of a grid whose cell
     grows until few enough cells are occupied, so the subset stays spread over the overlap."""
+    from .geo.filtering import best_per_cell
+
     n = len(gcps)
     if n <= max_points:
         return gcps, None
     score = gcps.weights()
     cell = max(1.0, float(np.sqrt(grid.width * grid.height / max_points)))
     while True:
-        cx = np.floor(gcps.ref_xy[:, 0] / cell).astype(np.int64)
-        cy = np.floor(gcps.ref_xy[:, 1] / cell).astype(np.int64)
-        order = np.lexsort((np.arange(n), -score, cx, cy))
-        key = cy[order] * (1 << 32) + cx[order]
-        first = np.ones(n, bool)
-        first[1:] = key[1:] != key[:-1]
-        keep = order[first]
-        if len(keep) <= max_points:
+        mask = best_per_cell(gcps.ref_xy, score, cell)
+        if mask.sum() <= max_points:
             break
         cell *= 1.25
-    mask = np.zeros(n, bool)
-    mask[keep] = True
     return gcps.subset(mask), {"name": "fit cap", "n_in": n, "n_out": int(mask.sum()), "cell_px": cell,
                                "max_points": max_points}
 

@@ -242,22 +242,27 @@ def _neighbour_consistency(g: GCPSet, cfg: FilterConfig) -> np.ndarray:
     return dev <= thr
 
 
-def _thin(g: GCPSet, cfg: FilterConfig) -> np.ndarray:
-    n = len(g)
-    cell = float(cfg.thin_cell_px)
-    cx = np.floor(g.ref_xy[:, 0] / cell).astype(np.int64)
-    cy = np.floor(g.ref_xy[:, 1] / cell).astype(np.int64)
-    score = g.confidence / np.maximum(g.sigma2, 1e-6)
-    # sort by cell, then by descending score (ties: original order, deterministic)
-    order = np.lexsort((np.arange(n), -score, cx, cy))
+def best_per_cell(xy: np.ndarray, score: np.ndarray, cell: float, k: int = 1) -> np.ndarray:
+    """Boolean mask keeping, in every ``cell`` × ``cell`` square of the plane, the ``k`` points
+    ``xy`` (N, 2) of highest ``score`` (ties: the earlier point, so the choice is deterministic)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    n = len(xy)
+    cx = np.floor(xy[:, 0] / cell).astype(np.int64)
+    cy = np.floor(xy[:, 1] / cell).astype(np.int64)
+    # sort by cell, then by descending score, then by original order
+    order = np.lexsort((np.arange(n), -np.asarray(score, dtype=np.float64), cx, cy))
     key = np.stack([cy[order], cx[order]], 1)
     new_cell = np.ones(n, bool)
     new_cell[1:] = (key[1:] != key[:-1]).any(1)
     start = np.maximum.accumulate(np.where(new_cell, np.arange(n), 0))
-    rank = np.arange(n) - start
     keep = np.zeros(n, bool)
-    keep[order[rank < cfg.max_per_cell]] = True
+    keep[order[np.arange(n) - start < k]] = True
     return keep
+
+
+def _thin(g: GCPSet, cfg: FilterConfig) -> np.ndarray:
+    score = g.confidence / np.maximum(g.sigma2, 1e-6)
+    return best_per_cell(g.ref_xy, score, float(cfg.thin_cell_px), cfg.max_per_cell)
 
 
 # --------------------------------------------------------------------------------------------------

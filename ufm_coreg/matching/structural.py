@@ -118,6 +118,11 @@ def _confidence(ncc: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return np.clip(CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1), 0.0, 1.0)
 
 
+def _sigma2(ncc: np.ndarray, curv: np.ndarray) -> np.ndarray:
+    """SIGMA2_SCALE × (1 - NCC) / peak curvature, in [1e-4, 100] px²."""
+    return np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
+
+
 def _fft_workers() -> int:
     """Threads for scipy.fft: ``OMP_NUM_THREADS`` when set (Dask workers set it to their thread
     count, so N worker processes on N cores do not each start N threads), else all cores."""
@@ -235,7 +240,7 @@ class StructuralMatcher(PerPairBatch):
             )
         disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t)
         conf = _confidence(ncc, dist)
-        sig2 = np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
+        sig2 = _sigma2(ncc, curv)
         centres = np.stack([xs + (t - 1) / 2.0, ys + (t - 1) / 2.0], axis=1).astype(np.float64)
         kp0 = centres + disp
         ok = np.isfinite(kp0).all(1) & (conf >= self.min_confidence)
@@ -401,7 +406,7 @@ def refine_correspondences(
     )
     centres = np.stack([xs[idx] + half, ys[idx] + half], axis=1)
     ok = np.isfinite(disp).all(1)
-    sig2 = np.clip(SIGMA2_SCALE * (1.0 - np.clip(ncc, 0, 1)) / np.maximum(curv, 1e-6), 1e-4, 100.0)
+    sig2 = _sigma2(ncc, curv)
     return idx[ok], (centres + disp)[ok], centres[ok], ncc[ok], sig2[ok]
 
 

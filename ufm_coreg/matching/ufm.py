@@ -45,14 +45,15 @@ log = logging.getLogger(__name__)
 class Prepared:
     """One image ready for the network: ``image`` [Hp, Wp] float32 in [0, 1] (padded), ``cells``
     [Hp/8, Wp/8] bool valid coarse cells, ``valid`` [H, W] bool validity in input pixels, ``scale``
-    (sx, sy) = network pixels per input pixel along x and y, ``size`` (H, W) of the input."""
+    (sx, sy) = network pixels per input pixel along x and y, ``size`` (H, W) of the input,
+    ``valid_net`` [h, w] bool validity at the network's scale (unpadded)."""
 
     image: np.ndarray
     cells: np.ndarray
     valid: np.ndarray
     scale: tuple[float, float]
     size: tuple[int, int]
-    valid_net: np.ndarray | None = None  #: [h, w] validity at the network's scale (unpadded)
+    valid_net: np.ndarray
 
 
 def to_input_pixels(kpts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
@@ -331,7 +332,7 @@ class Matcher:
             conf, s2 = np.clip(out["conf"][sel], 0.0, 1.0), out["sigma2"][sel]
             extras = {"n_coarse": int(sel.sum()), "scale0": list(p0.scale), "scale1": list(p1.scale)}
             if self.refine is not None:
-                n0, n1, conf, s2 = self._refine(p0, p1, mods[b], n0, n1, conf)
+                n0, n1, conf, s2 = self._refine(p0, p1, n0, n1, conf)
                 extras.update(refine=self.refine, n_refined=int(len(n0)), support_px=self.refine_template)
             k0 = to_input_pixels(n0, p0.scale)
             k1 = to_input_pixels(n1, p1.scale)
@@ -342,8 +343,9 @@ class Matcher:
             results.append(drop_invalid(res, p0.valid, p1.valid))
         return results
 
-    def _refine(self, p0: Prepared, p1: Prepared, mods, n0, n1, conf):
+    def _refine(self, p0: Prepared, p1: Prepared, n0, n1, conf):
         """CFOG template refinement of one pair's matches, in network pixels (see ``refine``)."""
+        from ..geo.filtering import best_per_cell
         from .structural import cfog_features, refine_correspondences
 
         feats = []
@@ -356,12 +358,6 @@ class Matcher:
         # the network's correspondence moved to the template centre in the reference (integer pixel);
         # templates closer than half their side share most pixels, so their errors are correlated:
         # one match (the best-correlated) per cell of half the template side
-        cell = max(1, self.refine_template // 2)
-        keys = np.floor(r1 / cell).astype(np.int64)
-        order = np.lexsort((-ncc, keys[:, 1], keys[:, 0]))
-        k = keys[order]
-        first = np.ones(len(order), bool)
-        first[1:] = np.any(k[1:] != k[:-1], axis=1)
-        keep = np.sort(order[first])
+        keep = best_per_cell(r1, ncc, max(1, self.refine_template // 2))
         return r0[keep], r1[keep], conf[idx][keep], sig2[keep]
 
