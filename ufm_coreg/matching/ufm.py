@@ -179,6 +179,11 @@ class Matcher:
     of the refined ones the best-correlated per cell of half the template side is kept (closer
     templates share most pixels: their errors are not independent);
     ``None`` keeps the network's fine-stage positions;
+    guided: re-match each pair around the homography of the network's matches
+    (:func:`~ufm_coreg.matching.guided.guided_rematch`: the moving image resampled onto the reference
+    by that model, the structural matcher's CFOG templates on the resampled pair, twice); the guided
+    set replaces the network's when more of it agrees with one homography at 3 px, else the
+    network's matches stay (``extras["guided"]`` says which);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -188,12 +193,13 @@ class Matcher:
     def __init__(self, model, device: str = "auto", max_side: int | None = None, threshold: float | None = None,
                  max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
-                 refine_template: int = 48, refine_radius: int = 4):
+                 refine_template: int = 48, refine_radius: int = 4, guided: bool = True):
         import torch
 
         if refine not in (None, "none", "structure"):
             raise ConfigError(f"refine must be 'structure' or None, got {refine!r}")
         self.refine = None if refine in (None, "none") else refine
+        self.guided = bool(guided)
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -228,7 +234,8 @@ class Matcher:
         return cls(load_weights(name_or_path, sha256=sha256, device=dev), device=dev, **kw)
 
     def __repr__(self) -> str:
-        return f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side})"
+        return (f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side}, "
+                f"refine={self.refine}, guided={self.guided})")
 
     # ------------------------------------------------------------------ matching
     def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
@@ -279,7 +286,24 @@ class Matcher:
                 for k, res in zip(chunk, outs):
                     results[k] = res
                 s += len(chunk)
+        if self.guided:
+            for k, res in enumerate(results):
+                if len(res):
+                    results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
         return results
+
+    def _guide(self, images, mods, prepared, res: MatchResult) -> MatchResult:
+        """Guided re-matching of one pair's result (see ``guided``), in input pixels."""
+        from .guided import guided_rematch
+
+        (p0, p1), (i0, i1) = prepared, images
+        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res)
+        if info["guided"]:
+            if self.max_shift is not None:
+                out = out.subset(np.linalg.norm(out.keypoints1 - out.keypoints0, axis=1) <= self.max_shift)
+            out = drop_invalid(out, p0.valid, p1.valid)
+        out.extras.update(info)
+        return out
 
     def _batch_for(self, key) -> int:
         """Pairs per network call for images of shapes ``key``."""

@@ -100,7 +100,8 @@ class Validator:
         from ..matching.ufm import Matcher
 
         # the network's own positions (no template refinement): comparable with every earlier log
-        matcher = Matcher(model, device=device, threshold=self.threshold, threads=torch.get_num_threads(), refine=None)
+        matcher = Matcher(model, device=device, threshold=self.threshold, threads=torch.get_num_threads(), refine=None,
+                          guided=False)
         rows = []
         for p in self.pairs:
             res = matcher.match(p.image0, p.image1, p.modalities, p.mask0, p.mask1)

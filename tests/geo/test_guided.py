@@ -1,0 +1,109 @@
+"""Guided re-matching (ufm_coreg.matching.guided): a rough model from coarse matches, then dense CFOG
+templates on the resampled pair; a model the templates do not confirm leaves the input alone."""
+import numpy as np
+import pytest
+
+from ufm_coreg.matching.base import MatchResult
+from ufm_coreg.matching.guided import fit_homography, guided_rematch
+
+
+def _scene(seed: int, size: int = 420) -> np.ndarray:
+    """A synthetic scene: random blocks and lines (parcels and roads) on a smooth background."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.normal(0.5, 0.2, (size, size)).astype(np.float32), (0, 0), 12)
+    for _ in range(60):
+        x, y = rng.integers(0, size, 2)
+        w, h = rng.integers(10, 60, 2)
+        cv2.rectangle(img, (int(x), int(y)), (int(x + w), int(y + h)), float(rng.uniform(0, 1)), -1)
+    for _ in range(15):
+        p, q = rng.integers(0, size, 2), rng.integers(0, size, 2)
+        cv2.line(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), float(rng.uniform(0, 1)), 3)
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+def _similarity(deg, scale, tx, ty, c):
+    t = np.radians(deg)
+    R = np.array([[scale * np.cos(t), -scale * np.sin(t), 0], [scale * np.sin(t), scale * np.cos(t), 0], [0, 0, 1]])
+    T = lambda x, y: np.array([[1, 0, x], [0, 1, y], [0, 0, 1.0]])  # noqa: E731
+    return T(c + tx, c + ty) @ R @ T(-c, -c)
+
+
+def _apply(H, p):
+    q = np.c_[p, np.ones(len(p))] @ H.T
+    return q[:, :2] / q[:, 2:]
+
+
+@pytest.fixture
+def rotated_pair():
+    """image0 = the scene; image1 = image0 rotated 4°, scaled 1.04 and shifted (12, -7) px:
+    H maps image0 pixels to image1 pixels."""
+    import cv2
+
+    img0 = _scene(1)
+    n = img0.shape[0]
+    H = _similarity(4.0, 1.04, 12.0, -7.0, (n - 1) / 2)
+    img1 = cv2.warpPerspective(img0, H, (n, n), flags=cv2.INTER_LINEAR)
+    valid1 = cv2.warpPerspective(np.ones((n, n), np.float32), H, (n, n)) > 0.999
+    return img0, img1, np.ones((n, n), bool), valid1, H
+
+
+def _coarse(H, n, rng, noise=2.5, outliers=0.3, count=60):
+    """What a coarse matcher gives: points of image0 mapped by H, with noise and outliers."""
+    k0 = rng.uniform(60, n - 60, (count, 2))
+    k1 = _apply(H, k0) + rng.normal(0, noise, (count, 2))
+    bad = rng.random(count) < outliers
+    k1[bad] = rng.uniform(0, n, (int(bad.sum()), 2))
+    return MatchResult(k0, k1, np.full(count, 0.5), None, {"matcher": "coarse"})
+
+
+def test_guided_rematch_recovers_rotation_and_scale_to_sub_pixel(rotated_pair):
+    img0, img1, v0, v1, H = rotated_pair
+    res = _coarse(H, img0.shape[0], np.random.default_rng(0))
+    before = np.median(np.linalg.norm(_apply(H, res.keypoints0) - res.keypoints1, axis=1))
+    out, info = guided_rematch(img0, img1, ("optical", "optical"), v0, v1, res)
+    assert info["guided"] is True and out.extras["guided"] is True
+    err = np.linalg.norm(_apply(H, out.keypoints0) - out.keypoints1, axis=1)
+    assert before > 2.0
+    assert np.median(err) < 0.2, np.median(err)
+    assert (err < 1.0).mean() > 0.9
+    assert len(out) > len(res)
+    assert info["guided_agree"] > info["guided_agree_input"]
+    assert out.sigma2 is not None and np.all(out.sigma2 > 0)
+    assert out.extras["support_px"] == 96
+
+
+def test_guided_rematch_keeps_the_input_when_the_templates_do_not_confirm_the_model(rotated_pair):
+    """image1 an unrelated scene, the input matches made consistent with a (wrong) model: the
+    templates find nothing that agrees, so the input comes back unchanged."""
+    img0, _, v0, _, H = rotated_pair
+    other = _scene(7)
+    res = _coarse(H, img0.shape[0], np.random.default_rng(1), noise=1.0, outliers=0.0)
+    out, info = guided_rematch(img0, other, ("optical", "sar"), v0, np.ones(other.shape, bool), res)
+    assert info["guided"] is False and "did not confirm" in info["guided_reason"]
+    assert out is res
+
+
+def test_guided_rematch_needs_a_model():
+    img = _scene(2, 200)
+    v = np.ones(img.shape, bool)
+    few = MatchResult(np.zeros((3, 2)), np.zeros((3, 2)), np.ones(3))
+    out, info = guided_rematch(img, img, ("optical", "optical"), v, v, few)
+    assert out is few and info["guided"] is False and "too few" in info["guided_reason"]
+    rng = np.random.default_rng(3)
+    scattered = MatchResult(rng.uniform(0, 200, (20, 2)), rng.uniform(0, 200, (20, 2)), np.ones(20))
+    out, info = guided_rematch(img, img, ("optical", "optical"), v, v, scattered)
+    assert out is scattered and info["guided"] is False
+
+
+def test_fit_homography_recovers_a_similarity_and_flags_outliers():
+    rng = np.random.default_rng(4)
+    H = _similarity(3.0, 0.97, 5.0, 2.0, 100.0)
+    k0 = rng.uniform(0, 200, (50, 2))
+    k1 = _apply(H, k0)
+    k1[:10] += 40.0
+    Hf, inl = fit_homography(k0, k1, 1.0)
+    assert inl[10:].all() and not inl[:10].any()
+    assert np.abs(_apply(Hf, k0[10:]) - k1[10:]).max() < 1e-2  # float32 points
+    assert fit_homography(k0[:3], k1[:3], 1.0)[0] is None

@@ -1,0 +1,129 @@
+"""Guided re-matching: a global model from a matcher's correspondences, then dense CFOG templates.
+
+The network finds *where* two images correspond, but on this machine's training budget its matches
+are only accurate to a few pixels and, under a few degrees of rotation or a few percent of scale,
+sparse. The structural matcher (:mod:`ufm_coreg.matching.structural`) is precise and dense but
+assumes that the two images differ by a shift: it votes one displacement per tile and searches
+± 8 px around it, so a 5° rotation of a 900-px image (± 40 px at the corners) defeats it.
+
+Guided re-matching combines the two (the "guided matching" step of classical pipelines):
+
+1. a homography from the given correspondences (MAGSAC++, ``model_threshold`` px, at least
+   ``min_matches`` inliers);
+2. the moving image resampled onto the reference grid by it, so that what is left is a small,
+   locally near-constant shift;
+3. the structural matcher on the resampled pair (templates on a lattice of the reference, NCC of the
+   oriented-gradient channels, sub-pixel vertex, its calibrated confidence and sigma²), its moving
+   keypoints mapped back through the homography;
+4. steps 1–3 once more from the new correspondences (``iterations``);
+5. the guided set **replaces** the input only when more of it agrees with one homography at
+   ``accept_threshold`` px than of the input (and at least ``min_matches``): a model that the
+   templates do not confirm leaves the input as it was.
+
+The templates search only a few pixels around the model, so the guided matches of a *wrong* model
+would sit near that model; step 5 therefore compares agreement at a tight threshold (3 px), which
+template peaks scattered over a ± 24 px search do not reach, and the engine's own checks (its
+confidence threshold, the global-model and neighbour filters, the trust report) apply to the
+result as to any matcher's. Measured on the validation pairs: ``docs/MODEL.md``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .base import MatchResult
+
+__all__ = ["guided_rematch", "fit_homography"]
+
+
+def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """MAGSAC++ homography k0 -> k1 (``threshold`` px in image 1); ``(H, inliers)``, H None when
+    fewer than four matches or the fit fails."""
+    import cv2
+
+    n = len(k0)
+    none = (None, np.zeros(n, bool))
+    if n < 4:
+        return none
+    try:
+        H, inl = cv2.findHomography(np.asarray(k0, np.float32), np.asarray(k1, np.float32), cv2.USAC_MAGSAC,
+                                    float(threshold), maxIters=5000, confidence=0.999)
+    except cv2.error:
+        return none
+    if H is None or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
+        return none
+    return H, inl.reshape(-1).astype(bool)
+
+
+def _map(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    p = np.c_[pts, np.ones(len(pts))] @ H.T
+    return p[:, :2] / p[:, 2:3]
+
+
+def guided_rematch(
+    image0: np.ndarray,
+    image1: np.ndarray,
+    modalities,
+    valid0: np.ndarray,
+    valid1: np.ndarray,
+    result: MatchResult,
+    iterations: int = 2,
+    model_threshold: float = 8.0,
+    accept_threshold: float = 3.0,
+    min_matches: int = 6,
+    structural=None,
+) -> tuple[MatchResult, dict]:
+    """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
+
+    ``image0``/``image1``: H×W or H×W×C arrays of ``modalities`` (m0, m1), any sizes;
+    ``valid0``/``valid1``: boolean validity of each image (its own size); ``structural``: the
+    :class:`~ufm_coreg.matching.structural.StructuralMatcher` to run on the resampled pair (default
+    settings when None). Returns ``(result', info)``: ``result'`` is the guided set or ``result``
+    itself (see the module doc); ``info`` says which and the agreement counts."""
+    import cv2
+
+    from ..modalities import normalize
+    from .structural import StructuralMatcher
+
+    k0, k1 = result.keypoints0, result.keypoints1
+    info: dict = {"guided": False}
+    if len(k0) < min_matches:
+        info["guided_reason"] = "too few matches for a model"
+        return result, info
+    H, inl = fit_homography(k0, k1, model_threshold)
+    if H is None or int(inl.sum()) < min_matches:
+        info["guided_reason"] = "no model with enough support"
+        return result, info
+    _, inl_in = fit_homography(k0, k1, accept_threshold)
+    base = int(inl_in.sum())
+    sm = structural if structural is not None else StructuralMatcher()
+    h1, w1 = valid1.shape[:2]
+    m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
+    # each image normalised once by its own modality (SAR to dB, percentile stretch), so the
+    # resampled pair goes to the structural matcher as two plain [0, 1] images
+    img0 = normalize(image0, m0, valid0)
+    img1 = normalize(image1, m1, valid1)
+    best: tuple[int, MatchResult] | None = None
+    for _ in range(max(1, int(iterations))):
+        # image0 resampled onto image1's grid: w0(q) = image0(H^-1 q)
+        w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        wv = cv2.warpPerspective(valid0.astype(np.float32), H, (w1, h1), flags=cv2.INTER_LINEAR,
+                                 borderMode=cv2.BORDER_CONSTANT) > 0.999
+        g = sm.match(w0, img1, ("optical", "optical"), wv, valid1)
+        if len(g) < min_matches:
+            break
+        g0 = _map(np.linalg.inv(H), g.keypoints0)
+        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
+        if H2 is None:
+            break
+        n = int(inl2.sum())
+        if best is None or n > best[0]:
+            extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"),
+                          n_guided=int(len(g)))
+            best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
+        H = H2
+    info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])
+    if best is None or best[0] < max(min_matches, base + 1):
+        info["guided_reason"] = "the templates did not confirm the model"
+        return result, info
+    info["guided"] = True
+    return best[1], info
