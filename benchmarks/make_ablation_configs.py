@@ -14,9 +14,17 @@ Validation is off during training; the arms are scored afterwards with ``ufm-cor
 
     python benchmarks/make_ablation_configs.py        # writes ufm_coreg/configs/experiments/ablation/*.yaml
     bash benchmarks/run_ablation.sh                   # trains the three arms at once and evaluates them
+
+``--recipe structure`` does the same from the structure-input recipe of the shipped default
+(``configs/experiments/structure/stage{1,2,3}.yaml``, ``input_features: structure``), into
+``configs/experiments/ablation/structure/`` with outputs under ``runs/ablation-structure``:
+
+    python benchmarks/make_ablation_configs.py --recipe structure
+    bash benchmarks/run_ablation.sh structure
 """
 from __future__ import annotations
 
+import argparse
 import copy
 from pathlib import Path
 
@@ -29,16 +37,27 @@ RUNS = "runs/ablation"  # logs, resume files and exports (not committed: see doc
 STEPS = {1: 400, 2: 300, 3: 300}
 
 
-def load(stage: int) -> dict:
-    return yaml.safe_load((CFG / f"stage{stage}.yaml").read_text())
+#: per recipe: where its stage configs are, the fresh model's overrides, the output folders
+RECIPES = {
+    "intensity": (CFG, {}, OUT, RUNS),
+    "structure": (CFG / "experiments" / "structure", {"input_features": "structure"}, OUT / "structure",
+                  "runs/ablation-structure"),
+}
 
 
-def common(cfg: dict, arm: str, name: str, steps: int, init: str | None) -> dict:
+def load(stage: int, folder: Path = CFG) -> dict:
+    return yaml.safe_load((folder / f"stage{stage}.yaml").read_text())
+
+
+def common(cfg: dict, arm: str, name: str, steps: int, init: str | None, runs: str = RUNS,
+           overrides: dict | None = None) -> dict:
     cfg = copy.deepcopy(cfg)
     cfg["model"] = {"init": init} if init else {"preset": "tiny"}
+    if not init and overrides:
+        cfg["model"]["overrides"] = dict(overrides)
     run = cfg["run"]
-    run.update(max_steps=steps, max_minutes=600, threads=1, out=f"{RUNS}/{arm}/{name}",
-               resume=f"{RUNS}/{arm}/{name}.resume.pt", export=f"{RUNS}/{arm}/{name}.pt", seed=0)
+    run.update(max_steps=steps, max_minutes=600, threads=1, out=f"{runs}/{arm}/{name}",
+               resume=f"{runs}/{arm}/{name}.resume.pt", export=f"{runs}/{arm}/{name}.pt", seed=0)
     cfg["optim"]["total_steps"] = "auto"
     cfg["validation"] = {"every_steps": 100000, "at_start": False, "sets": ["same-grid"], "limit": 1}
     return cfg
@@ -46,7 +65,7 @@ def common(cfg: dict, arm: str, name: str, steps: int, init: str | None) -> dict
 
 def no_assistant(cfg: dict, stage: int) -> dict:
     if "preset" in cfg["model"]:  # a fresh model (stage 1); later stages inherit it from their init
-        cfg["model"]["overrides"] = {"use_assistant_ffn": False}
+        cfg["model"]["overrides"] = dict(cfg["model"].get("overrides", {}), use_assistant_ffn=False)
     if stage > 1:  # no assistants to train: the shared network trains on this stage's data
         cfg["stage"] = 1
         cfg.pop("schedule", None)
@@ -54,21 +73,24 @@ def no_assistant(cfg: dict, stage: int) -> dict:
     return cfg
 
 
-def main() -> None:
-    OUT.mkdir(parents=True, exist_ok=True)
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description="write the reduced ablation's configs")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="intensity")
+    folder, overrides, out, runs = RECIPES[ap.parse_args(argv).recipe]
+    out.mkdir(parents=True, exist_ok=True)
     header = ("# Reduced ablation arm (issue #5 item 4), written by benchmarks/make_ablation_configs.py; "
               "do not edit by hand.\n")
-    stages = {s: load(s) for s in (1, 2, 3)}
+    stages = {s: load(s, folder) for s in (1, 2, 3)}
     for arm in ("full", "no-assistant"):
         prev = None
         for s in (1, 2, 3):
-            c = common(stages[s], arm, f"stage{s}", STEPS[s], prev)
+            c = common(stages[s], arm, f"stage{s}", STEPS[s], prev, runs, overrides)
             if arm == "no-assistant":
                 c = no_assistant(c, s)
-            (OUT / f"{arm}-stage{s}.yaml").write_text(header + yaml.safe_dump(c, sort_keys=False))
+            (out / f"{arm}-stage{s}.yaml").write_text(header + yaml.safe_dump(c, sort_keys=False))
             prev = c["run"]["export"]
     # no-staged: one run, everything trains, the union of the three stages' sources
-    c = common(stages[3], "no-staged", "all", sum(STEPS.values()), None)
+    c = common(stages[3], "no-staged", "all", sum(STEPS.values()), None, runs, overrides)
     seen, sources = set(), []
     for s in (1, 2, 3):
         for src in stages[s]["data"]["sources"]:
@@ -85,8 +107,8 @@ def main() -> None:
     c["optim"]["lr"] = stages[1]["optim"]["lr"]
     c["optim"]["warmup_steps"] = stages[1]["optim"]["warmup_steps"]
     c["augment"] = stages[1]["augment"]
-    (OUT / "no-staged.yaml").write_text(header + yaml.safe_dump(c, sort_keys=False))
-    print("wrote", sorted(p.name for p in OUT.glob("*.yaml")))
+    (out / "no-staged.yaml").write_text(header + yaml.safe_dump(c, sort_keys=False))
+    print("wrote", sorted(str(p.relative_to(ROOT)) for p in out.glob("*.yaml")))
 
 
 if __name__ == "__main__":

@@ -1,8 +1,8 @@
 """Merge the results.json of two ``ufm-coreg evaluate`` runs over the same pairs into one table.
 
-    python benchmarks/merge_eval.py OUT_BASE/results.json OUT_UFM/results.json MERGED   # MERGED.json, MERGED.md
+    python benchmarks/merge_eval.py OUT_UFM/results.json OUT_BASE/results.json MERGED   # MERGED.json, MERGED.md
 
-The runs must cover the same (set, category, pair) keys (same --set, --limit, --seed, --categories).
+The matchers of the first run replace the same matchers of the second. The runs must cover the same (set, category, pair) keys (same --set, --limit, --seed, --categories).
 """
 from __future__ import annotations
 
@@ -20,7 +20,10 @@ def main(argv=None) -> int:
         print(f"the runs cover different pairs ({len(keys[0] ^ keys[1])} differ): use the same --set/--limit/--seed",
               file=sys.stderr)
         return 2
-    merged = dict(B, summary={**B["summary"], **A["summary"]}, pairs=B["pairs"] + A["pairs"])
+    # the first run's matchers replace the second's (its pairs and its summary rows)
+    mine = {p["matcher"] for p in A["pairs"]}
+    merged = dict(B, summary={**{k: v for k, v in B["summary"].items() if k not in mine}, **A["summary"]},
+                  pairs=[p for p in B["pairs"] if p["matcher"] not in mine] + A["pairs"])
     with open(out + ".json", "w") as fh:
         json.dump(merged, fh, indent=1)
     table = markdown_table(merged)

@@ -183,6 +183,19 @@ def test_get_matcher_names():
         get_matcher("superglue")
 
 
+def test_evaluation_builds_ufm_with_and_without_guided_rematching():
+    """``ufm`` (the product's matcher) re-matches around the network's model; ``ufm-net`` keeps the
+    network's own (template-refined) matches, so the evaluation can show both in one run."""
+    from ufm_coreg.errors import ConfigError
+    from ufm_coreg.eval.matchers import build_matcher
+
+    full, net = build_matcher("ufm", device="cpu"), build_matcher("ufm-net", device="cpu")
+    assert full.guided is True and net.guided is False
+    assert full.refine == net.refine == "structure"
+    with pytest.raises(ConfigError, match="ufm-net"):
+        build_matcher("ufm-fast")
+
+
 def test_register_weights(registry, tmp_path, trained_like):
     from ufm_coreg.cli.weights import weights
 

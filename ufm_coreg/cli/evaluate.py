@@ -8,14 +8,15 @@ import click
 import numpy as np
 
 from ..errors import UfmError
-from ..eval.matchers import MATCHER_NAMES
+from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
 
 
 @click.command("evaluate")
 @click.option("--set", "set_name", type=click.Choice(["srif-product", "srif-published", "same-grid", "all"]),
               default="srif-product", show_default=True, help="Evaluation pair set.")
 @click.option("--matchers", default=",".join(MATCHER_NAMES), show_default=True,
-              help=f"Comma-separated matcher names ({', '.join(MATCHER_NAMES)}).")
+              help=f"Comma-separated matcher names ({', '.join(MATCHER_NAMES)}; also "
+              f"{', '.join(EXTRA_MATCHER_NAMES)}: UFM without guided re-matching).")
 @click.option("--weights", default=None, help="UFM weights name or path (default: the shipped default weights).")
 @click.option("--device", default="auto", show_default=True, help="auto|cpu|cuda for UFM.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -60,9 +61,9 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
             try:
                 built[name] = build_matcher(name, weights=weights, device=device)
             except (UfmError, ImportError, OSError) as exc:
-                if name != "ufm":
+                if not name.startswith("ufm"):
                     raise
-                click.echo(f"skipping ufm: {exc}", err=True)
+                click.echo(f"skipping {name}: {exc}", err=True)
         if not built:
             others = ", ".join(n for n in MATCHER_NAMES if n != "ufm")
             raise UfmError(f"no matcher could be built; name at least one of {others}")

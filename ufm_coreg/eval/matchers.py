@@ -19,6 +19,10 @@ __all__ = ["MATCHER_NAMES", "build_matcher"]
 log = logging.getLogger(__name__)
 
 MATCHER_NAMES = ("ufm", "classical", "structural", "sift", "orb", "akaze")
+#: accepted by :func:`build_matcher` but not evaluated by default: ``ufm-net`` is the UFM matcher
+#: without guided re-matching (the network's matches, template-refined), to show what the network
+#: itself contributes
+EXTRA_MATCHER_NAMES = ("ufm-net",)
 
 
 def build_matcher(name: str, weights: str | None = None, device: str = "auto", classical_max_shift: float = 64.0):
@@ -50,22 +54,14 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
         return StructuralMatcher(max_shift=classical_max_shift)
     if key == "ufm":
         return _build_ufm(weights, device)
-    raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES)}")
+    if key == "ufm-net":
+        return _build_ufm(weights, device, guided=False)
+    raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES + EXTRA_MATCHER_NAMES)}")
 
 
-def _build_ufm(weights: str | None, device: str):
-    weights = weights or "default"
-    try:
-        from ..matching.registry import get_matcher
-    except ImportError:
-        get_matcher = None
-    if get_matcher is not None:
-        try:
-            return get_matcher("ufm", weights=weights, device=device)
-        except TypeError:  # a registry without these keywords
-            pass
+def _build_ufm(weights: str | None, device: str, **options):
     try:
         from ..matching.ufm import Matcher
     except ImportError as exc:
         raise UfmError(f"the UFM matcher is not available ({exc}); evaluate the other matchers") from exc
-    return Matcher(weights=weights, device=device)
+    return Matcher.from_pretrained(weights or "default", device=device, **options)

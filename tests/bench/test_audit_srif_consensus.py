@@ -1,0 +1,42 @@
+"""The consensus audit's verdict (benchmarks/audit_srif_consensus.py): two confident matchers that
+agree with each other and not with the GT contradict it; agreement with the GT confirms it; a lone
+or a weak matcher decides nothing."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def audit():
+    spec = importlib.util.spec_from_file_location("audit_srif_consensus", BENCH / "audit_srif_consensus.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def T(x, y):
+    return np.array([[1, 0, x], [0, 1, y], [0, 0, 1.0]])
+
+
+def test_verdicts(audit):
+    shape = (500, 500)
+    gt = T(0, 0)
+    wrong = T(20, -15)  # 25 px from the GT
+    v, d = audit.verdict({"ufm": (wrong, 100), "akaze": (wrong @ T(1, 0), 40)}, gt, shape)
+    assert v == "contradicted" and d["agree"] == ["akaze", "ufm"] and d["between_px"] == 1.0
+    assert abs(d["to_gt_px"] - 25.3) < 0.2
+    v, _ = audit.verdict({"ufm": (T(0.5, 0), 100), "akaze": (T(-0.5, 0.5), 40)}, gt, shape)
+    assert v == "confirmed"
+    # the two disagree with each other: nothing decided
+    assert audit.verdict({"ufm": (wrong, 100), "akaze": (gt, 40)}, gt, shape)[0] == "undetermined"
+    # one of them too weak (10 inliers < 15), or without a fit
+    assert audit.verdict({"ufm": (wrong, 100), "akaze": (wrong, 10)}, gt, shape)[0] == "undetermined"
+    assert audit.verdict({"ufm": (wrong, 100), "akaze": (None, 0)}, gt, shape)[0] == "undetermined"
+    # agreeing 5 px from the GT: between "confirmed" (≤ 3) and "contradicted" (> 10)
+    assert audit.verdict({"ufm": (T(5, 0), 100), "akaze": (T(5, 0), 40)}, gt, shape)[0] == "undetermined"
