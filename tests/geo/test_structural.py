@@ -171,7 +171,7 @@ def _bench_e2e():
 def test_engine_default_and_structural_align_s1_to_s2_within_a_pixel(shared_data, tmp_path):
     """Issue #5's end-to-end case (shift + affine + mild polynomial, 4.35 px RMSE before) through the
     engine: with default settings ``auto`` picks UFM with the shipped default weights for SAR ->
-    optical (the network's matches guide the structural matcher's 96-px CFOG templates, which the
+    optical (the network's matches guide the structural matcher's CFOG templates (64 px), which the
     spatial CV leaves out), and so does ``--matcher structural``: both within 1 px at 81 check points,
     where the classical matcher is refused (the chip's own S1/S2 offset of ~0.8 px is part of the
     error)."""
@@ -186,7 +186,7 @@ def test_engine_default_and_structural_align_s1_to_s2_within_a_pixel(shared_data
     rmse, _ = bench.check_rmse(S, res.transform, w, h)
     assert rmse < 1.0, rmse
     assert res.report["gcps"]["n_final"] >= 60
-    assert res.report["fit"]["cv"]["matcher_support_px"] == 96
+    assert res.report["fit"]["cv"]["matcher_support_px"] == 64
     st = coregister(mov, ref, tmp_path / "structural.tif", {"matcher": "structural"})
     assert st.status == "aligned"
     rmse, _ = bench.check_rmse(S, st.transform, w, h)

@@ -202,7 +202,7 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
     if invert:
         mov = 1.0 - mov
     net = RoughUFM(shift)
-    res = Matcher(net, device="cpu").match(mov, ref, ("sar", "optical"))
+    res = Matcher(net, device="cpu", guided=False).match(mov, ref, ("sar", "optical"))
     assert res.extras["refine"] == "structure" and res.extras["support_px"] == 48
     # border matches without a full template dropped; one match per 24-px cell (half the template)
     assert res.extras["n_refined"] == len(res) >= 9
@@ -211,8 +211,30 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
     err = res.keypoints0 - res.keypoints1 - np.array(shift)
     assert np.abs(err).max() < 0.1, np.abs(err).max()
     assert np.all(res.sigma2 > 0) and np.all(res.sigma2 < 1.0)
-    raw = Matcher(net, device="cpu", refine=None).match(mov, ref, ("sar", "optical"))
+    raw = Matcher(net, device="cpu", refine=None, guided=False).match(mov, ref, ("sar", "optical"))
     raw_err = raw.keypoints0 - raw.keypoints1 - np.array(shift)
     assert np.abs(raw_err).max() > 1.5 and "refine" not in raw.extras
     with pytest.raises(Exception, match="refine must be"):
         Matcher(net, device="cpu", refine="phase")
+
+
+def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
+    """guided=True (the default): the rough matches' homography resamples the moving image and the
+    structural matcher's 64-px templates re-match it: denser (one per 24-px lattice node) and within
+    0.25 px of the truth (median 0.04 measured); extras say that the guided set was kept and how many agreed before/after."""
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(5)
+    ref = cv2.GaussianBlur(rng.random((256, 256)).astype(np.float32), (0, 0), 2.5)
+    shift = (2.3, -1.6)
+    mov = cv2.warpAffine(ref, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (256, 256),
+                         flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    net = RoughUFM(shift)
+    plain = Matcher(net, device="cpu", refine=None, guided=False).match(mov, ref, ("optical", "optical"))
+    res = Matcher(net, device="cpu", refine=None).match(mov, ref, ("optical", "optical"))
+    assert res.extras["guided"] is True and res.extras["support_px"] == 64
+    assert res.extras["guided_agree"] > res.extras["guided_agree_input"]
+    assert len(res) > len(plain)
+    err = res.keypoints0 - res.keypoints1 - np.array(shift)
+    assert np.median(np.abs(err)) < 0.08 and np.abs(err).max() < 0.25, np.abs(err).max()
+    off = Matcher(net, device="cpu", refine=None, guided=False)
+    assert off.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras

@@ -24,7 +24,12 @@ The templates search only a few pixels around the model, so the guided matches o
 would sit near that model; step 5 therefore compares agreement at a tight threshold (3 px), which
 template peaks scattered over a ± 24 px search do not reach, and the engine's own checks (its
 confidence threshold, the global-model and neighbour filters, the trust report) apply to the
-result as to any matcher's. Measured on the validation pairs: ``docs/MODEL.md``.
+result as to any matcher's.
+
+The UFM matcher runs it with 64-px templates every 24 px (``Matcher(guided_template=64,
+guided_step=24)``); the structural matcher's own 96/32 measured level overall on 10 validation pairs
+a category but lost the Sentinel-1 ↔ Sentinel-2 pairs (the model already removes what the larger
+template's distinctiveness is for). Measured on the validation pairs: ``docs/MODEL.md`` ("Session 7").
 """
 from __future__ import annotations
 

@@ -181,7 +181,8 @@ class Matcher:
     ``None`` keeps the network's fine-stage positions;
     guided: re-match each pair around the homography of the network's matches
     (:func:`~ufm_coreg.matching.guided.guided_rematch`: the moving image resampled onto the reference
-    by that model, the structural matcher's CFOG templates on the resampled pair, twice); the guided
+    by that model, the structural matcher's CFOG templates (``guided_template`` px every
+    ``guided_step`` px) on the resampled pair, twice); the guided
     set replaces the network's when more of it agrees with one homography at 3 px, else the
     network's matches stay (``extras["guided"]`` says which);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
@@ -193,13 +194,19 @@ class Matcher:
     def __init__(self, model, device: str = "auto", max_side: int | None = None, threshold: float | None = None,
                  max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
-                 refine_template: int = 48, refine_radius: int = 4, guided: bool = True):
+                 refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
+                 guided_template: int = 64, guided_step: int = 24):
         import torch
 
         if refine not in (None, "none", "structure"):
             raise ConfigError(f"refine must be 'structure' or None, got {refine!r}")
         self.refine = None if refine in (None, "none") else refine
         self.guided = bool(guided)
+        self._guide_matcher = None
+        if self.guided:
+            from .structural import StructuralMatcher
+
+            self._guide_matcher = StructuralMatcher(template_size=guided_template, step=guided_step)
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -297,7 +304,7 @@ class Matcher:
         from .guided import guided_rematch
 
         (p0, p1), (i0, i1) = prepared, images
-        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res)
+        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, structural=self._guide_matcher)
         if info["guided"]:
             if self.max_shift is not None:
                 out = out.subset(np.linalg.norm(out.keypoints1 - out.keypoints0, axis=1) <= self.max_shift)
