@@ -3,21 +3,14 @@ agree with each other and not with the GT contradict it; agreement with the GT c
 or a weak matcher decides nothing."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+from _bench import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def audit():
-    spec = importlib.util.spec_from_file_location("audit_srif_consensus", BENCH / "audit_srif_consensus.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("audit_srif_consensus")
 
 
 def T(x, y):

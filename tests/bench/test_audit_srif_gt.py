@@ -3,23 +3,15 @@ similarity: the true warp must be judged consistent and recovered by the search,
 judged contradicted."""
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
-
-BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+from _bench import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def audit():
-    spec = importlib.util.spec_from_file_location("audit_srif_gt", BENCH / "audit_srif_gt.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("audit_srif_gt")
 
 
 def _scene(seed=0, n=200):
