@@ -146,12 +146,10 @@ def test_registered_name_with_hash(registry, tmp_path, trained_like):
     name, reason = resolve_auto_matcher(("nir", "optical"))
     assert name == "classical" and "reflective optical bands (nir-optical)" in reason
     assert resolve_auto_matcher(("swir", "nir"))[0] == "classical"
-    for pair in (("optical", "sar"), ("sar", "nir"), ("map", "optical"), ("depth", "optical"), ("night", "optical")):
-        assert resolve_auto_matcher(pair)[0] == "ufm", pair
-    # measured ahead of the shipped weights there (docs/MODEL.md): the structural matcher
-    for pair in (("thermal", "optical"), ("optical", "infrared"), ("sar", "thermal")):
+    for pair in (("optical", "sar"), ("sar", "nir"), ("map", "optical"), ("depth", "optical"), ("night", "optical"),
+                 ("thermal", "optical"), ("optical", "infrared"), ("sar", "thermal")):
         name, reason = resolve_auto_matcher(pair)
-        assert name == "structural" and "measured more precise than the shipped UFM weights" in reason, pair
+        assert name == "ufm" and f"cross-modal pair ({pair[0]}-{pair[1]})" in reason, pair
     matcher = get_matcher("auto", device="cpu")
     assert matcher.name == "ufm"
     # CLI: list shows the entries, hash prints the digest and a summary

@@ -2,10 +2,11 @@
 
 Every implementation is imported only when asked for, so this module is light (no torch, no cv2).
 ``auto`` picks by the modality pair: the classical matcher for same-modality and reflective band
-pairs; for the other cross-modal pairs UFM when trained default weights are shipped, except for
-thermal and infrared pairs (:data:`STRUCTURAL_FIRST`), where the structural (CFOG) matcher is measured
-ahead of them; without default weights the structural matcher for every such pair; the choice and its reason come from :func:`resolve_auto_matcher` so
-the engine can report it.
+pairs; for the other cross-modal pairs UFM when trained default weights are shipped (with its guided
+re-matching it is measured ahead of the structural matcher on every such category, thermal and
+infrared included since session 7); without default weights the structural (CFOG) matcher for every
+such pair; the choice and its reason come from :func:`resolve_auto_matcher` so the engine can report
+it.
 """
 from __future__ import annotations
 
@@ -21,9 +22,6 @@ log = logging.getLogger(__name__)
 MATCHER_NAMES = MATCHERS  # one list for the config, the CLI, the QGIS enum and this registry
 #: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
 REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
-#: modalities whose cross-modal pairs the structural matcher aligns better than the shipped UFM
-#: default weights (measured, docs/MODEL.md "Choosing the matcher"): ``auto`` keeps it for them
-STRUCTURAL_FIRST = frozenset({"thermal", "infrared"})
 
 
 def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str, str]:
@@ -34,11 +32,9 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
     where sub-pixel phase correlation on gradient images reaches hundredths to a few tenths of a pixel
     end to end (docs/benchmarks.md, scene benchmark). For every other cross-modal pair (SAR, thermal,
     infrared, depth, map, night against anything else): ``ufm`` when trained default weights are
-    shipped, except for pairs with a modality of :data:`STRUCTURAL_FIRST` (thermal: the structural
-    matcher is ahead on the Landsat thermal -> red scenes; infrared: ahead on SRIF Optical-Infrared;
-    docs/MODEL.md "Choosing the matcher"), which get ``structural``, the oriented-gradient template
-    matcher; without default weights ``structural`` for all of them (it is measured ahead of the
-    classical matcher on every such category of the evaluation). Unknown modalities: ``ufm`` with
+    shipped (docs/MODEL.md "Choosing the matcher"); without default weights ``structural``, the
+    oriented-gradient template matcher, for all of them (it is measured ahead of the classical matcher
+    on every such category of the evaluation). Unknown modalities: ``ufm`` with
     weights, else ``classical``. Reads only ``ufm_coreg/weights/registry.json`` (no torch import, no
     hashing)."""
     from ..model.weights import REGISTRY_PATH, default_weights_available
@@ -63,12 +59,6 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
         return "classical", (
             f"reflective optical bands ({modalities[0]}-{modalities[1]}): sub-pixel phase correlation on gradient "
             f"images is more precise than UFM there (pass --matcher ufm to use UFM anyway)"
-        )
-    if modalities is not None and set(modalities) & STRUCTURAL_FIRST:
-        return "structural", (
-            f"cross-modal pair ({modalities[0]}-{modalities[1]}): the structural matcher is measured more precise "
-            f"than the shipped UFM weights for {'/'.join(sorted(set(modalities) & STRUCTURAL_FIRST))} pairs "
-            f"(docs/MODEL.md; pass --matcher ufm to use UFM anyway)"
         )
     if modalities is not None:
         return "ufm", f"cross-modal pair ({modalities[0]}-{modalities[1]}) and trained UFM default weights are installed"
