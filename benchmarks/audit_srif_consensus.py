@@ -5,7 +5,8 @@ gradient correlation against an exhaustive similarity search). Here each product
 pair (``ufm_coreg.eval.pairs.srif_product_pairs``: the pair re-warped by its own GT so that a small
 similarity is left) is matched by several matchers that share nothing (by default the UFM matcher
 and AKAZE: a learned network with CFOG templates, and binary local features); each gets a MAGSAC
-homography (3 px). A pair is
+fit (3 px) of the GT's own model, a similarity (``--model``; a full homography's perspective terms
+extrapolate a few pixels of noise into tens at the corners, which would hide agreement). A pair is
 
 - ``contradicted`` when at least two matchers, each with ≥ ``--min-inliers`` inliers, agree with
   each other within ``--agree`` px (mean corner distance between their homographies) and their
@@ -85,6 +86,7 @@ def main(argv=None) -> int:
     ap.add_argument("--agree", type=float, default=AGREE_PX)
     ap.add_argument("--far", type=float, default=FAR_PX)
     ap.add_argument("--min-inliers", type=int, default=MIN_INLIERS)
+    ap.add_argument("--model", choices=["similarity", "affine", "homography"], default="similarity")
     ap.add_argument("--json", type=Path)
     ap.add_argument("--markdown", type=Path)
     ap.add_argument("--figure", type=Path, help="folder for a figure per contradicted pair")
@@ -106,7 +108,7 @@ def main(argv=None) -> int:
         est = {}
         for n, m in matchers.items():
             r = m.match(pair.image0, pair.image1, tuple(pair.modalities), pair.mask0, pair.mask1)
-            H, inl = estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)
+            H, inl = estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0, model=args.model)
             est[n] = (H, int(inl.sum()))
         v, det = verdict(est, pair.H_gt, shape, args.agree, args.far, args.min_inliers)
         row = {"category": spec.category, "pair": spec.id, "verdict": v, **det,

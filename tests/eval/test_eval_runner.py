@@ -87,6 +87,18 @@ def test_truth_gives_auc_100_and_20px_gives_0():
     assert o["fps"] > 0 and o["weights_mb"] is None
 
 
+@pytest.mark.parametrize("fit", ["similarity", "affine"])
+def test_the_fitted_model_can_be_the_truths_own(fit):
+    """``fit_model`` similarity/affine (the SRIF truth's own models): exact matches of a similarity
+    still give AUC 100, a match set 20 px off still 0; the config and the table say which model."""
+    pairs, H_of = make_pairs()
+    res = evaluate({"truth": Oracle("truth", H_of), "off20": Oracle("off20", H_of, (20.0, 0.0))}, pairs, fit_model=fit)
+    assert res["summary"]["truth"]["synthetic"]["overall"]["auc@3"] == pytest.approx(100, abs=1e-3)
+    assert res["summary"]["off20"]["synthetic"]["overall"]["auc@10"] == 0.0
+    assert res["config"]["fit_model"] == fit and res["config"]["ransac"] == f"MAGSAC {fit}"
+    assert f"Corner error of the MAGSAC {fit}" in markdown_table(res)
+
+
 def test_a_crashing_matcher_is_a_failed_pair():
     pairs, _ = make_pairs(2)
 

@@ -28,13 +28,16 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
               "the rotation whose fit has the most inliers.")
 @click.option("--rotation-step", type=click.FloatRange(min=1.0, max=180.0), default=90.0, show_default=True,
               help="Angle step of the rotation search (degrees): 90 tries 0/90/180/270, 30 tries 12 angles.")
+@click.option("--fit", "fit_model", type=click.Choice(["homography", "affine", "similarity"]), default="homography",
+              show_default=True, help="Model fitted to the matches for the corner error: homography (the "
+              "protocol of the tables) or the truth's own affine/similarity (a diagnostic).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic warps.")
 @click.option("--data", "data_root", default=None, type=click.Path(file_okay=False, exists=True),
               help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")
 @click.option("--no-plots", is_flag=True, help="Skip the MMA-curve PNGs.")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, rotation_search, rotation_step, seed,
-             data_root, no_plots, verbose):
+def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, rotation_search, rotation_step, fit_model,
+             seed, data_root, no_plots, verbose):
     """Evaluate matchers on pairs with known ground truth and write results.json, results.md and
     MMA-curve plots into OUT; the markdown table is printed.
 
@@ -74,11 +77,12 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
                            + (f" in categories {cats}" if cats else "") + "; check --data and --categories")
         click.echo(f"evaluating {', '.join(built)} on {len(specs)} pairs ({set_name})", err=True)
         angles = tuple(float(a) for a in np.arange(0.0, 360.0 - 1e-6, rotation_step))
-        results = run_evaluation(built, specs, rotation_search=rotation_search, rotation_angles=angles)
+        results = run_evaluation(built, specs, rotation_search=rotation_search, rotation_angles=angles,
+                                 fit_model=fit_model)
         results["config"].update({"set": set_name, "limit": limit, "seed": seed,
                                   "categories": cats,
                                   "command": _command_line(set_name, names, weights, limit, rotation_search, seed, cats,
-                                                          rotation_step)})
+                                                          rotation_step, fit_model)})
         written = write_results(results, out_dir, plots=not no_plots)
     except UfmError as exc:
         click.echo(f"ufm-coreg: error: {exc}", err=True)
@@ -87,7 +91,8 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
     click.echo("wrote " + ", ".join(str(p) for p in written.values()), err=True)
 
 
-def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None, rotation_step=90.0) -> str:
+def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None, rotation_step=90.0,
+                  fit_model="homography") -> str:
     parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
     if categories:
         parts.append(f"--categories {','.join(categories)}")
@@ -97,6 +102,8 @@ def _command_line(set_name, names, weights, limit, rotation_search, seed, catego
         parts.append(f"--limit {limit}")
     if rotation_search:
         parts.append("--rotation-search" + (f" --rotation-step {rotation_step:g}" if rotation_step != 90.0 else ""))
+    if fit_model != "homography":
+        parts.append(f"--fit {fit_model}")
     if seed:
         parts.append(f"--seed {seed}")
     return " ".join(parts) + " --out OUT"

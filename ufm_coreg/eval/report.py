@@ -69,7 +69,7 @@ def markdown_table(results: dict) -> str:
         lines.append("")
     cfg = results.get("config", {})
     lines.append(
-        f"Corner error of the MAGSAC homography ({cfg.get('ransac_threshold_px', 3)} px) fitted on each "
+        f"Corner error of the MAGSAC {cfg.get('fit_model', 'homography')} ({cfg.get('ransac_threshold_px', 3)} px) fitted on each "
         f"matcher's putative matches; success = corner error < {cfg.get('success_px', 10)} px; AUC in percent; "
         f"rotation search: {_angles(cfg) if cfg.get('rotation_search') else 'off'}."
     )

@@ -129,10 +129,12 @@ def match_pair(
 
 
 def score_pair(pair, result: MatchResult, seconds: float, ransac_threshold: float = 3.0,
-               success_px: float = 10.0) -> dict:
-    """The per-pair row: MMA curve, corner error, success, counts, H/V/HV RMSE, time."""
+               success_px: float = 10.0, fit_model: str = "homography") -> dict:
+    """The per-pair row: MMA curve, corner error, success, counts, H/V/HV RMSE, time. ``fit_model``:
+    the model fitted to the matches for the corner error (``homography``, the protocol of the tables;
+    ``affine`` or ``similarity``, the SRIF truth's own model, as a diagnostic)."""
     k0, k1 = result.keypoints0, result.keypoints1
-    H, inl = M.estimate_homography(k0, k1, "magsac", ransac_threshold)
+    H, inl = M.estimate_homography(k0, k1, "magsac", ransac_threshold, model=fit_model)
     ce = M.corner_error(H, pair.H_gt, pair.image0.shape[:2])
     h_r, v_r, hv_r = M.hv_rmse(k0, k1, pair.H_gt)
     return {
@@ -211,6 +213,7 @@ def evaluate(
     success_px: float = 10.0,
     warmup: bool = True,
     reporter=None,
+    fit_model: str = "homography",
 ) -> dict:
     """Evaluate ``matchers`` (name -> matcher) on ``pairs`` (PairSpec or EvalPair items).
 
@@ -236,11 +239,11 @@ def evaluate(
                     pass
             try:
                 res, secs, info = match_pair(matcher, pair, rotation_search, rotation_angles, ransac_threshold)
-                row = score_pair(pair, res, secs, ransac_threshold, success_px)
+                row = score_pair(pair, res, secs, ransac_threshold, success_px, fit_model)
                 row.update(info)
             except Exception as exc:  # a matcher crash on one pair is a failed pair, not a failed run
                 log.warning("%s failed on %s/%s/%s: %s", name, pair.set_name, pair.category, pair.id, exc)
-                row = score_pair(pair, MatchResult.empty(), 0.0, ransac_threshold, success_px)
+                row = score_pair(pair, MatchResult.empty(), 0.0, ransac_threshold, success_px, fit_model)
                 row["error"] = f"{type(exc).__name__}: {exc}"
             row["matcher"] = name
             rows.append(row)
@@ -267,7 +270,7 @@ def evaluate(
         "config": {
             "rotation_search": bool(rotation_search),
             "rotation_angles": [float(a) for a in rotation_angles] if rotation_search else [0.0],
-            "ransac": "MAGSAC homography", "ransac_threshold_px": ransac_threshold,
+            "ransac": f"MAGSAC {fit_model}", "fit_model": fit_model, "ransac_threshold_px": ransac_threshold,
             "success_px": success_px, "mma_thresholds_px": list(MMA_THRESHOLDS),
             "auc_thresholds_px": list(AUC_THRESHOLDS), "matchers": list(matchers),
         },
