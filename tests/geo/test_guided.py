@@ -75,11 +75,11 @@ def test_guided_rematch_recovers_rotation_and_scale_to_sub_pixel(rotated_pair):
 
 
 def test_guided_rematch_keeps_the_input_when_the_templates_do_not_confirm_the_model(rotated_pair):
-    """image1 an unrelated scene, the input matches made consistent with a (wrong) model: the
-    templates find nothing that agrees, so the input comes back unchanged."""
+    """image1 an unrelated scene, the input matches scattered about a (wrong) model: the templates
+    find nothing that agrees with it, so the input comes back unchanged."""
     img0, _, v0, _, H = rotated_pair
     other = _scene(7)
-    res = _coarse(H, img0.shape[0], np.random.default_rng(1), noise=1.0, outliers=0.0)
+    res = _coarse(H, img0.shape[0], np.random.default_rng(1), noise=2.5, outliers=0.3)
     out, info = guided_rematch(img0, other, ("optical", "sar"), v0, np.ones(other.shape, bool), res)
     assert info["guided"] is False and "did not confirm" in info["guided_reason"]
     assert out is res
@@ -107,3 +107,17 @@ def test_fit_homography_recovers_a_similarity_and_flags_outliers():
     assert inl[10:].all() and not inl[:10].any()
     assert np.abs(_apply(Hf, k0[10:]) - k1[10:]).max() < 1e-2  # float32 points
     assert fit_homography(k0[:3], k1[:3], 1.0)[0] is None
+
+
+def test_guided_rematch_leaves_consistent_input_alone(rotated_pair):
+    """Input that already agrees with one model (≥ 90 % and ≥ 30 matches within 3 px) needs no
+    rescue: it comes back unchanged, without the cost of re-matching."""
+    img0, img1, v0, v1, H = rotated_pair
+    res = _coarse(H, img0.shape[0], np.random.default_rng(2), noise=0.3, outliers=0.0, count=40)
+    out, info = guided_rematch(img0, img1, ("optical", "optical"), v0, v1, res)
+    assert out is res and info["guided"] is False and "already agree" in info["guided_reason"]
+    assert info["guided_agree_input"] == 40
+    # fewer than 30 such matches: re-matched (and kept, being denser)
+    few = res.subset(np.arange(20))
+    out, info = guided_rematch(img0, img1, ("optical", "optical"), v0, v1, few)
+    assert info["guided"] is True and len(out) > 20

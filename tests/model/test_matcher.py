@@ -174,14 +174,15 @@ class RoughUFM(torch.nn.Module):
 
     modalities = ["optical", "sar"]
 
-    def __init__(self, shift):
+    def __init__(self, shift, amplitude=2.0):
         super().__init__()
         self.shift = torch.tensor(shift)
+        self.amplitude = float(amplitude)
 
     def match(self, img0, img1, modalities, mask0, mask1, threshold=None, max_matches=None):
         ys, xs = torch.meshgrid(torch.arange(36.0, 130, 16), torch.arange(36.0, 130, 16), indexing="ij")
         k0 = torch.stack([xs.flatten(), ys.flatten()], 1)
-        err = torch.stack([torch.sin(k0[:, 0]), torch.cos(k0[:, 1])], 1) * 2.0
+        err = torch.stack([torch.sin(k0[:, 0]), torch.cos(k0[:, 1])], 1) * self.amplitude
         k1 = k0 - self.shift + err
         n = len(k0)
         return {"kpts0": k0, "kpts1": k1, "conf": torch.full((n,), 0.5), "sigma2": torch.ones(n),
@@ -219,22 +220,26 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
 
 
 def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
-    """guided=True (the default): the rough matches' homography resamples the moving image and the
+    """guided=True (the default): rough matches (± 4 px, too many off for one homography at 3 px) have
+    their homography resample the moving image and the
     structural matcher's 64-px templates re-match it: denser (one per 24-px lattice node) and within
-    0.25 px of the truth (median 0.04 measured); extras say that the guided set was kept and how many agreed before/after."""
+    0.5 px of the truth (median 0.07 measured, from ± 4 px); extras say that the guided set was kept and how many agreed before/after."""
     cv2 = pytest.importorskip("cv2")
     rng = np.random.default_rng(5)
     ref = cv2.GaussianBlur(rng.random((256, 256)).astype(np.float32), (0, 0), 2.5)
     shift = (2.3, -1.6)
     mov = cv2.warpAffine(ref, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (256, 256),
                          flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
-    net = RoughUFM(shift)
+    net = RoughUFM(shift, amplitude=4.0)
     plain = Matcher(net, device="cpu", refine=None, guided=False).match(mov, ref, ("optical", "optical"))
     res = Matcher(net, device="cpu", refine=None).match(mov, ref, ("optical", "optical"))
     assert res.extras["guided"] is True and res.extras["support_px"] == 64
     assert res.extras["guided_agree"] > res.extras["guided_agree_input"]
     assert len(res) > len(plain)
     err = res.keypoints0 - res.keypoints1 - np.array(shift)
-    assert np.median(np.abs(err)) < 0.08 and np.abs(err).max() < 0.25, np.abs(err).max()
+    assert np.median(np.abs(err)) < 0.1 and np.abs(err).max() < 0.5, np.abs(err).max()
     off = Matcher(net, device="cpu", refine=None, guided=False)
     assert off.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras
+    # ± 2 px network matches already agree with one homography at 3 px: left as they are
+    calm = Matcher(RoughUFM(shift), device="cpu", refine=None).match(mov, ref, ("optical", "optical"))
+    assert calm.extras["guided"] is False and "already agree" in calm.extras["guided_reason"]

@@ -1,8 +1,8 @@
 """Pairs that cannot be matched are refused, with a reason, and nothing is written: 24 constructed
 cases (tests/trust/_unmatchable.py: unrelated places and sensors, noise, featureless and cloud-covered
 images, rotated and mirrored copies), each with UFM and the shipped default weights (what ``auto``
-uses for SAR, depth, map and night pairs), the classical matcher, the structural matcher (thermal and
-infrared pairs) and SIFT, whose many spurious matches exercise the verdict rather than the matcher."""
+uses for every cross-modal pair, guided re-matching included), the classical matcher, the structural
+matcher (``auto`` without weights) and SIFT, whose many spurious matches exercise the verdict rather than the matcher."""
 from __future__ import annotations
 
 import json

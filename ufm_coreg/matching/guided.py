@@ -20,6 +20,9 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    ``accept_threshold`` px than of the input (and at least ``min_matches``): a model that the
    templates do not confirm leaves the input as it was.
 
+Input that needs no rescue is left alone: when 90 % of it (and at least 30 matches) already agrees
+with one homography at 3 px, steps 2–5 are skipped (``skip_fraction``, ``skip_min``).
+
 The templates search only a few pixels around the model, so the guided matches of a *wrong* model
 would sit near that model; step 5 therefore compares agreement at a tight threshold (3 px), which
 template peaks scattered over a ± 24 px search do not reach, and the engine's own checks (its
@@ -76,14 +79,20 @@ def guided_rematch(
     accept_threshold: float = 3.0,
     min_matches: int = 6,
     structural=None,
+    skip_fraction: float = 0.9,
+    skip_min: int = 30,
 ) -> tuple[MatchResult, dict]:
     """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
 
     ``image0``/``image1``: H×W or H×W×C arrays of ``modalities`` (m0, m1), any sizes;
     ``valid0``/``valid1``: boolean validity of each image (its own size); ``structural``: the
     :class:`~ufm_coreg.matching.structural.StructuralMatcher` to run on the resampled pair (default
-    settings when None). Returns ``(result', info)``: ``result'`` is the guided set or ``result``
-    itself (see the module doc); ``info`` says which and the agreement counts."""
+    settings when None); ``skip_fraction``/``skip_min``: when at least that share of the input (and
+    at least ``skip_min`` matches) already agrees with one homography at ``accept_threshold`` px, the
+    input is returned as it is (nothing to rescue: on a large scene's roughly aligned tiles this is
+    the common case, and re-matching every tile would double the matching time). Returns
+    ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
+    ``info`` says which and the agreement counts."""
     import cv2
 
     from ..modalities import normalize
@@ -100,6 +109,9 @@ def guided_rematch(
         return result, info
     _, inl_in = fit_homography(k0, k1, accept_threshold)
     base = int(inl_in.sum())
+    if base >= max(skip_min, skip_fraction * len(k0)):
+        info.update(guided_agree_input=base, guided_reason="the matches already agree with one model")
+        return result, info
     sm = structural if structural is not None else StructuralMatcher()
     h1, w1 = valid1.shape[:2]
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
