@@ -15,7 +15,8 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
 3. the structural matcher on the resampled pair (templates on a lattice of the reference, NCC of the
    oriented-gradient channels, sub-pixel vertex, its calibrated confidence and sigma²), its moving
    keypoints mapped back through the homography;
-4. steps 1–3 once more from the new correspondences (``iterations``);
+4. steps 1–3 once more from the new correspondences (``iterations``), unless their homography moves
+   no corner of the reference by 0.5 px or more from the one just used (the pass would repeat);
 5. the guided set **replaces** the input only when more of it agrees with one homography at
    ``accept_threshold`` px than of the input (and at least ``min_matches``): a model that the
    templates do not confirm leaves the input as it was.
@@ -137,6 +138,9 @@ def guided_rematch(
             extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"),
                           n_guided=int(len(g)))
             best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
+        corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
+        if np.abs(_map(np.linalg.inv(H2), corners) - _map(np.linalg.inv(H), corners)).max() < 0.5:
+            break  # the resampling model was already right: another pass would only repeat this one
         H = H2
     info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])
     if best is None or best[0] < max(min_matches, base + 1):
