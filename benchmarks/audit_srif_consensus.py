@@ -31,16 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ufm_coreg.eval.metrics import corner_error
+
 AGREE_PX, FAR_PX, MIN_INLIERS = 3.0, 10.0, 15
-
-
-def corner_distance(H_a, H_b, shape) -> float:
-    """Mean distance of the four image corners mapped by two homographies (inf if either is None)."""
-    from ufm_coreg.eval.metrics import corner_error
-
-    if H_a is None or H_b is None:
-        return float("inf")
-    return corner_error(H_a, H_b, shape)
 
 
 def verdict(estimates: dict, H_gt, shape, agree: float = AGREE_PX, far: float = FAR_PX,
@@ -50,13 +43,13 @@ def verdict(estimates: dict, H_gt, shape, agree: float = AGREE_PX, far: float = 
     ok = {n: H for n, (H, k) in estimates.items() if H is not None and k >= min_inliers}
     best = None
     for a, b in combinations(sorted(ok), 2):
-        d = corner_distance(ok[a], ok[b], shape)
+        d = corner_error(ok[a], ok[b], shape)
         if d <= agree and (best is None or d < best[2]):
             best = (a, b, d)
     if best is None:
         return "undetermined", {}
     a, b, d = best
-    to_gt = 0.5 * (corner_distance(ok[a], H_gt, shape) + corner_distance(ok[b], H_gt, shape))
+    to_gt = 0.5 * (corner_error(ok[a], H_gt, shape) + corner_error(ok[b], H_gt, shape))
     det = {"agree": [a, b], "between_px": round(d, 2), "to_gt_px": round(to_gt, 2)}
     if to_gt > far:
         return "contradicted", det
@@ -112,7 +105,7 @@ def main(argv=None) -> int:
             est[n] = (H, int(inl.sum()))
         v, det = verdict(est, pair.H_gt, shape, args.agree, args.far, args.min_inliers)
         row = {"category": spec.category, "pair": spec.id, "verdict": v, **det,
-               "gt_error_px": {n: round(corner_distance(H, pair.H_gt, shape), 2) for n, (H, _) in est.items()},
+               "gt_error_px": {n: round(corner_error(H, pair.H_gt, shape), 2) for n, (H, _) in est.items()},
                "inliers": {n: k for n, (_, k) in est.items()}}
         rows.append(row)
         print(json.dumps(row), flush=True)

@@ -46,26 +46,13 @@ __all__ = ["guided_rematch", "fit_homography"]
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
     """MAGSAC++ homography k0 -> k1 (``threshold`` px in image 1); ``(H, inliers)``, H None when
-    fewer than four matches or the fit fails."""
-    import cv2
+    fewer than four matches, the fit fails or H is singular (it is inverted to resample)."""
+    from ..eval.metrics import estimate_homography
 
-    n = len(k0)
-    none = (None, np.zeros(n, bool))
-    if n < 4:
-        return none
-    try:
-        H, inl = cv2.findHomography(np.asarray(k0, np.float32), np.asarray(k1, np.float32), cv2.USAC_MAGSAC,
-                                    float(threshold), maxIters=5000, confidence=0.999)
-    except cv2.error:
-        return none
-    if H is None or not np.all(np.isfinite(H)) or abs(np.linalg.det(H)) < 1e-12:
-        return none
-    return H, inl.reshape(-1).astype(bool)
-
-
-def _map(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    p = np.c_[pts, np.ones(len(pts))] @ H.T
-    return p[:, :2] / p[:, 2:3]
+    H, inl = estimate_homography(k0, k1, "magsac", threshold, confidence=0.999, max_iters=5000)
+    if H is not None and abs(np.linalg.det(H)) < 1e-12:
+        return None, np.zeros(len(inl), bool)
+    return H, inl
 
 
 def guided_rematch(
@@ -96,6 +83,7 @@ def guided_rematch(
     ``info`` says which and the agreement counts."""
     import cv2
 
+    from ..eval.metrics import apply_homography
     from ..modalities import normalize
     from .structural import StructuralMatcher
 
@@ -104,17 +92,18 @@ def guided_rematch(
     if len(k0) < min_matches:
         info["guided_reason"] = "too few matches for a model"
         return result, info
-    H, inl = fit_homography(k0, k1, model_threshold)
-    if H is None or int(inl.sum()) < min_matches:
-        info["guided_reason"] = "no model with enough support"
-        return result, info
     _, inl_in = fit_homography(k0, k1, accept_threshold)
     base = int(inl_in.sum())
     if base >= max(skip_min, skip_fraction * len(k0)):
         info.update(guided_agree_input=base, guided_reason="the matches already agree with one model")
         return result, info
+    H, inl = fit_homography(k0, k1, model_threshold)
+    if H is None or int(inl.sum()) < min_matches:
+        info["guided_reason"] = "no model with enough support"
+        return result, info
     sm = structural if structural is not None else StructuralMatcher()
     h1, w1 = valid1.shape[:2]
+    corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
     # each image normalised once by its own modality (SAR to dB, percentile stretch), so the
     # resampled pair goes to the structural matcher as two plain [0, 1] images
@@ -129,7 +118,8 @@ def guided_rematch(
         g = sm.match(w0, img1, ("optical", "optical"), wv, valid1)
         if len(g) < min_matches:
             break
-        g0 = _map(np.linalg.inv(H), g.keypoints0)
+        H_inv = np.linalg.inv(H)
+        g0 = apply_homography(H_inv, g.keypoints0)
         H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
         if H2 is None:
             break
@@ -138,8 +128,7 @@ def guided_rematch(
             extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"),
                           n_guided=int(len(g)))
             best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
-        corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
-        if np.abs(_map(np.linalg.inv(H2), corners) - _map(np.linalg.inv(H), corners)).max() < 0.5:
+        if np.abs(apply_homography(np.linalg.inv(H2), corners) - apply_homography(H_inv, corners)).max() < 0.5:
             break  # the resampling model was already right: another pass would only repeat this one
         H = H2
     info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])

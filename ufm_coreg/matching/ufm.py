@@ -306,11 +306,15 @@ class Matcher:
         (p0, p1), (i0, i1) = prepared, images
         out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, structural=self._guide_matcher)
         if info["guided"]:
-            if self.max_shift is not None:
-                out = out.subset(np.linalg.norm(out.keypoints1 - out.keypoints0, axis=1) <= self.max_shift)
-            out = drop_invalid(out, p0.valid, p1.valid)
+            out = self._keep_valid(out, p0, p1)
         out.extras.update(info)
         return out
+
+    def _keep_valid(self, res: MatchResult, p0: Prepared, p1: Prepared) -> MatchResult:
+        """Drop matches displaced by more than ``max_shift`` and those on invalid pixels."""
+        if self.max_shift is not None:
+            res = res.subset(np.linalg.norm(res.keypoints1 - res.keypoints0, axis=1) <= self.max_shift)
+        return drop_invalid(res, p0.valid, p1.valid)
 
     def _batch_for(self, key) -> int:
         """Pairs per network call for images of shapes ``key``."""
@@ -369,9 +373,7 @@ class Matcher:
             k1 = to_input_pixels(n1, p1.scale)
             s2 = s2 / (p1.scale[0] * p1.scale[1])
             res = MatchResult(k0, k1, conf, s2, extras)
-            if self.max_shift is not None:
-                res = res.subset(np.linalg.norm(res.keypoints1 - res.keypoints0, axis=1) <= self.max_shift)
-            results.append(drop_invalid(res, p0.valid, p1.valid))
+            results.append(self._keep_valid(res, p0, p1))
         return results
 
     def _refine(self, p0: Prepared, p1: Prepared, n0, n1, conf):
