@@ -20,6 +20,7 @@ What it does, all in one run (printed numbers, not a timed test):
 
     python benchmarks/bench_scale_dask.py [--size 10980] [--sweep 2500 5000 10000] [--keep DIR] [--json OUT]
     python benchmarks/bench_scale_dask.py --sar-matcher ufm --weights ufm_coreg/weights/training/stage2.pt
+    python benchmarks/bench_scale_dask.py --no-optical --no-dask --sweep --keep DIR --matcher-options '{"guided": false}'
 
 The SAR -> optical pair uses ``--sar-matcher`` (default ``auto``: UFM once default weights are
 shipped, else the structural matcher) with ``--weights``; the optical -> optical pair and the sweep use
@@ -224,13 +225,16 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, default=None, help="write every measurement to this JSON file")
     ap.add_argument("--sar-matcher", default="auto", help="matcher of the SAR -> optical pair (default auto)")
     ap.add_argument("--weights", default=None, help="UFM weights (name or file) for --sar-matcher ufm")
+    ap.add_argument("--matcher-options", default=None,
+                    help='JSON options of the SAR pair\'s matcher, e.g. \'{"guided": false}\' (default none)')
+    ap.add_argument("--no-dask", action="store_true", help="the in-process run only (no Dask cluster runs)")
     args = ap.parse_args(argv)
 
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="ufm-bench-dask-"))
     root.mkdir(parents=True, exist_ok=True)
     n = args.size
     log = {"size": n, "shift": SHIFT, "uptime_start": _uptime(), "runs": [], "sar_matcher": args.sar_matcher,
-           "weights": args.weights}
+           "weights": args.weights, "matcher_options": args.matcher_options}
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -249,7 +253,9 @@ def main(argv=None):
                 write_scene(mov, n, "sar", SHIFT)
             say(f"SAR moving written in {time.perf_counter() - t:.0f} s")
             pairs.append(("sar->optical", mov, {"moving_modality": "sar", "reference_modality": "optical",
-                                                "matcher": args.sar_matcher, **({"weights": args.weights} if args.weights else {})}))
+                                                "matcher": args.sar_matcher, **({"weights": args.weights} if args.weights else {}),
+                                                **({"matcher_options": json.loads(args.matcher_options)}
+                                                   if args.matcher_options else {})}))
         if not args.no_optical:
             mov = root / "optical_moving.tif"
             t = time.perf_counter()
@@ -269,8 +275,9 @@ def main(argv=None):
             warp.update(pair=name, run="rasterio reproject (plain warp)")
             log["runs"].append(warp)
             say(f"{name}: plain warp {warp['wall_s']:.1f} s, {warp['peak_rss_mb']:.0f} MB")
-            for label, kind, workers in (("in-process", "inproc", 0), ("dask, 1 worker", "dask", 1),
-                                         ("dask, 2 workers", "dask", 2)):
+            runs = (("in-process", "inproc", 0),) + (() if args.no_dask else (("dask, 1 worker", "dask", 1),
+                                                                             ("dask, 2 workers", "dask", 2)))
+            for label, kind, workers in runs:
                 r = run_child({"kind": kind, "workers": workers, "moving": str(mov), "reference": str(ref),
                                "output": str(out), "shift": SHIFT, "size": n, "options": {**base, **mods}}, root)
                 r.update(pair=name, run=label)

@@ -221,3 +221,30 @@ def test_sigterm_mid_run_exits_130_and_leaves_nothing(tmp_path):
     assert p.returncode == 130, rest
     assert "ufm-coreg: error: interrupted" in rest
     assert os.listdir(out) == []
+
+
+def test_unknown_or_malformed_matcher_option(runner, pair, out_dir):
+    """``--matcher-option`` names must be options of the chosen matcher; the error lists them."""
+    line = _fails(_run(runner, pair.moving, pair.reference, "-o", out_dir / "a.tif", "--matcher-option", "guided=false"),
+                  2, "matcher classical has no option 'guided'", "its options:")
+    assert "max_shift" in line
+    assert os.listdir(out_dir) == []
+    r = _run(runner, pair.moving, pair.reference, "-o", out_dir / "a.tif", "--matcher-option", "guided")
+    assert r.exit_code == 2 and "is not KEY=VAL" in r.output
+    assert os.listdir(out_dir) == []
+
+
+def test_matcher_option_reaches_the_matcher(runner, pair, out_dir):
+    """A valid option is parsed (numbers, booleans) and recorded in the report's matcher options."""
+    rep = out_dir / "a.report.json"
+    r = _run(runner, pair.moving, pair.reference, "-o", out_dir / "a.tif", "--report", rep,
+             "--matcher-option", "max_shift=12.5")
+    assert r.exit_code == 0, r.output
+    assert json.loads(rep.read_text())["matcher"]["options"]["max_shift"] == 12.5
+
+
+def test_parse_matcher_options_types():
+    from ufm_coreg.cli.options import parse_matcher_options
+
+    assert parse_matcher_options(["guided=false", "max_side=256", "x=0.5", "w=none", "name=abc"]) == {
+        "guided": False, "max_side": 256, "x": 0.5, "w": None, "name": "abc"}

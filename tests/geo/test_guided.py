@@ -71,7 +71,7 @@ def test_guided_rematch_recovers_rotation_and_scale_to_sub_pixel(rotated_pair):
     assert len(out) > len(res)
     assert info["guided_agree"] > info["guided_agree_input"]
     assert out.sigma2 is not None and np.all(out.sigma2 > 0)
-    assert out.extras["support_px"] == 96
+    assert out.extras["support_px"] == 64  # the default template
 
 
 def test_guided_rematch_keeps_the_input_when_the_templates_do_not_confirm_the_model(rotated_pair):
@@ -121,3 +121,35 @@ def test_guided_rematch_leaves_consistent_input_alone(rotated_pair):
     few = res.subset(np.arange(20))
     out, info = guided_rematch(img0, img1, ("optical", "optical"), v0, v1, few)
     assert info["guided"] is True and len(out) > 20
+
+
+def test_scene_guided_step_gives_the_fit_what_it_can_use():
+    """The engine's guided density: a one-tile scene keeps the dense 24-px lattice; on 64 tiles of
+    512 px with a 1,000-point fit each tile gets at most 64 templates (4 × 1000 / 64 = 62.5, floor
+    64), and the step is the smallest multiple-of-8 increase that gets there."""
+    from ufm_coreg.matching.guided import _lattice_size, scene_guided_step
+
+    assert scene_guided_step(1, 512, 1000) == 24
+    s = scene_guided_step(64, 512, 1000)
+    assert _lattice_size((512, 512), 64, s) <= 64 < _lattice_size((512, 512), 64, s - 8)
+    assert scene_guided_step(16, 512, 1000) < s < 512
+    assert _lattice_size((512, 512), 64, 24) == 19 * 19
+
+
+def test_guided_rematch_on_a_large_image_uses_a_coarse_model_pass(rotated_pair):
+    """On an image large enough for 64 templates at twice the step, the model pass runs at twice
+    the step and the returned set is the dense pass's (so it has the dense lattice's density)."""
+    import cv2
+
+    img0, _, _, _, H = rotated_pair
+    big0 = cv2.resize(img0, (700, 700), interpolation=cv2.INTER_CUBIC)
+    S = np.diag([700 / 420, 700 / 420, 1.0])
+    Hb = S @ H @ np.linalg.inv(S)
+    big1 = cv2.warpPerspective(big0, Hb, (700, 700), flags=cv2.INTER_LINEAR)
+    v1 = cv2.warpPerspective(np.ones((700, 700), np.float32), Hb, (700, 700)) > 0.999
+    res = _coarse(Hb, 700, np.random.default_rng(5), noise=3.0, outliers=0.3, count=80)
+    out, info = guided_rematch(big0, big1, ("optical", "optical"), np.ones((700, 700), bool), v1, res)
+    assert info["guided"] is True
+    err = np.linalg.norm(_apply(Hb, out.keypoints0) - out.keypoints1, axis=1)
+    assert np.median(err) < 0.2 and (err < 1.0).mean() > 0.9
+    assert len(out) > 200  # the dense 24-px lattice over the valid part, not the coarse 48-px one

@@ -197,3 +197,23 @@ def test_engine_default_and_structural_align_s1_to_s2_within_a_pixel(shared_data
     with pytest.raises(CoregistrationError):
         coregister(mov, ref, tmp_path / "classical.tif", {"matcher": "classical"})
     assert not (tmp_path / "classical.tif").exists()
+
+
+def test_zero_max_shift_searches_around_zero_and_features_entry_point_agrees():
+    """``max_shift=0`` (tiles already aligned, as guided re-matching gives them): no global estimate,
+    the local search around zero finds a small shift; :meth:`match_features` with the matcher's own
+    :meth:`features` gives exactly what :meth:`match` gives."""
+    ref = _texture(256, 256, seed=5)
+    d = np.array([2.6, -3.3])
+    mov = fourier_shift(ref, d)
+    sm = StructuralMatcher(template_size=64, step=24, max_shift=0)
+    r = sm.match(mov, ref, ("optical", "optical"))
+    assert r.extras["global_method"] == "none" and r.extras["global_shift"] == [0.0, 0.0]
+    err = np.hypot(*(r.keypoints0 - r.keypoints1 - d).T)
+    assert len(r) >= 40 and np.median(err) < 0.1, (len(r), np.median(err))
+    v = np.ones(ref.shape, bool)
+    rf = sm.match_features(sm.features(mov, "optical", v), sm.features(ref, "optical", v), v, v)
+    assert np.array_equal(rf.keypoints0, r.keypoints0) and np.array_equal(rf.confidence, r.confidence)
+    # beyond the search radius around zero there is nothing to find
+    far = StructuralMatcher(template_size=64, step=24, max_shift=0).match(fourier_shift(ref, (12.4, 0.0)), ref)
+    assert not (np.hypot(*(far.keypoints0 - far.keypoints1 - (12.4, 0.0)).T) < 1.0).any()

@@ -17,7 +17,8 @@ import click
 
 from ..config import MATCHERS
 from ..modalities import known_modalities
-from .options import (cli_executor, executor_options, parse_creation_options, progress_option, run_command,
+from .options import (cli_executor, executor_options, matcher_option, parse_creation_options,
+                      parse_matcher_options, progress_option, run_command,
                       verbosity_options)
 
 _MODALITIES = ["auto", *known_modalities()]
@@ -51,6 +52,7 @@ def _fmt_row(r: dict) -> str:
 @click.option("--matcher", type=click.Choice(list(MATCHERS)), default=None)
 @click.option("--weights", default=None, help="UFM weights: a registered name or a file path.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None)
+@matcher_option
 @click.option("--transform", type=click.Choice(["auto", "shift", "affine", "poly2", "poly3", "tps"]), default=None)
 @click.option("--fallback", type=click.Choice(["none", "shift"]), default=None)
 @click.option("--work-resolution", type=float, default=None, help="Work-grid pixel size in reference CRS units.")
@@ -68,7 +70,7 @@ def _fmt_row(r: dict) -> str:
 @verbosity_options
 @progress_option
 def batch(reference, moving, outdir, time_series, moving_band, reference_band, moving_modality, reference_modality,
-          matcher, weights, device, transform, fallback, work_resolution, max_shift, tile_size, max_tiles, min_valid,
+          matcher, weights, device, matcher_options, transform, fallback, work_resolution, max_shift, tile_size, max_tiles, min_valid,
           workers, executor_kind, dask_scheduler, resampling, output_format, creation_options, overwrite, json_summary,
           verbose, quiet, progress):
     """Co-register every MOVING raster onto REFERENCE (or, with --time-series, every later image onto the
@@ -85,6 +87,9 @@ def batch(reference, moving, outdir, time_series, moving_band, reference_band, m
         max_tiles=max_tiles, min_valid=min_valid, workers=workers, resampling=resampling,
         creation_options=co or None, overwrite=overwrite,
     )
+    mopts = parse_matcher_options(matcher_options)
+    if mopts:
+        overrides["matcher_options"] = mopts
     if output_format:
         overrides["format"] = "COG" if output_format.upper() == "COG" else "GTiff"
 

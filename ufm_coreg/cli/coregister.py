@@ -5,8 +5,9 @@ import click
 
 from ..config import MATCHERS
 from ..modalities import known_modalities
-from .options import (cli_executor, executor_options, output_options, parse_creation_options, print_summary,
-                      progress_option, run_command, trust_options, trust_overrides, verbosity_options)
+from .options import (cli_executor, executor_options, matcher_option, output_options, parse_creation_options,
+                      parse_matcher_options, print_summary, progress_option, run_command, trust_options,
+                      trust_overrides, verbosity_options)
 
 _MODALITIES = ["auto", *known_modalities()]
 
@@ -52,6 +53,7 @@ def human_summary(summary: dict) -> str:
               help="Tile matcher (default auto).")
 @click.option("--weights", default=None, help="UFM weights: a registered name or a file path.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="Device for learned matchers.")
+@matcher_option
 @click.option("--transform", type=click.Choice(["auto", "shift", "affine", "poly2", "poly3", "tps"]), default=None,
               help="Transform model (default auto: cross-validated choice).")
 @click.option("--fallback", type=click.Choice(["none", "shift"]), default=None,
@@ -76,7 +78,8 @@ def human_summary(summary: dict) -> str:
 @verbosity_options
 @progress_option
 def coregister(moving, reference, output, moving_band, reference_band, moving_rgb, reference_rgb, moving_modality,
-               reference_modality, matcher, weights, device, transform, fallback, work_resolution, max_shift,
+               reference_modality, matcher, weights, device, matcher_options, transform, fallback, work_resolution,
+               max_shift,
                tile_size, tile_overlap, max_tiles, min_valid, workers, executor_kind, dask_scheduler, overwrite,
                json_summary, creation_options, output_format, resampling, no_resample, report_path, points, gcps_path,
                gcp_csv, vrt, verbose, quiet, progress, **trust):
@@ -98,6 +101,9 @@ def coregister(moving, reference, output, moving_band, reference_band, moving_rg
         creation_options=co or None, report=report_path, points=points, gcps=gcps_path, gcp_csv=gcp_csv, vrt=vrt,
         **trust_overrides(**trust),
     )
+    mopts = parse_matcher_options(matcher_options)
+    if mopts:
+        overrides["matcher_options"] = mopts
     if output_format:
         overrides["format"] = "COG" if output_format.upper() == "COG" else "GTiff"
 

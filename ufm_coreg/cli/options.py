@@ -106,6 +106,41 @@ def parse_creation_options(values) -> dict:
     return out
 
 
+def parse_matcher_options(values) -> dict:
+    """``("guided=false", "max_side=256")`` -> ``{"guided": False, "max_side": 256}``: values are
+    read as true/false, none, an integer, a number, or else kept as text (checked against the
+    matcher's own options by the engine)."""
+    out = {}
+    for v in values or ():
+        if "=" not in v or not v.split("=", 1)[0].strip():
+            raise click.BadParameter(f"{v!r} is not KEY=VAL (e.g. --matcher-option guided=false)",
+                                     param_hint="--matcher-option")
+        k, val = (x.strip() for x in v.split("=", 1))
+        low = val.lower()
+        if low in ("true", "false"):
+            out[k] = low == "true"
+        elif low in ("none", "null"):
+            out[k] = None
+        else:
+            for cast in (int, float):
+                try:
+                    out[k] = cast(val)
+                    break
+                except ValueError:
+                    continue
+            else:
+                out[k] = val
+    return out
+
+
+def matcher_option(f):
+    return click.option(
+        "--matcher-option", "matcher_options", multiple=True, metavar="KEY=VAL",
+        help="Option of the tile matcher (repeatable), e.g. --matcher-option guided=false or "
+             "--matcher-option max_side=256 for UFM (docs/MODEL.md lists them).",
+    )(f)
+
+
 def setup_logging(verbose: int, quiet: int) -> None:
     level = logging.WARNING
     if verbose >= 2:

@@ -41,7 +41,7 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fit_homography"]
+__all__ = ["guided_rematch", "fit_homography", "scene_guided_step"]
 
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -66,21 +66,24 @@ def guided_rematch(
     model_threshold: float = 8.0,
     accept_threshold: float = 3.0,
     min_matches: int = 6,
-    structural=None,
+    template_size: int = 64,
+    step: int = 24,
+    search_radius: int = 8,
     skip_fraction: float = 0.9,
     skip_min: int = 30,
+    min_model_templates: int = 64,
 ) -> tuple[MatchResult, dict]:
     """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
 
     ``image0``/``image1``: H×W or H×W×C arrays of ``modalities`` (m0, m1), any sizes;
-    ``valid0``/``valid1``: boolean validity of each image (its own size); ``structural``: the
-    :class:`~ufm_coreg.matching.structural.StructuralMatcher` to run on the resampled pair (default
-    settings when None); ``skip_fraction``/``skip_min``: when at least that share of the input (and
-    at least ``skip_min`` matches) already agrees with one homography at ``accept_threshold`` px, the
-    input is returned as it is (nothing to rescue: on a large scene's roughly aligned tiles this is
-    the common case, and re-matching every tile would double the matching time). Returns
-    ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
-    ``info`` says which and the agreement counts."""
+    ``valid0``/``valid1``: boolean validity of each image (its own size); ``template_size``,
+    ``step``, ``search_radius``: the structural matcher's templates on the resampled pair (the passes
+    before the last one, which only refine the model, use twice the step); ``iterations``: passes in
+    all; ``skip_fraction``/``skip_min``: when at least that share of the input (and at least
+    ``skip_min`` matches) already agrees with one homography at ``accept_threshold`` px, the input is
+    returned as it is (nothing to rescue: on a large scene's roughly aligned tiles this is the common
+    case). Returns ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the
+    module doc); ``info`` says which and the agreement counts."""
     import cv2
 
     from ..eval.metrics import apply_homography
@@ -101,35 +104,45 @@ def guided_rematch(
     if H is None or int(inl.sum()) < min_matches:
         info["guided_reason"] = "no model with enough support"
         return result, info
-    sm = structural if structural is not None else StructuralMatcher()
+    # the resampled pair is aligned by the model up to a few px: no global shift to estimate, the
+    # templates search ± search_radius px around zero displacement
+    dense = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
+    coarse = StructuralMatcher(template_size=template_size, step=2 * dense.step, max_shift=0,
+                               search_radius=search_radius)
+    if _lattice_size(valid1.shape[:2], template_size, coarse.step) < min_model_templates:
+        coarse = dense  # a small image: the model passes need every template too
     h1, w1 = valid1.shape[:2]
     corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
     # each image normalised once by its own modality (SAR to dB, percentile stretch), so the
-    # resampled pair goes to the structural matcher as two plain [0, 1] images
+    # resampled pair goes to the structural matcher as two plain [0, 1] images; the reference's
+    # features once for all passes
     img0 = normalize(image0, m0, valid0)
-    img1 = normalize(image1, m1, valid1)
-    best: tuple[int, MatchResult] | None = None
-    for _ in range(max(1, int(iterations))):
+    f1 = dense.features(normalize(image1, m1, valid1), "optical", valid1)
+    n_pass = max(1, int(iterations))
+    best: tuple[int, MatchResult] | None = None  # the dense pass with the most agreement
+    for p in range(n_pass):
+        last = p == n_pass - 1
+        sm = dense if last else coarse
         # image0 resampled onto image1's grid: w0(q) = image0(H^-1 q)
         w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         wv = cv2.warpPerspective(valid0.astype(np.float32), H, (w1, h1), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_CONSTANT) > 0.999
-        g = sm.match(w0, img1, ("optical", "optical"), wv, valid1)
-        if len(g) < min_matches:
-            break
+        g = sm.match_features(sm.features(w0, "optical", wv), f1, wv, valid1)
         H_inv = np.linalg.inv(H)
         g0 = apply_homography(H_inv, g.keypoints0)
-        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
-        if H2 is None:
-            break
-        n = int(inl2.sum())
-        if best is None or n > best[0]:
-            extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"),
-                          n_guided=int(len(g)))
+        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold) if len(g) >= min_matches else (None, None)
+        n = 0 if H2 is None else int(inl2.sum())
+        if sm is dense and n and (best is None or n > best[0]):
+            extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"), n_guided=int(len(g)))
             best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
-        if np.abs(apply_homography(np.linalg.inv(H2), corners) - apply_homography(H_inv, corners)).max() < 0.5:
-            break  # the resampling model was already right: another pass would only repeat this one
+        if n < min_matches:
+            if sm is dense:
+                break  # the templates do not follow this model
+            continue  # too few templates for a better model: the dense pass at this one
+        if last or (sm is dense and np.abs(apply_homography(np.linalg.inv(H2), corners)
+                                           - apply_homography(H_inv, corners)).max() < 0.5):
+            break  # the resampling model was already right: another dense pass would only repeat this one
         H = H2
     info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])
     if best is None or best[0] < max(min_matches, base + 1):
@@ -137,3 +150,27 @@ def guided_rematch(
         return result, info
     info["guided"] = True
     return best[1], info
+
+
+def _lattice_size(shape, template: int, step: int) -> int:
+    """Templates of side ``template`` every ``step`` px on an image of ``shape`` (h, w)."""
+    from .base import lattice_starts
+
+    h, w = shape
+    t = int(min(template, max(16, (min(h, w) // 2) // 2 * 2)))
+    return len(lattice_starts(h, t, step)) * len(lattice_starts(w, t, step)) if h >= t and w >= t else 0
+
+
+def scene_guided_step(n_tiles: int, tile_size: int, max_points: int, template: int = 64, step: int = 24,
+                      per_point: float = 4.0, floor: int = 64) -> int:
+    """The guided template step for a scene of ``n_tiles`` tiles of ``tile_size`` px whose fit uses at
+    most ``max_points`` GCPs: the smallest step from ``step`` up (by 8 px) whose lattice has at most
+    ``per_point × max_points / n_tiles`` templates a tile, but no fewer than ``floor`` (the neighbour
+    filters need neighbours). A one-tile scene keeps the dense lattice; 64 tiles of 512 px with the
+    default 1,000 points get 64 templates a tile (step 64) instead of 361: the fit could not use more,
+    and the guided pass costs about half (docs/MODEL.md, "Session 8")."""
+    want = max(float(floor), per_point * float(max_points) / max(1, int(n_tiles)))
+    s = int(step)
+    while _lattice_size((tile_size, tile_size), template, s) > want and s < tile_size:
+        s += 8
+    return s

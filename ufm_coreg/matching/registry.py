@@ -65,6 +65,44 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
     return "ufm", "trained UFM default weights are installed"
 
 
+def _matcher_class(key: str):
+    if key == "ufm":
+        from .ufm import Matcher
+
+        return Matcher
+    if key == "classical":
+        from .classical import ClassicalMatcher
+
+        return ClassicalMatcher
+    if key == "structural":
+        from .structural import StructuralMatcher
+
+        return StructuralMatcher
+    if key in ("sift", "orb", "akaze"):
+        from . import opencv
+
+        return {"sift": opencv.SiftMatcher, "orb": opencv.OrbMatcher, "akaze": opencv.AkazeMatcher}[key]
+    return None
+
+
+def check_matcher_options(name: str, options) -> None:
+    """Raise :class:`ConfigError` when ``options`` name a keyword the matcher ``name`` (resolved,
+    not ``auto``) does not take; ``max_shift`` is accepted by all (the OpenCV ones ignore it)."""
+    import inspect
+
+    cls = _matcher_class(str(name).strip().lower())
+    if cls is None or not options:
+        return
+    params = set(inspect.signature(cls.__init__).parameters) - {"self", "model", "device", "args", "kwargs"}
+    params.add("max_shift")
+    unknown = sorted(set(options) - params)
+    if unknown:
+        raise ConfigError(
+            f"matcher {name} has no option {', '.join(repr(u) for u in unknown)}; its options: "
+            f"{', '.join(sorted(params))}"
+        )
+
+
 def get_matcher(name: str, weights: str | None = None, device: str = "auto", **kw):
     """A matcher object by name. ``weights``/``device`` apply to ``ufm`` (``weights`` None = the
     registered ``default``); other keyword options go to the matcher's constructor. ``max_shift`` is

@@ -140,6 +140,16 @@ def _box_sums(x: np.ndarray, t: int) -> np.ndarray:
 
 
 def _cumsum2(x: np.ndarray) -> np.ndarray:
+    """Integral image of the last two axes of a 2-D or (C, H, W) array, float64, with a leading row
+    and column of zeros (OpenCV's, several times faster than two numpy cumsums)."""
+    import cv2
+
+    if x.ndim == 2 or (x.ndim == 3 and x.shape[0] <= 512):
+        src = x if x.ndim == 2 else np.moveaxis(x, 0, -1)
+        if src.dtype not in (np.float32, np.float64):
+            src = src.astype(np.float64)
+        c = cv2.integral(np.ascontiguousarray(src), sdepth=cv2.CV_64F)
+        return c if x.ndim == 2 else np.moveaxis(c, -1, 0)
     c = np.zeros(x.shape[:-2] + (x.shape[-2] + 1, x.shape[-1] + 1), np.float64)
     c[..., 1:, 1:] = np.cumsum(np.cumsum(x, -1, dtype=np.float64), -2)
     return c
@@ -155,7 +165,8 @@ class StructuralMatcher(PerPairBatch):
         ``benchmarks/bench_structural.py --template-size 64``); tiles smaller than twice it use
         half the tile's smaller side.
     step: spacing of the template centres (px); default 32.
-    max_shift: largest displacement searched by the global estimate (px, capped at half the tile).
+    max_shift: largest displacement searched by the global estimate (px, capped at half the tile);
+        0: none, the local search is centred on zero displacement (tiles already aligned).
     search_radius: local search radius around the global shift (px); default 8.
     orientations: number of gradient orientations in [0°, 180°).
     sigma: Gaussian pre-smoothing before the gradients (px).
@@ -220,17 +231,41 @@ class StructuralMatcher(PerPairBatch):
         t0 = time.perf_counter()
         m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
         v0, v1 = same_grid_masks("structural", image0, image1, mask0, mask1)
+        if self._template_side(v0, v1) is None:
+            return MatchResult.empty(reason="tile too small or mostly invalid", seconds=time.perf_counter() - t0)
+        return self.match_features(self.features(image0, m0, v0), self.features(image1, m1, v1), v0, v1, t0)
+
+    def _template_side(self, v0: np.ndarray, v1: np.ndarray) -> int | None:
+        """The template side for tiles of this size (at most half the smaller side, so that short
+        strips get two rows of them); None when the tile is too small or mostly invalid."""
         h, w = v1.shape
-        # a template at most half the tile's smaller side (so that short strips get two rows of them)
         t = int(min(self.template_size, max(16, (min(h, w) // 2) // 2 * 2)))
         if h < t or w < t or v0.mean() < self.min_valid * 0.25 or v1.mean() < self.min_valid * 0.25:
-            return MatchResult.empty(reason="tile too small or mostly invalid", seconds=time.perf_counter() - t0)
-        f0 = cfog_features(normalize(image0, m0, v0), v0, self.orientations, self.sigma, self.cell_sigma)
-        f1 = cfog_features(normalize(image1, m1, v1), v1, self.orientations, self.sigma, self.cell_sigma)
+            return None
+        return t
 
+    def features(self, image: np.ndarray, modality: str, valid: np.ndarray) -> np.ndarray:
+        """The CFOG features :meth:`match` computes for one image (normalised by ``modality``): for a
+        caller that matches one reference against several moving images (guided re-matching) and
+        passes them to :meth:`match_features`."""
+        return cfog_features(normalize(image, modality, valid), valid, self.orientations, self.sigma,
+                             self.cell_sigma)
+
+    def match_features(self, f0: np.ndarray, f1: np.ndarray, v0: np.ndarray, v1: np.ndarray,
+                       t0: float | None = None) -> MatchResult:
+        """:meth:`match` from the features of both tiles (:meth:`features`) and their validity
+        (boolean, the tiles' size); ``t0``: the :func:`time.perf_counter` the reported time counts from."""
+        t0 = time.perf_counter() if t0 is None else t0
+        h, w = v1.shape
+        t = self._template_side(v0, v1)
+        if t is None:
+            return MatchResult.empty(reason="tile too small or mostly invalid", seconds=time.perf_counter() - t0)
         # integral images of both validity masks, for the valid share of every template window
         c0, c1 = _cumsum2(v0.astype(np.float64)), _cumsum2(v1.astype(np.float64))
-        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, c0, c1, min(self.max_shift, min(h, w) / 2 - 2), t)
+        max_shift = min(self.max_shift, min(h, w) / 2 - 2)
+        # the moving features zero-padded once for both searches (the vote's and the local one)
+        space = _SearchSpace(f0, max(self.search_radius, int(np.floor(max_shift))), t)
+        d_glob, g_dist, g_how = self._coarse_shift(f0, f1, c0, c1, max_shift, t, space)
         off = np.rint(d_glob).astype(int)
         ys, xs = self._grid(off, c0, c1, t)
         if not len(ys):
@@ -238,7 +273,7 @@ class StructuralMatcher(PerPairBatch):
                 reason="no template with enough valid pixels", global_shift=d_glob.tolist(),
                 seconds=time.perf_counter() - t0,
             )
-        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t)
+        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t, space=space)
         conf = _confidence(ncc, dist)
         sig2 = _sigma2(ncc, curv)
         centres = np.stack([xs + (t - 1) / 2.0, ys + (t - 1) / 2.0], axis=1).astype(np.float64)
@@ -261,7 +296,7 @@ class StructuralMatcher(PerPairBatch):
         return res
 
     # ---------------------------------------------------------------------------------------------
-    def _coarse_shift(self, f0, f1, c0, c1, max_shift, t):
+    def _coarse_shift(self, f0, f1, c0, c1, max_shift, t, space=None):
         """The tile's displacement before the local search: ``(d, agreement, method)``.
 
         Templates on a coarser lattice (step = half the template size, at most ``_MAX_VOTES`` of
@@ -269,8 +304,11 @@ class StructuralMatcher(PerPairBatch):
         of the integer peaks of the confident ones (CONFIDENCE_SCALE × ncc × distinctiveness ≥ 0.2)
         is the estimate, ``agreement`` the share of them within 2 px of it. With fewer than three
         confident templates (or ``max_shift`` within the local search radius) the whole-tile
-        correlation of the features decides (:func:`_global_shift`)."""
+        correlation of the features decides (:func:`_global_shift`); ``max_shift`` 0: no shift (the
+        local search alone, around zero)."""
         zero = np.zeros(2, int)
+        if max_shift <= 0:  # the caller has aligned the tiles already (guided re-matching)
+            return np.zeros(2), float("nan"), "none"
         R = int(np.floor(max_shift))
         if R > self.search_radius:
             ys, xs = self._grid(zero, c0, c1, t, step=max(self.step, t // 2))
@@ -278,7 +316,7 @@ class StructuralMatcher(PerPairBatch):
                 pick = np.unique(np.linspace(0, len(ys) - 1, _MAX_VOTES).round().astype(int))
                 ys, xs = ys[pick], xs[pick]
             if len(ys) >= 3:
-                disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, t, r=R)
+                disp, ncc, dist, _ = self._local(f0, f1, ys, xs, zero, t, r=R, space=space)
                 ok = np.isfinite(disp).all(1) & (_confidence(ncc, dist) >= 0.2)
                 if ok.sum() >= 3:
                     d = np.median(np.rint(disp[ok]), axis=0)
@@ -308,26 +346,25 @@ class StructuralMatcher(PerPairBatch):
             keep &= tot / (t * t) >= self.min_valid
         return ys[keep], xs[keep]
 
-    def _local(self, f0, f1, ys, xs, off, t, r=None):
+    def _local(self, f0, f1, ys, xs, off, t, r=None, space=None):
         """Per template: displacement (x, y), NCC at the peak, distinctiveness, peak curvature;
         the search window is ± ``r`` (default ``search_radius``) px around ``off``: one (x, y) offset
-        for all templates or one per template ((N, 2) integers)."""
+        for all templates or one per template ((N, 2) integers). ``space``: the :class:`_SearchSpace`
+        of ``f0`` for templates of side ``t``, padded by at least ``r`` (built here when None)."""
         from scipy import fft as sfft
 
         r = self.search_radius if r is None else int(r)
+        if space is None or space.pad < r or space.t != t:
+            space = _SearchSpace(f0, r, t)
         off = np.broadcast_to(np.asarray(off, dtype=int).reshape(-1, 2), (len(ys), 2))
         n, k = t + 2 * r, 2 * r + 1
         view1 = np.lib.stride_tricks.sliding_window_view(f1, (t, t), axis=(1, 2))
         # the moving window at ``off`` lies inside the tile (_grid), so a search window leaves it by at
-        # most r px: zero features there, which match nothing
-        f0p = np.pad(f0, ((0, 0), (r, r), (r, r)))
-        view0 = np.lib.stride_tricks.sliding_window_view(f0p, (n, n), axis=(1, 2))
-        # t×t box sums of every channel and of the summed squares at every position, once per tile:
-        # the search windows' energies about their per-channel means
-        box_c = _box_sums(f0p, t)  # (C, H', W')
-        box_q = _box_sums((f0p * f0p).sum(0), t)  # (H', W')
-        win_c = np.lib.stride_tricks.sliding_window_view(box_c, (k, k), axis=(1, 2))
-        win_q = np.lib.stride_tricks.sliding_window_view(box_q, (k, k))
+        # most r px: zero features there (the padding), which match nothing
+        view0 = np.lib.stride_tricks.sliding_window_view(space.f0p, (n, n), axis=(1, 2))
+        win_c = np.lib.stride_tricks.sliding_window_view(space.box_c, (k, k), axis=(1, 2))
+        win_q = np.lib.stride_tricks.sliding_window_view(space.box_q, (k, k))
+        lead = space.pad - r  # search-window corners in the padded features are shifted by this
         disp = np.full((len(ys), 2), np.nan)
         ncc = np.zeros(len(ys))
         dist = np.zeros(len(ys))
@@ -336,7 +373,7 @@ class StructuralMatcher(PerPairBatch):
         workers = _fft_workers()
         for a in range(0, len(ys), _BATCH):
             sl = slice(a, a + _BATCH)
-            sy, sx = ys[sl] + off[sl, 1], xs[sl] + off[sl, 0]  # search-window corners in the padded features
+            sy, sx = ys[sl] + off[sl, 1] + lead, xs[sl] + off[sl, 0] + lead
             T = np.ascontiguousarray(view1[:, ys[sl], xs[sl]].transpose(1, 0, 2, 3))  # (B, C, t, t)
             S = np.ascontiguousarray(view0[:, sy, sx].transpose(1, 0, 2, 3))  # (B, C, n, n)
             T = T - T.mean(axis=(2, 3), keepdims=True)
@@ -346,29 +383,43 @@ class StructuralMatcher(PerPairBatch):
             cov = sfft.irfft2((FS * np.conj(FT)).sum(1), s=(n, n), workers=workers)[:, :k, :k].astype(np.float64)
             e_s = win_q[sy, sx] - (win_c[:, sy, sx] ** 2).sum(0) / (t * t)
             surf = cov / np.sqrt(np.maximum(e_s, 1e-12) * np.maximum(e_t, 1e-12)[:, None, None])
-            flat = surf.reshape(len(surf), -1)
+            b = len(surf)
+            flat = surf.reshape(b, -1)
             idx = flat.argmax(1)
             iy, ix = np.unravel_index(idx, (k, k))
-            pk = flat[np.arange(len(flat)), idx]
+            j = np.arange(b)
+            pk = flat[j, idx]
             far = (np.abs(yy[None] - iy[:, None, None]) > _EXCLUDE_PX) | (np.abs(xx[None] - ix[:, None, None]) > _EXCLUDE_PX)
-            sec = np.where(far, surf, -np.inf).reshape(len(surf), -1).max(1)
-            for j in range(len(surf)):
-                y, x = int(iy[j]), int(ix[j])
-                if not (0 < y < k - 1 and 0 < x < k - 1):
-                    continue  # peak on the border of the search window: no vertex, no match
-                p = surf[j]
-                cx = p[y, x - 1] - 2 * p[y, x] + p[y, x + 1]
-                cy = p[y - 1, x] - 2 * p[y, x] + p[y + 1, x]
-                if cx >= 0 or cy >= 0:
-                    continue
-                dx = 0.5 * (p[y, x - 1] - p[y, x + 1]) / cx
-                dy = 0.5 * (p[y - 1, x] - p[y + 1, x]) / cy
-                g = a + j
-                disp[g] = (x - r + off[g, 0] + dx, y - r + off[g, 1] + dy)
-                ncc[g] = pk[j]
-                dist[g] = 1.0 - max(float(sec[j]), 0.0) / pk[j] if pk[j] > 0 else 0.0
-                curv[g] = -0.5 * (cx + cy)
+            sec = np.where(far, surf, -np.inf).reshape(b, -1).max(1)
+            # parabolic vertex per axis; a peak on the border of the search window has none (no match)
+            inner = (iy > 0) & (iy < k - 1) & (ix > 0) & (ix < k - 1)
+            y, x = np.clip(iy, 1, k - 2), np.clip(ix, 1, k - 2)
+            pl, pr, pu, pd = surf[j, y, x - 1], surf[j, y, x + 1], surf[j, y - 1, x], surf[j, y + 1, x]
+            cx, cy = pl - 2 * pk + pr, pu - 2 * pk + pd
+            ok = inner & (cx < 0) & (cy < 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dx = 0.5 * (pl - pr) / cx
+                dy = 0.5 * (pu - pd) / cy
+            g = a + j[ok]
+            disp[g, 0] = ix[ok] - r + off[g, 0] + dx[ok]
+            disp[g, 1] = iy[ok] - r + off[g, 1] + dy[ok]
+            ncc[g] = pk[ok]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                dist[g] = np.where(pk[ok] > 0, 1.0 - np.maximum(sec[ok], 0.0) / pk[ok], 0.0)
+            curv[g] = -0.5 * (cx[ok] + cy[ok])
         return disp, ncc, dist, curv
+
+
+class _SearchSpace:
+    """The moving features zero-padded by ``pad`` px and their ``t``×``t`` box sums (every channel,
+    and the summed squares), once per tile: the search windows' energies about their per-channel
+    means, for every search of that tile with a radius up to ``pad``."""
+
+    def __init__(self, f0: np.ndarray, pad: int, t: int):
+        self.pad, self.t = int(pad), int(t)
+        self.f0p = np.pad(f0, ((0, 0), (self.pad, self.pad), (self.pad, self.pad)))
+        self.box_c = _box_sums(self.f0p, self.t)  # (C, H', W')
+        self.box_q = _box_sums((self.f0p * self.f0p).sum(0), self.t)  # (H', W')
 
 
 def refine_correspondences(

@@ -37,6 +37,11 @@ CPU_BATCH_SIZE = 4
 GPU_MEMORY_FRACTION = 0.6
 #: the largest automatic batch
 MAX_AUTO_BATCH = 64
+#: the network input side the engine uses for its tiles (``max_side``, unless the matcher options set
+#: it): the network was trained on 112-192 px crops; on 512-px tiles at full size its matches are
+#: fewer and coarser on speckled SAR, at 384 px it runs about twice as fast and the guided pass
+#: restores full-resolution precision (measured: docs/MODEL.md, "Session 8")
+ENGINE_MAX_SIDE = 384
 
 log = logging.getLogger(__name__)
 
@@ -182,7 +187,7 @@ class Matcher:
     guided: re-match each pair around the homography of the network's matches
     (:func:`~ufm_coreg.matching.guided.guided_rematch`: the moving image resampled onto the reference
     by that model, the structural matcher's CFOG templates (``guided_template`` px every
-    ``guided_step`` px) on the resampled pair, twice); the guided
+    ``guided_step`` px) on the resampled pair: a model pass at twice the step, then the dense one); the guided
     set replaces the network's when more of it agrees with one homography at 3 px, else the
     network's matches stay (``extras["guided"]`` says which);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
@@ -202,11 +207,11 @@ class Matcher:
             raise ConfigError(f"refine must be 'structure' or None, got {refine!r}")
         self.refine = None if refine in (None, "none") else refine
         self.guided = bool(guided)
-        self._guide_matcher = None
         if self.guided:
             from .structural import StructuralMatcher
 
-            self._guide_matcher = StructuralMatcher(template_size=guided_template, step=guided_step)
+            StructuralMatcher(template_size=guided_template, step=guided_step)  # checks the two settings
+        self.guided_template, self.guided_step = int(guided_template), int(guided_step)
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -304,7 +309,8 @@ class Matcher:
         from .guided import guided_rematch
 
         (p0, p1), (i0, i1) = prepared, images
-        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, structural=self._guide_matcher)
+        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=self.guided_template,
+                                   step=self.guided_step)
         if info["guided"]:
             out = self._keep_valid(out, p0, p1)
         out.extras.update(info)
