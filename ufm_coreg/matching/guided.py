@@ -14,9 +14,16 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    locally near-constant shift;
 3. the structural matcher on the resampled pair (templates on a lattice of the reference, NCC of the
    oriented-gradient channels, sub-pixel vertex, its calibrated confidence and sigma²), its moving
-   keypoints mapped back through the homography;
-4. steps 1–3 once more from the new correspondences (``iterations``), unless their homography moves
-   no corner of the reference by 0.5 px or more from the one just used (the pass would repeat);
+   keypoints mapped back through the homography; no template vote or tile correlation first: the
+   model has aligned the pair, so every template searches ± ``search_radius`` px around zero
+   displacement (:class:`~ufm_coreg.matching.structural.StructuralMatcher` with ``max_shift=0``);
+4. ``iterations`` passes in all (default 2): the passes before the last refit the model from their
+   matches and only serve it, so they use twice the template step (a quarter of the templates),
+   unless that lattice would hold fewer than ``min_model_templates`` (64) templates, as on a small
+   image, where every pass is dense; the last pass is dense and gives the result. A dense model pass
+   stops early when its homography moves no corner of the reference by 0.5 px or more from the one
+   just used (another pass would repeat it); the reference's features are computed once for all
+   passes;
 5. the guided set **replaces** the input only when more of it agrees with one homography at
    ``accept_threshold`` px than of the input (and at least ``min_matches``): a model that the
    templates do not confirm leaves the input as it was.
@@ -33,7 +40,9 @@ result as to any matcher's.
 The UFM matcher runs it with 64-px templates every 24 px (``Matcher(guided_template=64,
 guided_step=24)``); the structural matcher's own 96/32 measured level overall on 10 validation pairs
 a category but lost the Sentinel-1 ↔ Sentinel-2 pairs (the model already removes what the larger
-template's distinctiveness is for). Measured on the validation pairs: ``docs/MODEL.md`` ("Session 7").
+template's distinctiveness is for). The engine thins the lattice to what its fit can use
+(:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile scene). Measured on the
+validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7", "Session 8").
 """
 from __future__ import annotations
 
