@@ -19,6 +19,9 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
               f"{', '.join(EXTRA_MATCHER_NAMES)}: UFM without guided re-matching).")
 @click.option("--weights", default=None, help="UFM weights name or path (default: the shipped default weights).")
 @click.option("--device", default="auto", show_default=True, help="auto|cpu|cuda for UFM.")
+@click.option("--ufm-max-side", type=click.IntRange(min=16), default=None,
+              help="Downscale images for the UFM network to this longer side (default: full size; the "
+              "engine's tiles use 384). Guided re-matching stays at full size.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder for results.json, results.md and mma_*.png.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N pairs per category.")
@@ -36,7 +39,7 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
               help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")
 @click.option("--no-plots", is_flag=True, help="Skip the MMA-curve PNGs.")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, rotation_search, rotation_step, fit_model,
+def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, categories, rotation_search, rotation_step, fit_model,
              seed, data_root, no_plots, verbose):
     """Evaluate matchers on pairs with known ground truth and write results.json, results.md and
     MMA-curve plots into OUT; the markdown table is printed.
@@ -62,7 +65,7 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
         built = {}
         for name in names:
             try:
-                built[name] = build_matcher(name, weights=weights, device=device)
+                built[name] = build_matcher(name, weights=weights, device=device, ufm_max_side=ufm_max_side)
             except (UfmError, ImportError, OSError) as exc:
                 if not name.startswith("ufm"):
                     raise
@@ -80,9 +83,9 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
         results = run_evaluation(built, specs, rotation_search=rotation_search, rotation_angles=angles,
                                  fit_model=fit_model)
         results["config"].update({"set": set_name, "limit": limit, "seed": seed,
-                                  "categories": cats,
+                                  "categories": cats, "ufm_max_side": ufm_max_side,
                                   "command": _command_line(set_name, names, weights, limit, rotation_search, seed, cats,
-                                                          rotation_step, fit_model)})
+                                                          rotation_step, fit_model, ufm_max_side)})
         written = write_results(results, out_dir, plots=not no_plots)
     except UfmError as exc:
         click.echo(f"ufm-coreg: error: {exc}", err=True)
@@ -92,8 +95,10 @@ def evaluate(set_name, matchers, weights, device, out_dir, limit, categories, ro
 
 
 def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None, rotation_step=90.0,
-                  fit_model="homography") -> str:
+                  fit_model="homography", ufm_max_side=None) -> str:
     parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
+    if ufm_max_side:
+        parts.append(f"--ufm-max-side {ufm_max_side}")
     if categories:
         parts.append(f"--categories {','.join(categories)}")
     if weights:

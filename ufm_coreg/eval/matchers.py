@@ -25,8 +25,10 @@ MATCHER_NAMES = ("ufm", "classical", "structural", "sift", "orb", "akaze")
 EXTRA_MATCHER_NAMES = ("ufm-net",)
 
 
-def build_matcher(name: str, weights: str | None = None, device: str = "auto", classical_max_shift: float = 64.0):
-    """Return a matcher instance for ``name``.
+def build_matcher(name: str, weights: str | None = None, device: str = "auto", classical_max_shift: float = 64.0,
+                  ufm_max_side: int | None = None):
+    """Return a matcher instance for ``name`` (``ufm_max_side``: the UFM network's input side, None =
+    full size).
 
     Raises :class:`~ufm_coreg.errors.ConfigError` for an unknown name and lets the UFM loader's
     :class:`~ufm_coreg.errors.WeightsError` through (the CLI turns it into a skip with a reason).
@@ -53,9 +55,9 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
 
         return StructuralMatcher(max_shift=classical_max_shift)
     if key == "ufm":
-        return _build_ufm(weights, device)
+        return _build_ufm(weights, device, max_side=ufm_max_side)
     if key == "ufm-net":
-        return _build_ufm(weights, device, guided=False)
+        return _build_ufm(weights, device, guided=False, max_side=ufm_max_side)
     raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES + EXTRA_MATCHER_NAMES)}")
 
 
