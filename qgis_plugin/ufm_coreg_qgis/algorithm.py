@@ -28,6 +28,7 @@ from qgis.core import (
     QgsProcessingParameterNumber,
     QgsProcessingParameterRasterDestination,
     QgsProcessingParameterRasterLayer,
+    QgsProcessingParameterString,
     QgsProcessingParameterVectorDestination,
     QgsProperty,
 )
@@ -162,6 +163,7 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     MAX_SHIFT = "MAX_SHIFT"
     WORK_RESOLUTION = "WORK_RESOLUTION"
     DEVICE = "DEVICE"
+    MATCHER_OPTIONS = "MATCHER_OPTIONS"
     MOVING_MASK = "MOVING_MASK"
     REFERENCE_MASK = "REFERENCE_MASK"
     MOVING_QA = "MOVING_QA"
@@ -247,6 +249,9 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 self.WORK_RESOLUTION, tr("Work resolution, in reference CRS units (empty: the coarser "
                                          "raster's)"), None, self.REFERENCE, True, 0.0),
             self._enum(self.DEVICE, tr("Device")),
+            QgsProcessingParameterString(
+                self.MATCHER_OPTIONS, tr("Matcher options, KEY=VALUE separated by spaces (empty: engine "
+                                         "defaults)"), None, False, True),
             QgsProcessingParameterRasterLayer(
                 self.MOVING_MASK, tr("Moving mask raster (0 = masked, nonzero = valid)"), None, True),
             QgsProcessingParameterRasterLayer(
@@ -450,6 +455,17 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             context.setLayersToLoadOnCompletion(layers)
         return geojson
 
+    def _matcher_options(self, parameters, context):
+        """MATCHER_OPTIONS as a list of KEY=VALUE words (spaces, commas or semicolons between them);
+        a word without '=' is refused here, the names are checked by the engine."""
+        text = self.parameterAsString(parameters, self.MATCHER_OPTIONS, context) or ""
+        items = [w for w in re.split(r"[\s,;]+", text.strip()) if w]
+        for w in items:
+            if "=" not in w or not w.split("=", 1)[0]:
+                raise QgsProcessingException(
+                    tr("Matcher options: '{0}' is not KEY=VALUE (e.g. max_side=none guided_step=24)").format(w))
+        return items
+
     def build_command(self, parameters, context, feedback):
         """The engine's command line (without the program) and the output paths it names.
 
@@ -488,6 +504,8 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             value = self._optional_number(parameters, name, context)
             if value is not None:
                 args += [flag, value]
+        for item in self._matcher_options(parameters, context):
+            args += ["--matcher-option", item]
         for name, flag in ((self.MOVING_MASK, "--moving-mask"), (self.REFERENCE_MASK, "--reference-mask")):
             path = self._optional_raster(parameters, name, context)
             if path:

@@ -17,6 +17,7 @@ OPTION_LABELS = {
     "--moving-qa-type": "Moving quality band type", "--reference-qa-type": "Reference quality band type",
     "--cloud-screen": "Built-in cloud screen", "--strict": "Strict",
     "--max-shift": "Maximum shift searched", "--work-resolution": "Work resolution",
+    "--matcher-option": "Matcher options",
     "--moving-mask": "Moving mask raster", "--reference-mask": "Reference mask raster",
     "--qa-classes": "Quality band classes to mask", "--min-quality": "Lowest verdict whose result is written",
     "--min-correction": "Smallest correction applied", "--force": "Force",
@@ -57,6 +58,11 @@ PARAM_HELP = {
     "MAX_SHIFT": "The largest displacement searched, in work pixels; give it when the rasters are "
                  "known to be far apart, or to keep the search small. Empty: the engine's default "
                  "(--max-shift).",
+    "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces, e.g. for UFM "
+                       "max_side=none (its network at full tile size; the engine uses 384 px), "
+                       "guided_step=24 (denser guided re-matching) or guided=false. Empty: the "
+                       "engine's defaults; an option the matcher does not take is an error naming "
+                       "the ones it does (--matcher-option).",
     "WORK_RESOLUTION": "The pixel size of the grid the matching runs on, in the reference CRS's "
                        "units. Empty: the coarser of the two rasters. A coarser grid is faster and "
                        "tolerates larger shifts (--work-resolution).",
@@ -117,6 +123,8 @@ engine's defaults.</dd>
 pixels) and the pixel size of the matching grid (reference CRS units); empty keeps the engine's
 defaults.</dd>
 <dt>Device (advanced)</dt><dd>cpu, cuda (NVIDIA GPU) or auto.</dd>
+<dt>Matcher options (advanced)</dt><dd>KEY=VALUE options of the matcher, separated by spaces
+(e.g. <code>max_side=none guided_step=24</code> for UFM); empty keeps the engine's defaults.</dd>
 <dt>Mask rasters (advanced)</dt><dd>a raster per image, in any CRS: 0 = left out of the matching,
 nonzero = used.</dd>
 <dt>Quality bands (advanced)</dt><dd>the QA band of each product (Landsat BQA or QA_PIXEL,

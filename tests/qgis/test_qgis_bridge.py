@@ -156,6 +156,7 @@ def test_every_option_maps_to_its_cli_flag(fake_engine, pair, tmp_path):
                 "MOVING_MODALITY": "sar", "REFERENCE_MODALITY": "optical", "TRANSFORM": "affine",
                 "RESAMPLING": "bilinear", "MATCHER": "akaze", "TILE_SIZE": 256, "MAX_TILES": 9,
                 "MAX_SHIFT": 40, "WORK_RESOLUTION": 12.5, "DEVICE": "cpu",
+                "MATCHER_OPTIONS": "max_side=none  guided_step=24",
                 "MOVING_MASK": mask, "REFERENCE_MASK": ref_mask,
                 "MOVING_QA": qa, "MOVING_QA_TYPE": "landsat-qa-pixel", "REFERENCE_QA": scl,
                 "REFERENCE_QA_TYPE": 5, "QA_CLASSES": ["water", "cloud"], "CLOUD_SCREEN": True,
@@ -167,6 +168,7 @@ def test_every_option_maps_to_its_cli_flag(fake_engine, pair, tmp_path):
         "--moving-modality", "sar", "--reference-modality", "optical",
         "--transform", "affine", "--resampling", "bilinear", "--matcher", "akaze", "--device", "cpu",
         "--tile-size", "256", "--max-tiles", "9", "--max-shift", "40", "--work-resolution", "12.5",
+        "--matcher-option", "max_side=none", "--matcher-option", "guided_step=24",
         "--moving-mask", mask, "--reference-mask", ref_mask,
         "--moving-qa", qa, "--moving-qa-type", "landsat-qa-pixel",
         "--reference-qa", scl, "--reference-qa-type", "s2-scl",
@@ -184,6 +186,9 @@ def test_every_option_maps_to_its_cli_flag(fake_engine, pair, tmp_path):
     ({"MIN_QUALITY": 0}, ["--min-quality", "aligned-with-warnings"]),
     ({"MAX_SHIFT": 7.25, "MIN_CORRECTION": 0.35}, ["--max-shift", "7.25", "--min-correction", "0.35"]),
     ({"WORK_RESOLUTION": 20}, ["--work-resolution", "20"]),
+    ({"MATCHER_OPTIONS": "guided=false; max_side=256"}, ["--matcher-option", "guided=false",
+                                                         "--matcher-option", "max_side=256"]),
+    ({"MATCHER_OPTIONS": "  "}, []),
     ({"MATCHER": 3}, []),  # sift: the matcher is always given, see below
 ])
 def test_option_values_in_other_forms(fake_engine, pair, tmp_path, given, expected):
@@ -608,3 +613,14 @@ def test_style_gcp_layer_grades_by_residual():
     assert renderer.ranges()[0].lowerValue() <= 0.05 and renderer.ranges()[-1].upperValue() >= 1.6
     plain = QgsVectorLayer("Point?crs=EPSG:32616", "no residuals", "memory")
     assert not style_gcp_layer(plain)
+
+
+def test_malformed_matcher_options_are_refused_before_the_engine_runs(fake_engine, pair, tmp_path):
+    fake_engine.mode("ok")
+    moving, reference = pair
+    before = len(fake_engine.calls())
+    with pytest.raises(QgsProcessingException, match="'guided' is not KEY=VALUE"):
+        _run({"MOVING": moving, "REFERENCE": reference, "OUTPUT": str(tmp_path / "a.tif"),
+              "MATCHER_OPTIONS": "max_side=256 guided"})
+    assert len(fake_engine.calls()) == before  # the engine never ran
+    assert not (tmp_path / "a.tif").exists()
