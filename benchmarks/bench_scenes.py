@@ -361,6 +361,10 @@ def _bench_F(prep: Prepared, T) -> Callable:
     return lambda X: B.to_map(T(B.to_px(X)))
 
 
+#: matcher options of the ``engine:ufm`` rows (``--ufm-options``); empty: the engine's defaults
+UFM_OPTIONS: dict = {}
+
+
 def run_engine(prep: Prepared, matcher: str, transform: str = "auto", weights: str | None = None) -> dict:
     from ufm_coreg.api import coregister
     from ufm_coreg.errors import CoregistrationError, UfmError
@@ -370,6 +374,8 @@ def run_engine(prep: Prepared, matcher: str, transform: str = "auto", weights: s
               reference_modality=prep.case.modalities[1], **prep.case.engine)
     if weights:
         kw["weights"] = weights
+    if matcher == "ufm" and UFM_OPTIONS:
+        kw["matcher_options"] = dict(UFM_OPTIONS)
     t = time.perf_counter()
     note = ""
     try:
@@ -636,6 +642,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--peers", default=",".join(PEERS), help="peer methods, comma-separated ('' for none)")
     ap.add_argument("--engine-transform", default="auto", help="the engine's --transform (default auto)")
     ap.add_argument("--weights", default=None, help="UFM weights name or path (default: the shipped default)")
+    ap.add_argument("--ufm-options", default=None,
+                    help='JSON matcher options of the engine:ufm rows, e.g. \'{"max_side": null}\' (default none)')
     ap.add_argument("--arosics-python", default=None, help="Python with arosics (default: $UFM_COREG_AROSICS_PYTHON)")
     ap.add_argument("--arosics-grid", type=int, default=None,
                     help="COREG_LOCAL tie points per side of the bench grid (default 24; --quick 10)")
@@ -657,6 +665,8 @@ def main(argv=None) -> dict:
     if unknown:
         raise SystemExit(f"bench_scenes: unknown case(s) {', '.join(unknown)}; use {', '.join(by_name)}")
     warps = args.warps or (["none", "shift", "poly2"] if args.quick else list(WARPS))
+    if args.ufm_options:
+        UFM_OPTIONS.update(json.loads(args.ufm_options))
     matchers = [m.strip() for m in args.matchers.split(",") if m.strip()] if args.matchers else default_engine_matchers()
     peers = [p.strip() for p in args.peers.split(",") if p.strip()]
     methods = [f"engine:{m}" for m in matchers] + peers

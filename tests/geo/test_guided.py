@@ -136,9 +136,9 @@ def test_scene_guided_step_gives_the_fit_what_it_can_use():
     assert _lattice_size((512, 512), 64, 24) == 19 * 19
 
 
-def test_guided_rematch_on_a_large_image_uses_a_coarse_model_pass(rotated_pair):
-    """On an image large enough for 64 templates at twice the step, the model pass runs at twice
-    the step and the returned set is the dense pass's (so it has the dense lattice's density)."""
+def test_guided_rematch_on_a_large_image_is_dense_and_sub_pixel(rotated_pair):
+    """A 700-px image with a 4° rotation and 4 % scale: the returned set has the 24-px lattice's
+    density over the valid part and sub-pixel accuracy."""
     import cv2
 
     img0, _, _, _, H = rotated_pair
@@ -152,4 +152,4 @@ def test_guided_rematch_on_a_large_image_uses_a_coarse_model_pass(rotated_pair):
     assert info["guided"] is True
     err = np.linalg.norm(_apply(Hb, out.keypoints0) - out.keypoints1, axis=1)
     assert np.median(err) < 0.2 and (err < 1.0).mean() > 0.9
-    assert len(out) > 200  # the dense 24-px lattice over the valid part, not the coarse 48-px one
+    assert len(out) > 200  # the 24-px lattice over the valid part (a 48-px one would hold about 150)

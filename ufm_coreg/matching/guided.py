@@ -17,13 +17,11 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    keypoints mapped back through the homography; no template vote or tile correlation first: the
    model has aligned the pair, so every template searches ± ``search_radius`` px around zero
    displacement (:class:`~ufm_coreg.matching.structural.StructuralMatcher` with ``max_shift=0``);
-4. ``iterations`` passes in all (default 2): the passes before the last refit the model from their
-   matches and only serve it, so they use twice the template step (a quarter of the templates),
-   unless that lattice would hold fewer than ``min_model_templates`` (64) templates, as on a small
-   image, where every pass is dense; the last pass is dense and gives the result. A dense model pass
-   stops early when its homography moves no corner of the reference by 0.5 px or more from the one
-   just used (another pass would repeat it); the reference's features are computed once for all
-   passes;
+4. steps 1–3 once more from the new correspondences (``iterations``), unless their homography moves
+   no corner of the reference by 0.5 px or more from the one just used (the pass would repeat); the
+   reference's features are computed once for all passes (a model pass at twice the template step
+   was tried in session 8: no faster at pair level, because the dense passes stop early, and a worse
+   model on the smooth Landsat thermal scene);
 5. the guided set **replaces** the input only when more of it agrees with one homography at
    ``accept_threshold`` px than of the input (and at least ``min_matches``): a model that the
    templates do not confirm leaves the input as it was.
@@ -80,15 +78,13 @@ def guided_rematch(
     search_radius: int = 8,
     skip_fraction: float = 0.9,
     skip_min: int = 30,
-    min_model_templates: int = 64,
 ) -> tuple[MatchResult, dict]:
     """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
 
     ``image0``/``image1``: H×W or H×W×C arrays of ``modalities`` (m0, m1), any sizes;
     ``valid0``/``valid1``: boolean validity of each image (its own size); ``template_size``,
-    ``step``, ``search_radius``: the structural matcher's templates on the resampled pair (the passes
-    before the last one, which only refine the model, use twice the step); ``iterations``: passes in
-    all; ``skip_fraction``/``skip_min``: when at least that share of the input (and at least
+    ``step``, ``search_radius``: the structural matcher's templates on the resampled pair;
+    ``iterations``: passes at most; ``skip_fraction``/``skip_min``: when at least that share of the input (and at least
     ``skip_min`` matches) already agrees with one homography at ``accept_threshold`` px, the input is
     returned as it is (nothing to rescue: on a large scene's roughly aligned tiles this is the common
     case). Returns ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the
@@ -115,11 +111,7 @@ def guided_rematch(
         return result, info
     # the resampled pair is aligned by the model up to a few px: no global shift to estimate, the
     # templates search ± search_radius px around zero displacement
-    dense = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
-    coarse = StructuralMatcher(template_size=template_size, step=2 * dense.step, max_shift=0,
-                               search_radius=search_radius)
-    if _lattice_size(valid1.shape[:2], template_size, coarse.step) < min_model_templates:
-        coarse = dense  # a small image: the model passes need every template too
+    sm = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
     h1, w1 = valid1.shape[:2]
     corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
@@ -127,31 +119,27 @@ def guided_rematch(
     # resampled pair goes to the structural matcher as two plain [0, 1] images; the reference's
     # features once for all passes
     img0 = normalize(image0, m0, valid0)
-    f1 = dense.features(normalize(image1, m1, valid1), "optical", valid1)
-    n_pass = max(1, int(iterations))
-    best: tuple[int, MatchResult] | None = None  # the dense pass with the most agreement
-    for p in range(n_pass):
-        last = p == n_pass - 1
-        sm = dense if last else coarse
+    f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
+    best: tuple[int, MatchResult] | None = None
+    for _ in range(max(1, int(iterations))):
         # image0 resampled onto image1's grid: w0(q) = image0(H^-1 q)
         w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         wv = cv2.warpPerspective(valid0.astype(np.float32), H, (w1, h1), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_CONSTANT) > 0.999
         g = sm.match_features(sm.features(w0, "optical", wv), f1, wv, valid1)
+        if len(g) < min_matches:
+            break
         H_inv = np.linalg.inv(H)
         g0 = apply_homography(H_inv, g.keypoints0)
-        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold) if len(g) >= min_matches else (None, None)
-        n = 0 if H2 is None else int(inl2.sum())
-        if sm is dense and n and (best is None or n > best[0]):
+        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
+        if H2 is None:
+            break
+        n = int(inl2.sum())
+        if best is None or n > best[0]:
             extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"), n_guided=int(len(g)))
             best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
-        if n < min_matches:
-            if sm is dense:
-                break  # the templates do not follow this model
-            continue  # too few templates for a better model: the dense pass at this one
-        if last or (sm is dense and np.abs(apply_homography(np.linalg.inv(H2), corners)
-                                           - apply_homography(H_inv, corners)).max() < 0.5):
-            break  # the resampling model was already right: another dense pass would only repeat this one
+        if np.abs(apply_homography(np.linalg.inv(H2), corners) - apply_homography(H_inv, corners)).max() < 0.5:
+            break  # the resampling model was already right: another pass would only repeat this one
         H = H2
     info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])
     if best is None or best[0] < max(min_matches, base + 1):
