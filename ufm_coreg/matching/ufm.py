@@ -187,7 +187,7 @@ class Matcher:
     guided: re-match each pair around the homography of the network's matches
     (:func:`~ufm_coreg.matching.guided.guided_rematch`: the moving image resampled onto the reference
     by that model, the structural matcher's CFOG templates (``guided_template`` px every
-    ``guided_step`` px) on the resampled pair: a model pass at twice the step, then the dense one); the guided
+    ``guided_step`` px) on the resampled pair, at most twice); the guided
     set replaces the network's when more of it agrees with one homography at 3 px, else the
     network's matches stay (``extras["guided"]`` says which);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
