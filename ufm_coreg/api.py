@@ -437,16 +437,12 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         from .matching.registry import check_matcher_options
 
         check_matcher_options(mname, options)
-        if mname == "ufm":
-            # the engine's UFM settings unless the options say otherwise: the network at most
-            # ENGINE_MAX_SIDE px a tile, guided re-matching at the density the fit can use
+        if mname == "ufm" and "guided_step" not in options:
+            # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
             from .matching.guided import scene_guided_step
-            from .matching.ufm import ENGINE_MAX_SIDE
 
-            options.setdefault("max_side", ENGINE_MAX_SIDE)
-            if "guided_step" not in options:
-                options["guided_step"] = scene_guided_step(len(selected), tcfg.tile_size, fit_cfg.max_points,
-                                                           int(options.get("guided_template", 64)))
+            options["guided_step"] = scene_guided_step(len(selected), tcfg.tile_size, fit_cfg.max_points,
+                                                       int(options.get("guided_template", 64)))
         spec = MatcherSpec(mname, mcfg.weights, mcfg.device, tuple(sorted(options.items())))
     else:  # a matcher object given through the Python API
         mname, mreason = getattr(mcfg.matcher, "name", type(mcfg.matcher).__name__), "matcher object given"

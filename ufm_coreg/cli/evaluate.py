@@ -19,9 +19,9 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
               f"{', '.join(EXTRA_MATCHER_NAMES)}: UFM without guided re-matching).")
 @click.option("--weights", default=None, help="UFM weights name or path (default: the shipped default weights).")
 @click.option("--device", default="auto", show_default=True, help="auto|cpu|cuda for UFM.")
-@click.option("--ufm-max-side", type=click.IntRange(min=16), default=None,
-              help="Downscale images for the UFM network to this longer side (default: full size; the "
-              "engine's tiles use 384). Guided re-matching stays at full size.")
+@click.option("--ufm-max-side", type=click.IntRange(min=0), default=None,
+              help="Downscale images for the UFM network to this longer side (default: the matcher's, "
+              "384; 0: full size). Guided re-matching stays at full size.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder for results.json, results.md and mma_*.png.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N pairs per category.")
@@ -97,7 +97,7 @@ def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, 
 def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None, rotation_step=90.0,
                   fit_model="homography", ufm_max_side=None) -> str:
     parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
-    if ufm_max_side:
+    if ufm_max_side is not None:
         parts.append(f"--ufm-max-side {ufm_max_side}")
     if categories:
         parts.append(f"--categories {','.join(categories)}")

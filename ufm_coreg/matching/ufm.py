@@ -37,11 +37,12 @@ CPU_BATCH_SIZE = 4
 GPU_MEMORY_FRACTION = 0.6
 #: the largest automatic batch
 MAX_AUTO_BATCH = 64
-#: the network input side the engine uses for its tiles (``max_side``, unless the matcher options set
-#: it): the network was trained on 112-192 px crops; on 512-px tiles at full size its matches are
-#: fewer and coarser on speckled SAR, at 384 px it runs about twice as fast and the guided pass
-#: restores full-resolution precision (measured: docs/MODEL.md, "Session 8")
-ENGINE_MAX_SIDE = 384
+#: the network's default input side (``Matcher(max_side=...)``: larger images are downscaled for the
+#: network and its template refinement; guided re-matching runs at full size). The network was trained on
+#: 112-192 px crops; on the validation split 384 beat full size and 256 (SRIF product AUC@5 25.5 /
+#: 25.1 / 24.7, published 8.4 / 7.1 / 7.3), and on 512-px engine tiles of speckled SAR its matches
+#: are denser and closer (docs/MODEL.md, "Session 8")
+DEFAULT_MAX_SIDE = 384
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +169,9 @@ class Matcher:
     """The learned UFM matcher (``name = "ufm"``); implements :class:`~ufm_coreg.matching.base.BaseMatcher`.
 
     model: a :class:`ufm_coreg.model.UFM`; device: "auto" | "cpu" | "cuda"; max_side: down-scale
-    images whose longer side exceeds it (None = never); threshold: coarse confidence threshold
+    images whose longer side exceeds it for the network (default :data:`DEFAULT_MAX_SIDE`, 384;
+    None = never; the template refinement runs at the network's scale, guided re-matching on the
+    full-size images); threshold: coarse confidence threshold
     (None = the model's); max_matches: most confident coarse matches refined per pair (bounds the
     fine-stage cost; None = all); max_shift: drop matches displaced by more than this many input
     pixels (both images on one grid, as the engine's tiles are); batch_size: pairs per network call
@@ -196,7 +199,8 @@ class Matcher:
 
     name = "ufm"
 
-    def __init__(self, model, device: str = "auto", max_side: int | None = None, threshold: float | None = None,
+    def __init__(self, model, device: str = "auto", max_side: int | None = DEFAULT_MAX_SIDE,
+                 threshold: float | None = None,
                  max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
                  refine_template: int = 48, refine_radius: int = 4, guided: bool = True,

@@ -99,9 +99,10 @@ class Validator:
         was_training = model.training
         from ..matching.ufm import Matcher
 
-        # the network's own positions (no template refinement): comparable with every earlier log
+        # the network's own positions at full size (no template refinement, no downscaling):
+        # comparable with every earlier log
         matcher = Matcher(model, device=device, threshold=self.threshold, threads=torch.get_num_threads(), refine=None,
-                          guided=False)
+                          guided=False, max_side=None)
         rows = []
         for p in self.pairs:
             res = matcher.match(p.image0, p.image1, p.modalities, p.mask0, p.mask1)
