@@ -59,7 +59,7 @@ PARAM_HELP = {
                  "known to be far apart, or to keep the search small. Empty: the engine's default "
                  "(--max-shift).",
     "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces, e.g. for UFM "
-                       "max_side=none (its network at full tile size; the engine uses 384 px), "
+                       "max_side=none (its network at full tile size; the default is 384 px), "
                        "guided_step=24 (denser guided re-matching) or guided=false. Empty: the "
                        "engine's defaults; an option the matcher does not take is an error naming "
                        "the ones it does (--matcher-option).",
