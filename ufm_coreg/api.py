@@ -439,10 +439,10 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         check_matcher_options(mname, options)
         if mname == "ufm" and "guided_step" not in options:
             # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
-            from .matching.guided import scene_guided_step
+            from .matching.guided import TEMPLATE, scene_guided_step
 
             options["guided_step"] = scene_guided_step(len(selected), tcfg.tile_size, fit_cfg.max_points,
-                                                       int(options.get("guided_template", 64)))
+                                                       int(options.get("guided_template", TEMPLATE)))
         spec = MatcherSpec(mname, mcfg.weights, mcfg.device, tuple(sorted(options.items())))
     else:  # a matcher object given through the Python API
         mname, mreason = getattr(mcfg.matcher, "name", type(mcfg.matcher).__name__), "matcher object given"

@@ -48,7 +48,10 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fit_homography", "scene_guided_step"]
+__all__ = ["guided_rematch", "fit_homography", "scene_guided_step", "TEMPLATE", "STEP"]
+
+#: the guided templates' side and lattice step (px), the UFM matcher's defaults
+TEMPLATE, STEP = 64, 24
 
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -73,8 +76,8 @@ def guided_rematch(
     model_threshold: float = 8.0,
     accept_threshold: float = 3.0,
     min_matches: int = 6,
-    template_size: int = 64,
-    step: int = 24,
+    template_size: int = TEMPLATE,
+    step: int = STEP,
     search_radius: int = 8,
     skip_fraction: float = 0.9,
     skip_min: int = 30,
@@ -150,15 +153,17 @@ def guided_rematch(
 
 
 def _lattice_size(shape, template: int, step: int) -> int:
-    """Templates of side ``template`` every ``step`` px on an image of ``shape`` (h, w)."""
+    """Templates of side ``template`` every ``step`` px on an image of ``shape`` (h, w), as the
+    structural matcher lays them out."""
     from .base import lattice_starts
+    from .structural import template_side
 
     h, w = shape
-    t = int(min(template, max(16, (min(h, w) // 2) // 2 * 2)))
+    t = template_side(h, w, template)
     return len(lattice_starts(h, t, step)) * len(lattice_starts(w, t, step)) if h >= t and w >= t else 0
 
 
-def scene_guided_step(n_tiles: int, tile_size: int, max_points: int, template: int = 64, step: int = 24,
+def scene_guided_step(n_tiles: int, tile_size: int, max_points: int, template: int = TEMPLATE, step: int = STEP,
                       per_point: float = 4.0, floor: int = 64) -> int:
     """The guided template step for a scene of ``n_tiles`` tiles of ``tile_size`` px whose fit uses at
     most ``max_points`` GCPs: the smallest step from ``step`` up (by 8 px) whose lattice has at most

@@ -66,6 +66,7 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
 
 
 def _matcher_class(key: str):
+    """The class of a registered matcher name (resolved, not ``auto``); None for an unknown name."""
     if key == "ufm":
         from .ufm import Matcher
 
@@ -111,24 +112,12 @@ def get_matcher(name: str, weights: str | None = None, device: str = "auto", **k
     if key == "auto":
         key, reason = resolve_auto_matcher()
         log.info("matcher auto -> %s: %s", key, reason)
+    cls = _matcher_class(key)
+    if cls is None:
+        raise ConfigError(f"unknown matcher {name!r}; use one of: {', '.join(MATCHER_NAMES)}")
     if key == "ufm":
-        from .ufm import Matcher
-
-        return Matcher.from_pretrained(weights or "default", device=device, **kw)
-    if key == "classical":
-        from .classical import ClassicalMatcher
-
-        return ClassicalMatcher(**kw)
-    if key == "structural":
-        from .structural import StructuralMatcher
-
-        return StructuralMatcher(**kw)
-    if key in ("sift", "orb", "akaze"):
-        from . import opencv
-
-        cls = {"sift": opencv.SiftMatcher, "orb": opencv.OrbMatcher, "akaze": opencv.AkazeMatcher}[key]
-        if "max_shift" in kw:
-            log.debug("%s ignores max_shift", key)
-            kw = {k: v for k, v in kw.items() if k != "max_shift"}
-        return cls(**kw)
-    raise ConfigError(f"unknown matcher {name!r}; use one of: {', '.join(MATCHER_NAMES)}")
+        return cls.from_pretrained(weights or "default", device=device, **kw)
+    if key in ("sift", "orb", "akaze") and "max_shift" in kw:
+        log.debug("%s ignores max_shift", key)
+        kw = {k: v for k, v in kw.items() if k != "max_shift"}
+    return cls(**kw)

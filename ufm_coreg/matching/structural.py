@@ -113,6 +113,12 @@ def cfog_features(
     return feats
 
 
+def template_side(h: int, w: int, template_size: int) -> int:
+    """The template side used on an h×w tile: ``template_size``, but at most half the tile's smaller
+    side (so that short strips get two rows of them), even, and at least 16."""
+    return int(min(template_size, max(16, (min(h, w) // 2) // 2 * 2)))
+
+
 def _confidence(ncc: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """CONFIDENCE_SCALE × NCC at the peak × distinctiveness, in [0, 1]."""
     return np.clip(CONFIDENCE_SCALE * np.clip(ncc, 0, 1) * np.clip(dist, 0, 1), 0.0, 1.0)
@@ -236,10 +242,9 @@ class StructuralMatcher(PerPairBatch):
         return self.match_features(self.features(image0, m0, v0), self.features(image1, m1, v1), v0, v1, t0)
 
     def _template_side(self, v0: np.ndarray, v1: np.ndarray) -> int | None:
-        """The template side for tiles of this size (at most half the smaller side, so that short
-        strips get two rows of them); None when the tile is too small or mostly invalid."""
+        """:func:`template_side` for these tiles; None when they are too small or mostly invalid."""
         h, w = v1.shape
-        t = int(min(self.template_size, max(16, (min(h, w) // 2) // 2 * 2)))
+        t = template_side(h, w, self.template_size)
         if h < t or w < t or v0.mean() < self.min_valid * 0.25 or v1.mean() < self.min_valid * 0.25:
             return None
         return t

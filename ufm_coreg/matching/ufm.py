@@ -27,6 +27,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..modalities import get_modality, normalize
 from .base import MatchResult, drop_invalid
+from .guided import STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE
 
 __all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
            "cuda_free_bytes"]
@@ -204,7 +205,7 @@ class Matcher:
                  max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
                  refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
-                 guided_template: int = 64, guided_step: int = 24):
+                 guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP):
         import torch
 
         if refine not in (None, "none", "structure"):
