@@ -187,3 +187,25 @@ def test_cli_evaluate_errors(tmp_path, shared_data):
     assert r.exit_code == 2 and "unknown matcher 'surf'" in r.output
     r = CliRunner().invoke(cli, ["evaluate", "--set", "hpatches", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2
+
+
+def test_build_matcher_passes_ufm_options():
+    from ufm_coreg.eval.matchers import build_matcher
+
+    m = build_matcher("ufm", ufm_max_side=0, ufm_options={"guided_step": 16, "guided_template": 48})
+    assert (m.guided_step, m.guided_template, m.max_side) == (16, 48, None)
+    net = build_matcher("ufm-net", ufm_options={"guided_step": 16})
+    assert net.guided is False and net.guided_step == 16
+
+
+def test_cli_evaluate_refuses_an_unknown_ufm_option(tmp_path, shared_data):
+    from ufm_coreg.cli.main import cli
+
+    out = tmp_path / "x"
+    r = CliRunner().invoke(cli, ["evaluate", "--set", "same-grid", "--matchers", "ufm", "--ufm-option", "stepp=16",
+                                 "--data", str(shared_data), "--out", str(out)])
+    assert r.exit_code == 2 and "matcher ufm has no option 'stepp'" in r.output and "guided_step" in r.output
+    assert not out.exists()
+    r = CliRunner().invoke(cli, ["evaluate", "--matchers", "ufm", "--ufm-option", "guided_step",
+                                 "--data", str(shared_data), "--out", str(out)])
+    assert r.exit_code == 2 and "--ufm-option: 'guided_step' is not KEY=VAL" in r.output and not out.exists()

@@ -148,3 +148,66 @@ def test_an_own_local_cluster_is_started_and_closed(pair):
 def test_an_unreachable_scheduler_is_a_one_line_config_error():
     with pytest.raises(ConfigError, match="could not reach the Dask scheduler at tcp://127.0.0.1:9"):
         DaskExecutor(scheduler="tcp://127.0.0.1:9", connect_timeout_s=2)
+
+
+def _alloc_faults(n: int = 40, nbytes: int = 4 << 20) -> int:
+    """Minor page faults of allocating, filling and freeing an array of ``nbytes`` ``n`` times."""
+    import resource
+
+    import numpy as np
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(n):
+        a = np.empty(nbytes, np.uint8)
+        a.fill(1)
+        del a
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+_FAULT_PROBE = """
+import sys
+sys.path.insert(0, {tests!r})
+from test_dask_executor import _alloc_faults
+from ufm_coreg.execute.dask import tune_malloc
+_alloc_faults(2)
+before = _alloc_faults()
+assert tune_malloc() and tune_malloc()
+_alloc_faults(2)
+print(before, _alloc_faults())
+"""
+
+
+@pytest.mark.skipif(not os.path.exists("/lib/x86_64-linux-gnu/libc.so.6") and not os.path.exists("/lib64/libc.so.6"),
+                    reason="glibc only")
+def test_tune_malloc_undoes_the_trim_threshold_that_dask_sets():
+    """Under MALLOC_TRIM_THRESHOLD_ (Dask's nanny sets 65536) every 4 MB array is a fresh, zero-filled
+    mapping: ~1000 page faults each. After tune_malloc() the heap reuses it."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MALLOC_TRIM_THRESHOLD_="65536")
+    code = _FAULT_PROBE.format(tests=os.path.dirname(__file__))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    before, after = (int(v) for v in out.stdout.split())
+    assert before > 40 * 250, (before, after)  # 4 MB = 1024 pages, faulted in anew on every allocation
+    assert after < 40 * 20, (before, after)
+
+
+def test_dask_workers_run_with_the_allocator_tuned(pair, dask_client):
+    """The LocalCluster's workers start with Dask's MALLOC_TRIM_THRESHOLD_; after one task through the
+    executor their allocator reuses memory (few page faults per 4 MB array)."""
+    from ufm_coreg.geo.grid import GridSpec
+    from ufm_coreg.geo.raster import open_raster
+    from ufm_coreg.geo.tiling import lay_tiles
+
+    envs = dask_client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+    assert set(envs.values()) == {"65536"}, envs  # what Dask does to its workers
+    ref = open_raster(pair.reference)
+    grid = GridSpec.of_raster(ref)
+    tiles = lay_tiles(grid.width, grid.height, 128)
+    tasks = [TileTask(t, (pair.moving, (1,)), (pair.reference, (1,)), grid, ("optical", "optical"),
+                      MatcherSpec("classical"), 0.5) for t in tiles]
+    list(DaskExecutor(dask_client).map(run_tile_task, tasks))
+    faults = dask_client.run(_alloc_faults)
+    assert len(faults) == 2 and all(f < 40 * 20 for f in faults.values()), faults

@@ -22,6 +22,9 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
 @click.option("--ufm-max-side", type=click.IntRange(min=0), default=None,
               help="Downscale images for the UFM network to this longer side (default: the matcher's, "
               "384; 0: full size). Guided re-matching stays at full size.")
+@click.option("--ufm-option", "ufm_options", multiple=True, metavar="KEY=VAL",
+              help="Option of the UFM matcher (repeatable), e.g. --ufm-option guided_step=16 or "
+              "--ufm-option guided=false; applies to ufm and ufm-net.")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder for results.json, results.md and mma_*.png.")
 @click.option("--limit", type=click.IntRange(min=1), default=None, help="At most N pairs per category.")
@@ -39,7 +42,7 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
               help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")
 @click.option("--no-plots", is_flag=True, help="Skip the MMA-curve PNGs.")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
-def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, categories, rotation_search, rotation_step, fit_model,
+def evaluate(set_name, matchers, weights, device, ufm_max_side, ufm_options, out_dir, limit, categories, rotation_search, rotation_step, fit_model,
              seed, data_root, no_plots, verbose):
     """Evaluate matchers on pairs with known ground truth and write results.json, results.md and
     MMA-curve plots into OUT; the markdown table is printed.
@@ -55,7 +58,14 @@ def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, 
     from ..eval.report import write_results
     from ..eval.runner import evaluate as run_evaluation
 
+    from .options import parse_matcher_options
+
     try:
+        ufm_opts = parse_matcher_options(ufm_options, "--ufm-option")
+        if ufm_opts:
+            from ..matching.registry import check_matcher_options
+
+            check_matcher_options("ufm", ufm_opts)
         root = data_root or find_root()
         if root is None:
             raise UfmError("shared data folder not found; pass --data DIR or set UFM_COREG_DATA")
@@ -65,7 +75,8 @@ def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, 
         built = {}
         for name in names:
             try:
-                built[name] = build_matcher(name, weights=weights, device=device, ufm_max_side=ufm_max_side)
+                built[name] = build_matcher(name, weights=weights, device=device, ufm_max_side=ufm_max_side,
+                                            ufm_options=ufm_opts)
             except (UfmError, ImportError, OSError) as exc:
                 if not name.startswith("ufm"):
                     raise
@@ -84,8 +95,9 @@ def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, 
                                  fit_model=fit_model)
         results["config"].update({"set": set_name, "limit": limit, "seed": seed,
                                   "categories": cats, "ufm_max_side": ufm_max_side,
+                                  "ufm_options": ufm_opts,
                                   "command": _command_line(set_name, names, weights, limit, rotation_search, seed, cats,
-                                                          rotation_step, fit_model, ufm_max_side)})
+                                                          rotation_step, fit_model, ufm_max_side, ufm_options)})
         written = write_results(results, out_dir, plots=not no_plots)
     except UfmError as exc:
         click.echo(f"ufm-coreg: error: {exc}", err=True)
@@ -95,10 +107,11 @@ def evaluate(set_name, matchers, weights, device, ufm_max_side, out_dir, limit, 
 
 
 def _command_line(set_name, names, weights, limit, rotation_search, seed, categories=None, rotation_step=90.0,
-                  fit_model="homography", ufm_max_side=None) -> str:
+                  fit_model="homography", ufm_max_side=None, ufm_options=()) -> str:
     parts = ["ufm-coreg evaluate", f"--set {set_name}", f"--matchers {','.join(names)}"]
     if ufm_max_side is not None:
         parts.append(f"--ufm-max-side {ufm_max_side}")
+    parts.extend(f"--ufm-option {o}" for o in ufm_options)
     if categories:
         parts.append(f"--categories {','.join(categories)}")
     if weights:

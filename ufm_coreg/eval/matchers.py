@@ -26,9 +26,10 @@ EXTRA_MATCHER_NAMES = ("ufm-net",)
 
 
 def build_matcher(name: str, weights: str | None = None, device: str = "auto", classical_max_shift: float = 64.0,
-                  ufm_max_side: int | None = None):
+                  ufm_max_side: int | None = None, ufm_options: dict | None = None):
     """Return a matcher instance for ``name`` (``ufm_max_side``: the UFM network's input side, None =
-    the matcher's default, 0 = full size).
+    the matcher's default, 0 = full size; ``ufm_options``: further keyword options of the UFM matcher,
+    e.g. ``{"guided_step": 16}``).
 
     Raises :class:`~ufm_coreg.errors.ConfigError` for an unknown name and lets the UFM loader's
     :class:`~ufm_coreg.errors.WeightsError` through (the CLI turns it into a skip with a reason).
@@ -54,11 +55,13 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
         from ..matching.structural import StructuralMatcher
 
         return StructuralMatcher(max_shift=classical_max_shift)
-    side = {} if ufm_max_side is None else {"max_side": int(ufm_max_side) or None}
+    side = dict(ufm_options or {})
+    if ufm_max_side is not None:
+        side["max_side"] = int(ufm_max_side) or None
     if key == "ufm":
         return _build_ufm(weights, device, **side)
     if key == "ufm-net":
-        return _build_ufm(weights, device, guided=False, **side)
+        return _build_ufm(weights, device, **{**side, "guided": False})
     raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES + EXTRA_MATCHER_NAMES)}")
 
 

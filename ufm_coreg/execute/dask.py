@@ -18,6 +18,15 @@ raster caches, so a worker started with several threads is still correct (just n
 workers with ``--nthreads 1`` and more processes instead). OpenCV in a worker uses as many threads as
 the worker has (Dask sets ``OMP_NUM_THREADS=1`` for numpy and torch; OpenCV needs telling).
 
+Dask's nanny also starts workers with ``MALLOC_TRIM_THRESHOLD_=65536``, which turns off glibc's
+adaptive mmap threshold: every array above 128 KB is then a fresh ``mmap`` that the kernel zero-fills
+page by page. The matchers allocate many such arrays per tile (FFTs, feature stacks), and one UFM tile
+ran 2.75× slower that way (0.97 → 2.67 s, 26× the page faults; ``docs/dask.md``). Before its first
+task each worker process therefore restores the adaptive limits' upper values with ``mallopt``
+(:func:`tune_malloc`: mmap threshold 32 MB, trim threshold 64 MB, glibc only); a worker keeps up to
+64 MB of freed heap instead of returning it at once. ``DaskExecutor(tune_malloc=False)`` leaves the
+workers' allocator as Dask set it.
+
 ``dask[distributed]`` is an optional extra (``pip install 'ufm-coreg[distributed]'``); it is imported
 only when a Dask executor is made.
 """
@@ -31,7 +40,8 @@ from ..errors import ConfigError, CoregistrationError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DaskExecutor", "coerce_executor", "is_dask_client", "worker_environment", "require_distributed"]
+__all__ = ["DaskExecutor", "coerce_executor", "is_dask_client", "worker_environment", "require_distributed",
+           "tune_malloc"]
 
 #: how long to wait for the first worker of a cluster we connect to
 WAIT_FOR_WORKERS_S = 60.0
@@ -103,6 +113,34 @@ def _close_readers() -> int:
 
 
 _THREADS_SET = False
+_MALLOC_TUNED = False
+
+#: glibc's mallopt parameters and the values :func:`tune_malloc` sets (the ceilings of glibc's own
+#: adaptive thresholds on 64-bit systems)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+MMAP_THRESHOLD_BYTES, TRIM_THRESHOLD_BYTES = 32 * 1024 * 1024, 64 * 1024 * 1024
+
+
+def tune_malloc() -> bool:
+    """Once per process: raise glibc's mmap threshold to 32 MB and its trim threshold to 64 MB, so
+    that arrays of a few MB are reused from the heap instead of being mapped and zero-filled anew each
+    time (what ``MALLOC_TRIM_THRESHOLD_``, set by Dask's nanny, causes). True when applied (or already),
+    False where there is no glibc."""
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return True
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError) as exc:  # not glibc (macOS, Windows, musl without mallopt)
+        log.debug("no glibc mallopt here: %s", exc)
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES) == 1 and mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES) == 1
+    _MALLOC_TUNED = bool(ok)
+    return _MALLOC_TUNED
 
 
 def _limit_threads() -> None:
@@ -124,8 +162,9 @@ def _limit_threads() -> None:
         log.debug("could not limit the worker's threads: %s", exc)
 
 
-def _run_locked(task, fn: Callable[[Any], Any]):
-    """Run ``fn(task)`` on a worker, one task per process at a time (see the module docstring).
+def _run_locked(task, fn: Callable[[Any], Any], malloc: bool = True):
+    """Run ``fn(task)`` on a worker, one task per process at a time (see the module docstring);
+    ``malloc``: apply :func:`tune_malloc` first.
 
     A raster the worker cannot open becomes an :class:`~ufm_coreg.errors.InputError` here, on the
     worker (GDAL's exceptions do not always survive the trip back to the client)."""
@@ -133,6 +172,8 @@ def _run_locked(task, fn: Callable[[Any], Any]):
 
     with _TASK_LOCK:
         _limit_threads()
+        if malloc:
+            tune_malloc()
         try:
             return fn(task)
         except UfmError:
@@ -159,6 +200,7 @@ class DaskExecutor:
     of a running scheduler (``tcp://host:8786``); or n_workers: start a ``LocalCluster`` with that
     many worker processes of ``threads_per_worker`` threads (default 1) and ``memory_limit`` each.
     check_versions: refuse workers that run another ufm-coreg version than this process.
+    tune_malloc: restore glibc's allocator thresholds on the workers (:func:`tune_malloc`).
     retries: how often Dask re-runs a task whose worker died. connect_timeout_s: how long to try to
     reach ``scheduler``; wait_for_workers_s: how long to wait there for a first worker.
     """
@@ -168,13 +210,14 @@ class DaskExecutor:
     def __init__(self, client=None, *, scheduler: str | None = None, n_workers: int | None = None,
                  threads_per_worker: int = 1, memory_limit: str | int = "auto", check_versions: bool = True,
                  retries: int = 0, wait_for_workers_s: float = WAIT_FOR_WORKERS_S,
-                 connect_timeout_s: float = CONNECT_TIMEOUT_S, **cluster_kwargs):
+                 connect_timeout_s: float = CONNECT_TIMEOUT_S, tune_malloc: bool = True, **cluster_kwargs):
         given = sum(x is not None for x in (client, scheduler, n_workers))
         if given > 1:
             raise ConfigError("give one of client, scheduler or n_workers to DaskExecutor, not several")
         self._own_client = client is None
         self._cluster = None
         self.retries = int(retries)
+        self.tune_malloc = bool(tune_malloc)
         self._cuda: bool | None = None
         if client is None:
             distributed = require_distributed()
@@ -270,7 +313,8 @@ class DaskExecutor:
         tasks = list(tasks)
         if not tasks:
             return
-        futures = self.client.map(_run_locked, tasks, fn=fn, pure=False, retries=self.retries, key="ufm-tile")
+        futures = self.client.map(_run_locked, tasks, fn=fn, malloc=self.tune_malloc, pure=False, retries=self.retries,
+                                  key="ufm-tile")
         try:
             for i in range(len(futures)):
                 try:
