@@ -60,7 +60,7 @@ PARAM_HELP = {
                  "(--max-shift).",
     "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces, e.g. for UFM "
                        "max_side=none (its network at full tile size; the default is 384 px), "
-                       "guided_step=24 (denser guided re-matching) or guided=false. Empty: the "
+                       "guided_step=32 (sparser, faster guided re-matching; default 16) or guided=false. Empty: the "
                        "engine's defaults; an option the matcher does not take is an error naming "
                        "the ones it does (--matcher-option).",
     "WORK_RESOLUTION": "The pixel size of the grid the matching runs on, in the reference CRS's "

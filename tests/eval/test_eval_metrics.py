@@ -118,3 +118,49 @@ def test_estimate_homography_failures():
     H, inl = estimate_homography(k0, k0 + [1.0, 2.0], "lsq")
     np.testing.assert_allclose(H, translation(1.0, 2.0), atol=1e-6)
     assert inl.all()
+
+
+def _noisy_matches(H, n, rng, sigma=1.0, box=(0, 0, 300, 300), outliers=0):
+    from ufm_coreg.eval.metrics import apply_homography
+
+    x0, y0, x1, y1 = box
+    k0 = np.column_stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)])
+    k1 = apply_homography(H, k0) + rng.normal(0, sigma, (n, 2))
+    if outliers:
+        k1[:outliers] = rng.uniform(0, 900, (outliers, 2))
+    return k0, k1
+
+
+def test_select_model_keeps_a_similarity_when_the_matches_cover_a_corner():
+    """Noisy matches of a 3° similarity, all in the top-left third of a 900² image: the free
+    homography extrapolates its noise to the far corners, the GRIC choice does not."""
+    from ufm_coreg.eval.metrics import corner_error, estimate_homography, select_model
+
+    c, s = math.cos(math.radians(3)), math.sin(math.radians(3))
+    H = np.array([[1.03 * c, -1.03 * s, 12.0], [1.03 * s, 1.03 * c, -7.0], [0, 0, 1.0]])
+    rng = np.random.default_rng(3)
+    free, chosen = [], []
+    for _ in range(10):
+        k0, k1 = _noisy_matches(H, 150, rng, sigma=1.0, outliers=30)
+        Hh, _ = estimate_homography(k0, k1, "magsac", 3.0)
+        Hs, inl, name = select_model(k0, k1, 3.0)
+        assert name == "similarity" and inl[30:].mean() > 0.85 and not inl[:30].any()
+        free.append(corner_error(Hh, H, (900, 900)))
+        chosen.append(corner_error(Hs, H, (900, 900)))
+    assert np.median(chosen) < 2.0 and np.median(chosen) < 0.5 * np.median(free), (chosen, free)
+
+
+def test_select_model_keeps_the_perspective_that_is_there():
+    from ufm_coreg.eval.metrics import corner_error, select_model
+
+    H = np.array([[0.95, 0.08, 20.0], [-0.05, 1.1, 5.0], [4e-4, 2e-4, 1.0]])
+    rng = np.random.default_rng(5)
+    k0, k1 = _noisy_matches(H, 300, rng, sigma=0.5, box=(0, 0, 600, 600))
+    Hs, inl, name = select_model(k0, k1, 3.0)
+    assert name == "homography" and corner_error(Hs, H, (600, 600)) < 1.0
+    A = np.array([[1.02, 0.06, 20.0], [-0.04, 0.97, 5.0], [0, 0, 1.0]])  # shear: not a similarity
+    k0, k1 = _noisy_matches(A, 300, rng, sigma=0.5, box=(0, 0, 600, 600))
+    _, _, name = select_model(k0, k1, 3.0)
+    assert name == "affine"
+    H3, inl3, name3 = select_model(k0[:3], k1[:3], 3.0)
+    assert H3 is None and name3 is None and not inl3.any()

@@ -209,3 +209,21 @@ def test_cli_evaluate_refuses_an_unknown_ufm_option(tmp_path, shared_data):
     r = CliRunner().invoke(cli, ["evaluate", "--matchers", "ufm", "--ufm-option", "guided_step",
                                  "--data", str(shared_data), "--out", str(out)])
     assert r.exit_code == 2 and "--ufm-option: 'guided_step' is not KEY=VAL" in r.output and not out.exists()
+
+
+def test_cli_evaluate_fit_auto_records_the_chosen_model(shared_data, tmp_path):
+    from ufm_coreg.cli.main import cli
+
+    out = tmp_path / "ev"
+    r = CliRunner().invoke(cli, ["evaluate", "--set", "same-grid", "--matchers", "sift", "--limit", "1",
+                                 "--fit", "auto", "--no-plots", "--data", str(shared_data), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    data = json.loads((out / "results.json").read_text())
+    assert data["config"]["fit_model"] == "auto" and "GRIC" in data["config"]["ransac"]
+    assert "--fit auto" in data["config"]["command"]
+    fits = {p["category"]: p["fit"] for p in data["pairs"]}
+    assert set(fits.values()) <= {"similarity", "affine", "homography", None}
+    # an easy pair for SIFT: some model is chosen and it is right
+    assert fits["Red-SWIR (L8 B4/B7)"] is not None
+    row = next(p for p in data["pairs"] if p["category"] == "Red-SWIR (L8 B4/B7)")
+    assert row["corner_error"] < 5

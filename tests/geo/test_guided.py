@@ -83,6 +83,11 @@ def test_guided_rematch_keeps_the_input_when_the_templates_do_not_confirm_the_mo
     out, info = guided_rematch(img0, other, ("optical", "sar"), v0, np.ones(other.shape, bool), res)
     assert info["guided"] is False and "did not confirm" in info["guided_reason"]
     assert out is res
+    # the 16-px lattice's raw agreement would pass the rule (overlapping templates agree with each
+    # other on any content); counted at the 24-px density it does not
+    _, raw = guided_rematch(img0, other, ("optical", "sar"), v0, np.ones(other.shape, bool), res, step=16,
+                            accept_step=16)
+    assert raw["guided"] is True and raw["guided_agree"] == info["guided_agree"] > raw["guided_agree_input"]
 
 
 def test_guided_rematch_needs_a_model():
@@ -124,20 +129,20 @@ def test_guided_rematch_leaves_consistent_input_alone(rotated_pair):
 
 
 def test_scene_guided_step_gives_the_fit_what_it_can_use():
-    """The engine's guided density: a one-tile scene keeps the dense 24-px lattice; on 64 tiles of
+    """The engine's guided density: a one-tile scene keeps the dense 16-px lattice; on 64 tiles of
     512 px with a 1,000-point fit each tile gets at most 64 templates (4 × 1000 / 64 = 62.5, floor
     64), and the step is the smallest multiple-of-8 increase that gets there."""
     from ufm_coreg.matching.guided import _lattice_size, scene_guided_step
 
-    assert scene_guided_step(1, 512, 1000) == 24
+    assert scene_guided_step(1, 512, 1000) == 16
     s = scene_guided_step(64, 512, 1000)
     assert _lattice_size((512, 512), 64, s) <= 64 < _lattice_size((512, 512), 64, s - 8)
     assert scene_guided_step(16, 512, 1000) < s < 512
-    assert _lattice_size((512, 512), 64, 24) == 19 * 19
+    assert _lattice_size((512, 512), 64, 24) == 19 * 19 and _lattice_size((512, 512), 64, 16) == 29 * 29
 
 
 def test_guided_rematch_on_a_large_image_is_dense_and_sub_pixel(rotated_pair):
-    """A 700-px image with a 4° rotation and 4 % scale: the returned set has the 24-px lattice's
+    """A 700-px image with a 4° rotation and 4 % scale: the returned set has the 16-px lattice's
     density over the valid part and sub-pixel accuracy."""
     import cv2
 
@@ -152,4 +157,4 @@ def test_guided_rematch_on_a_large_image_is_dense_and_sub_pixel(rotated_pair):
     assert info["guided"] is True
     err = np.linalg.norm(_apply(Hb, out.keypoints0) - out.keypoints1, axis=1)
     assert np.median(err) < 0.2 and (err < 1.0).mean() > 0.9
-    assert len(out) > 200  # the 24-px lattice over the valid part (a 48-px one would hold about 150)
+    assert len(out) > 600  # the 16-px lattice over the valid part (the 24-px one held about 300)

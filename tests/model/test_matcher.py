@@ -222,8 +222,8 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
 def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     """guided=True (the default): rough matches (± 4 px, too many off for one homography at 3 px) have
     their homography resample the moving image and the
-    structural matcher's 64-px templates re-match it: denser (one per 24-px lattice node) and within
-    0.5 px of the truth (median 0.07 measured, from ± 4 px); extras say that the guided set was kept and how many agreed before/after."""
+    structural matcher's 64-px templates re-match it: denser (one per 16-px lattice node) and within
+    0.6 px of the truth (median 0.08 measured, from ± 4 px); extras say that the guided set was kept and how many agreed before/after."""
     cv2 = pytest.importorskip("cv2")
     rng = np.random.default_rng(5)
     ref = cv2.GaussianBlur(rng.random((256, 256)).astype(np.float32), (0, 0), 2.5)
@@ -236,8 +236,9 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     assert res.extras["guided"] is True and res.extras["support_px"] == 64
     assert res.extras["guided_agree"] > res.extras["guided_agree_input"]
     assert len(res) > len(plain)
-    err = res.keypoints0 - res.keypoints1 - np.array(shift)
-    assert np.median(np.abs(err)) < 0.1 and np.abs(err).max() < 0.5, np.abs(err).max()
+    err = np.abs(res.keypoints0 - res.keypoints1 - np.array(shift))
+    # 16-px lattice: the templates nearest the border are the least precise (max 0.51 px measured)
+    assert np.median(err) < 0.1 and np.quantile(err, 0.95) < 0.4 and err.max() < 0.6, np.quantile(err, [0.95, 1])
     off = Matcher(net, device="cpu", refine=None, guided=False)
     assert off.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras
     # ± 2 px network matches already agree with one homography at 3 px: left as they are

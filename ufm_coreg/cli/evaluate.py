@@ -34,9 +34,11 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
               "the rotation whose fit has the most inliers.")
 @click.option("--rotation-step", type=click.FloatRange(min=1.0, max=180.0), default=90.0, show_default=True,
               help="Angle step of the rotation search (degrees): 90 tries 0/90/180/270, 30 tries 12 angles.")
-@click.option("--fit", "fit_model", type=click.Choice(["homography", "affine", "similarity"]), default="homography",
-              show_default=True, help="Model fitted to the matches for the corner error: homography (the "
-              "protocol of the tables) or the truth's own affine/similarity (a diagnostic).")
+@click.option("--fit", "fit_model", type=click.Choice(["homography", "affine", "similarity", "auto"]),
+              default="homography", show_default=True,
+              help="Model fitted to the matches for the corner error: homography (the protocol of the tables), "
+              "the truth's own affine/similarity, or auto: similarity, affine or homography as the inliers "
+              "choose by GRIC (diagnostics).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the synthetic warps.")
 @click.option("--data", "data_root", default=None, type=click.Path(file_okay=False, exists=True),
               help="Shared data folder (default: UFM_COREG_DATA or ../shared/data).")

@@ -22,6 +22,7 @@ __all__ = [
     "homography_auc",
     "hv_rmse",
     "estimate_homography",
+    "select_model",
     "image_corners",
 ]
 
@@ -204,3 +205,64 @@ def estimate_homography(
     if method == "lsq":
         inliers = np.ones(n, dtype=bool)
     return H, inliers
+
+
+#: free parameters of the models :func:`select_model` compares
+_MODEL_PARAMS = {"similarity": 4, "affine": 6, "homography": 8}
+
+
+def _lsq_model(k0: np.ndarray, k1: np.ndarray, model: str) -> np.ndarray | None:
+    """Least-squares fit of ``model`` k0 -> k1 on matches already known to be inliers."""
+    import cv2
+
+    if model == "homography":
+        H, _ = cv2.findHomography(k0.astype(np.float32), k1.astype(np.float32), 0)
+        return None if H is None or abs(H[2, 2]) < 1e-12 else H / H[2, 2]
+    n = len(k0)
+    if model == "affine":
+        X = np.column_stack([k0, np.ones(n)])
+        A, *_ = np.linalg.lstsq(X, k1, rcond=None)
+        return np.vstack([A.T, [0.0, 0.0, 1.0]])
+    # similarity [a -b tx; b a ty]: x' = a x - b y + tx, y' = b x + a y + ty
+    x, y = k0[:, 0], k0[:, 1]
+    rows = np.zeros((2 * n, 4))
+    rows[0::2] = np.column_stack([x, -y, np.ones(n), np.zeros(n)])
+    rows[1::2] = np.column_stack([y, x, np.zeros(n), np.ones(n)])
+    (a, b, tx, ty), *_ = np.linalg.lstsq(rows, k1.reshape(-1), rcond=None)
+    return np.array([[a, -b, tx], [b, a, ty], [0.0, 0.0, 1.0]])
+
+
+def select_model(kpts0, kpts1, threshold: float = 3.0, models: Sequence[str] = ("similarity", "affine", "homography"),
+                 ) -> tuple[np.ndarray | None, np.ndarray, str | None]:
+    """A homography whose degrees of freedom the matches choose: Torr's GRIC over ``models``.
+
+    The inliers are those of a MAGSAC++ homography at ``threshold`` px (:func:`estimate_homography`);
+    each model is fitted to them by least squares and scored by GRIC (Torr 1998, "Geometric
+    motion segmentation and model selection"): ``sum(min(e²/σ², 2·(r−d))) + log(r·n)·k`` with r = 4
+    (two 2-D points a match), d = 2, k the model's free parameters and σ² from the homography's
+    residuals (median e² / 1.386, the median of χ²₂; at least 0.05 px²). The term ``log(r)·d·n`` is the
+    same for every model here and is left out. The simplest model wins unless a richer one explains
+    the inliers better by more than its extra parameters cost, so a multi-temporal pair whose matches
+    cover part of the image no longer buys perspective terms from their noise.
+
+    Returns ``(H, inliers, model)``: H 3×3 (None on failure, with model None), the homography's inlier
+    mask, the chosen model's name.
+    """
+    k0, k1 = _as_points(kpts0), _as_points(kpts1)
+    H, inl = estimate_homography(k0, k1, "magsac", threshold)
+    if H is None or inl.sum() < _MIN_POINTS["homography"] + 1:
+        return H, inl, (None if H is None else "homography")
+    a, b = k0[inl], k1[inl]
+    n = len(a)
+    fits = {m: _lsq_model(a, b, m) for m in models}
+    res = {m: np.sum((apply_homography(F, a) - b) ** 2, axis=1) for m, F in fits.items() if F is not None}
+    if "homography" not in res:
+        return H, inl, "homography"
+    sigma2 = max(float(np.median(res["homography"])) / 1.386, 0.05)
+    r, d = 4, 2
+    cap = 2.0 * (r - d)
+    gric = {m: float(np.minimum(e / sigma2, cap).sum() + np.log(r * n) * _MODEL_PARAMS[m]) for m, e in res.items()}
+    best = min(gric, key=lambda m: (gric[m], _MODEL_PARAMS[m]))
+    log.debug("GRIC over %d inliers (sigma %.2f px): %s -> %s", n, sigma2 ** 0.5,
+              {m: round(g, 1) for m, g in gric.items()}, best)
+    return fits[best], inl, best

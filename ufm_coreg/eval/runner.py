@@ -132,9 +132,14 @@ def score_pair(pair, result: MatchResult, seconds: float, ransac_threshold: floa
                success_px: float = 10.0, fit_model: str = "homography") -> dict:
     """The per-pair row: MMA curve, corner error, success, counts, H/V/HV RMSE, time. ``fit_model``:
     the model fitted to the matches for the corner error (``homography``, the protocol of the tables;
-    ``affine`` or ``similarity``, the SRIF truth's own model, as a diagnostic)."""
+    ``affine`` or ``similarity``, the SRIF truth's own model, as a diagnostic; ``auto``, the model the
+    matches choose by GRIC, :func:`ufm_coreg.eval.metrics.select_model`)."""
     k0, k1 = result.keypoints0, result.keypoints1
-    H, inl = M.estimate_homography(k0, k1, "magsac", ransac_threshold, model=fit_model)
+    if fit_model == "auto":
+        H, inl, chosen = M.select_model(k0, k1, ransac_threshold)
+    else:
+        H, inl = M.estimate_homography(k0, k1, "magsac", ransac_threshold, model=fit_model)
+        chosen = fit_model if H is not None else None
     ce = M.corner_error(H, pair.H_gt, pair.image0.shape[:2])
     h_r, v_r, hv_r = M.hv_rmse(k0, k1, pair.H_gt)
     return {
@@ -145,6 +150,7 @@ def score_pair(pair, result: MatchResult, seconds: float, ransac_threshold: floa
         "shape1": list(pair.image1.shape[:2]),
         "n_matches": int(len(k0)),
         "n_inliers": int(inl.sum()),
+        "fit": chosen,
         "mma": [float(v) for v in M.mma(k0, k1, pair.H_gt, MMA_THRESHOLDS)],
         "corner_error": float(ce),
         "success": bool(ce < success_px),
@@ -270,7 +276,8 @@ def evaluate(
         "config": {
             "rotation_search": bool(rotation_search),
             "rotation_angles": [float(a) for a in rotation_angles] if rotation_search else [0.0],
-            "ransac": f"MAGSAC {fit_model}", "fit_model": fit_model, "ransac_threshold_px": ransac_threshold,
+            "ransac": "MAGSAC homography + GRIC model selection" if fit_model == "auto" else f"MAGSAC {fit_model}",
+            "fit_model": fit_model, "ransac_threshold_px": ransac_threshold,
             "success_px": success_px, "mma_thresholds_px": list(MMA_THRESHOLDS),
             "auc_thresholds_px": list(AUC_THRESHOLDS), "matchers": list(matchers),
         },

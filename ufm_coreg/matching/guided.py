@@ -24,7 +24,12 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    model on the smooth Landsat thermal scene);
 5. the guided set **replaces** the input only when more of it agrees with one homography at
    ``accept_threshold`` px than of the input (and at least ``min_matches``): a model that the
-   templates do not confirm leaves the input as it was.
+   templates do not confirm leaves the input as it was. On a lattice denser than ``accept_step``
+   (24 px) the agreement is counted at that density (scaled by ``(step / 24)²``): overlapping
+   templates see the same pixels, and on an unrelated scene the 16-px lattice's raw count passed the
+   rule in 12 of 12 synthetic trials (four unrelated scenes × three coarse sets; 24 px: 2 of 12; the
+   scaled 16-px count: 3 of 12). The rule is a first guard only: the engine's filters and trust
+   checks judge every matcher's result as well.
 
 Input that needs no rescue is left alone: when 90 % of it (and at least 30 matches) already agrees
 with one homography at 3 px, steps 2–5 are skipped (``skip_fraction``, ``skip_min``).
@@ -35,12 +40,16 @@ template peaks scattered over a ± 24 px search do not reach, and the engine's o
 confidence threshold, the global-model and neighbour filters, the trust report) apply to the
 result as to any matcher's.
 
-The UFM matcher runs it with 64-px templates every 24 px (``Matcher(guided_template=64,
-guided_step=24)``); the structural matcher's own 96/32 measured level overall on 10 validation pairs
+The UFM matcher runs it with 64-px templates every 16 px (``Matcher(guided_template=64,
+guided_step=16)``); the structural matcher's own 96/32 measured level overall on 10 validation pairs
 a category but lost the Sentinel-1 ↔ Sentinel-2 pairs (the model already removes what the larger
-template's distinctiveness is for). The engine thins the lattice to what its fit can use
-(:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile scene). Measured on the
-validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7", "Session 8").
+template's distinctiveness is for). The step was 24 px until session 9: on the validation split,
+pooled over five seeds of the synthetic warps, 16 px raised Sentinel-1 ↔ Sentinel-2 AUC@5 from 23.4
+to 31.1 (the crops are 120–256 px: 27 templates at 24 px, 65 at 16 px) and, over two seeds, the
+SRIF product regime from 25.4 to 26.5; 12 px and 48-px templates did no better. The engine thins the
+lattice to what its fit can use (:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile
+scene). Measured on the validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7",
+"Session 8", "Session 9").
 """
 from __future__ import annotations
 
@@ -51,7 +60,9 @@ from .base import MatchResult
 __all__ = ["guided_rematch", "fit_homography", "scene_guided_step", "TEMPLATE", "STEP"]
 
 #: the guided templates' side and lattice step (px), the UFM matcher's defaults
-TEMPLATE, STEP = 64, 24
+TEMPLATE, STEP = 64, 16
+#: the lattice step at which the acceptance rule (step 5) was set; denser lattices are counted at it
+ACCEPT_STEP = 24
 
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -81,6 +92,7 @@ def guided_rematch(
     search_radius: int = 8,
     skip_fraction: float = 0.9,
     skip_min: int = 30,
+    accept_step: int = ACCEPT_STEP,
 ) -> tuple[MatchResult, dict]:
     """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
 
@@ -90,8 +102,10 @@ def guided_rematch(
     ``iterations``: passes at most; ``skip_fraction``/``skip_min``: when at least that share of the input (and at least
     ``skip_min`` matches) already agrees with one homography at ``accept_threshold`` px, the input is
     returned as it is (nothing to rescue: on a large scene's roughly aligned tiles this is the common
-    case). Returns ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the
-    module doc); ``info`` says which and the agreement counts."""
+    case). ``accept_step``: a lattice denser than this has its agreement count scaled by
+    ``(step / accept_step)²`` before it is compared with the input's (see the module doc). Returns
+    ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
+    ``info`` says which and the agreement counts."""
     import cv2
 
     from ..eval.metrics import apply_homography
@@ -144,8 +158,13 @@ def guided_rematch(
         if np.abs(apply_homography(np.linalg.inv(H2), corners) - apply_homography(H_inv, corners)).max() < 0.5:
             break  # the resampling model was already right: another pass would only repeat this one
         H = H2
+    # overlapping templates see the same pixels: on a lattice denser than accept_step their agreement
+    # is counted at accept_step's density, so that a denser lattice does not confirm a wrong model
+    # by numbers alone
+    density = min(1.0, (float(step) / float(accept_step)) ** 2)
+    agree = None if best is None else best[0] * density
     info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])
-    if best is None or best[0] < max(min_matches, base + 1):
+    if best is None or agree < max(min_matches, base + 1):
         info["guided_reason"] = "the templates did not confirm the model"
         return result, info
     info["guided"] = True
@@ -169,7 +188,7 @@ def scene_guided_step(n_tiles: int, tile_size: int, max_points: int, template: i
     most ``max_points`` GCPs: the smallest step from ``step`` up (by 8 px) whose lattice has at most
     ``per_point × max_points / n_tiles`` templates a tile, but no fewer than ``floor`` (the neighbour
     filters need neighbours). A one-tile scene keeps the dense lattice; 64 tiles of 512 px with the
-    default 1,000 points get 64 templates a tile (step 64) instead of 361: the fit could not use more,
+    default 1,000 points get 64 templates a tile (step 64) instead of 841: the fit could not use more,
     and the guided pass costs about half (docs/MODEL.md, "Session 8")."""
     want = max(float(floor), per_point * float(max_points) / max(1, int(n_tiles)))
     s = int(step)
