@@ -307,3 +307,20 @@ def test_moving_in_geographic_coordinates(demo_pair, tmp_path):
     assert after["rmse_px"] < 0.05, after
     with rasterio.open(tmp_path / "a.tif") as o:
         assert o.crs.to_epsg() == 32633 and tuple(o.transform)[:6] == rt
+
+
+def test_ufm_in_the_engine_uses_the_scene_lattice(demo_pair, tmp_path):
+    """The engine re-matches UFM tiles every 24 px at most (guided.SCENE_STEP), not at the pair-level
+    default of 16 px, and records the step it used; the demo pair is still aligned."""
+    from ufm_coreg.matching.guided import SCENE_STEP, STEP
+    from ufm_coreg.model.weights import default_weights_available
+
+    if not default_weights_available():
+        pytest.skip("no default UFM weights installed")
+    assert STEP == 16 < SCENE_STEP == 24
+    res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "u.tif", matcher="ufm")
+    assert res.report["matcher"]["options"]["guided_step"] == SCENE_STEP
+    assert res.status == "aligned" and check_point_errors(demo_pair, res.transform)["rmse_px"] < 0.3
+    res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "v.tif", matcher="ufm",
+                     matcher_options={"guided_step": 32})
+    assert res.report["matcher"]["options"]["guided_step"] == 32

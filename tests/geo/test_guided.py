@@ -129,12 +129,12 @@ def test_guided_rematch_leaves_consistent_input_alone(rotated_pair):
 
 
 def test_scene_guided_step_gives_the_fit_what_it_can_use():
-    """The engine's guided density: a one-tile scene keeps the dense 16-px lattice; on 64 tiles of
+    """The engine's guided density: a one-tile scene keeps the 24-px lattice (SCENE_STEP; pairs get 16 px); on 64 tiles of
     512 px with a 1,000-point fit each tile gets at most 64 templates (4 × 1000 / 64 = 62.5, floor
     64), and the step is the smallest multiple-of-8 increase that gets there."""
     from ufm_coreg.matching.guided import _lattice_size, scene_guided_step
 
-    assert scene_guided_step(1, 512, 1000) == 16
+    assert scene_guided_step(1, 512, 1000) == 24
     s = scene_guided_step(64, 512, 1000)
     assert _lattice_size((512, 512), 64, s) <= 64 < _lattice_size((512, 512), 64, s - 8)
     assert scene_guided_step(16, 512, 1000) < s < 512

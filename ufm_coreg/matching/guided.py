@@ -46,9 +46,10 @@ a category but lost the Sentinel-1 ↔ Sentinel-2 pairs (the model already remov
 template's distinctiveness is for). The step was 24 px until session 9: on the validation split,
 pooled over five seeds of the synthetic warps, 16 px raised Sentinel-1 ↔ Sentinel-2 AUC@5 from 23.4
 to 31.1 (the crops are 120–256 px: 27 templates at 24 px, 65 at 16 px) and, over two seeds, the
-SRIF product regime from 25.4 to 26.5; 12 px and 48-px templates did no better. The engine thins the
-lattice to what its fit can use (:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile
-scene). Measured on the validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7",
+SRIF product regime from 25.4 to 26.5; 12 px and 48-px templates did no better. The engine's tiles
+keep 24 px at most (``SCENE_STEP``: 361 templates a 512-px tile; at 16 px the Landsat thermal scene's
+unwarped case was refused and its affine case fell back to the identity) and are thinned to what the
+fit can use (:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile scene). Measured on the validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7",
 "Session 8", "Session 9").
 """
 from __future__ import annotations
@@ -57,12 +58,16 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fit_homography", "scene_guided_step", "TEMPLATE", "STEP"]
+__all__ = ["guided_rematch", "fit_homography", "scene_guided_step", "TEMPLATE", "STEP", "SCENE_STEP", "ACCEPT_STEP"]
 
 #: the guided templates' side and lattice step (px), the UFM matcher's defaults
 TEMPLATE, STEP = 64, 16
 #: the lattice step at which the acceptance rule (step 5) was set; denser lattices are counted at it
 ACCEPT_STEP = 24
+#: the engine's densest step (:func:`scene_guided_step`): a 512-px tile already holds 361 templates
+#: at 24 px; 16 px measured no better on the Sentinel-1 scenes and worse on the Landsat thermal one
+#: (docs/MODEL.md, "Session 9")
+SCENE_STEP = 24
 
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -182,13 +187,14 @@ def _lattice_size(shape, template: int, step: int) -> int:
     return len(lattice_starts(h, t, step)) * len(lattice_starts(w, t, step)) if h >= t and w >= t else 0
 
 
-def scene_guided_step(n_tiles: int, tile_size: int, max_points: int, template: int = TEMPLATE, step: int = STEP,
+def scene_guided_step(n_tiles: int, tile_size: int, max_points: int, template: int = TEMPLATE, step: int = SCENE_STEP,
                       per_point: float = 4.0, floor: int = 64) -> int:
     """The guided template step for a scene of ``n_tiles`` tiles of ``tile_size`` px whose fit uses at
     most ``max_points`` GCPs: the smallest step from ``step`` up (by 8 px) whose lattice has at most
     ``per_point × max_points / n_tiles`` templates a tile, but no fewer than ``floor`` (the neighbour
-    filters need neighbours). A one-tile scene keeps the dense lattice; 64 tiles of 512 px with the
-    default 1,000 points get 64 templates a tile (step 64) instead of 841: the fit could not use more,
+    filters need neighbours). A one-tile scene keeps the 24-px lattice (``SCENE_STEP``; the pair-level
+    default, 16 px, is for small images); 64 tiles of 512 px with the
+    default 1,000 points get 64 templates a tile (step 64) instead of 361: the fit could not use more,
     and the guided pass costs about half (docs/MODEL.md, "Session 8")."""
     want = max(float(floor), per_point * float(max_points) / max(1, int(n_tiles)))
     s = int(step)
