@@ -209,5 +209,17 @@ def test_dask_workers_run_with_the_allocator_tuned(pair, dask_client):
     tasks = [TileTask(t, (pair.moving, (1,)), (pair.reference, (1,)), grid, ("optical", "optical"),
                       MatcherSpec("classical"), 0.5) for t in tiles]
     list(DaskExecutor(dask_client).map(run_tile_task, tasks))
-    faults = dask_client.run(_alloc_faults)
-    assert len(faults) == 2 and all(f < 40 * 20 for f in faults.values()), faults
+    state = dask_client.run(_worker_alloc_state)
+    ran = {a: s for a, s in state.items() if s["ran_a_task"]}
+    assert ran, state
+    # every worker that ran a task reuses its heap: a handful of faults (the heap's growth), not ~1000
+    # per 4 MB array as under Dask's setting (test above)
+    assert all(s["tuned"] and s["faults"] < 40 * 20 for s in ran.values()), state
+
+
+def _worker_alloc_state():
+    from ufm_coreg.execute import dask as ex_dask
+    from ufm_coreg.execute import tasks
+
+    _alloc_faults(2)  # warm-up: the heap grows once
+    return {"ran_a_task": bool(tasks._MATCHERS), "tuned": ex_dask._MALLOC_TUNED, "faults": _alloc_faults()}
