@@ -55,13 +55,13 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
         from ..matching.structural import StructuralMatcher
 
         return StructuralMatcher(max_shift=classical_max_shift)
-    side = dict(ufm_options or {})
+    opts = dict(ufm_options or {})
     if ufm_max_side is not None:
-        side["max_side"] = int(ufm_max_side) or None
+        opts["max_side"] = int(ufm_max_side) or None
     if key == "ufm":
-        return _build_ufm(weights, device, **side)
+        return _build_ufm(weights, device, **opts)
     if key == "ufm-net":
-        return _build_ufm(weights, device, **{**side, "guided": False})
+        return _build_ufm(weights, device, **{**opts, "guided": False})
     raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES + EXTRA_MATCHER_NAMES)}")
 
 

@@ -211,27 +211,6 @@ def estimate_homography(
 _MODEL_PARAMS = {"similarity": 4, "affine": 6, "homography": 8}
 
 
-def _lsq_model(k0: np.ndarray, k1: np.ndarray, model: str) -> np.ndarray | None:
-    """Least-squares fit of ``model`` k0 -> k1 on matches already known to be inliers."""
-    import cv2
-
-    if model == "homography":
-        H, _ = cv2.findHomography(k0.astype(np.float32), k1.astype(np.float32), 0)
-        return None if H is None or abs(H[2, 2]) < 1e-12 else H / H[2, 2]
-    n = len(k0)
-    if model == "affine":
-        X = np.column_stack([k0, np.ones(n)])
-        A, *_ = np.linalg.lstsq(X, k1, rcond=None)
-        return np.vstack([A.T, [0.0, 0.0, 1.0]])
-    # similarity [a -b tx; b a ty]: x' = a x - b y + tx, y' = b x + a y + ty
-    x, y = k0[:, 0], k0[:, 1]
-    rows = np.zeros((2 * n, 4))
-    rows[0::2] = np.column_stack([x, -y, np.ones(n), np.zeros(n)])
-    rows[1::2] = np.column_stack([y, x, np.zeros(n), np.ones(n)])
-    (a, b, tx, ty), *_ = np.linalg.lstsq(rows, k1.reshape(-1), rcond=None)
-    return np.array([[a, -b, tx], [b, a, ty], [0.0, 0.0, 1.0]])
-
-
 def select_model(kpts0, kpts1, threshold: float = 3.0, models: Sequence[str] = ("similarity", "affine", "homography"),
                  ) -> tuple[np.ndarray | None, np.ndarray, str | None]:
     """A homography whose degrees of freedom the matches choose: Torr's GRIC over ``models``.
@@ -254,7 +233,8 @@ def select_model(kpts0, kpts1, threshold: float = 3.0, models: Sequence[str] = (
         return H, inl, (None if H is None else "homography")
     a, b = k0[inl], k1[inl]
     n = len(a)
-    fits = {m: _lsq_model(a, b, m) for m in models}
+    # least squares on the inliers (estimate_homography's "lsq": every match an inlier)
+    fits = {m: estimate_homography(a, b, "lsq", model=m)[0] for m in models}
     res = {m: np.sum((apply_homography(F, a) - b) ** 2, axis=1) for m, F in fits.items() if F is not None}
     if "homography" not in res:
         return H, inl, "homography"

@@ -49,8 +49,9 @@ to 31.1 (the crops are 120–256 px: 27 templates at 24 px, 65 at 16 px) and, ov
 SRIF product regime from 25.4 to 26.5; 12 px and 48-px templates did no better. The engine's tiles
 keep 24 px at most (``SCENE_STEP``: 361 templates a 512-px tile; at 16 px the Landsat thermal scene's
 unwarped case was refused and its affine case fell back to the identity) and are thinned to what the
-fit can use (:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile scene). Measured on the validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7",
-"Session 8", "Session 9").
+fit can use (:func:`scene_guided_step`: 64 templates a 512-px tile on a 64-tile scene). Measured on
+the validation pairs and the scale benchmark: ``docs/MODEL.md`` ("Session 7", "Session 8",
+"Session 9").
 """
 from __future__ import annotations
 
