@@ -158,3 +158,55 @@ def test_guided_rematch_on_a_large_image_is_dense_and_sub_pixel(rotated_pair):
     err = np.linalg.norm(_apply(Hb, out.keypoints0) - out.keypoints1, axis=1)
     assert np.median(err) < 0.2 and (err < 1.0).mean() > 0.9
     assert len(out) > 600  # the 16-px lattice over the valid part (the 24-px one held about 300)
+
+
+def test_verify_matches_drops_what_the_pair_model_does_not_explain():
+    """The UFM matcher's last step: of matches on one similarity (σ 0.3 px), 20 % moved 2.2–2.9 px
+    (inside MAGSAC's 3 px, outside 2 px) and 20 % gross outliers, on the centre of the image only:
+    exactly those two kinds are dropped, and the corner error of the evaluation's fit at least halves."""
+    from ufm_coreg.eval.metrics import corner_error, estimate_homography
+    from ufm_coreg.matching.guided import VERIFY_PX, verify_matches
+
+    rng = np.random.default_rng(3)
+    n, size = 100, 256
+    H = _similarity(3.0, 1.03, 8.0, -5.0, (size - 1) / 2)
+    # templates cover the image's centre only (as 64-px templates do on a small crop)
+    k0 = rng.uniform(64, size - 64, (n, 2))
+    k1 = _apply(H, k0) + rng.normal(0, 0.3, (n, 2))
+    kind = rng.permutation(np.repeat([0, 1, 2], [60, 20, 20]))
+    ang = rng.uniform(0, 2 * np.pi, n)
+    k1[kind == 1] += (rng.uniform(2.2, 2.9, n)[:, None] * np.c_[np.cos(ang), np.sin(ang)])[kind == 1]
+    k1[kind == 2] += 25 * np.c_[np.cos(ang), np.sin(ang)][kind == 2]
+    res = MatchResult(k0, k1, np.full(n, 0.5), None, {"matcher": "test"})
+    out = verify_matches(res)
+    assert VERIFY_PX == 2.0 and out.extras["verified"] is True
+    kind_out = np.array([kind[np.flatnonzero(k0[:, 0] == x)[0]] for x in out.keypoints0[:, 0]])
+    # every good match stays, every gross outlier goes, and most of the 2-3 px ones (the fitted
+    # model is itself off by a fraction of a pixel, so a few land just inside 2 px)
+    assert (kind_out == 0).sum() == 60 and (kind_out == 2).sum() == 0 and (kind_out == 1).sum() <= 5
+    assert out.extras["verify_dropped"] == n - len(out)
+    ce = lambda r: corner_error(estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[0], H, (size, size))  # noqa: E731
+    assert ce(out) < 0.5 * ce(res), (ce(out), ce(res))
+    # nothing to verify against: too few matches, or too few within the bound -> unchanged
+    few = res.subset(np.arange(n) < 6)
+    assert verify_matches(few) is few
+    scattered = MatchResult(k0, rng.uniform(0, size, (n, 2)), np.full(n, 0.5), None, {})
+    assert verify_matches(scattered, max_residual=0.01) is scattered
+    assert verify_matches(res, max_residual=None) is res
+
+
+def test_the_ufm_matcher_verifies_pairs_but_not_the_engines_tiles():
+    """verify_px is on by default at pair level (2 px), can be turned off, and a bad value is a
+    one-line ConfigError; the engine passes None (its tiles keep every match)."""
+    from ufm_coreg.errors import ConfigError
+    from ufm_coreg.matching.registry import check_matcher_options
+    from ufm_coreg.matching.ufm import Matcher
+    from ufm_coreg.model import UFM, UFMConfig
+
+    model = UFM(UFMConfig.preset("tiny"))
+    assert Matcher(model, device="cpu").verify_px == 2.0
+    assert Matcher(model, device="cpu", verify_px=None).verify_px is None
+    for bad in (0, -1, "abc"):
+        with pytest.raises(ConfigError, match="verify_px must be a positive number"):
+            Matcher(model, device="cpu", verify_px=bad)
+    check_matcher_options("ufm", {"verify_px": None})

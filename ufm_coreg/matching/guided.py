@@ -59,7 +59,8 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fit_homography", "scene_guided_step", "TEMPLATE", "STEP", "SCENE_STEP", "ACCEPT_STEP"]
+__all__ = ["guided_rematch", "fit_homography", "verify_matches", "scene_guided_step", "TEMPLATE", "STEP", "SCENE_STEP",
+           "ACCEPT_STEP", "VERIFY_PX"]
 
 #: the guided templates' side and lattice step (px), the UFM matcher's defaults
 TEMPLATE, STEP = 64, 16
@@ -69,6 +70,10 @@ ACCEPT_STEP = 24
 #: at 24 px; 16 px measured no better on the Sentinel-1 scenes and worse on the Landsat thermal one
 #: (docs/MODEL.md, "Session 9")
 SCENE_STEP = 24
+#: the UFM matcher's last step on a pair (:func:`verify_matches`): matches farther than this from the
+#: pair's own MAGSAC++ homography are dropped (docs/MODEL.md, "Session 10"); the engine's tiles keep
+#: every match (its warps are not one homography a scene)
+VERIFY_PX = 2.0
 
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -80,6 +85,34 @@ def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np
     if H is not None and abs(np.linalg.det(H)) < 1e-12:
         return None, np.zeros(len(inl), bool)
     return H, inl
+
+
+def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, threshold: float = 3.0,
+                   min_keep: int = 8) -> MatchResult:
+    """Keep the matches of ``result`` within ``max_residual`` px of its own homography.
+
+    The homography is MAGSAC++'s at ``threshold`` px (the evaluation's fit,
+    :func:`~ufm_coreg.eval.metrics.estimate_homography`); its inliers include matches 2–3 px off,
+    which on a small image, or on templates that cover only its centre, tilt an eight-parameter
+    homography by several pixels at the corners. Dropping them keeps the matches that the pair's one
+    model explains to ``max_residual`` px. The result is returned unchanged when there is no model or
+    fewer than ``min_keep`` matches would remain (nothing to verify against). ``extras`` records
+    ``verified`` (whether the set was cut) and ``verify_dropped`` (how many were)."""
+    from ..eval.metrics import apply_homography, estimate_homography
+
+    n = len(result)
+    if max_residual is None or n < max(4, int(min_keep)):
+        return result
+    H, _ = estimate_homography(result.keypoints0, result.keypoints1, "magsac", float(threshold))
+    if H is None:
+        return result
+    r = np.linalg.norm(apply_homography(H, result.keypoints0) - result.keypoints1, axis=1)
+    keep = np.isfinite(r) & (r < float(max_residual))
+    if int(keep.sum()) < int(min_keep):
+        return result
+    out = result.subset(keep)
+    out.extras.update(verified=True, verify_dropped=int(n - keep.sum()))
+    return out
 
 
 def guided_rematch(

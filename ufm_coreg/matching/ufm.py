@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..modalities import get_modality, normalize
 from .base import MatchResult, drop_invalid
-from .guided import STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE
+from .guided import STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
 __all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
            "cuda_free_bytes"]
@@ -194,6 +194,10 @@ class Matcher:
     ``guided_step`` px) on the resampled pair, at most twice); the guided
     set replaces the network's when more of it agrees with one homography at 3 px, else the
     network's matches stay (``extras["guided"]`` says which);
+    verify_px: the last step on every pair: matches farther than this from the pair's own MAGSAC++
+    homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
+    :data:`~ufm_coreg.matching.guided.VERIFY_PX`, 2 px; None keeps every match). The engine turns
+    it off on scene tiles, whose warps it fits itself and need not be one homography a tile;
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -205,7 +209,8 @@ class Matcher:
                  max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
                  refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
-                 guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP):
+                 guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP,
+                 verify_px: float | None = VERIFY_PX):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -217,6 +222,12 @@ class Matcher:
 
             StructuralMatcher(template_size=guided_template, step=guided_step)  # checks the two settings
         self.guided_template, self.guided_step = int(guided_template), int(guided_step)
+        try:
+            self.verify_px = None if verify_px is None else float(verify_px)
+        except (TypeError, ValueError):
+            self.verify_px = -1.0
+        if self.verify_px is not None and not self.verify_px > 0:
+            raise ConfigError(f"verify_px must be a positive number of pixels or None, got {verify_px!r}")
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -252,7 +263,7 @@ class Matcher:
 
     def __repr__(self) -> str:
         return (f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side}, "
-                f"refine={self.refine}, guided={self.guided})")
+                f"refine={self.refine}, guided={self.guided}, verify_px={self.verify_px})")
 
     # ------------------------------------------------------------------ matching
     def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
@@ -307,6 +318,10 @@ class Matcher:
             for k, res in enumerate(results):
                 if len(res):
                     results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
+        if self.verify_px is not None:
+            from .guided import verify_matches
+
+            results = [verify_matches(r, self.verify_px) for r in results]
         return results
 
     def _guide(self, images, mods, prepared, res: MatchResult) -> MatchResult:
