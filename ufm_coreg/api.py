@@ -439,8 +439,10 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         check_matcher_options(mname, options)
         if mname == "ufm":
             # scene tiles keep every match: the engine fits the scene's warp and filters the GCPs itself
-            # (a tile's matches need not follow one homography: relief, polynomial sensor geometry)
+            # (a tile's matches need not follow one homography: relief, polynomial sensor geometry),
+            # and runs its own fallbacks (no second, structural hypothesis per tile)
             options.setdefault("verify_px", None)
+            options.setdefault("structural_hypothesis", None)
         if mname == "ufm" and "guided_step" not in options:
             # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
             from .matching.guided import TEMPLATE, scene_guided_step

@@ -244,3 +244,60 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     # ± 2 px network matches already agree with one homography at 3 px: left as they are
     calm = Matcher(RoughUFM(shift), device="cpu", refine=None).match(mov, ref, ("optical", "optical"))
     assert calm.extras["guided"] is False and "already agree" in calm.extras["guided_reason"]
+
+
+class WrongShiftUFM(FakeUFM):
+    """A network that is confidently wrong: a lattice of matches all displaced by (30, 20) px."""
+
+    def match(self, img0, img1, modalities, mask0, mask1, threshold=None, max_matches=None):
+        b = img0.shape[0]
+        g = torch.arange(40.0, 200.0, 16.0)
+        k0 = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
+        n = len(k0)
+        return {"kpts0": k0.repeat(b, 1), "kpts1": (k0 + torch.tensor([30.0, 20.0])).repeat(b, 1),
+                "conf": torch.full((n * b,), 0.5), "sigma2": torch.ones(n * b), "b_ids": torch.arange(b).repeat_interleave(n)}
+
+
+def _blocks_pair(shift=(6.3, -4.2), size=256):
+    """A scene of blocks and lines, and the same scene displaced by ``shift`` (image1(q + shift) =
+    image0(q)); values in [0.05, 1] so that the SAR normalisation (dB) sees no zeros."""
+    import cv2
+
+    rng = np.random.default_rng(5)
+    img = np.full((size, size), 0.3, np.float32)
+    for _ in range(50):
+        x, y = rng.integers(0, size, 2)
+        w, h = rng.integers(8, 50, 2)
+        cv2.rectangle(img, (int(x), int(y)), (int(x + w), int(y + h)), float(rng.uniform(0.05, 1)), -1)
+    for _ in range(12):
+        p, q = rng.integers(0, size, 2), rng.integers(0, size, 2)
+        cv2.line(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), float(rng.uniform(0.05, 1)), 3)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    M = np.array([[1, 0, shift[0]], [0, 1, shift[1]]], np.float64)
+    img1 = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    return img, img1
+
+
+def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
+    """On a SAR pair the structural matcher's guided set replaces a network that is confidently wrong
+    (it has more matches on one homography); without the option, or on an optical pair, the network's
+    wrong matches stay. Bad values are one-line ConfigErrors."""
+    from ufm_coreg.errors import ConfigError
+
+    img0, img1 = _blocks_pair()
+    shift = np.array([6.3, -4.2])
+    r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(img0, img1, ("sar", "optical"))
+    assert r.extras["hypothesis"] == "structural", r.extras
+    sup = r.extras["hypothesis_support"]
+    assert sup["structural"] > sup["network"] >= 50
+    assert len(r) >= 50 and np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
+    for opts, mods in (({"structural_hypothesis": None}, ("sar", "optical")), ({}, ("optical", "optical"))):
+        r = Matcher(WrongShiftUFM(), refine=None, device="cpu", **opts).match(img0, img1, mods)
+        assert "hypothesis" not in r.extras
+        np.testing.assert_allclose(np.median(r.keypoints1 - r.keypoints0, axis=0), [30.0, 20.0], atol=0.5)
+    r = Matcher(WrongShiftUFM(), refine=None, device="cpu", structural_hypothesis="always").match(
+        img0, img1, ("optical", "optical"))
+    assert r.extras["hypothesis"] == "structural"
+    assert Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="none").structural_hypothesis is None
+    with pytest.raises(ConfigError, match="structural_hypothesis must be 'sar', 'always' or None"):
+        Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="yes")

@@ -194,6 +194,13 @@ class Matcher:
     ``guided_step`` px) on the resampled pair, at most twice); the guided
     set replaces the network's when more of it agrees with one homography at 3 px, else the
     network's matches stay (``extras["guided"]`` says which);
+    structural_hypothesis: ``"sar"`` (default): on same-size pairs (the structural matcher's one
+    grid) with a SAR side, the structural matcher's
+    result (its global shift estimate and 96-px templates) is re-matched guided as well, and of the
+    two guided sets the one with more matches on one homography at 3 px (after ``verify_px``) is
+    returned (ties: the network's; ``extras["hypothesis"]`` says which): the network is weakest on
+    SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
+    "Session 10"). The engine turns it off on scene tiles;
     verify_px: the last step on every pair: matches farther than this from the pair's own MAGSAC++
     homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
     :data:`~ufm_coreg.matching.guided.VERIFY_PX`, 2 px; None keeps every match). The engine turns
@@ -210,7 +217,7 @@ class Matcher:
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
                  refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
                  guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP,
-                 verify_px: float | None = VERIFY_PX):
+                 verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar"):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -228,6 +235,11 @@ class Matcher:
             self.verify_px = -1.0
         if self.verify_px is not None and not self.verify_px > 0:
             raise ConfigError(f"verify_px must be a positive number of pixels or None, got {verify_px!r}")
+        if structural_hypothesis in ("none", "never"):
+            structural_hypothesis = None
+        if structural_hypothesis not in (None, "sar", "always"):
+            raise ConfigError(f"structural_hypothesis must be 'sar', 'always' or None, got {structural_hypothesis!r}")
+        self.structural_hypothesis = structural_hypothesis
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -318,11 +330,49 @@ class Matcher:
             for k, res in enumerate(results):
                 if len(res):
                     results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
-        if self.verify_px is not None:
-            from .guided import verify_matches
-
-            results = [verify_matches(r, self.verify_px) for r in results]
+        results = [self._verify(r) for r in results]
+        for k, (p0, p1) in enumerate(prepared):
+            if (self._second_hypothesis(mods[k]) and p0.cells.any() and p1.cells.any()
+                    and p0.valid.shape == p1.valid.shape):
+                results[k] = self._choose(results[k], self._structural(pairs[k], mods[k], prepared[k]))
         return results
+
+    def _verify(self, res: MatchResult) -> MatchResult:
+        if self.verify_px is None:
+            return res
+        from .guided import verify_matches
+
+        return verify_matches(res, self.verify_px)
+
+    def _second_hypothesis(self, mods) -> bool:
+        if not self.guided or self.structural_hypothesis is None:
+            return False
+        return self.structural_hypothesis == "always" or "sar" in mods
+
+    def _structural(self, images, mods, prepared) -> MatchResult:
+        """The structural matcher's result on the pair, re-matched guided and verified like the
+        network's (see ``structural_hypothesis``)."""
+        from .structural import StructuralMatcher
+
+        (p0, p1), (i0, i1) = prepared, images
+        res = StructuralMatcher().match(i0, i1, mods, p0.valid, p1.valid)
+        if len(res):
+            res = self._guide(images, mods, prepared, res)
+        return self._verify(res)
+
+    @staticmethod
+    def _choose(net: MatchResult, other: MatchResult) -> MatchResult:
+        """The set with more matches on one MAGSAC++ homography at 3 px; ties keep ``net``."""
+        from ..eval.metrics import estimate_homography
+
+        def support(r: MatchResult) -> int:
+            return int(estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[1].sum()) if len(r) >= 4 else 0
+
+        n_net, n_other = support(net), support(other)
+        out = other if n_other > n_net else net
+        out.extras.update(hypothesis="structural" if out is other else "network",
+                          hypothesis_support={"network": n_net, "structural": n_other})
+        return out
 
     def _guide(self, images, mods, prepared, res: MatchResult) -> MatchResult:
         """Guided re-matching of one pair's result (see ``guided``), in input pixels."""
