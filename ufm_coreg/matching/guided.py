@@ -31,6 +31,11 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    scaled 16-px count: 3 of 12). The rule is a first guard only: the engine's filters and trust
    checks judge every matcher's result as well.
 
+After it, the UFM matcher verifies each pair (:func:`verify_matches`, ``Matcher(verify_px=2.0)``):
+only the matches within 2 px of the pair's own MAGSAC++ homography at 3 px are returned, because the
+2–3 px ones that a 3-px fit still counts tilt an eight-parameter model whose templates cover only an
+image's centre (docs/MODEL.md, "Session 10"); the engine's tiles keep every match.
+
 Input that needs no rescue is left alone: when 90 % of it (and at least 30 matches) already agrees
 with one homography at 3 px, steps 2–5 are skipped (``skip_fraction``, ``skip_min``).
 
@@ -59,8 +64,8 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fit_homography", "verify_matches", "scene_guided_step", "TEMPLATE", "STEP", "SCENE_STEP",
-           "ACCEPT_STEP", "VERIFY_PX"]
+__all__ = ["guided_rematch", "fit_homography", "verify_matches", "verify_mask", "scene_guided_step", "TEMPLATE",
+           "STEP", "SCENE_STEP", "ACCEPT_STEP", "VERIFY_PX"]
 
 #: the guided templates' side and lattice step (px), the UFM matcher's defaults
 TEMPLATE, STEP = 64, 16
@@ -87,6 +92,23 @@ def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np
     return H, inl
 
 
+def verify_mask(result: MatchResult, max_residual: float = VERIFY_PX, threshold: float = 3.0,
+                min_keep: int = 8) -> np.ndarray | None:
+    """The matches of ``result`` within ``max_residual`` px of its own MAGSAC++ homography at
+    ``threshold`` px, as a boolean mask; None when there is nothing to verify against (no model, or
+    fewer than ``min_keep`` matches in all or within the bound). See :func:`verify_matches`."""
+    from ..eval.metrics import apply_homography, estimate_homography
+
+    if max_residual is None or len(result) < max(4, int(min_keep)):
+        return None
+    H, _ = estimate_homography(result.keypoints0, result.keypoints1, "magsac", float(threshold))
+    if H is None:
+        return None
+    r = np.linalg.norm(apply_homography(H, result.keypoints0) - result.keypoints1, axis=1)
+    keep = np.isfinite(r) & (r < float(max_residual))
+    return keep if int(keep.sum()) >= int(min_keep) else None
+
+
 def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, threshold: float = 3.0,
                    min_keep: int = 8) -> MatchResult:
     """Keep the matches of ``result`` within ``max_residual`` px of its own homography.
@@ -97,21 +119,14 @@ def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, thresho
     homography by several pixels at the corners. Dropping them keeps the matches that the pair's one
     model explains to ``max_residual`` px. The result is returned unchanged when there is no model or
     fewer than ``min_keep`` matches would remain (nothing to verify against). ``extras`` records
-    ``verified`` (whether the set was cut) and ``verify_dropped`` (how many were)."""
-    from ..eval.metrics import apply_homography, estimate_homography
-
-    n = len(result)
-    if max_residual is None or n < max(4, int(min_keep)):
-        return result
-    H, _ = estimate_homography(result.keypoints0, result.keypoints1, "magsac", float(threshold))
-    if H is None:
-        return result
-    r = np.linalg.norm(apply_homography(H, result.keypoints0) - result.keypoints1, axis=1)
-    keep = np.isfinite(r) & (r < float(max_residual))
-    if int(keep.sum()) < int(min_keep):
+    ``verified`` (whether the set was cut) and ``verify_dropped`` (how many were); the rule was chosen
+    among others on the validation split (``benchmarks/study_verify_rules.py``, docs/MODEL.md
+    "Session 10")."""
+    keep = verify_mask(result, max_residual, threshold, min_keep)
+    if keep is None:
         return result
     out = result.subset(keep)
-    out.extras.update(verified=True, verify_dropped=int(n - keep.sum()))
+    out.extras.update(verified=True, verify_dropped=int(len(result) - keep.sum()))
     return out
 
 
