@@ -259,23 +259,15 @@ class WrongShiftUFM(FakeUFM):
 
 
 def _blocks_pair(shift=(6.3, -4.2), size=256):
-    """A scene of blocks and lines, and the same scene displaced by ``shift`` (image1(q + shift) =
-    image0(q)); values in [0.05, 1] so that the SAR normalisation (dB) sees no zeros."""
-    import cv2
+    """The demo's terrain-like texture and the same texture displaced by ``shift`` (image1(q + shift)
+    = image0(q), exact: the texture is analytic), clipped to [0.05, 1] so that the SAR normalisation
+    (dB) sees no zeros."""
+    from ufm_coreg.demo import DEMO_RES, texture
 
-    rng = np.random.default_rng(5)
-    img = np.full((size, size), 0.3, np.float32)
-    for _ in range(50):
-        x, y = rng.integers(0, size, 2)
-        w, h = rng.integers(8, 50, 2)
-        cv2.rectangle(img, (int(x), int(y)), (int(x + w), int(y + h)), float(rng.uniform(0.05, 1)), -1)
-    for _ in range(12):
-        p, q = rng.integers(0, size, 2), rng.integers(0, size, 2)
-        cv2.line(img, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), float(rng.uniform(0.05, 1)), 3)
-    img = cv2.GaussianBlur(img, (0, 0), 1.0)
-    M = np.array([[1, 0, shift[0]], [0, 1, shift[1]]], np.float64)
-    img1 = cv2.warpAffine(img, M, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    return img, img1
+    X, Y = np.meshgrid(np.arange(size) * DEMO_RES, np.arange(size) * DEMO_RES)
+    img0 = texture(X, Y, seed=3)
+    img1 = texture(X - shift[0] * DEMO_RES, Y - shift[1] * DEMO_RES, seed=3)
+    return (np.clip(img0, 0.05, 1).astype(np.float32), np.clip(img1, 0.05, 1).astype(np.float32))
 
 
 def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
