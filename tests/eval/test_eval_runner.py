@@ -172,6 +172,7 @@ def test_cli_evaluate_same_grid(shared_data, tmp_path):
     assert "### same-grid" in r.output and "| **overall** | sift | 5 |" in r.output
     data = json.loads((out / "results.json").read_text())
     assert data["config"]["set"] == "same-grid" and data["config"]["limit"] == 1
+    assert data["config"]["matcher_settings"]["sift"].startswith("SiftMatcher(max_keypoints=")
     assert len(data["pairs"]) == 5 and {p["matcher"] for p in data["pairs"]} == {"sift"}
     assert (out / "results.md").exists() and (out / "mma_same-grid.png").exists()
     # L8 red/SWIR2 is an easy pair for SIFT
@@ -191,9 +192,16 @@ def test_cli_evaluate_errors(tmp_path, shared_data):
 
 def test_build_matcher_passes_ufm_options():
     from ufm_coreg.eval.matchers import build_matcher
+    from ufm_coreg.eval.runner import describe_matcher
 
     m = build_matcher("ufm", ufm_max_side=0, ufm_options={"guided_step": 16, "guided_template": 48})
     assert (m.guided_step, m.guided_template, m.max_side) == (16, 48, None)
+    # the effective settings, defaults included, are what a result records
+    text = describe_matcher(m)
+    for part in ("max_side=None", "guided_template=48", "guided_step=16", "verify_px=2.0",
+                 "structural_hypothesis=sar"):
+        assert part in text, text
+    assert describe_matcher(Oracle("truth", None)) == "Oracle"
     net = build_matcher("ufm-net", ufm_options={"guided_step": 16})
     assert net.guided is False and net.guided_step == 16
 

@@ -210,6 +210,15 @@ def _weights_mb(matcher) -> float | None:
     return None
 
 
+def describe_matcher(matcher) -> str:
+    """The matcher's settings as its ``repr`` says them (the UFM matcher's effective options, defaults
+    included), or its class name when it has no ``repr`` of its own: recorded in every result so that
+    runs of different versions say what they compared."""
+    if type(matcher).__repr__ is not object.__repr__:
+        return repr(matcher)
+    return type(matcher).__name__
+
+
 def evaluate(
     matchers: Mapping[str, object],
     pairs: Iterable,
@@ -271,7 +280,9 @@ def evaluate(
     notes = []
     if any(r["set"] == "srif-product" and r["category"] == "Optical-Map" for r in rows):
         notes.append("Optical-Map pairs are pixel-aligned (identity ground truth) in SRIF: they are scored "
-                     "in the product regime only, where the small similarity is the whole motion.")
+                     "in the product regime only, where the small similarity is the whole motion. That truth "
+                     "is itself about 2-3 px off in y (benchmarks/audit_srif_map_offset.py; docs/MODEL.md, "
+                     "\"Session 10\").")
     return {
         "config": {
             "rotation_search": bool(rotation_search),
@@ -280,6 +291,7 @@ def evaluate(
             "fit_model": fit_model, "ransac_threshold_px": ransac_threshold,
             "success_px": success_px, "mma_thresholds_px": list(MMA_THRESHOLDS),
             "auc_thresholds_px": list(AUC_THRESHOLDS), "matchers": list(matchers),
+            "matcher_settings": {name: describe_matcher(m) for name, m in matchers.items()},
         },
         "pairs": rows,
         "summary": summary,

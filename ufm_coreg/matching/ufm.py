@@ -275,7 +275,9 @@ class Matcher:
 
     def __repr__(self) -> str:
         return (f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side}, "
-                f"refine={self.refine}, guided={self.guided}, verify_px={self.verify_px})")
+                f"refine={self.refine}, guided={self.guided}, guided_template={self.guided_template}, "
+                f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
+                f"structural_hypothesis={self.structural_hypothesis})")
 
     # ------------------------------------------------------------------ matching
     def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
