@@ -293,3 +293,13 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
     assert Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="none").structural_hypothesis is None
     with pytest.raises(ConfigError, match="structural_hypothesis must be 'sar', 'always' or None"):
         Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="yes")
+    with pytest.raises(ConfigError, match="hypothesis_max_shift must be >= 0 px"):
+        Matcher(WrongShiftUFM(), device="cpu", hypothesis_max_shift="far")
+    # a 24-px shift: found within the default ± 32 px global search, not within ± 4 px (plus the
+    # templates' ± 8 px), where the wrong network's matches stay
+    far0, far1 = _blocks_pair(shift=(20.0, -14.0))
+    r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(far0, far1, ("sar", "optical"))
+    assert r.extras["hypothesis"] == "structural"
+    assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - [20.0, -14.0], axis=1)) < 0.3
+    r = Matcher(WrongShiftUFM(), refine=None, device="cpu", hypothesis_max_shift=4).match(far0, far1, ("sar", "optical"))
+    assert r.extras["hypothesis"] == "network"

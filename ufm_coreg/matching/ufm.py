@@ -159,6 +159,12 @@ def _env_threads() -> int | None:
     return n if n > 0 else None
 
 
+#: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
+#: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 44 % against
+#: 32 % with the structural matcher's own 16 px and 36 % with 48 px; level on the crops as they are)
+HYPOTHESIS_MAX_SHIFT = 32.0
+
+
 def _available_cores() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -195,10 +201,10 @@ class Matcher:
     set replaces the network's when more of it agrees with one homography at 3 px, else the
     network's matches stay (``extras["guided"]`` says which);
     structural_hypothesis: ``"sar"`` (default): on same-size pairs (the structural matcher's one
-    grid) with a SAR side, the structural matcher's
-    result (its global shift estimate and 96-px templates) is re-matched guided as well, and of the
-    two guided sets the one with more matches on one homography at 3 px (after ``verify_px``) is
-    returned (ties: the network's; ``extras["hypothesis"]`` says which): the network is weakest on
+    grid) with a SAR side, the structural matcher's result (its global shift estimate, searched
+    ± ``hypothesis_max_shift`` px, default :data:`HYPOTHESIS_MAX_SHIFT`, 32; and 96-px templates) is
+    re-matched guided as well, and of the two guided sets the one with more matches on one
+    homography at 3 px (after ``verify_px``) is returned (ties: the network's; ``extras["hypothesis"]`` says which): the network is weakest on
     SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
     "Session 10"). The engine turns it off on scene tiles;
     verify_px: the last step on every pair: matches farther than this from the pair's own MAGSAC++
@@ -217,7 +223,8 @@ class Matcher:
                  amp: bool = True, threads: int | None = None, refine: str | None = "structure",
                  refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
                  guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP,
-                 verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar"):
+                 verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar",
+                 hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -240,6 +247,12 @@ class Matcher:
         if structural_hypothesis not in (None, "sar", "always"):
             raise ConfigError(f"structural_hypothesis must be 'sar', 'always' or None, got {structural_hypothesis!r}")
         self.structural_hypothesis = structural_hypothesis
+        try:
+            self.hypothesis_max_shift = float(hypothesis_max_shift)
+        except (TypeError, ValueError):
+            self.hypothesis_max_shift = -1.0
+        if not self.hypothesis_max_shift >= 0:
+            raise ConfigError(f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -277,7 +290,7 @@ class Matcher:
         return (f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side}, "
                 f"refine={self.refine}, guided={self.guided}, guided_template={self.guided_template}, "
                 f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
-                f"structural_hypothesis={self.structural_hypothesis})")
+                f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift})")
 
     # ------------------------------------------------------------------ matching
     def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
@@ -357,7 +370,7 @@ class Matcher:
         from .structural import StructuralMatcher
 
         (p0, p1), (i0, i1) = prepared, images
-        res = StructuralMatcher().match(i0, i1, mods, p0.valid, p1.valid)
+        res = StructuralMatcher(max_shift=self.hypothesis_max_shift).match(i0, i1, mods, p0.valid, p1.valid)
         if len(res):
             res = self._guide(images, mods, prepared, res)
         return self._verify(res)
