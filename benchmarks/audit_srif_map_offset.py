@@ -26,17 +26,18 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from audit_srif_gt import edges  # noqa: E402  (the GT audit's gradient magnitude: σ 1.5, Sobel)
 
 
 def gradient_magnitude(img: np.ndarray) -> np.ndarray:
-    """Zero-mean, unit-variance gradient magnitude of a grey or RGB image."""
+    """Zero-mean, unit-variance gradient magnitude of a grey or RGB image (RGB: its mean)."""
     a = img.astype(np.float32)
     if a.ndim == 3:
         a = a.mean(axis=2)
-    a = cv2.GaussianBlur(a, (0, 0), 1.5)
-    g = np.hypot(cv2.Sobel(a, cv2.CV_32F, 1, 0), cv2.Sobel(a, cv2.CV_32F, 0, 1))
+    g = edges(a)
     return (g - g.mean()) / (g.std() + 1e-6)
 
 

@@ -42,9 +42,12 @@ def shifted(pair, shift: float, rng: np.random.Generator):
 
 def run(matcher, shift: float, seeds) -> tuple[list[float], float]:
     """Corner errors (px) of ``matcher`` on every S1↔S2 validation crop of every seed, moved by
-    ``shift`` px, and the mean seconds a pair."""
-    from ufm_coreg.eval import metrics as M
+    ``shift`` px, scored by the evaluation's own :func:`~ufm_coreg.eval.runner.score_pair`, and the
+    mean seconds a pair."""
+    from dataclasses import replace
+
     from ufm_coreg.eval.pairs import make_pair_set
+    from ufm_coreg.eval.runner import score_pair
 
     errors, seconds = [], 0.0
     for seed in seeds:
@@ -52,11 +55,12 @@ def run(matcher, shift: float, seeds) -> tuple[list[float], float]:
         for spec in make_pair_set("same-grid", seed=int(seed), categories=[CATEGORY]):
             p = spec.load()
             img1, v1, H = shifted(p, shift, rng)
+            moved = replace(p, image1=img1, mask1=v1, H_gt=H)
             t = time.perf_counter()
-            r = matcher.match(p.image0, img1, tuple(p.modalities), p.mask0, v1)
-            seconds += time.perf_counter() - t
-            Hf = M.estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[0] if len(r) >= 4 else None
-            errors.append(float(M.corner_error(Hf, H, p.image0.shape[:2])) if Hf is not None else float("inf"))
+            r = matcher.match(moved.image0, moved.image1, tuple(moved.modalities), moved.mask0, moved.mask1)
+            sec = time.perf_counter() - t
+            seconds += sec
+            errors.append(score_pair(moved, r, sec)["corner_error"])
     return errors, seconds / max(1, len(errors))
 
 

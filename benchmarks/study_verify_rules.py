@@ -90,10 +90,9 @@ RULES = {
 
 
 def corner_error(res: MatchResult, H_gt: np.ndarray, shape0) -> float:
-    if len(res) < 4:
-        return float("inf")
-    H, _ = M.estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)
-    return float(M.corner_error(H, H_gt, shape0)) if H is not None else float("inf")
+    """The evaluation's corner error (``ufm-coreg evaluate``: MAGSAC++ homography at 3 px; inf
+    without one)."""
+    return M.corner_error(M.estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)[0], H_gt, shape0)
 
 
 def score(pairs, rules=RULES) -> dict:

@@ -441,14 +441,16 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
             # scene tiles keep every match: the engine fits the scene's warp and filters the GCPs itself
             # (a tile's matches need not follow one homography: relief, polynomial sensor geometry),
             # and runs its own fallbacks (no second, structural hypothesis per tile)
-            options.setdefault("verify_px", None)
-            options.setdefault("structural_hypothesis", None)
-        if mname == "ufm" and "guided_step" not in options:
-            # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
-            from .matching.guided import TEMPLATE, scene_guided_step
+            from .matching.ufm import SCENE_TILE_OPTIONS
 
-            options["guided_step"] = scene_guided_step(len(selected), tcfg.tile_size, fit_cfg.max_points,
-                                                       int(options.get("guided_template", TEMPLATE)))
+            for k, v in SCENE_TILE_OPTIONS.items():
+                options.setdefault(k, v)
+            if "guided_step" not in options:
+                # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
+                from .matching.guided import TEMPLATE, scene_guided_step
+
+                options["guided_step"] = scene_guided_step(len(selected), tcfg.tile_size, fit_cfg.max_points,
+                                                           int(options.get("guided_template", TEMPLATE)))
         spec = MatcherSpec(mname, mcfg.weights, mcfg.device, tuple(sorted(options.items())))
     else:  # a matcher object given through the Python API
         mname, mreason = getattr(mcfg.matcher, "name", type(mcfg.matcher).__name__), "matcher object given"

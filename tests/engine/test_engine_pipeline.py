@@ -312,8 +312,7 @@ def test_moving_in_geographic_coordinates(demo_pair, tmp_path):
 def test_ufm_in_the_engine_uses_the_scene_lattice(demo_pair, tmp_path):
     """The engine re-matches UFM tiles every 24 px at most (guided.SCENE_STEP), not at the pair-level
     default of 16 px, keeps every tile match (verify_px None), runs no second hypothesis a tile and
-    records all three; the demo pair is still
-    aligned."""
+    records all three; the demo pair is still aligned."""
     from ufm_coreg.matching.guided import SCENE_STEP, STEP
     from ufm_coreg.model.weights import default_weights_available
 

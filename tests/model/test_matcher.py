@@ -258,7 +258,7 @@ class WrongShiftUFM(FakeUFM):
                 "conf": torch.full((n * b,), 0.5), "sigma2": torch.ones(n * b), "b_ids": torch.arange(b).repeat_interleave(n)}
 
 
-def _blocks_pair(shift=(6.3, -4.2), size=256):
+def _texture_pair(shift=(6.3, -4.2), size=256):
     """The demo's terrain-like texture and the same texture displaced by ``shift`` (image1(q + shift)
     = image0(q), exact: the texture is analytic), clipped to [0.05, 1] so that the SAR normalisation
     (dB) sees no zeros."""
@@ -276,7 +276,7 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
     wrong matches stay. Bad values are one-line ConfigErrors."""
     from ufm_coreg.errors import ConfigError
 
-    img0, img1 = _blocks_pair()
+    img0, img1 = _texture_pair()
     shift = np.array([6.3, -4.2])
     r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(img0, img1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "structural", r.extras
@@ -297,7 +297,7 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
         Matcher(WrongShiftUFM(), device="cpu", hypothesis_max_shift="far")
     # a 24-px shift: found within the default ± 32 px global search, not within ± 4 px (plus the
     # templates' ± 8 px), where the wrong network's matches stay
-    far0, far1 = _blocks_pair(shift=(20.0, -14.0))
+    far0, far1 = _texture_pair(shift=(20.0, -14.0))
     r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(far0, far1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "structural"
     assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - [20.0, -14.0], axis=1)) < 0.3

@@ -118,7 +118,8 @@ def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, thresho
     which on a small image, or on templates that cover only its centre, tilt an eight-parameter
     homography by several pixels at the corners. Dropping them keeps the matches that the pair's one
     model explains to ``max_residual`` px. The result is returned unchanged when there is no model or
-    fewer than ``min_keep`` matches would remain (nothing to verify against). ``extras`` records
+    fewer than ``min_keep`` matches would remain (nothing to verify against), or ``max_residual`` is
+    None. ``extras`` records
     ``verified`` (whether the set was cut) and ``verify_dropped`` (how many were); the rule was chosen
     among others on the validation split (``benchmarks/study_verify_rules.py``, docs/MODEL.md
     "Session 10")."""

@@ -30,7 +30,7 @@ from .base import MatchResult, drop_invalid
 from .guided import STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
 __all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
-           "cuda_free_bytes"]
+           "cuda_free_bytes", "SCENE_TILE_OPTIONS", "HYPOTHESIS_MAX_SHIFT"]
 
 #: pairs per network call with ``batch_size="auto"`` on a CPU
 CPU_BATCH_SIZE = 4
@@ -159,10 +159,25 @@ def _env_threads() -> int | None:
     return n if n > 0 else None
 
 
+#: the UFM matcher's options on the engine's scene tiles, unless the user gives them: every match is
+#: kept (no pair-level verification against one homography) and no structural hypothesis runs
+SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None}
+
 #: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
 #: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 44 % against
 #: 32 % with the structural matcher's own 16 px and 36 % with 48 px; level on the crops as they are)
 HYPOTHESIS_MAX_SHIFT = 32.0
+
+
+def _pixels(value, ok, message: str) -> float:
+    """``value`` as a float number of pixels for which ``ok`` holds, else a ConfigError(``message``)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(message) from None
+    if not ok(v):
+        raise ConfigError(message)
+    return v
 
 
 def _available_cores() -> int:
@@ -204,8 +219,8 @@ class Matcher:
     grid) with a SAR side, the structural matcher's result (its global shift estimate, searched
     ± ``hypothesis_max_shift`` px, default :data:`HYPOTHESIS_MAX_SHIFT`, 32; and 96-px templates) is
     re-matched guided as well, and of the two guided sets the one with more matches on one
-    homography at 3 px (after ``verify_px``) is returned (ties: the network's; ``extras["hypothesis"]`` says which): the network is weakest on
-    SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
+    homography at 3 px (after ``verify_px``) is returned (ties: the network's; ``extras["hypothesis"]``
+    says which): the network is weakest on SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
     "Session 10"). The engine turns it off on scene tiles;
     verify_px: the last step on every pair: matches farther than this from the pair's own MAGSAC++
     homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
@@ -236,23 +251,15 @@ class Matcher:
 
             StructuralMatcher(template_size=guided_template, step=guided_step)  # checks the two settings
         self.guided_template, self.guided_step = int(guided_template), int(guided_step)
-        try:
-            self.verify_px = None if verify_px is None else float(verify_px)
-        except (TypeError, ValueError):
-            self.verify_px = -1.0
-        if self.verify_px is not None and not self.verify_px > 0:
-            raise ConfigError(f"verify_px must be a positive number of pixels or None, got {verify_px!r}")
+        self.verify_px = None if verify_px is None else _pixels(
+            verify_px, lambda v: v > 0, f"verify_px must be a positive number of pixels or None, got {verify_px!r}")
         if structural_hypothesis in ("none", "never"):
             structural_hypothesis = None
         if structural_hypothesis not in (None, "sar", "always"):
             raise ConfigError(f"structural_hypothesis must be 'sar', 'always' or None, got {structural_hypothesis!r}")
         self.structural_hypothesis = structural_hypothesis
-        try:
-            self.hypothesis_max_shift = float(hypothesis_max_shift)
-        except (TypeError, ValueError):
-            self.hypothesis_max_shift = -1.0
-        if not self.hypothesis_max_shift >= 0:
-            raise ConfigError(f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
+        self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
+                                            f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -353,11 +360,9 @@ class Matcher:
         return results
 
     def _verify(self, res: MatchResult) -> MatchResult:
-        if self.verify_px is None:
-            return res
         from .guided import verify_matches
 
-        return verify_matches(res, self.verify_px)
+        return verify_matches(res, self.verify_px)  # verify_px None: unchanged
 
     def _second_hypothesis(self, mods) -> bool:
         if not self.guided or self.structural_hypothesis is None:
