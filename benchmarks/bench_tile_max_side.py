@@ -25,14 +25,18 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent))
 
-#: (label, Matcher options); guided_step 64 is what the engine uses on a 64-tile scene, and the engine
-#: keeps every match of a tile (verify_px None); "network 512" is the full tile (max_side None)
+from ufm_coreg.matching.ufm import SCENE_TILE_OPTIONS  # noqa: E402
+
+#: (label, Matcher options); guided_step 64 is what the engine uses on a 64-tile scene, and every row
+#: has the engine's tile options (SCENE_TILE_OPTIONS: no pair-level verification, no structural
+#: hypothesis); "network 512" is the full tile (max_side None)
 SETTINGS = [
-    ("network 512, no guided", {"max_side": None, "guided": False, "verify_px": None}),
-    ("network 512, guided step 64", {"max_side": None, "guided_step": 64, "verify_px": None}),
-    ("network 384, guided step 64 (engine default)", {"max_side": 384, "guided_step": 64, "verify_px": None}),
-    ("network 256, guided step 64", {"max_side": 256, "guided_step": 64, "verify_px": None}),
+    ("network 512, no guided", {"max_side": None, "guided": False, **SCENE_TILE_OPTIONS}),
+    ("network 512, guided step 64", {"max_side": None, "guided_step": 64, **SCENE_TILE_OPTIONS}),
+    ("network 384, guided step 64 (engine default)", {"max_side": 384, "guided_step": 64, **SCENE_TILE_OPTIONS}),
+    ("network 256, guided step 64", {"max_side": 256, "guided_step": 64, **SCENE_TILE_OPTIONS}),
 ]
 
 
