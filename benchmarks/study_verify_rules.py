@@ -1,7 +1,7 @@
 """Which of a pair's matches should the UFM matcher return? Output rules compared on the same matches.
 
-The matcher runs once per pair without its last step (``verify_px=None, structural_hypothesis=None``:
-session 9's output); each rule then keeps a subset of those matches, and the evaluation's fit
+The matcher runs once per pair without its last steps (``verify_px=None, structural_hypothesis=None,
+fine_template=None``: session 9's output); each rule then keeps a subset of those matches, and the evaluation's fit
 (MAGSAC++ homography at 3 px) scores what is kept: homography AUC@3/5/10 and success (< 10 px) per
 category, pooled over the seeds of the synthetic warps. Rules:
 
@@ -131,7 +131,8 @@ def main(argv=None) -> int:
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.pairs import make_pair_set
 
-    matcher = build_matcher("ufm", ufm_options={"verify_px": None, "structural_hypothesis": None})
+    matcher = build_matcher("ufm", ufm_options={"verify_px": None, "structural_hypothesis": None,
+                                                   "fine_template": None})
     pairs = []
     for seed in args.seeds:
         for spec in make_pair_set(args.set, limit=args.limit, seed=seed):

@@ -210,3 +210,84 @@ def test_the_ufm_matcher_verifies_pairs_but_not_the_engines_tiles():
         with pytest.raises(ConfigError, match="verify_px must be a positive number"):
             Matcher(model, device="cpu", verify_px=bad)
     check_matcher_options("ufm", {"verify_px": None})
+
+
+@pytest.fixture
+def small_pair():
+    """A 192-px crop (the size of the S1↔S2 validation crops) and the same scene under a small
+    similarity (2°, 2 %, (4, −3) px): H maps image0 pixels to image1 pixels."""
+    import cv2
+
+    img0 = _scene(4, 192)
+    H = _similarity(2.0, 1.02, 4.0, -3.0, 95.5)
+    img1 = cv2.warpPerspective(img0, H, (192, 192), flags=cv2.INTER_LINEAR)
+    valid1 = cv2.warpPerspective(np.ones((192, 192), np.float32), H, (192, 192)) > 0.999
+    return img0, img1, np.ones((192, 192), bool), valid1, H
+
+
+def _centre_matches(H, rng, noise=0.8):
+    """What the guided pass gives on a small crop: 64-px template centres only (32 px from every
+    edge, every 16 px), each off by ``noise`` px."""
+    g = np.arange(32, 161, 16, dtype=float)
+    k0 = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    k1 = _apply(H, k0) + rng.normal(0, noise, k0.shape)
+    return MatchResult(k0, k1, np.full(len(k0), 0.5), None, {"matcher": "test"})
+
+
+def test_fine_rematch_reaches_the_borders_and_cuts_the_corner_error(small_pair):
+    """The fine pass: 32-px templates every 8 px around the pair's own homography. Its matches reach
+    to within 20 px of the borders (the input: 32 px), are sub-pixel, and the evaluation's corner
+    error falls from the input's (noisy centre-only matches) to below a third of it and 0.6 px."""
+    from ufm_coreg.eval.metrics import corner_error, estimate_homography
+    from ufm_coreg.matching.guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, fine_rematch
+
+    img0, img1, v0, v1, H = small_pair
+    res = _centre_matches(H, np.random.default_rng(6))
+    out, info = fine_rematch(img0, img1, ("optical", "optical"), v0, v1, res)
+    assert (FINE_TEMPLATE, FINE_STEP, FINE_RADIUS) == (32, 8, 3)
+    assert info["fine"] is True and out.extras["fine"] is True and info["fine_added"] > 2 * len(res)
+    ce = lambda r: corner_error(estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[0], H, (192, 192))  # noqa: E731
+    assert ce(out) < min(0.6, ce(res) / 3), (ce(out), ce(res))
+    k1 = out.keypoints1
+    assert k1.min(0).max() < 20 and k1.max(0).min() > 171, (k1.min(0), k1.max(0))
+    err = np.linalg.norm(_apply(H, out.keypoints0) - out.keypoints1, axis=1)
+    fine = err[len(res):] if len(out) > len(res) else err
+    assert np.median(fine) < 0.25
+    # keep_input=False: the fine matches alone (none of the input's noisy keypoints)
+    alone, _ = fine_rematch(img0, img1, ("optical", "optical"), v0, v1, res, keep_input=False)
+    assert not np.isin(alone.keypoints1[:, 0], res.keypoints1[:, 0]).any()
+    assert ce(alone) < 0.6
+
+
+def test_fine_rematch_needs_a_model(small_pair):
+    """Too few matches, or none on one homography: the input comes back unchanged, and why."""
+    from ufm_coreg.matching.guided import fine_rematch
+
+    img0, img1, v0, v1, _ = small_pair
+    rng = np.random.default_rng(8)
+    few = MatchResult(rng.uniform(0, 192, (5, 2)), rng.uniform(0, 192, (5, 2)), np.ones(5))
+    out, info = fine_rematch(img0, img1, ("optical", "optical"), v0, v1, few)
+    assert out is few and info == {"fine": False, "fine_reason": "too few matches for a model"}
+    scattered = MatchResult(rng.uniform(0, 192, (40, 2)), rng.uniform(0, 192, (40, 2)), np.ones(40))
+    out, info = fine_rematch(img0, img1, ("optical", "optical"), v0, v1, scattered)
+    assert out is scattered and info["fine"] is False and "no model" in info["fine_reason"]
+
+
+def test_the_ufm_matcher_runs_the_fine_pass_on_pairs_but_not_the_engines_tiles():
+    """fine_template is 32 by default at pair level, None turns it off (so does the engine's tile
+    options), and a bad setting is a one-line ConfigError naming it."""
+    from ufm_coreg.errors import ConfigError
+    from ufm_coreg.matching.ufm import SCENE_TILE_OPTIONS, Matcher
+    from ufm_coreg.model import UFM, UFMConfig
+
+    model = UFM(UFMConfig.preset("tiny"))
+    m = Matcher(model, device="cpu")
+    assert (m.fine_template, m.fine_step, m.fine_radius) == (32, 8, 3)
+    assert "fine_template=32, fine_step=8, fine_radius=3" in repr(m)
+    assert Matcher(model, device="cpu", fine_template=None).fine_template is None
+    assert Matcher(model, device="cpu", fine_template="none").fine_template is None
+    assert SCENE_TILE_OPTIONS["fine_template"] is None
+    with pytest.raises(ConfigError, match="template_size must be an even number"):
+        Matcher(model, device="cpu", fine_template=31)
+    with pytest.raises(ConfigError, match="search_radius must be"):
+        Matcher(model, device="cpu", fine_radius=1)

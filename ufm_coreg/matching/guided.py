@@ -64,8 +64,9 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fit_homography", "verify_matches", "verify_mask", "scene_guided_step", "TEMPLATE",
-           "STEP", "SCENE_STEP", "ACCEPT_STEP", "VERIFY_PX"]
+__all__ = ["guided_rematch", "fine_rematch", "fit_homography", "verify_matches", "verify_mask", "scene_guided_step",
+           "TEMPLATE", "STEP", "SCENE_STEP", "ACCEPT_STEP", "VERIFY_PX", "FINE_TEMPLATE", "FINE_STEP", "FINE_RADIUS",
+           "FINE_ITERATIONS", "FINE_MAX_TEMPLATES"]
 
 #: the guided templates' side and lattice step (px), the UFM matcher's defaults
 TEMPLATE, STEP = 64, 16
@@ -79,6 +80,13 @@ SCENE_STEP = 24
 #: pair's own MAGSAC++ homography are dropped (docs/MODEL.md, "Session 10"); the engine's tiles keep
 #: every match (its warps are not one homography a scene)
 VERIFY_PX = 2.0
+#: the fine pass (:func:`fine_rematch`): templates of this side every FINE_STEP px, searched ±
+#: FINE_RADIUS px around the pair's verified homography, FINE_ITERATIONS times (docs/MODEL.md,
+#: "Session 11")
+FINE_TEMPLATE, FINE_STEP, FINE_RADIUS, FINE_ITERATIONS = 32, 8, 3, 2
+#: the fine pass's most templates a pass: larger images get a coarser lattice (a 1,000-px image
+#: keeps the 8-px step, 124² templates; a 4,000-px one gets 32 px, 125²)
+FINE_MAX_TEMPLATES = 16384
 
 
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
@@ -161,8 +169,6 @@ def guided_rematch(
     ``(step / accept_step)²`` before it is compared with the input's (see the module doc). Returns
     ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
     ``info`` says which and the agreement counts."""
-    import cv2
-
     from ..eval.metrics import apply_homography
     from ..modalities import normalize
     from .structural import StructuralMatcher
@@ -194,15 +200,10 @@ def guided_rematch(
     f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
     best: tuple[int, MatchResult] | None = None
     for _ in range(max(1, int(iterations))):
-        # image0 resampled onto image1's grid: w0(q) = image0(H^-1 q)
-        w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        wv = cv2.warpPerspective(valid0.astype(np.float32), H, (w1, h1), flags=cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_CONSTANT) > 0.999
-        g = sm.match_features(sm.features(w0, "optical", wv), f1, wv, valid1)
+        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1)
         if len(g) < min_matches:
             break
         H_inv = np.linalg.inv(H)
-        g0 = apply_homography(H_inv, g.keypoints0)
         H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
         if H2 is None:
             break
@@ -224,6 +225,100 @@ def guided_rematch(
         return result, info
     info["guided"] = True
     return best[1], info
+
+
+def _match_resampled(sm, img0: np.ndarray, valid0: np.ndarray, H: np.ndarray, f1: np.ndarray,
+                     valid1: np.ndarray) -> tuple[MatchResult, np.ndarray]:
+    """The structural matcher ``sm`` on ``img0`` (normalised, [0, 1]) resampled onto the reference
+    grid by ``H`` (``w0(q) = img0(H^-1 q)``) against the reference's features ``f1``: its result (in
+    resampled pixels) and that result's moving keypoints mapped back to ``img0``'s pixels."""
+    import cv2
+
+    from ..eval.metrics import apply_homography
+
+    h1, w1 = valid1.shape[:2]
+    w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    wv = cv2.warpPerspective(valid0.astype(np.float32), H, (w1, h1), flags=cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT) > 0.999
+    g = sm.match_features(sm.features(w0, "optical", wv), f1, wv, valid1)
+    return g, apply_homography(np.linalg.inv(H), g.keypoints0)
+
+
+def fine_rematch(
+    image0: np.ndarray,
+    image1: np.ndarray,
+    modalities,
+    valid0: np.ndarray,
+    valid1: np.ndarray,
+    result: MatchResult,
+    template_size: int = FINE_TEMPLATE,
+    step: int = FINE_STEP,
+    search_radius: int = FINE_RADIUS,
+    iterations: int = FINE_ITERATIONS,
+    verify_px: float | None = VERIFY_PX,
+    threshold: float = 3.0,
+    min_matches: int = 8,
+    keep_input: bool = True,
+    max_templates: int = FINE_MAX_TEMPLATES,
+) -> tuple[MatchResult, dict]:
+    """A pair's last pass: small, dense CFOG templates around its own (verified) homography.
+
+    The guided pass (:func:`guided_rematch`) matches 64-px templates every 16 px, searched ± 8 px:
+    distinctive enough to confirm or reject a model, but on a 128–256-px image their centres cover
+    only the middle (32 px from every edge) and each 64-px template averages whatever residual
+    distortion lies under it. Once a pair's model is settled — a MAGSAC++ homography at
+    ``threshold`` px from at least ``min_matches`` inliers of ``result`` — the moving image is
+    resampled by it and matched again with ``template_size``-px templates every ``step`` px,
+    searched only ± ``search_radius`` px (what is left is sub-pixel to a few pixels); the new matches
+    are mapped back, joined to ``result``'s (``keep_input``; False: they replace them) and verified
+    (:func:`verify_matches`, ``verify_px``), and the pass repeats from that set's homography
+    (``iterations``, each time joining the input with the new pass only). On a large image the step
+    grows (by 1 px) until a pass has at most ``max_templates`` templates. The set is returned
+    unchanged when there is no model or a pass yields fewer than ``min_matches``. Returns
+    ``(result', info)``; ``info["fine"]`` says whether it ran, ``fine_added`` how many matches the
+    last pass added. Measured on the validation split: docs/MODEL.md, "Session 11"."""
+    from ..modalities import normalize
+    from .structural import StructuralMatcher
+
+    info: dict = {"fine": False}
+    if len(result) < min_matches:
+        info["fine_reason"] = "too few matches for a model"
+        return result, info
+    H, inl = fit_homography(result.keypoints0, result.keypoints1, threshold)
+    if H is None or int(inl.sum()) < min_matches:
+        info["fine_reason"] = "no model with enough support"
+        return result, info
+    step = int(step)
+    while _lattice_size(valid1.shape[:2], template_size, step) > max_templates:
+        step += 1
+    sm = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
+    m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
+    img0 = normalize(image0, m0, valid0)
+    f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
+    out = result
+    info["fine_step"] = step
+    for _ in range(max(1, int(iterations))):
+        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1)
+        if len(g) < min_matches:
+            break
+        new = MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, dict(result.extras))
+        if keep_input:
+            new = _join(result, new)
+        new = verify_matches(new, verify_px)
+        out = new
+        info.update(fine=True, fine_added=int(len(g)))
+        H, inl = fit_homography(out.keypoints0, out.keypoints1, threshold)
+        if H is None or int(inl.sum()) < min_matches:
+            break
+    out.extras.update(info)
+    return out, info
+
+
+def _join(a: MatchResult, b: MatchResult) -> MatchResult:
+    """The matches of ``a`` then ``b`` (extras: ``a``'s; sigma² only when both have it)."""
+    sig = None if a.sigma2 is None or b.sigma2 is None else np.concatenate([a.sigma2, b.sigma2])
+    return MatchResult(np.vstack([a.keypoints0, b.keypoints0]), np.vstack([a.keypoints1, b.keypoints1]),
+                       np.concatenate([a.confidence, b.confidence]), sig, dict(a.extras))
 
 
 def _lattice_size(shape, template: int, step: int) -> int:

@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..modalities import get_modality, normalize
 from .base import MatchResult, drop_invalid
-from .guided import STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
+from .guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
 __all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
            "cuda_free_bytes", "SCENE_TILE_OPTIONS", "HYPOTHESIS_MAX_SHIFT"]
@@ -160,12 +160,14 @@ def _env_threads() -> int | None:
 
 
 #: the UFM matcher's options on the engine's scene tiles, unless the user gives them: every match is
-#: kept (no pair-level verification against one homography) and no structural hypothesis runs
-SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None}
+#: kept (no pair-level verification against one homography), and no structural hypothesis or fine
+#: pass runs
+SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "fine_template": None}
 
 #: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
-#: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 44 % against
-#: 32 % with the structural matcher's own 16 px and 36 % with 48 px; level on the crops as they are)
+#: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 56 % against
+#: 44 % with the structural matcher's own 16 px, 52 % with 48 px and 32 % without the hypothesis;
+#: level on the crops as they are)
 HYPOTHESIS_MAX_SHIFT = 32.0
 
 
@@ -222,10 +224,18 @@ class Matcher:
     homography at 3 px (after ``verify_px``) is returned (ties: the network's; ``extras["hypothesis"]``
     says which): the network is weakest on SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
     "Session 10"). The engine turns it off on scene tiles;
-    verify_px: the last step on every pair: matches farther than this from the pair's own MAGSAC++
+    verify_px: every pair's set is verified: matches farther than this from the pair's own MAGSAC++
     homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
     :data:`~ufm_coreg.matching.guided.VERIFY_PX`, 2 px; None keeps every match). The engine turns
     it off on scene tiles, whose warps it fits itself and need not be one homography a tile;
+    fine_template, fine_step, fine_radius: the last step on every pair
+    (:func:`~ufm_coreg.matching.guided.fine_rematch`): the moving image resampled by the pair's
+    verified homography and matched again with ``fine_template``-px CFOG templates (default 32)
+    every ``fine_step`` px (8), searched ± ``fine_radius`` px (3), twice; the new matches join the
+    pair's and are verified (``verify_px``). Small dense templates reach nearer the borders than the
+    guided pass's 64-px ones and see less distortion each (measured: docs/MODEL.md, "Session 11");
+    ``fine_template=None`` turns it off, as the engine does on scene tiles; it runs only with
+    ``guided`` (both re-match around a model);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -239,7 +249,8 @@ class Matcher:
                  refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
                  guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP,
                  verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar",
-                 hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT):
+                 hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT, fine_template: int | None = FINE_TEMPLATE,
+                 fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -260,6 +271,15 @@ class Matcher:
         self.structural_hypothesis = structural_hypothesis
         self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
                                             f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
+        if fine_template in ("none", "never"):
+            fine_template = None
+        if fine_template is not None:
+            from .structural import StructuralMatcher
+
+            # the structural matcher's checks of the three settings (one-line ConfigErrors)
+            StructuralMatcher(template_size=fine_template, step=fine_step, search_radius=fine_radius)
+            fine_template = int(fine_template)
+        self.fine_template, self.fine_step, self.fine_radius = fine_template, int(fine_step), int(fine_radius)
         self.refine_template = int(refine_template)
         self.refine_radius = int(refine_radius)
         if self.refine_template < 8 or self.refine_radius < 1:
@@ -297,7 +317,8 @@ class Matcher:
         return (f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side}, "
                 f"refine={self.refine}, guided={self.guided}, guided_template={self.guided_template}, "
                 f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
-                f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift})")
+                f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift}, "
+                f"fine_template={self.fine_template}, fine_step={self.fine_step}, fine_radius={self.fine_radius})")
 
     # ------------------------------------------------------------------ matching
     def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
@@ -357,6 +378,8 @@ class Matcher:
             if (self._second_hypothesis(mods[k]) and p0.cells.any() and p1.cells.any()
                     and p0.valid.shape == p1.valid.shape):
                 results[k] = self._choose(results[k], self._structural(pairs[k], mods[k], prepared[k]))
+        if self.guided and self.fine_template is not None:
+            results = [self._fine(pairs[k], mods[k], prepared[k], res) for k, res in enumerate(results)]
         return results
 
     def _verify(self, res: MatchResult) -> MatchResult:
@@ -405,6 +428,15 @@ class Matcher:
             out = self._keep_valid(out, p0, p1)
         out.extras.update(info)
         return out
+
+    def _fine(self, images, mods, prepared, res: MatchResult) -> MatchResult:
+        """The fine pass on one pair's final set (see ``fine_template``), in input pixels."""
+        from .guided import fine_rematch
+
+        (p0, p1), (i0, i1) = prepared, images
+        out, info = fine_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=self.fine_template,
+                                 step=self.fine_step, search_radius=self.fine_radius, verify_px=self.verify_px)
+        return self._keep_valid(out, p0, p1) if info["fine"] else out
 
     def _keep_valid(self, res: MatchResult, p0: Prepared, p1: Prepared) -> MatchResult:
         """Drop matches displaced by more than ``max_shift`` and those on invalid pixels."""
