@@ -440,7 +440,8 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         if mname == "ufm":
             # scene tiles keep every match: the engine fits the scene's warp and filters the GCPs itself
             # (a tile's matches need not follow one homography: relief, polynomial sensor geometry),
-            # and runs its own fallbacks (no second, structural hypothesis per tile)
+            # and runs its own fallbacks (no second, structural hypothesis and no fine pass per tile: the
+            # guided lattice, thinned to what the fit can use, is the tile's density)
             from .matching.ufm import SCENE_TILE_OPTIONS
 
             for k, v in SCENE_TILE_OPTIONS.items():

@@ -244,7 +244,7 @@ def test_fine_rematch_reaches_the_borders_and_cuts_the_corner_error(small_pair):
     img0, img1, v0, v1, H = small_pair
     res = _centre_matches(H, np.random.default_rng(6))
     out, info = fine_rematch(img0, img1, ("optical", "optical"), v0, v1, res)
-    assert (FINE_TEMPLATE, FINE_STEP, FINE_RADIUS) == (32, 8, 3)
+    assert (FINE_TEMPLATE, FINE_STEP, FINE_RADIUS) == (32, 8, 4)
     assert info["fine"] is True and out.extras["fine"] is True and info["fine_added"] > 2 * len(res)
     ce = lambda r: corner_error(estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[0], H, (192, 192))  # noqa: E731
     assert ce(out) < min(0.6, ce(res) / 3), (ce(out), ce(res))
@@ -282,8 +282,8 @@ def test_the_ufm_matcher_runs_the_fine_pass_on_pairs_but_not_the_engines_tiles()
 
     model = UFM(UFMConfig.preset("tiny"))
     m = Matcher(model, device="cpu")
-    assert (m.fine_template, m.fine_step, m.fine_radius) == (32, 8, 3)
-    assert "fine_template=32, fine_step=8, fine_radius=3" in repr(m)
+    assert (m.fine_template, m.fine_step, m.fine_radius) == (32, 8, 4)
+    assert "fine_template=32, fine_step=8, fine_radius=4" in repr(m)
     assert Matcher(model, device="cpu", fine_template=None).fine_template is None
     assert Matcher(model, device="cpu", fine_template="none").fine_template is None
     assert SCENE_TILE_OPTIONS["fine_template"] is None

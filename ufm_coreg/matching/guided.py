@@ -34,7 +34,14 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
 After it, the UFM matcher verifies each pair (:func:`verify_matches`, ``Matcher(verify_px=2.0)``):
 only the matches within 2 px of the pair's own MAGSAC++ homography at 3 px are returned, because the
 2–3 px ones that a 3-px fit still counts tilt an eight-parameter model whose templates cover only an
-image's centre (docs/MODEL.md, "Session 10"); the engine's tiles keep every match.
+image's centre (docs/MODEL.md, "Session 10"); the engine's tiles keep every match. Its last step on
+a pair is the **fine pass** (:func:`fine_rematch`, ``Matcher(fine_template=32)``): the moving image
+resampled by the pair's verified homography and matched again by 32-px templates every 8 px,
+searched ± 4 px, twice, joined to the pair's matches and verified: they reach to 16 px of the
+borders instead of 32 and each sees less distortion (docs/MODEL.md, "Session 11"). The fine pass
+refines a model, it cannot confirm one: on a pair whose model is wrong its templates still peak
+somewhere within ± 4 px of it, so the count of matches it adds is no evidence (the structural
+hypothesis is chosen before it runs; the engine's tiles do not run it).
 
 Input that needs no rescue is left alone: when 90 % of it (and at least 30 matches) already agrees
 with one homography at 3 px, steps 2–5 are skipped (``skip_fraction``, ``skip_min``).
@@ -83,7 +90,7 @@ VERIFY_PX = 2.0
 #: the fine pass (:func:`fine_rematch`): templates of this side every FINE_STEP px, searched ±
 #: FINE_RADIUS px around the pair's verified homography, FINE_ITERATIONS times (docs/MODEL.md,
 #: "Session 11")
-FINE_TEMPLATE, FINE_STEP, FINE_RADIUS, FINE_ITERATIONS = 32, 8, 3, 2
+FINE_TEMPLATE, FINE_STEP, FINE_RADIUS, FINE_ITERATIONS = 32, 8, 4, 2
 #: the fine pass's most templates a pass: larger images get a coarser lattice (a 1,000-px image
 #: keeps the 8-px step, 124² templates; a 4,000-px one gets 32 px, 125²)
 FINE_MAX_TEMPLATES = 16384

@@ -231,7 +231,7 @@ class Matcher:
     fine_template, fine_step, fine_radius: the last step on every pair
     (:func:`~ufm_coreg.matching.guided.fine_rematch`): the moving image resampled by the pair's
     verified homography and matched again with ``fine_template``-px CFOG templates (default 32)
-    every ``fine_step`` px (8), searched ± ``fine_radius`` px (3), twice; the new matches join the
+    every ``fine_step`` px (8), searched ± ``fine_radius`` px (4), twice; the new matches join the
     pair's and are verified (``verify_px``). Small dense templates reach nearer the borders than the
     guided pass's 64-px ones and see less distortion each (measured: docs/MODEL.md, "Session 11");
     ``fine_template=None`` turns it off, as the engine does on scene tiles; it runs only with
