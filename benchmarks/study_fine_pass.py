@@ -18,7 +18,6 @@ min for the SRIF product regime over one on this project's 2-core machine.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -30,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from study_verify_rules import corner_error, markdown  # noqa: E402
+from study_verify_rules import corner_error, markdown, study_parser  # noqa: E402
 
 from ufm_coreg.matching.base import drop_invalid  # noqa: E402
 from ufm_coreg.matching.guided import (FINE_ITERATIONS, FINE_RADIUS, FINE_STEP, FINE_TEMPLATE,  # noqa: E402
@@ -72,12 +71,7 @@ def run_variants(pair, res, variants=VARIANTS) -> tuple[dict, dict]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--set", default="same-grid", choices=("same-grid", "srif-product"))
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
-    ap.add_argument("--limit", type=int, help="at most this many pairs a category")
-    ap.add_argument("--json", type=Path, help="write the corner errors and seconds per variant and category here")
-    args = ap.parse_args(argv)
+    args = study_parser(__doc__, "write the corner errors and seconds per variant and category here").parse_args(argv)
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.pairs import make_pair_set
 

@@ -121,13 +121,19 @@ def markdown(scores: dict) -> str:
     return "\n".join(lines)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def study_parser(doc: str, json_help: str) -> argparse.ArgumentParser:
+    """The options of a study on the validation pairs (this one and ``study_fine_pass.py``): the set,
+    the seeds of its synthetic warps, a limit of pairs a category and a JSON output."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--set", default="same-grid", choices=("same-grid", "srif-product"))
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--limit", type=int, help="at most this many pairs a category")
-    ap.add_argument("--json", type=Path, help="write the corner errors per rule and category here")
-    args = ap.parse_args(argv)
+    ap.add_argument("--json", type=Path, help=json_help)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = study_parser(__doc__, "write the corner errors per rule and category here").parse_args(argv)
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.pairs import make_pair_set
 
