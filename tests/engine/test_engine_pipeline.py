@@ -312,7 +312,7 @@ def test_moving_in_geographic_coordinates(demo_pair, tmp_path):
 def test_ufm_in_the_engine_uses_the_scene_lattice(demo_pair, tmp_path):
     """The engine re-matches UFM tiles every 24 px at most (guided.SCENE_STEP), not at the pair-level
     default of 16 px, keeps every tile match (verify_px None), runs no second hypothesis and no fine
-    pass a tile and records all four; the demo pair is still aligned."""
+    pass a tile, no scale hypothesis, and records all five; the demo pair is still aligned."""
     from ufm_coreg.matching.guided import SCENE_STEP, STEP
     from ufm_coreg.model.weights import default_weights_available
 
@@ -324,6 +324,7 @@ def test_ufm_in_the_engine_uses_the_scene_lattice(demo_pair, tmp_path):
     # the pair-level verification against one homography is off on scene tiles
     assert res.report["matcher"]["options"]["verify_px"] is None
     assert res.report["matcher"]["options"]["structural_hypothesis"] is None
+    assert res.report["matcher"]["options"]["scale_hypothesis"] is None
     assert res.report["matcher"]["options"]["fine_template"] is None
     assert res.status == "aligned" and check_point_errors(demo_pair, res.transform)["rmse_px"] < 0.3
     res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "v.tif", matcher="ufm",

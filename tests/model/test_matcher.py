@@ -283,7 +283,8 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
     sup = r.extras["hypothesis_support"]
     assert sup["structural"] > sup["network"] >= 50
     assert len(r) >= 50 and np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
-    for opts, mods in (({"structural_hypothesis": None}, ("sar", "optical")), ({}, ("optical", "optical"))):
+    for opts, mods in (({"structural_hypothesis": None, "scale_hypothesis": None}, ("sar", "optical")),
+                       ({}, ("optical", "optical"))):
         r = Matcher(WrongShiftUFM(), refine=None, device="cpu", **opts).match(img0, img1, mods)
         assert "hypothesis" not in r.extras
         np.testing.assert_allclose(np.median(r.keypoints1 - r.keypoints0, axis=0), [30.0, 20.0], atol=0.5)
@@ -303,3 +304,70 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
     assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - [20.0, -14.0], axis=1)) < 0.3
     r = Matcher(WrongShiftUFM(), refine=None, device="cpu", hypothesis_max_shift=4).match(far0, far1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "network"
+
+
+class ScaleDependentUFM(FakeUFM):
+    """Confidently wrong on its 256-px input (a sparse lattice displaced by (30, 20) network px), right
+    on smaller inputs: there a dense lattice is displaced by the true shift at the input's scale."""
+
+    def __init__(self, shift, full=256):
+        super().__init__()
+        self.shift, self.full = shift, full
+
+    def match(self, img0, img1, modalities, mask0, mask1, threshold=None, max_matches=None):
+        b, side = img0.shape[0], img0.shape[-1]
+        self.calls.append(side)
+        s = side / self.full
+        wrong = side >= self.full
+        g = torch.arange(16.0, side - 48.0, 32.0 if wrong else 8.0)  # wrong: sparser, as a real failure is
+        k0 = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
+        d = torch.tensor([30.0, 20.0]) if wrong else torch.tensor(self.shift) * s
+        n = len(k0)
+        return {"kpts0": k0.repeat(b, 1), "kpts1": (k0 + d).repeat(b, 1), "conf": torch.full((n * b,), 0.5),
+                "sigma2": torch.ones(n * b), "b_ids": torch.arange(b).repeat_interleave(n)}
+
+
+def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_only():
+    """On a SAR pair the network's sets at ``hypothesis_sides`` (224, 192, 160, 128 px) replace the
+    full-scale one when more of one agrees with one homography; off, on optical pairs (unless
+    "always") and at sides no smaller than the input they do not run. Bad values are one-line
+    ConfigErrors."""
+    from ufm_coreg.errors import ConfigError
+
+    shift = np.array([6.3, -4.2])
+    img0, img1 = _texture_pair(shift=tuple(shift))
+    opts = dict(refine=None, device="cpu", structural_hypothesis=None)
+    net = ScaleDependentUFM(tuple(shift))
+    r = Matcher(net, **opts).match(img0, img1, ("sar", "optical"))
+    assert net.calls == [256, 224, 192, 160, 128]
+    sup = r.extras["hypothesis_support"]
+    assert list(sup) == ["network", "network@224", "network@192", "network@160", "network@128"], sup
+    # the densest right lattice (the 8-px lattice at 224 px) has the most support
+    assert r.extras["hypothesis"] == "network@224", r.extras
+    assert min(sup[k] for k in sup if k != "network") > sup["network"], sup
+    err = np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)
+    assert len(r) >= 50 and np.median(err) < 0.3, (len(r), np.median(err))
+    # off, or an optical pair: one pass, the wrong set stays
+    for kw, mods in (({"scale_hypothesis": None}, ("sar", "optical")), ({}, ("optical", "optical"))):
+        net = ScaleDependentUFM(tuple(shift))
+        r = Matcher(net, **opts, **kw).match(img0, img1, mods)
+        assert net.calls == [256] and "hypothesis" not in r.extras
+        assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) > 10
+    r = Matcher(ScaleDependentUFM(tuple(shift)), scale_hypothesis="always", **opts).match(img0, img1, ("optical", "optical"))
+    assert r.extras["hypothesis"] == "network@224"
+    # sides no smaller than the input: the same network input, not run again
+    net = ScaleDependentUFM(tuple(shift), full=192)
+    r = Matcher(net, **opts).match(img0[:192, :192], img1[:192, :192], ("sar", "optical"))
+    assert net.calls == [192, 160, 128] and r.extras["hypothesis"] == "network@160"
+    # one side, as text (the CLI's --matcher-option hypothesis_sides=128): the name says it
+    net = ScaleDependentUFM(tuple(shift))
+    r = Matcher(net, hypothesis_sides="128", **opts).match(img0, img1, ("sar", "optical"))
+    assert net.calls == [256, 128] and r.extras["hypothesis"] == "network@128"
+    assert Matcher(net, device="cpu", hypothesis_sides="200, 100").hypothesis_sides == (200, 100)
+    assert Matcher(net, device="cpu", hypothesis_sides=None).hypothesis_sides == ()
+    assert Matcher(net, device="cpu", scale_hypothesis="none").scale_hypothesis is None
+    with pytest.raises(ConfigError, match="scale_hypothesis must be 'sar', 'always' or None"):
+        Matcher(net, device="cpu", scale_hypothesis="yes")
+    for bad in (8, "192,x", [100.5]):
+        with pytest.raises(ConfigError, match="hypothesis_sides must be whole numbers of pixels >= 16"):
+            Matcher(net, device="cpu", hypothesis_sides=bad)

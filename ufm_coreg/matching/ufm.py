@@ -30,7 +30,7 @@ from .base import MatchResult, drop_invalid
 from .guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
 __all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
-           "cuda_free_bytes", "SCENE_TILE_OPTIONS", "HYPOTHESIS_MAX_SHIFT"]
+           "cuda_free_bytes", "SCENE_TILE_OPTIONS", "HYPOTHESIS_MAX_SHIFT", "HYPOTHESIS_SIDES"]
 
 #: pairs per network call with ``batch_size="auto"`` on a CPU
 CPU_BATCH_SIZE = 4
@@ -44,6 +44,11 @@ MAX_AUTO_BATCH = 64
 #: 25.1 / 24.7, published 8.4 / 7.1 / 7.3), and on 512-px engine tiles of speckled SAR its matches
 #: are denser and closer (docs/MODEL.md, "Session 8")
 DEFAULT_MAX_SIDE = 384
+#: the longer sides of the scale hypotheses' network inputs (``Matcher(hypothesis_sides=...)``): around
+#: the training crops' size (112-192 px). On the S1↔S2 validation crops one side alone rescued a pair
+#: or not by chance (192 rescued three, 128, 160 and 224 none); the four together did as well there and
+#: best on the crops moved 24 px further (docs/MODEL.md, "Session 12")
+HYPOTHESIS_SIDES = (224, 192, 160, 128)
 
 log = logging.getLogger(__name__)
 
@@ -160,15 +165,34 @@ def _env_threads() -> int | None:
 
 
 #: the UFM matcher's options on the engine's scene tiles, unless the user gives them: every match is
-#: kept (no pair-level verification against one homography), and no structural hypothesis or fine
-#: pass runs
-SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "fine_template": None}
+#: kept (no pair-level verification against one homography), and no structural or scale hypothesis
+#: and no fine pass runs
+SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_hypothesis": None,
+                      "fine_template": None}
 
 #: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
 #: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 56 % against
 #: 44 % with the structural matcher's own 16 px, 52 % with 48 px and 32 % without the hypothesis;
 #: level on the crops as they are)
 HYPOTHESIS_MAX_SHIFT = 32.0
+
+
+def _sides(value) -> tuple[int, ...]:
+    """``hypothesis_sides``: one side, several (a sequence or text such as ``"224,192"``), or none
+    (None, ``"none"``, empty) -> a tuple of whole pixel counts >= 16."""
+    if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
+        return ()
+    items = value.split(",") if isinstance(value, str) else (value if isinstance(value, (list, tuple)) else [value])
+    out = []
+    for v in items:
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            f = float("nan")
+        if not (f >= 16 and f.is_integer()):
+            raise ConfigError(f"hypothesis_sides must be whole numbers of pixels >= 16 (e.g. 224,192), got {value!r}")
+        out.append(int(f))
+    return tuple(out)
 
 
 def _pixels(value, ok, message: str) -> float:
@@ -224,6 +248,14 @@ class Matcher:
     homography at 3 px (after ``verify_px``) is returned (ties: the network's; ``extras["hypothesis"]``
     says which): the network is weakest on SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
     "Session 10"). The engine turns it off on scene tiles;
+    scale_hypothesis: ``"sar"`` (default): on pairs with a SAR side the network also matches the pair
+    with its longer side at most each of ``hypothesis_sides`` px (default
+    :data:`HYPOTHESIS_SIDES`, 224, 192, 160 and 128: around the training crops' size) that makes its
+    input smaller, and each such set, guided and verified like the first, is a candidate too
+    (``extras["hypothesis"]`` is e.g. ``"network@192"`` when it wins); of all candidates (the
+    network's, these, the structural one) the one with the most matches on one homography at 3 px is
+    kept, ties to the earlier; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
+    "Session 12"). The engine turns it off on scene tiles;
     verify_px: every pair's set is verified: matches farther than this from the pair's own MAGSAC++
     homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
     :data:`~ufm_coreg.matching.guided.VERIFY_PX`, 2 px; None keeps every match). The engine turns
@@ -250,7 +282,8 @@ class Matcher:
                  guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP,
                  verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar",
                  hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT, fine_template: int | None = FINE_TEMPLATE,
-                 fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS):
+                 fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS, scale_hypothesis: str | None = "sar",
+                 hypothesis_sides=HYPOTHESIS_SIDES):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -269,6 +302,12 @@ class Matcher:
         if structural_hypothesis not in (None, "sar", "always"):
             raise ConfigError(f"structural_hypothesis must be 'sar', 'always' or None, got {structural_hypothesis!r}")
         self.structural_hypothesis = structural_hypothesis
+        if scale_hypothesis in ("none", "never"):
+            scale_hypothesis = None
+        if scale_hypothesis not in (None, "sar", "always"):
+            raise ConfigError(f"scale_hypothesis must be 'sar', 'always' or None, got {scale_hypothesis!r}")
+        self.scale_hypothesis = scale_hypothesis
+        self.hypothesis_sides = _sides(hypothesis_sides)
         self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
                                             f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
         if fine_template in ("none", "never"):
@@ -318,6 +357,7 @@ class Matcher:
                 f"refine={self.refine}, guided={self.guided}, guided_template={self.guided_template}, "
                 f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
                 f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift}, "
+                f"scale_hypothesis={self.scale_hypothesis}, hypothesis_sides={self.hypothesis_sides}, "
                 f"fine_template={self.fine_template}, fine_step={self.fine_step}, fine_radius={self.fine_radius})")
 
     # ------------------------------------------------------------------ matching
@@ -345,7 +385,28 @@ class Matcher:
             (prepare_image(i0, mods[k][0], m0, self.max_side), prepare_image(i1, mods[k][1], m1, self.max_side))
             for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks))
         ]
-        results: list[MatchResult | None] = [None] * len(pairs)
+        results = self._network(prepared, mods)
+        if self.guided:
+            for k, res in enumerate(results):
+                if len(res):
+                    results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
+        results = [self._verify(r) for r in results]
+        candidates = [{"network": r} for r in results]
+        for side in self.hypothesis_sides:
+            for k, r in self._scaled(pairs, mods, masks, prepared, side).items():
+                candidates[k]["network@%d" % side] = r
+        for k, (p0, p1) in enumerate(prepared):
+            if (self._second_hypothesis(mods[k]) and p0.cells.any() and p1.cells.any()
+                    and p0.valid.shape == p1.valid.shape):
+                candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k])
+        results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
+        if self.guided and self.fine_template is not None:
+            results = [self._fine(pairs[k], mods[k], prepared[k], res) for k, res in enumerate(results)]
+        return results
+
+    def _network(self, prepared, mods) -> list[MatchResult]:
+        """The network's matches of every prepared pair; pairs of one prepared size share calls."""
+        results: list[MatchResult | None] = [None] * len(prepared)
         groups: dict = {}
         for k, (p0, p1) in enumerate(prepared):
             if not p0.cells.any() or not p1.cells.any():
@@ -369,18 +430,30 @@ class Matcher:
                 for k, res in zip(chunk, outs):
                     results[k] = res
                 s += len(chunk)
-        if self.guided:
-            for k, res in enumerate(results):
-                if len(res):
-                    results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
-        results = [self._verify(r) for r in results]
-        for k, (p0, p1) in enumerate(prepared):
-            if (self._second_hypothesis(mods[k]) and p0.cells.any() and p1.cells.any()
-                    and p0.valid.shape == p1.valid.shape):
-                results[k] = self._choose(results[k], self._structural(pairs[k], mods[k], prepared[k]))
-        if self.guided and self.fine_template is not None:
-            results = [self._fine(pairs[k], mods[k], prepared[k], res) for k, res in enumerate(results)]
         return results
+
+    def _scaled(self, pairs, mods, masks, prepared, side: int) -> dict:
+        """One scale hypothesis (see ``scale_hypothesis``): pair index -> the network's matches with
+        the longer side at most ``side`` (and ``max_side``), guided and verified like the first
+        pass's, for the pairs in scope whose network input that makes smaller."""
+        if not self.guided or self.scale_hypothesis is None:
+            return {}
+        side = side if self.max_side is None else min(self.max_side, side)
+        todo, again = [], []
+        for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks)):
+            if self.scale_hypothesis == "sar" and "sar" not in mods[k]:
+                continue
+            p0, p1 = prepared[k]
+            if not p0.cells.any() or not p1.cells.any() or max(p0.valid_net.shape + p1.valid_net.shape) <= side:
+                continue  # nothing to match, or already at most that small: the same network input
+            todo.append(k)
+            again.append((prepare_image(i0, mods[k][0], m0, side), prepare_image(i1, mods[k][1], m1, side)))
+        out = {}
+        for k, q, res in zip(todo, again, self._network(again, [mods[k] for k in todo])):
+            if len(res):
+                res = self._guide(pairs[k], mods[k], q, res)
+            out[k] = self._verify(res)
+        return out
 
     def _verify(self, res: MatchResult) -> MatchResult:
         from .guided import verify_matches
@@ -404,17 +477,18 @@ class Matcher:
         return self._verify(res)
 
     @staticmethod
-    def _choose(net: MatchResult, other: MatchResult) -> MatchResult:
-        """The set with more matches on one MAGSAC++ homography at 3 px; ties keep ``net``."""
+    def _choose(candidates: dict) -> MatchResult:
+        """Of named candidate sets (the first is the network's), the one with the most matches on one
+        MAGSAC++ homography at 3 px; ties keep the earlier."""
         from ..eval.metrics import estimate_homography
 
         def support(r: MatchResult) -> int:
             return int(estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[1].sum()) if len(r) >= 4 else 0
 
-        n_net, n_other = support(net), support(other)
-        out = other if n_other > n_net else net
-        out.extras.update(hypothesis="structural" if out is other else "network",
-                          hypothesis_support={"network": n_net, "structural": n_other})
+        counts = {name: support(r) for name, r in candidates.items()}
+        best = max(counts, key=lambda name: counts[name])  # the first of equal counts
+        out = candidates[best]
+        out.extras.update(hypothesis="network" if best == "network" else best, hypothesis_support=counts)
         return out
 
     def _guide(self, images, mods, prepared, res: MatchResult) -> MatchResult:
