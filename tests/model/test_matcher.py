@@ -359,6 +359,10 @@ def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_onl
     net = ScaleDependentUFM(tuple(shift), full=192)
     r = Matcher(net, **opts).match(img0[:192, :192], img1[:192, :192], ("sar", "optical"))
     assert net.calls == [192, 160, 128] and r.extras["hypothesis"] == "network@160"
+    # a side above max_side: the network sees more of the image than its first pass did
+    net = ScaleDependentUFM(tuple(shift), full=512)
+    r = Matcher(net, max_side=128, hypothesis_sides=(256, 128), **opts).match(img0, img1, ("sar", "optical"))
+    assert net.calls == [128, 256] and list(r.extras["hypothesis_support"]) == ["network", "network@256"]
     # one side, as text (the CLI's --matcher-option hypothesis_sides=128): the name says it
     net = ScaleDependentUFM(tuple(shift))
     r = Matcher(net, hypothesis_sides="128", **opts).match(img0, img1, ("sar", "optical"))

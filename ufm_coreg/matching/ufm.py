@@ -250,8 +250,8 @@ class Matcher:
     "Session 10"). The engine turns it off on scene tiles;
     scale_hypothesis: ``"sar"`` (default): on pairs with a SAR side the network also matches the pair
     with its longer side at most each of ``hypothesis_sides`` px (default
-    :data:`HYPOTHESIS_SIDES`, 224, 192, 160 and 128: around the training crops' size) that makes its
-    input smaller, and each such set, guided and verified like the first, is a candidate too
+    :data:`HYPOTHESIS_SIDES`, 224, 192, 160 and 128: around the training crops' size; a side above
+    ``max_side`` lets the network see more of a large image) that changes its input, and each such set, guided and verified like the first, is a candidate too
     (``extras["hypothesis"]`` is e.g. ``"network@192"`` when it wins); of all candidates (the
     network's, these, the structural one) the one with the most matches on one homography at 3 px is
     kept, ties to the earlier; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
@@ -434,20 +434,22 @@ class Matcher:
 
     def _scaled(self, pairs, mods, masks, prepared, side: int) -> dict:
         """One scale hypothesis (see ``scale_hypothesis``): pair index -> the network's matches with
-        the longer side at most ``side`` (and ``max_side``), guided and verified like the first
-        pass's, for the pairs in scope whose network input that makes smaller."""
+        the longer side at most ``side``, guided and verified like the first pass's, for the pairs in
+        scope whose network input that changes."""
         if not self.guided or self.scale_hypothesis is None:
             return {}
-        side = side if self.max_side is None else min(self.max_side, side)
         todo, again = [], []
         for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks)):
             if self.scale_hypothesis == "sar" and "sar" not in mods[k]:
                 continue
             p0, p1 = prepared[k]
-            if not p0.cells.any() or not p1.cells.any() or max(p0.valid_net.shape + p1.valid_net.shape) <= side:
-                continue  # nothing to match, or already at most that small: the same network input
+            if not p0.cells.any() or not p1.cells.any():
+                continue
+            q = (prepare_image(i0, mods[k][0], m0, side), prepare_image(i1, mods[k][1], m1, side))
+            if all(a.image.shape == b.image.shape for a, b in zip(q, prepared[k])):
+                continue  # the same network input as the first pass
             todo.append(k)
-            again.append((prepare_image(i0, mods[k][0], m0, side), prepare_image(i1, mods[k][1], m1, side)))
+            again.append(q)
         out = {}
         for k, q, res in zip(todo, again, self._network(again, [mods[k] for k in todo])):
             if len(res):
