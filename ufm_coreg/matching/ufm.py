@@ -177,22 +177,22 @@ SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_h
 HYPOTHESIS_MAX_SHIFT = 32.0
 
 
+def _scope(value, name: str) -> str | None:
+    """A hypothesis's scope option: ``"sar"``, ``"always"`` or None (also ``"none"``, ``"never"``)."""
+    value = None if value in ("none", "never") else value
+    if value not in (None, "sar", "always"):
+        raise ConfigError(f"{name} must be 'sar', 'always' or None, got {value!r}")
+    return value
+
+
 def _sides(value) -> tuple[int, ...]:
     """``hypothesis_sides``: one side, several (a sequence or text such as ``"224,192"``), or none
     (None, ``"none"``, empty) -> a tuple of whole pixel counts >= 16."""
     if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
         return ()
     items = value.split(",") if isinstance(value, str) else (value if isinstance(value, (list, tuple)) else [value])
-    out = []
-    for v in items:
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            f = float("nan")
-        if not (f >= 16 and f.is_integer()):
-            raise ConfigError(f"hypothesis_sides must be whole numbers of pixels >= 16 (e.g. 224,192), got {value!r}")
-        out.append(int(f))
-    return tuple(out)
+    message = f"hypothesis_sides must be whole numbers of pixels >= 16 (e.g. 224,192), got {value!r}"
+    return tuple(int(_pixels(v, lambda f: f >= 16 and f.is_integer(), message)) for v in items)
 
 
 def _pixels(value, ok, message: str) -> float:
@@ -251,8 +251,9 @@ class Matcher:
     scale_hypothesis: ``"sar"`` (default): on pairs with a SAR side the network also matches the pair
     with its longer side at most each of ``hypothesis_sides`` px (default
     :data:`HYPOTHESIS_SIDES`, 224, 192, 160 and 128: around the training crops' size; a side above
-    ``max_side`` lets the network see more of a large image) that changes its input, and each such set, guided and verified like the first, is a candidate too
-    (``extras["hypothesis"]`` is e.g. ``"network@192"`` when it wins); of all candidates (the
+    ``max_side`` lets the network see more of a large image) that changes its input, and each such
+    set, guided and verified like the first, is a candidate too (``extras["hypothesis"]`` is e.g.
+    ``"network@192"`` when it wins); of all candidates (the
     network's, these, the structural one) the one with the most matches on one homography at 3 px is
     kept, ties to the earlier; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
     "Session 12"). The engine turns it off on scene tiles;
@@ -297,16 +298,8 @@ class Matcher:
         self.guided_template, self.guided_step = int(guided_template), int(guided_step)
         self.verify_px = None if verify_px is None else _pixels(
             verify_px, lambda v: v > 0, f"verify_px must be a positive number of pixels or None, got {verify_px!r}")
-        if structural_hypothesis in ("none", "never"):
-            structural_hypothesis = None
-        if structural_hypothesis not in (None, "sar", "always"):
-            raise ConfigError(f"structural_hypothesis must be 'sar', 'always' or None, got {structural_hypothesis!r}")
-        self.structural_hypothesis = structural_hypothesis
-        if scale_hypothesis in ("none", "never"):
-            scale_hypothesis = None
-        if scale_hypothesis not in (None, "sar", "always"):
-            raise ConfigError(f"scale_hypothesis must be 'sar', 'always' or None, got {scale_hypothesis!r}")
-        self.scale_hypothesis = scale_hypothesis
+        self.structural_hypothesis = _scope(structural_hypothesis, "structural_hypothesis")
+        self.scale_hypothesis = _scope(scale_hypothesis, "scale_hypothesis")
         self.hypothesis_sides = _sides(hypothesis_sides)
         self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
                                             f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
@@ -396,7 +389,7 @@ class Matcher:
             for k, r in self._scaled(pairs, mods, masks, prepared, side).items():
                 candidates[k]["network@%d" % side] = r
         for k, (p0, p1) in enumerate(prepared):
-            if (self._second_hypothesis(mods[k]) and p0.cells.any() and p1.cells.any()
+            if (self._runs(self.structural_hypothesis, mods[k]) and p0.cells.any() and p1.cells.any()
                     and p0.valid.shape == p1.valid.shape):
                 candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
@@ -436,14 +429,10 @@ class Matcher:
         """One scale hypothesis (see ``scale_hypothesis``): pair index -> the network's matches with
         the longer side at most ``side``, guided and verified like the first pass's, for the pairs in
         scope whose network input that changes."""
-        if not self.guided or self.scale_hypothesis is None:
-            return {}
         todo, again = [], []
         for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks)):
-            if self.scale_hypothesis == "sar" and "sar" not in mods[k]:
-                continue
             p0, p1 = prepared[k]
-            if not p0.cells.any() or not p1.cells.any():
+            if not self._runs(self.scale_hypothesis, mods[k]) or not p0.cells.any() or not p1.cells.any():
                 continue
             q = (prepare_image(i0, mods[k][0], m0, side), prepare_image(i1, mods[k][1], m1, side))
             if all(a.image.shape == b.image.shape for a, b in zip(q, prepared[k])):
@@ -462,10 +451,9 @@ class Matcher:
 
         return verify_matches(res, self.verify_px)  # verify_px None: unchanged
 
-    def _second_hypothesis(self, mods) -> bool:
-        if not self.guided or self.structural_hypothesis is None:
-            return False
-        return self.structural_hypothesis == "always" or "sar" in mods
+    def _runs(self, scope: str | None, mods) -> bool:
+        """Whether a hypothesis of this scope (``"sar"``, ``"always"``, None) runs on a pair of ``mods``."""
+        return self.guided and scope is not None and (scope == "always" or "sar" in mods)
 
     def _structural(self, images, mods, prepared) -> MatchResult:
         """The structural matcher's result on the pair, re-matched guided and verified like the
@@ -490,7 +478,7 @@ class Matcher:
         counts = {name: support(r) for name, r in candidates.items()}
         best = max(counts, key=lambda name: counts[name])  # the first of equal counts
         out = candidates[best]
-        out.extras.update(hypothesis="network" if best == "network" else best, hypothesis_support=counts)
+        out.extras.update(hypothesis=best, hypothesis_support=counts)
         return out
 
     def _guide(self, images, mods, prepared, res: MatchResult) -> MatchResult:
