@@ -58,6 +58,18 @@ def verdict(estimates: dict, H_gt, shape, agree: float = AGREE_PX, far: float = 
     return "undetermined", det
 
 
+def verdict_table(rows, kinds, flagged: str, value) -> str:
+    """Markdown: per category, the pairs and the count of each verdict of ``kinds``; the last column,
+    titled ``flagged``, lists the pairs of the second verdict with ``value(row)``."""
+    lines = [f"| category | pairs | {' | '.join(kinds)} | {flagged} |", "|---|---:|" + "---:|" * len(kinds) + "---|"]
+    for cat in dict.fromkeys(r["category"] for r in rows):
+        rr = [r for r in rows if r["category"] == cat]
+        counts = " | ".join(str(sum(r["verdict"] == k for r in rr)) for k in kinds)
+        bad = ", ".join(f"{r['pair']} ({value(r)})" for r in rr if r["verdict"] == kinds[1])
+        lines.append(f"| {cat} | {len(rr)} | {counts} | {bad or '–'} |")
+    return "\n".join(lines)
+
+
 def _figure(pair, H_cons, path: Path) -> None:
     import cv2
 
@@ -112,14 +124,8 @@ def main(argv=None) -> int:
         if v == "contradicted" and args.figure:
             args.figure.mkdir(parents=True, exist_ok=True)
             _figure(pair, est[det["agree"][0]][0], args.figure / f"{spec.category}-{spec.id}.jpg")
-    lines = ["| category | pairs | confirmed | contradicted | undetermined | contradicted pairs (consensus − GT, px) |",
-             "|---|---:|---:|---:|---:|---|"]
-    for cat in dict.fromkeys(r["category"] for r in rows):
-        rr = [r for r in rows if r["category"] == cat]
-        c = {k: sum(r["verdict"] == k for r in rr) for k in ("confirmed", "contradicted", "undetermined")}
-        bad = ", ".join(f"{r['pair']} ({r['to_gt_px']:.0f})" for r in rr if r["verdict"] == "contradicted")
-        lines.append(f"| {cat} | {len(rr)} | {c['confirmed']} | {c['contradicted']} | {c['undetermined']} | {bad or '–'} |")
-    table = "\n".join(lines)
+    table = verdict_table(rows, ("confirmed", "contradicted", "undetermined"),
+                          "contradicted pairs (consensus − GT, px)", lambda r: f"{r['to_gt_px']:.0f}")
     print(table)
     print(f"{time.perf_counter() - t0:.0f} s, matchers {names}", file=sys.stderr)
     if args.json:

@@ -33,3 +33,15 @@ def test_verdicts(audit):
     assert audit.verdict({"ufm": (wrong, 100), "akaze": (None, 0)}, gt, shape)[0] == "undetermined"
     # agreeing 5 px from the GT: between "confirmed" (≤ 3) and "contradicted" (> 10)
     assert audit.verdict({"ufm": (T(5, 0), 100), "akaze": (T(5, 0), 40)}, gt, shape)[0] == "undetermined"
+
+
+def test_verdict_table(audit):
+    rows = [{"category": "Optical-Optical", "pair": "145", "verdict": "contradicted", "to_gt_px": 22.3},
+            {"category": "Optical-Optical", "pair": "149", "verdict": "confirmed"},
+            {"category": "Optical-Depth", "pair": "141", "verdict": "undetermined"}]
+    table = audit.verdict_table(rows, ("confirmed", "contradicted", "undetermined"), "contradicted pairs",
+                                lambda r: f"{r['to_gt_px']:.0f}")
+    lines = table.splitlines()
+    assert lines[0] == "| category | pairs | confirmed | contradicted | undetermined | contradicted pairs |"
+    assert lines[2] == "| Optical-Optical | 2 | 1 | 1 | 0 | 145 (22) |"
+    assert lines[3] == "| Optical-Depth | 1 | 0 | 0 | 1 | – |"
