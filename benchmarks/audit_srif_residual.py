@@ -150,7 +150,8 @@ def main(argv=None) -> int:
         p = spec.load()
         shape = p.image0.shape[:2]
         gt = residual(p.image0, p.image1, p.H_gt, p.mask0, p.mask1, **kw)
-        row = {"category": spec.category, "pair": spec.id, "verdict": verdict(gt, args.min_windows, args.agree, args.far),
+        row = {"category": spec.category, "pair": spec.id,
+               "verdict": verdict(gt, args.min_windows, args.agree, args.far),
                "residual_px": {"gt": gt["residual_px"]}, "windows": {"gt": gt["windows"]}, "gt_error_px": {}}
         for n, m in matchers.items():
             r = m.match(p.image0, p.image1, tuple(p.modalities), p.mask0, p.mask1)

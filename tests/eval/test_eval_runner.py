@@ -235,3 +235,24 @@ def test_cli_evaluate_fit_auto_records_the_chosen_model(shared_data, tmp_path):
     assert fits["Red-SWIR (L8 B4/B7)"] is not None
     row = next(p for p in data["pairs"] if p["category"] == "Red-SWIR (L8 B4/B7)")
     assert row["corner_error"] < 5
+
+
+def test_the_report_notes_what_is_known_of_a_scored_categorys_truth():
+    """A category whose truth an audit found off gets its note, in results and in the markdown;
+    other sets and categories get none."""
+    pairs, H_of = make_pairs()
+    assert evaluate({"truth": Oracle("truth", H_of)}, pairs)["notes"] == []
+    renamed = [EvalPair("srif-published", "Optical-Optical", p.id, p.image0, p.image1, p.H_gt, p.modalities,
+                        p.mask0, p.mask1) for p in pairs[:2]]
+    renamed += [EvalPair("srif-product", "Optical-SAR", p.id, p.image0, p.image1, p.H_gt, p.modalities,
+                         p.mask0, p.mask1) for p in pairs[2:]]
+    res = evaluate({"truth": Oracle("truth", H_of)}, renamed)
+    assert len(res["notes"]) == 2
+    assert res["notes"][0].startswith("SRIF's Optical-Optical truth leaves")
+    assert "audit_srif_residual.py" in res["notes"][0]
+    assert res["notes"][1].startswith("SRIF's Optical-SAR truth does not describe its images")
+    assert "audit_srif_residual.py" in markdown_table(res)
+    # Optical-Map's note is for the product regime only
+    maps = [EvalPair("srif-published", "Optical-Map", p.id, p.image0, p.image1, p.H_gt, p.modalities, p.mask0,
+                     p.mask1) for p in pairs[:1]]
+    assert evaluate({"truth": Oracle("truth", H_of)}, maps)["notes"] == []

@@ -219,6 +219,25 @@ def describe_matcher(matcher) -> str:
     return type(matcher).__name__
 
 
+#: (set-name prefix, category) -> what the report says about that category's ground truth when it is
+#: scored (each from an audit in benchmarks/, docs/MODEL.md)
+TRUTH_NOTES = {
+    ("srif-product", "Optical-Map"):
+        "Optical-Map pairs are pixel-aligned (identity ground truth) in SRIF: they are scored in the product "
+        "regime only, where the small similarity is the whole motion. That truth is itself about 2-3 px off "
+        "in y (benchmarks/audit_srif_map_offset.py; docs/MODEL.md, \"Session 10\").",
+    ("srif", "Optical-Optical"):
+        "SRIF's Optical-Optical truth leaves 8-14 px of local misalignment on 4-6 of the 20 validation pairs "
+        "(145, 148, 152, 153; 141 and 147 on some warp seeds) and 3.9 px or more on 9 of them, measured by "
+        "phase correlation without any matcher (benchmarks/audit_srif_residual.py; docs/MODEL.md, "
+        "\"Session 13\"): corner errors of a few pixels there are partly the truth's.",
+    ("srif", "Optical-SAR"):
+        "SRIF's Optical-SAR truth does not describe its images (benchmarks/audit_srif_gt.py; docs/MODEL.md, "
+        "\"GT audit of SRIF\"): every matcher scores about 0 there; the same-grid S1<->S2 pairs are the Optical-SAR "
+        "measure.",
+}
+
+
 def evaluate(
     matchers: Mapping[str, object],
     pairs: Iterable,
@@ -277,12 +296,8 @@ def evaluate(
             entry["overall"] = aggregate(srows, wmb)
             per_set[set_name] = entry
         summary[name] = per_set
-    notes = []
-    if any(r["set"] == "srif-product" and r["category"] == "Optical-Map" for r in rows):
-        notes.append("Optical-Map pairs are pixel-aligned (identity ground truth) in SRIF: they are scored "
-                     "in the product regime only, where the small similarity is the whole motion. That truth "
-                     "is itself about 2-3 px off in y (benchmarks/audit_srif_map_offset.py; docs/MODEL.md, "
-                     "\"Session 10\").")
+    notes = [note for (set_prefix, category), note in TRUTH_NOTES.items()
+             if any(r["set"].startswith(set_prefix) and r["category"] == category for r in rows)]
     return {
         "config": {
             "rotation_search": bool(rotation_search),
