@@ -25,6 +25,7 @@ correlation is one more matcher (the classical matcher uses it too, so its resid
 and every headline figure stays on the GT.
 
     python benchmarks/audit_srif_residual.py --seed 0 --score ufm,sift,akaze,classical --json OUT.json
+    python benchmarks/audit_srif_residual.py --split train --json OUT.json   # the training pairs' truth
 
 Reads the data folder only (``UFM_COREG_DATA`` or ``../shared/data``); about 2 min with those four
 matchers on the 20 Optical-Optical pairs of one seed on this project's 2-core machine.
@@ -126,7 +127,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--categories", nargs="+", default=["Optical-Optical"])
     ap.add_argument("--seed", type=int, default=0, help="seed of the product regime's similarity")
-    ap.add_argument("--limit", type=int, default=None, help="at most N validation pairs per category")
+    ap.add_argument("--limit", type=int, default=None, help="at most N pairs per category")
+    ap.add_argument("--split", choices=("val", "train"), default="val",
+                    help="SRIF split: the validation pairs 141-160 or the training pairs 1-140 (truth only)")
     ap.add_argument("--window", type=int, default=WINDOW)
     ap.add_argument("--step", type=int, default=STEP)
     ap.add_argument("--min-response", type=float, default=MIN_RESPONSE)
@@ -146,7 +149,9 @@ def main(argv=None) -> int:
     kw = dict(window=args.window, step=args.step, min_response=args.min_response)
     rows = []
     t0 = time.perf_counter()
-    for spec in srif_product_pairs(categories=args.categories, limit=args.limit, seed=args.seed):
+    if names and args.split == "train":
+        ap.error("--score is for the validation split; the training split is audited for its truth only")
+    for spec in srif_product_pairs(categories=args.categories, limit=args.limit, seed=args.seed, split=args.split):
         p = spec.load()
         shape = p.image0.shape[:2]
         gt = residual(p.image0, p.image1, p.H_gt, p.mask0, p.mask1, **kw)

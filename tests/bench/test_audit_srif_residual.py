@@ -62,3 +62,9 @@ def test_flat_invalid_or_missing_warps_measure_nothing(audit, pair):
     assert len(audit.local_shifts(flat, flat, np.ones(img.shape, bool))) == 0
     assert len(audit.local_shifts(img, img, np.zeros(img.shape, bool))) == 0
     assert audit.residual(img, img, None) == {"windows": 0, "residual_px": None}
+
+
+def test_the_training_split_is_audited_for_its_truth_only(audit, capsys):
+    with pytest.raises(SystemExit) as exc:
+        audit.main(["--split", "train", "--score", "sift"])
+    assert exc.value.code == 2 and "--score is for the validation split" in capsys.readouterr().err

@@ -16,6 +16,7 @@ from ufm_coreg.eval.pairs import (
     random_homography,
     random_similarity,
     rewarp_to_small_similarity,
+    srif_product_pairs,
     translation,
     warp_crop,
     warp_with_homography,
@@ -140,6 +141,17 @@ def test_srif_sets_on_shared_data(shared_data):
     want = np.loadtxt(shared_data / "srif" / "Optical-SAR" / "gt_141.txt").reshape(2, 3)
     np.testing.assert_allclose(q.H_gt[:2], want)
     assert q.mask1.mean() < 0.95  # rotated SAR image: black corners masked out
+
+
+def test_srif_product_training_split_for_audits(shared_data):
+    """``split="train"``: the training pairs 1-140 re-warped the same way (the truth audits read them)."""
+    train = srif_product_pairs(shared_data, categories=["Optical-Optical"], split="train")
+    assert len(train) == 140 and {int(s.id) for s in train} == set(range(1, 141))
+    assert [s.id for s in srif_product_pairs(shared_data, categories=["Optical-Optical"], limit=1)] == ["141"]
+    p = train[0].load()
+    assert p.set_name == "srif-product" and p.image0.shape == p.image1.shape
+    with pytest.raises(ValueError, match="unknown split"):
+        srif_product_pairs(shared_data, categories=["Optical-Optical"], split="test")
 
 
 def test_srif_product_residual_is_small_on_real_pair(shared_data):

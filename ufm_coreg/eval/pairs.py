@@ -257,10 +257,10 @@ def _valid_bbox(valid: np.ndarray, margin: int = 0) -> tuple[int, int, int, int]
 
 
 # --------------------------------------------------------------------------------------- SRIF sets
-def _srif_val(root, categories, limit):
+def _srif_val(root, categories, limit, split: str = "val"):
     from ..datasets import srif_pairs, srif_split
 
-    pairs = srif_split(srif_pairs(root, categories), "val")
+    pairs = srif_split(srif_pairs(root, categories), split)
     if limit is not None:
         out, seen = [], {}
         for p in pairs:
@@ -285,8 +285,10 @@ def srif_published_pairs(root=None, categories=None, limit: int | None = None, m
 
 
 def srif_product_pairs(root=None, categories=None, limit: int | None = None, seed: int = 0,
-                       max_rot_deg: float = 5.0, max_scale: float = 0.05, max_shift: float = 30.0) -> list[PairSpec]:
-    """SRIF validation pairs re-warped so that only a small random similarity is left (see module doc)."""
+                       max_rot_deg: float = 5.0, max_scale: float = 0.05, max_shift: float = 30.0,
+                       split: str = "val") -> list[PairSpec]:
+    """SRIF validation pairs re-warped so that only a small random similarity is left (see module doc);
+    ``split="train"`` gives the training pairs the same way (for audits of the truth, never scores)."""
 
     def load(p):
         im1, im2 = p.load()
@@ -303,7 +305,7 @@ def srif_product_pairs(root=None, categories=None, limit: int | None = None, see
         return pair
 
     return [PairSpec("srif-product", p.category, str(p.index), tuple(p.modalities), (lambda p=p: load(p)))
-            for p in _srif_val(root, categories, limit)]
+            for p in _srif_val(root, categories, limit, split)]
 
 
 # --------------------------------------------------------------------------------------- same-grid
