@@ -41,12 +41,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from audit_srif_consensus import verdict_table  # noqa: E402
+from study_verify_rules import auc_cell  # noqa: E402
 
-from ufm_coreg.eval.metrics import corner_error, homography_auc  # noqa: E402
+from ufm_coreg.eval.metrics import corner_error  # noqa: E402
 
 WINDOW, STEP, MIN_RESPONSE, MAX_SHIFT = 128, 96, 0.15, 40.0
 MIN_WINDOWS, AGREE_PX, FAR_PX, SUCCESS_PX = 8, 3.0, 5.0, 10.0
@@ -101,26 +101,17 @@ def residual(image0, image1, H, mask0=None, mask1=None, **kw) -> dict:
     return {"windows": int(len(shifts)), "residual_px": float(np.median(mag)) if len(mag) else None}
 
 
-def verdict(row: dict, min_windows: int = MIN_WINDOWS, agree: float = AGREE_PX, far: float = FAR_PX) -> str:
-    """``gt-off``, ``gt-ok`` or ``undetermined`` from the GT's :func:`residual`."""
-    if row["windows"] < min_windows or row["residual_px"] is None:
-        return "undetermined"
-    if row["residual_px"] > far:
-        return "gt-off"
-    return "gt-ok" if row["residual_px"] <= agree else "undetermined"
-
-
 def aligned(row: dict, min_windows: int = MIN_WINDOWS, agree: float = AGREE_PX) -> bool:
     """Whether a warp's :func:`residual` says the images agree under it (>= ``min_windows`` windows,
     median local shift <= ``agree`` px)."""
     return row["windows"] >= min_windows and row["residual_px"] is not None and row["residual_px"] <= agree
 
 
-def _summary(errors) -> str:
-    if not len(errors):
-        return "–"
-    auc = homography_auc(errors, (3, 5, 10))
-    return f"{auc[0]:.1f} / {auc[1]:.1f} / {auc[2]:.1f}, {100 * np.mean(np.asarray(errors) < SUCCESS_PX):.0f} %"
+def verdict(row: dict, min_windows: int = MIN_WINDOWS, agree: float = AGREE_PX, far: float = FAR_PX) -> str:
+    """``gt-off``, ``gt-ok`` or ``undetermined`` from the GT's :func:`residual`."""
+    if row["windows"] >= min_windows and row["residual_px"] is not None and row["residual_px"] > far:
+        return "gt-off"
+    return "gt-ok" if aligned(row, min_windows, agree) else "undetermined"
 
 
 def main(argv=None) -> int:
@@ -145,12 +136,12 @@ def main(argv=None) -> int:
     from ufm_coreg.eval.pairs import srif_product_pairs
 
     names = [n.strip() for n in args.score.split(",") if n.strip()]
+    if names and args.split == "train":
+        ap.error("--score is for the validation split; the training split is audited for its truth only")
     matchers = {n: build_matcher(n) for n in names}
     kw = dict(window=args.window, step=args.step, min_response=args.min_response)
     rows = []
     t0 = time.perf_counter()
-    if names and args.split == "train":
-        ap.error("--score is for the validation split; the training split is audited for its truth only")
     for spec in srif_product_pairs(categories=args.categories, limit=args.limit, seed=args.seed, split=args.split):
         p = spec.load()
         shape = p.image0.shape[:2]
@@ -179,7 +170,7 @@ def main(argv=None) -> int:
                 ok = sum(aligned({"windows": r["windows"][n], "residual_px": r["residual_px"][n]},
                                  args.min_windows, args.agree) for r in meas)
                 scores = (["–", "–"] if n == "gt" else
-                          [_summary([r["gt_error_px"][n] for r in rr]), _summary([r["gt_error_px"][n] for r in keep])])
+                          [auc_cell([r["gt_error_px"][n] for r in subset], SUCCESS_PX) for subset in (rr, keep)])
                 lines.append(f"| {cat} | {n} | " + " | ".join(scores) + f" | {ok} of {len(meas)} |")
         lines.append(f"\n(success: corner error < {SUCCESS_PX:g} px against the GT; aligned by the images: ≥"
                      f" {args.min_windows} windows, median local shift ≤ {args.agree:g} px)")

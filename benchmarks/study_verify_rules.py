@@ -108,16 +108,20 @@ def score(pairs, rules=RULES) -> dict:
     return out
 
 
+def auc_cell(errors, success_px: float = 10.0) -> str:
+    """Corner errors -> "AUC@3 / 5 / 10, success %" (success: below ``success_px``); "–" when empty."""
+    e = np.asarray(list(errors), float)
+    if not len(e):
+        return "–"
+    a = M.homography_auc(e, (3, 5, 10))
+    return f"{a[0]:.1f} / {a[1]:.1f} / {a[2]:.1f}, {100 * np.mean(e < success_px):.0f} %"
+
+
 def markdown(scores: dict) -> str:
     cats = sorted({c for per in scores.values() for c in per}, key=lambda c: (c == "overall", c))
     lines = ["| rule | " + " | ".join(cats) + " |", "|---|" + "---|" * len(cats)]
     for name, per in scores.items():
-        cells = []
-        for c in cats:
-            e = np.asarray(per.get(c, []), float)
-            a = M.homography_auc(e, (3, 5, 10))
-            cells.append(f"{a[0]:.1f} / {a[1]:.1f} / {a[2]:.1f}, {100 * np.mean(e < 10):.0f} %" if len(e) else "–")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | " + " | ".join(auc_cell(per.get(c, [])) for c in cats) + " |")
     return "\n".join(lines)
 
 

@@ -257,7 +257,7 @@ def _valid_bbox(valid: np.ndarray, margin: int = 0) -> tuple[int, int, int, int]
 
 
 # --------------------------------------------------------------------------------------- SRIF sets
-def _srif_val(root, categories, limit, split: str = "val"):
+def _srif_split(root, categories, limit, split: str = "val"):
     from ..datasets import srif_pairs, srif_split
 
     pairs = srif_split(srif_pairs(root, categories), split)
@@ -281,7 +281,7 @@ def srif_published_pairs(root=None, categories=None, limit: int | None = None, m
                         {"source": f"srif/{p.category}/pair{p.index}"})
 
     return [PairSpec("srif-published", p.category, str(p.index), tuple(p.modalities), (lambda p=p: load(p)))
-            for p in _srif_val(root, categories, limit)]
+            for p in _srif_split(root, categories, limit)]
 
 
 def srif_product_pairs(root=None, categories=None, limit: int | None = None, seed: int = 0,
@@ -305,7 +305,7 @@ def srif_product_pairs(root=None, categories=None, limit: int | None = None, see
         return pair
 
     return [PairSpec("srif-product", p.category, str(p.index), tuple(p.modalities), (lambda p=p: load(p)))
-            for p in _srif_val(root, categories, limit, split)]
+            for p in _srif_split(root, categories, limit, split)]
 
 
 # --------------------------------------------------------------------------------------- same-grid
