@@ -47,9 +47,11 @@ from audit_srif_consensus import verdict_table  # noqa: E402
 from study_verify_rules import auc_cell  # noqa: E402
 
 from ufm_coreg.eval.metrics import corner_error  # noqa: E402
+from ufm_coreg.matching.content import (AGREE_PX, MIN_RESPONSE, MIN_WINDOWS, STEP, WINDOW,  # noqa: E402,F401
+                                        local_shifts, warp_residual)
+from ufm_coreg.matching.content import confirmed as aligned  # noqa: E402  (the audit's name for it)
 
-WINDOW, STEP, MIN_RESPONSE, MAX_SHIFT = 128, 96, 0.15, 40.0
-MIN_WINDOWS, AGREE_PX, FAR_PX, SUCCESS_PX = 8, 3.0, 5.0, 10.0
+FAR_PX, SUCCESS_PX = 5.0, 10.0
 
 
 def _gray(image: np.ndarray) -> np.ndarray:
@@ -59,52 +61,10 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return g.astype(np.float32)
 
 
-def local_shifts(fixed: np.ndarray, moved: np.ndarray, valid: np.ndarray, window: int = WINDOW,
-                 step: int = STEP, min_response: float = MIN_RESPONSE, max_shift: float = MAX_SHIFT) -> np.ndarray:
-    """(N, 4) window centres (x, y) and the shifts (dx, dy) by which ``moved`` shows ``fixed``'s
-    content displaced there: ``moved(x + d) ~ fixed(x)``. Windows not wholly ``valid``, flat (std
-    < 5 grey levels) or with a weak peak are left out."""
-    import cv2
-
-    fixed, moved = _gray(fixed), _gray(moved)
-    han = cv2.createHanningWindow((window, window), cv2.CV_32F)
-    out = []
-    h, w = fixed.shape
-    for y in range(0, h - window + 1, step):
-        for x in range(0, w - window + 1, step):
-            if not valid[y : y + window, x : x + window].all():
-                continue
-            a, b = fixed[y : y + window, x : x + window], moved[y : y + window, x : x + window]
-            if a.std() < 5 or b.std() < 5:
-                continue
-            (dx, dy), r = cv2.phaseCorrelate(a - a.mean(), b - b.mean(), han)
-            if r >= min_response and abs(dx) < max_shift and abs(dy) < max_shift:
-                out.append((x + window / 2 - 0.5, y + window / 2 - 0.5, dx, dy))
-    return np.array(out, dtype=float).reshape(-1, 4)
-
-
 def residual(image0, image1, H, mask0=None, mask1=None, **kw) -> dict:
-    """What the warp ``H`` (image0 -> image1 pixels) leaves misaligned: image1 warped back by it, the
-    local shifts (:func:`local_shifts`), their number and median magnitude (None without windows)."""
-    import cv2
-
-    h, w = image0.shape[:2]
-    if H is None:
-        return {"windows": 0, "residual_px": None}
-    moved = cv2.warpPerspective(_gray(image1), H, (w, h), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
-    m1 = np.ones(image1.shape[:2], np.uint8) if mask1 is None else mask1.astype(np.uint8)
-    valid = cv2.warpPerspective(m1, H, (w, h), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_NEAREST) > 0
-    if mask0 is not None:
-        valid &= mask0.astype(bool)
-    shifts = local_shifts(image0, moved, valid, **kw)
-    mag = np.hypot(shifts[:, 2], shifts[:, 3])
-    return {"windows": int(len(shifts)), "residual_px": float(np.median(mag)) if len(mag) else None}
-
-
-def aligned(row: dict, min_windows: int = MIN_WINDOWS, agree: float = AGREE_PX) -> bool:
-    """Whether a warp's :func:`residual` says the images agree under it (>= ``min_windows`` windows,
-    median local shift <= ``agree`` px)."""
-    return row["windows"] >= min_windows and row["residual_px"] is not None and row["residual_px"] <= agree
+    """What the warp ``H`` (image0 -> image1 pixels) leaves misaligned, on the images' grey levels
+    as stored (:func:`ufm_coreg.matching.content.warp_residual`)."""
+    return warp_residual(_gray(image0), _gray(image1), H, mask0, mask1, **kw)
 
 
 def verdict(row: dict, min_windows: int = MIN_WINDOWS, agree: float = AGREE_PX, far: float = FAR_PX) -> str:

@@ -232,7 +232,7 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
                          flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
     net = RoughUFM(shift, amplitude=4.0)
     plain = Matcher(net, device="cpu", refine=None, guided=False).match(mov, ref, ("optical", "optical"))
-    res = Matcher(net, device="cpu", refine=None).match(mov, ref, ("optical", "optical"))
+    res = Matcher(net, device="cpu", refine=None, recheck=None).match(mov, ref, ("optical", "optical"))
     assert res.extras["guided"] is True and res.extras["support_px"] == 64
     assert res.extras["guided_agree"] > res.extras["guided_agree_input"]
     assert len(res) > len(plain)
@@ -242,7 +242,7 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     off = Matcher(net, device="cpu", refine=None, guided=False)
     assert off.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras
     # ± 2 px network matches already agree with one homography at 3 px: left as they are
-    calm = Matcher(RoughUFM(shift), device="cpu", refine=None).match(mov, ref, ("optical", "optical"))
+    calm = Matcher(RoughUFM(shift), device="cpu", refine=None, recheck=None).match(mov, ref, ("optical", "optical"))
     assert calm.extras["guided"] is False and "already agree" in calm.extras["guided_reason"]
 
 
@@ -284,11 +284,11 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
     assert sup["structural"] > sup["network"] >= 50
     assert len(r) >= 50 and np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
     for opts, mods in (({"structural_hypothesis": None, "scale_hypothesis": None}, ("sar", "optical")),
-                       ({}, ("optical", "optical"))):
+                       ({"recheck": None}, ("optical", "optical"))):
         r = Matcher(WrongShiftUFM(), refine=None, device="cpu", **opts).match(img0, img1, mods)
         assert "hypothesis" not in r.extras
         np.testing.assert_allclose(np.median(r.keypoints1 - r.keypoints0, axis=0), [30.0, 20.0], atol=0.5)
-    r = Matcher(WrongShiftUFM(), refine=None, device="cpu", structural_hypothesis="always").match(
+    r = Matcher(WrongShiftUFM(), refine=None, device="cpu", structural_hypothesis="always", recheck=None).match(
         img0, img1, ("optical", "optical"))
     assert r.extras["hypothesis"] == "structural"
     assert Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="none").structural_hypothesis is None
@@ -310,15 +310,16 @@ class ScaleDependentUFM(FakeUFM):
     """Confidently wrong on its 256-px input (a sparse lattice displaced by (30, 20) network px), right
     on smaller inputs: there a dense lattice is displaced by the true shift at the input's scale."""
 
-    def __init__(self, shift, full=256):
+    def __init__(self, shift, full=256, wrong_from=None):
         super().__init__()
         self.shift, self.full = shift, full
+        self.wrong_from = full if wrong_from is None else wrong_from  # inputs this large are wrong
 
     def match(self, img0, img1, modalities, mask0, mask1, threshold=None, max_matches=None):
         b, side = img0.shape[0], img0.shape[-1]
         self.calls.append(side)
         s = side / self.full
-        wrong = side >= self.full
+        wrong = side >= self.wrong_from
         g = torch.arange(16.0, side - 48.0, 32.0 if wrong else 8.0)  # wrong: sparser, as a real failure is
         k0 = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(-1, 2)
         d = torch.tensor([30.0, 20.0]) if wrong else torch.tensor(self.shift) * s
@@ -348,12 +349,13 @@ def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_onl
     err = np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)
     assert len(r) >= 50 and np.median(err) < 0.3, (len(r), np.median(err))
     # off, or an optical pair: one pass, the wrong set stays
-    for kw, mods in (({"scale_hypothesis": None}, ("sar", "optical")), ({}, ("optical", "optical"))):
+    for kw, mods in (({"scale_hypothesis": None}, ("sar", "optical")), ({"recheck": None}, ("optical", "optical"))):
         net = ScaleDependentUFM(tuple(shift))
         r = Matcher(net, **opts, **kw).match(img0, img1, mods)
         assert net.calls == [256] and "hypothesis" not in r.extras
         assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) > 10
-    r = Matcher(ScaleDependentUFM(tuple(shift)), scale_hypothesis="always", **opts).match(img0, img1, ("optical", "optical"))
+    r = Matcher(ScaleDependentUFM(tuple(shift)), scale_hypothesis="always", recheck=None, **opts).match(
+        img0, img1, ("optical", "optical"))
     assert r.extras["hypothesis"] == "network@224"
     # sides no smaller than the input: the same network input, not run again
     net = ScaleDependentUFM(tuple(shift), full=192)
@@ -375,3 +377,48 @@ def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_onl
     for bad in (8, "192,x", [100.5]):
         with pytest.raises(ConfigError, match="hypothesis_sides must be whole numbers of pixels >= 16"):
             Matcher(net, device="cpu", hypothesis_sides=bad)
+
+
+def test_recheck_searches_when_the_images_do_not_confirm_a_same_modality_pair():
+    """recheck="same-modality" (the default): an optical pair whose first set the images confirm
+    (local phase correlation after its homography: >= 8 windows within 3 px) is matched once; one
+    they do not confirm gets every hypothesis (recheck_sides and the structural one) and the
+    best-supported right set; cross-modal pairs are not rechecked, and recheck=None turns it off.
+    Bad values are one-line ConfigErrors."""
+    from ufm_coreg.errors import ConfigError
+
+    shift = np.array([6.3, -4.2])
+    img0, img1 = _texture_pair(shift=tuple(shift), size=512)
+    opts = dict(refine=None, device="cpu", fine_template=None)
+    # right at the first pass's 384 px: confirmed, one network call, no hypothesis
+    net = ScaleDependentUFM(tuple(shift), full=512)
+    r = Matcher(net, **opts).match(img0, img1, ("optical", "optical"))
+    chk = r.extras["recheck"]
+    assert chk["confirmed"] is True and chk["windows"] >= 8 and chk["residual_px"] < 0.5, chk
+    assert net.calls == [384] and "hypothesis" not in r.extras
+    # wrong at 384 px, right below it: not confirmed, every recheck side runs (512 too: the whole
+    # 512-px image, wrong again) and the structural matcher; a right set wins
+    net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
+    r = Matcher(net, **opts).match(img0, img1, ("optical", "optical"))
+    assert r.extras["recheck"]["confirmed"] is False
+    assert net.calls == [384, 224, 192, 160, 128, 512], net.calls
+    sup = r.extras["hypothesis_support"]
+    assert list(sup) == ["network", "network@224", "network@192", "network@160", "network@128", "network@512",
+                         "structural"], sup
+    assert r.extras["hypothesis"] not in ("network", "network@512") and sup[r.extras["hypothesis"]] > sup["network"]
+    assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
+    # off, or a cross-modal pair (no scale hypothesis: only SAR pairs have them): the wrong set stays
+    for kw, mods in (({"recheck": None}, ("optical", "optical")), ({"scale_hypothesis": None}, ("optical", "nir"))):
+        net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
+        r = Matcher(net, **opts, **kw).match(img0, img1, mods)
+        assert net.calls == [384] and "recheck" not in r.extras and "hypothesis" not in r.extras
+        assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) > 10
+    # the sides are the user's: one side, as the CLI's --matcher-option recheck_sides=160 gives it
+    net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
+    r = Matcher(net, recheck_sides="160", structural_hypothesis=None, **opts).match(img0, img1, ("optical", "optical"))
+    assert net.calls == [384, 160] and r.extras["hypothesis"] in ("network@160", "structural")
+    assert Matcher(net, device="cpu", recheck="none").recheck is None
+    with pytest.raises(ConfigError, match="recheck must be 'same-modality' or None"):
+        Matcher(net, device="cpu", recheck="always")
+    with pytest.raises(ConfigError, match="recheck_sides must be whole numbers of pixels >= 16"):
+        Matcher(net, device="cpu", recheck_sides="x")

@@ -49,6 +49,11 @@ DEFAULT_MAX_SIDE = 384
 #: or not by chance (192 rescued three, 128, 160 and 224 none); the four together did as well there and
 #: best on the crops moved 24 px further (docs/MODEL.md, "Session 12")
 HYPOTHESIS_SIDES = (224, 192, 160, 128)
+#: the sides of the recheck's network inputs (``Matcher(recheck_sides=...)``): the scale hypotheses'
+#: and 512, above :data:`DEFAULT_MAX_SIDE`, which lets the network see more of a large image (on the
+#: SRIF Optical-Optical validation pairs of seed 0 it found the warehouse pair 141, 192 found pair 150;
+#: docs/MODEL.md, "Session 14")
+RECHECK_SIDES = (512,) + HYPOTHESIS_SIDES
 
 log = logging.getLogger(__name__)
 
@@ -168,7 +173,7 @@ def _env_threads() -> int | None:
 #: kept (no pair-level verification against one homography), and no structural or scale hypothesis
 #: and no fine pass runs
 SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_hypothesis": None,
-                      "fine_template": None}
+                      "recheck": None, "fine_template": None}
 
 #: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
 #: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 56 % against
@@ -185,13 +190,22 @@ def _scope(value, name: str) -> str | None:
     return value
 
 
-def _sides(value) -> tuple[int, ...]:
-    """``hypothesis_sides``: one side, several (a sequence or text such as ``"224,192"``), or none
-    (None, ``"none"``, empty) -> a tuple of whole pixel counts >= 16."""
+def _recheck(value) -> str | None:
+    """The ``recheck`` option: ``"same-modality"`` or None (also ``"none"``, ``"never"``)."""
+    if value in (None, "none", "never"):
+        return None
+    if value != "same-modality":
+        raise ConfigError(f"recheck must be 'same-modality' or None, got {value!r}")
+    return value
+
+
+def _sides(value, name: str = "hypothesis_sides") -> tuple[int, ...]:
+    """``hypothesis_sides`` (or ``recheck_sides``): one side, several (a sequence or text such as
+    ``"224,192"``), or none (None, ``"none"``, empty) -> a tuple of whole pixel counts >= 16."""
     if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
         return ()
     items = value.split(",") if isinstance(value, str) else (value if isinstance(value, (list, tuple)) else [value])
-    message = f"hypothesis_sides must be whole numbers of pixels >= 16 (e.g. 224,192), got {value!r}"
+    message = f"{name} must be whole numbers of pixels >= 16 (e.g. 224,192), got {value!r}"
     return tuple(int(_pixels(v, lambda f: f >= 16 and f.is_integer(), message)) for v in items)
 
 
@@ -257,6 +271,15 @@ class Matcher:
     network's, these, the structural one) the one with the most matches on one homography at 3 px is
     kept, ties to the earlier; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
     "Session 12"). The engine turns it off on scene tiles;
+    recheck: ``"same-modality"`` (default): on a pair of one modality (optical-optical, SAR-SAR, ...)
+    the images themselves check the first set: its homography (MAGSAC++ at 3 px) is confirmed when
+    local phase correlation of the two images, the moving one warped back by it, measures at most
+    3 px in at least 8 windows of 128 px (:mod:`ufm_coreg.matching.content`); when it is not, every
+    hypothesis runs on the pair, the scale ones at ``recheck_sides`` (default :data:`RECHECK_SIDES`,
+    512, 224, 192, 160 and 128 px) and the structural one, and the best-supported candidate is kept
+    as above (``extras["recheck"]``: the first set's windows, residual and whether it was confirmed).
+    Cross-modal pairs are not rechecked: phase correlation compares intensities. None: never
+    (measured: docs/MODEL.md, "Session 14"). The engine turns it off on scene tiles;
     verify_px: every pair's set is verified: matches farther than this from the pair's own MAGSAC++
     homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
     :data:`~ufm_coreg.matching.guided.VERIFY_PX`, 2 px; None keeps every match). The engine turns
@@ -284,7 +307,8 @@ class Matcher:
                  verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar",
                  hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT, fine_template: int | None = FINE_TEMPLATE,
                  fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS, scale_hypothesis: str | None = "sar",
-                 hypothesis_sides=HYPOTHESIS_SIDES):
+                 hypothesis_sides=HYPOTHESIS_SIDES, recheck: str | None = "same-modality",
+                 recheck_sides=RECHECK_SIDES):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -301,6 +325,8 @@ class Matcher:
         self.structural_hypothesis = _scope(structural_hypothesis, "structural_hypothesis")
         self.scale_hypothesis = _scope(scale_hypothesis, "scale_hypothesis")
         self.hypothesis_sides = _sides(hypothesis_sides)
+        self.recheck = _recheck(recheck)
+        self.recheck_sides = _sides(recheck_sides, "recheck_sides")
         self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
                                             f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
         if fine_template in ("none", "never"):
@@ -351,6 +377,7 @@ class Matcher:
                 f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
                 f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift}, "
                 f"scale_hypothesis={self.scale_hypothesis}, hypothesis_sides={self.hypothesis_sides}, "
+                f"recheck={self.recheck}, recheck_sides={self.recheck_sides}, "
                 f"fine_template={self.fine_template}, fine_step={self.fine_step}, fine_radius={self.fine_radius})")
 
     # ------------------------------------------------------------------ matching
@@ -384,17 +411,25 @@ class Matcher:
                 if len(res):
                     results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
         results = [self._verify(r) for r in results]
+        checks = [self._check(pairs[k], mods[k], prepared[k], r) for k, r in enumerate(results)]
+        recheck = [c is not None and not c["confirmed"] for c in checks]
         candidates = [{"network": r} for r in results]
-        for side in self.hypothesis_sides:
-            for k, r in self._scaled(pairs, mods, masks, prepared, side).items():
+        for side in dict.fromkeys(self.hypothesis_sides + self.recheck_sides):  # in order, once each
+            todo = [k for k in range(len(pairs))
+                    if (recheck[k] and side in self.recheck_sides)
+                    or (side in self.hypothesis_sides and self._runs(self.scale_hypothesis, mods[k]))]
+            for k, r in self._scaled(pairs, mods, masks, prepared, side, todo).items():
                 candidates[k]["network@%d" % side] = r
         for k, (p0, p1) in enumerate(prepared):
-            if (self._runs(self.structural_hypothesis, mods[k]) and p0.cells.any() and p1.cells.any()
-                    and p0.valid.shape == p1.valid.shape):
+            if ((recheck[k] or self._runs(self.structural_hypothesis, mods[k])) and p0.cells.any()
+                    and p1.cells.any() and p0.valid.shape == p1.valid.shape):
                 candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
         if self.guided and self.fine_template is not None:
             results = [self._fine(pairs[k], mods[k], prepared[k], res) for k, res in enumerate(results)]
+        for res, check in zip(results, checks):
+            if check is not None:
+                res.extras["recheck"] = check
         return results
 
     def _network(self, prepared, mods) -> list[MatchResult]:
@@ -425,14 +460,14 @@ class Matcher:
                 s += len(chunk)
         return results
 
-    def _scaled(self, pairs, mods, masks, prepared, side: int) -> dict:
-        """One scale hypothesis (see ``scale_hypothesis``): pair index -> the network's matches with
-        the longer side at most ``side``, guided and verified like the first pass's, for the pairs in
-        scope whose network input that changes."""
+    def _scaled(self, pairs, mods, masks, prepared, side: int, pending) -> dict:
+        """One scale hypothesis (see ``scale_hypothesis`` and ``recheck``): pair index -> the
+        network's matches with the longer side at most ``side``, guided and verified like the first
+        pass's, for the pairs ``pending`` whose network input that changes."""
         todo, again = [], []
-        for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks)):
-            p0, p1 = prepared[k]
-            if not self._runs(self.scale_hypothesis, mods[k]) or not p0.cells.any() or not p1.cells.any():
+        for k in pending:
+            (i0, i1), (m0, m1), (p0, p1) = pairs[k], masks[k], prepared[k]
+            if not p0.cells.any() or not p1.cells.any():
                 continue
             q = (prepare_image(i0, mods[k][0], m0, side), prepare_image(i1, mods[k][1], m1, side))
             if all(a.image.shape == b.image.shape for a, b in zip(q, prepared[k])):
@@ -450,6 +485,20 @@ class Matcher:
         from .guided import verify_matches
 
         return verify_matches(res, self.verify_px)  # verify_px None: unchanged
+
+    def _check(self, images, mods, prepared, res: MatchResult) -> dict | None:
+        """The recheck's test of a pair's first set (see ``recheck``): ``{"windows", "residual_px",
+        "confirmed"}``, or None when the pair is not rechecked (cross-modal, off, not guided)."""
+        if not self.guided or self.recheck is None or mods[0] != mods[1]:
+            return None
+        from ..eval.metrics import estimate_homography
+        from .content import confirmed, warp_residual
+
+        (p0, p1), (i0, i1) = prepared, images
+        H = estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)[0] if len(res) >= 4 else None
+        grey = [255.0 * normalize(np.asarray(i), m, p.valid) for i, m, p in ((i0, mods[0], p0), (i1, mods[1], p1))]
+        row = warp_residual(grey[0], grey[1], H, p0.valid, p1.valid)
+        return dict(row, confirmed=confirmed(row))
 
     def _runs(self, scope: str | None, mods) -> bool:
         """Whether a hypothesis of this scope (``"sar"``, ``"always"``, None) runs on a pair of ``mods``."""

@@ -1,0 +1,133 @@
+"""When the UFM matcher should search further on a pair of one modality: rules on the same candidates.
+
+The matcher runs once per pair with every hypothesis forced on (the recheck's test of the first set
+is computed and recorded, then treated as failed, so the network at ``RECHECK_SIDES`` 512, 224, 192,
+160 and 128 px and the structural matcher all give a guided, verified candidate); each candidate then
+gets the fine pass, as the one kept would, and its corner error against the truth. Rules pick one
+candidate per pair as ``Matcher._choose`` does (most matches on one MAGSAC++ homography at 3 px,
+ties to the earlier) among those they allow:
+
+- ``first set only``: no recheck (the matcher before session 14 on these pairs);
+- ``recheck (shipped)``: the first set when the images confirm it (local phase correlation after its
+  homography: >= 8 windows of 128 px, median <= 3 px; ``ufm_coreg.matching.content``), else every
+  candidate;
+- ``always``: every candidate on every pair;
+- ``recheck, no structural`` and ``recheck, shipped sides only``: the recheck without the structural
+  candidate, or without the 512-px side.
+
+Scores: homography AUC@3/5/10 and success (< 10 px) after the fine pass, per seed and pooled; and
+how many pairs each rule searched further (its cost: every hypothesis costs about one more pass).
+
+    python benchmarks/study_recheck.py --seeds 0 1 --json OUT.json
+
+Reads the data folder only (``UFM_COREG_DATA`` or ``../shared/data``). About 10 min a seed on the 20
+SRIF Optical-Optical validation pairs (product regime) on this project's 2-core machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from study_verify_rules import auc_cell, corner_error  # noqa: E402
+
+ALL = ("network", "network@224", "network@192", "network@160", "network@128", "network@512", "structural")
+
+
+def rules() -> dict:
+    """name -> (allowed candidates, whether the images' confirmation keeps the first set)."""
+    return {"first set only": (("network",), True), "recheck (shipped)": (ALL, True), "always": (ALL, False),
+            "recheck, no structural": (ALL[:-1], True), "recheck, shipped sides only": (ALL[:5], True)}
+
+
+def pick(row: dict, allowed, gated: bool) -> str:
+    """The candidate a rule keeps for one pair ``row`` (``{"check": {...}, "candidates": {name:
+    {"support", "error"}}}``)."""
+    if gated and row["check"]["confirmed"]:
+        return "network"
+    names = [n for n in row["candidates"] if n in allowed]  # the matcher's order: ties keep the earlier
+    return max(names, key=lambda n: row["candidates"][n]["support"])
+
+
+def table(rows: list) -> str:
+    seeds = sorted({r["seed"] for r in rows})
+    head = [f"seed {s}" for s in seeds] + ["pooled", "pairs searched further"]
+    lines = ["| rule | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    for name, (allowed, gated) in rules().items():
+        cells, further = [], 0
+        for s in seeds + [None]:
+            rr = [r for r in rows if s is None or r["seed"] == s]
+            cells.append(auc_cell(r["candidates"][pick(r, allowed, gated)]["error"] for r in rr))
+        further = sum(len(allowed) > 1 and not (gated and r["check"]["confirmed"]) for r in rows)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {further} of {len(rows)} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--categories", nargs="+", default=["Optical-Optical"])
+    ap.add_argument("--limit", type=int, default=None, help="at most N pairs per category")
+    ap.add_argument("--json", type=Path, help="write every pair's check and candidates here")
+    args = ap.parse_args(argv)
+    from ufm_coreg.eval.matchers import build_matcher
+    from ufm_coreg.eval.pairs import srif_product_pairs
+    from ufm_coreg.matching import ufm as U
+
+    seen: dict = {}
+    check, choose, fine = U.Matcher._check, U.Matcher._choose, U.Matcher._fine
+
+    def spy_check(self, images, mods, prepared, res):
+        out = check(self, images, mods, prepared, res)
+        seen["check"] = dict(out) if out is not None else None
+        return None if out is None else dict(out, confirmed=False)  # every hypothesis runs
+
+    def spy_choose(candidates):
+        seen["sets"] = dict(candidates)
+        out = choose(candidates)
+        seen["support"] = dict(out.extras["hypothesis_support"])
+        return out
+
+    def spy_fine(self, images, mods, prepared, res):
+        seen["fine"] = {n: fine(self, images, mods, prepared, r) for n, r in seen.get("sets", {"network": res}).items()}
+        return seen["fine"].get(res.extras.get("hypothesis", "network"), fine(self, images, mods, prepared, res))
+
+    U.Matcher._check, U.Matcher._choose, U.Matcher._fine = spy_check, staticmethod(spy_choose), spy_fine
+    try:
+        matcher = build_matcher("ufm")
+        rows = []
+        t0 = time.perf_counter()
+        for seed in args.seeds:
+            for spec in srif_product_pairs(categories=args.categories, limit=args.limit, seed=seed):
+                p = spec.load()
+                seen.clear()
+                final = matcher.match(p.image0, p.image1, tuple(p.modalities), p.mask0, p.mask1)
+                if seen.get("check") is None:
+                    continue  # a cross-modal pair: not rechecked
+                shape = p.image0.shape[:2]
+                if "sets" in seen:
+                    cands = {n: {"support": int(seen["support"][n]),
+                                 "error": corner_error(seen["fine"][n], p.H_gt, shape)} for n in seen["sets"]}
+                else:  # no hypothesis changed the network's input: one candidate
+                    cands = {"network": {"support": 0, "error": corner_error(final, p.H_gt, shape)}}
+                rows.append({"category": spec.category, "pair": spec.id, "seed": seed, "check": seen["check"],
+                             "candidates": cands})
+                print(json.dumps(rows[-1]), flush=True)
+    finally:
+        U.Matcher._check, U.Matcher._choose, U.Matcher._fine = check, staticmethod(choose), fine
+    out = table(rows)
+    print(f"\nSRIF product regime, {', '.join(args.categories)}, seeds {args.seeds}: AUC@3 / 5 / 10 and success "
+          f"after the fine pass, {len(rows)} pairs, {time.perf_counter() - t0:.0f} s\n")
+    print(out)
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "table": out}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
