@@ -15,13 +15,24 @@ ties to the earlier) among those they allow:
 - ``recheck, no structural`` and ``recheck, shipped sides only``: the recheck without the structural
   candidate, or without the 512-px side.
 
-Scores: homography AUC@3/5/10 and success (< 10 px) after the fine pass, per seed and pooled; and
-how many pairs each rule searched further (its cost: every hypothesis costs about one more pass).
+Scores: homography AUC@3/5/10 and success (< 10 px) after the fine pass, per seed and pooled (per
+category and pooled when several categories are studied); and how many pairs each rule searched
+further (its cost: every hypothesis costs about one more pass).
+
+Cross-modal categories (``--categories Optical-Map ...``) are not rechecked by the matcher: phase
+correlation compares intensities. For them the study puts a gate of the same kind in its place, the
+engine's contrast-invariant content check (``ufm_coreg.geo.similarity.window_peaks``: in ~128-px
+windows, is the gradient-orientation similarity peak of the pair at the first set's homography,
+searched ± 8 px?): confirmed when at least :data:`ORIENT_MIN` windows, and half of those measured,
+peak within :data:`ORIENT_PX` px of it, not on the search's edge and standing :data:`ORIENT_Z` robust
+deviations out of the surface. It is a candidate rule, not what the matcher runs.
 
     python benchmarks/study_recheck.py --seeds 0 1 --json OUT.json
+    python benchmarks/study_recheck.py --seeds 0 1 --categories Optical-Map Optical-Depth Optical-Infrared Nighttime
 
 Reads the data folder only (``UFM_COREG_DATA`` or ``../shared/data``). About 10 min a seed on the 20
-SRIF Optical-Optical validation pairs (product regime) on this project's 2-core machine.
+SRIF Optical-Optical validation pairs (product regime), 14 min a seed on the four cross-modal
+categories' 80, on this project's 2-core machine.
 """
 from __future__ import annotations
 
@@ -37,6 +48,37 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from study_verify_rules import auc_cell, corner_error  # noqa: E402
 
 ALL = ("network", "network@224", "network@192", "network@160", "network@128", "network@512", "structural")
+#: the cross-modal gate's settings (see the module's text)
+ORIENT_PX, ORIENT_Z, ORIENT_MIN, ORIENT_SEARCH = 2.0, 2.0, 3, 8
+
+
+def orientation_check(peaks) -> dict:
+    """The cross-modal gate on ``window_peaks`` items (``distance_px``, ``peak_z``, ``on_border``)."""
+    good = sum(1 for p in peaks if p["distance_px"] <= ORIENT_PX and not p["on_border"] and p["peak_z"] >= ORIENT_Z)
+    return {"kind": "orientation", "windows": len(peaks), "agree": good,
+            "confirmed": good >= ORIENT_MIN and good >= 0.5 * len(peaks)}
+
+
+def _orientation_peaks(images, mods, prepared, res) -> list:
+    """``window_peaks`` of a first set's homography (image0 = moving, image1 = reference)."""
+    import numpy as np
+
+    from ufm_coreg.eval.metrics import estimate_homography
+    from ufm_coreg.geo.similarity import window_peaks
+    from ufm_coreg.modalities import normalize
+
+    H = estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)[0] if len(res) >= 4 else None
+    if H is None:
+        return []
+    Hi = np.linalg.inv(H)
+
+    def T(q):  # reference pixels -> moving pixels
+        q1 = np.c_[q, np.ones(len(q))] @ Hi.T
+        return q1[:, :2] / q1[:, 2:3]
+
+    (p0, p1), (i0, i1) = prepared, images
+    mn, rn = normalize(np.asarray(i0), mods[0], p0.valid), normalize(np.asarray(i1), mods[1], p1.valid)
+    return window_peaks(mn, p0.valid, (0, 0), rn, p1.valid, (0, 0), T, ORIENT_SEARCH)
 
 
 def rules() -> dict:
@@ -55,13 +97,15 @@ def pick(row: dict, allowed, gated: bool) -> str:
 
 
 def table(rows: list) -> str:
-    seeds = sorted({r["seed"] for r in rows})
-    head = [f"seed {s}" for s in seeds] + ["pooled", "pairs searched further"]
+    """Rules × (seeds, or categories when there are several) and pooled."""
+    cats = list(dict.fromkeys(r["category"] for r in rows))
+    key, groups = ("category", cats) if len(cats) > 1 else ("seed", sorted({r["seed"] for r in rows}))
+    head = [str(g) if key == "category" else f"seed {g}" for g in groups] + ["pooled", "pairs searched further"]
     lines = ["| rule | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
     for name, (allowed, gated) in rules().items():
-        cells, further = [], 0
-        for s in seeds + [None]:
-            rr = [r for r in rows if s is None or r["seed"] == s]
+        cells = []
+        for g in groups + [None]:
+            rr = [r for r in rows if g is None or r[key] == g]
             cells.append(auc_cell(r["candidates"][pick(r, allowed, gated)]["error"] for r in rr))
         further = sum(len(allowed) > 1 and not (gated and r["check"]["confirmed"]) for r in rows)
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {further} of {len(rows)} |")
@@ -84,8 +128,13 @@ def main(argv=None) -> int:
 
     def spy_check(self, images, mods, prepared, res):
         out = check(self, images, mods, prepared, res)
-        seen["check"] = dict(out) if out is not None else None
-        return None if out is None else dict(out, confirmed=False)  # every hypothesis runs
+        if out is not None:
+            seen["check"] = dict(out, kind="phase")
+        elif self.guided:  # a cross-modal pair: the study's orientation gate in place of the recheck's
+            seen["check"] = orientation_check(_orientation_peaks(images, mods, prepared, res))
+        else:
+            return None
+        return {"windows": 0, "residual_px": None, "confirmed": False}  # every hypothesis runs
 
     def spy_choose(candidates):
         seen["sets"] = dict(candidates)
@@ -108,7 +157,7 @@ def main(argv=None) -> int:
                 seen.clear()
                 final = matcher.match(p.image0, p.image1, tuple(p.modalities), p.mask0, p.mask1)
                 if seen.get("check") is None:
-                    continue  # a cross-modal pair: not rechecked
+                    continue  # no first set checked (the matcher not guided)
                 shape = p.image0.shape[:2]
                 if "sets" in seen:
                     cands = {n: {"support": int(seen["support"][n]),

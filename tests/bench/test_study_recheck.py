@@ -13,7 +13,7 @@ def study():
 
 
 def _row(confirmed, seed=0, **support_error):
-    return {"seed": seed, "check": {"windows": 12, "residual_px": 1.0 if confirmed else 6.0, "confirmed": confirmed},
+    return {"seed": seed, "category": "Optical-Optical", "check": {"windows": 12, "residual_px": 1.0 if confirmed else 6.0, "confirmed": confirmed},
             "candidates": {n: {"support": s, "error": e} for n, (s, e) in support_error.items()}}
 
 
@@ -47,3 +47,23 @@ def test_table_scores_the_picks_and_counts_the_searches(study):
     assert "| 0 of 2 |" in first
     nostruct = next(line for line in out if line.startswith("| recheck, no structural |"))
     assert nostruct.count(", 100 %") == 1 and nostruct.count(", 50 %") == 1  # seed 1 and pooled
+
+
+def test_orientation_gate_counts_distinct_peaks_at_the_warp(study):
+    near = {"distance_px": 1.0, "peak_z": 3.0, "on_border": False}
+    far = {"distance_px": 6.0, "peak_z": 3.0, "on_border": False}
+    flat = {"distance_px": 0.0, "peak_z": 1.0, "on_border": False}  # no peak stands out
+    edge = {"distance_px": 1.0, "peak_z": 3.0, "on_border": True}
+    assert study.orientation_check([near] * 3 + [far] * 3)["confirmed"] is True
+    assert study.orientation_check([near] * 3 + [far] * 4)["confirmed"] is False  # not half
+    assert study.orientation_check([near] * 2)["confirmed"] is False  # too few
+    chk = study.orientation_check([near, flat, edge, flat])
+    assert chk == {"kind": "orientation", "windows": 4, "agree": 1, "confirmed": False}
+    assert study.orientation_check([])["confirmed"] is False
+
+
+def test_several_categories_are_tabled_by_category(study):
+    rows = [dict(_row(True, 0, **_cands(**ROW)), category="Optical-Map"),
+            dict(_row(False, 1, **_cands(**ROW)), category="Nighttime")]
+    head = study.table(rows).splitlines()[0]
+    assert head.startswith("| rule | Optical-Map | Nighttime | pooled |")
