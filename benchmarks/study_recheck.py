@@ -8,9 +8,10 @@ candidate per pair as ``Matcher._choose`` does (most matches on one MAGSAC++ hom
 ties to the earlier) among those they allow:
 
 - ``first set only``: no recheck (the matcher before session 14 on these pairs);
-- ``recheck (shipped)``: the first set when the images confirm it (local phase correlation after its
-  homography: >= 8 windows of 128 px, median <= 3 px; ``ufm_coreg.matching.content``), else every
-  candidate;
+- ``recheck``: the first set when the images confirm it, else every candidate; on one-modality pairs
+  the matcher's own test, as shipped (local phase correlation after its homography: >= 8 windows of
+  128 px, median <= 3 px; ``ufm_coreg.matching.content``), on cross-modal pairs the study's
+  orientation gate (below; not shipped);
 - ``always``: every candidate on every pair;
 - ``recheck, no structural`` and ``recheck, shipped sides only``: the recheck without the structural
   candidate, or without the 512-px side.
@@ -83,7 +84,7 @@ def _orientation_peaks(images, mods, prepared, res) -> list:
 
 def rules() -> dict:
     """name -> (allowed candidates, whether the images' confirmation keeps the first set)."""
-    return {"first set only": (("network",), True), "recheck (shipped)": (ALL, True), "always": (ALL, False),
+    return {"first set only": (("network",), True), "recheck": (ALL, True), "always": (ALL, False),
             "recheck, no structural": (ALL[:-1], True), "recheck, shipped sides only": (ALL[:5], True)}
 
 

@@ -27,8 +27,8 @@ def _cands(**kw):
 def test_gated_rules_keep_a_confirmed_first_set(study):
     rules = study.rules()
     confirmed, doubted = _row(True, **_cands(**ROW)), _row(False, **_cands(**ROW))
-    assert study.pick(confirmed, *rules["recheck (shipped)"]) == "network"
-    assert study.pick(doubted, *rules["recheck (shipped)"]) == "structural"
+    assert study.pick(confirmed, *rules["recheck"]) == "network"
+    assert study.pick(doubted, *rules["recheck"]) == "structural"
     assert study.pick(doubted, *rules["recheck, no structural"]) == "network@512"
     assert study.pick(doubted, *rules["recheck, shipped sides only"]) == "network@224"
     assert study.pick(confirmed, *rules["always"]) == "structural"
@@ -40,7 +40,7 @@ def test_gated_rules_keep_a_confirmed_first_set(study):
 def test_table_scores_the_picks_and_counts_the_searches(study):
     rows = [_row(True, 0, **_cands(**ROW)), _row(False, 1, **_cands(**ROW))]
     out = study.table(rows).splitlines()
-    shipped = next(line for line in out if line.startswith("| recheck (shipped) |"))
+    shipped = next(line for line in out if line.startswith("| recheck |"))
     first = next(line for line in out if line.startswith("| first set only |"))
     # shipped: seed 0 keeps the first set (30 px: a failure), seed 1 takes the structural (40 px)
     assert "| 1 of 2 |" in shipped and ", 0 %" in shipped
