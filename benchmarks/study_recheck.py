@@ -31,9 +31,10 @@ deviations out of the surface. It is a candidate rule, not what the matcher runs
     python benchmarks/study_recheck.py --seeds 0 1 --json OUT.json
     python benchmarks/study_recheck.py --seeds 0 1 --categories Optical-Map Optical-Depth Optical-Infrared Nighttime
 
-Reads the data folder only (``UFM_COREG_DATA`` or ``../shared/data``). About 10 min a seed on the 20
-SRIF Optical-Optical validation pairs (product regime), 14 min a seed on the four cross-modal
-categories' 80, on this project's 2-core machine.
+Reads the data folder only (``UFM_COREG_DATA`` or ``../shared/data``). At most 12 min a seed on the
+20 SRIF Optical-Optical validation pairs (product regime) and 8 min a seed on the four cross-modal
+categories' 80 on this project's 2-core machine (measured in session 14 before a redundant fine pass
+of the kept candidate was removed from the script; its tables are unchanged by that).
 """
 from __future__ import annotations
 
@@ -64,22 +65,17 @@ def _orientation_peaks(images, mods, prepared, res) -> list:
     """``window_peaks`` of a first set's homography (image0 = moving, image1 = reference)."""
     import numpy as np
 
-    from ufm_coreg.eval.metrics import estimate_homography
+    from ufm_coreg.eval.metrics import apply_homography, estimate_homography
     from ufm_coreg.geo.similarity import window_peaks
     from ufm_coreg.modalities import normalize
 
     H = estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)[0] if len(res) >= 4 else None
     if H is None:
         return []
-    Hi = np.linalg.inv(H)
-
-    def T(q):  # reference pixels -> moving pixels
-        q1 = np.c_[q, np.ones(len(q))] @ Hi.T
-        return q1[:, :2] / q1[:, 2:3]
-
+    Hi = np.linalg.inv(H)  # reference pixels -> moving pixels
     (p0, p1), (i0, i1) = prepared, images
     mn, rn = normalize(np.asarray(i0), mods[0], p0.valid), normalize(np.asarray(i1), mods[1], p1.valid)
-    return window_peaks(mn, p0.valid, (0, 0), rn, p1.valid, (0, 0), T, ORIENT_SEARCH)
+    return window_peaks(mn, p0.valid, (0, 0), rn, p1.valid, (0, 0), lambda q: apply_homography(Hi, q), ORIENT_SEARCH)
 
 
 def rules() -> dict:
@@ -145,7 +141,7 @@ def main(argv=None) -> int:
 
     def spy_fine(self, images, mods, prepared, res):
         seen["fine"] = {n: fine(self, images, mods, prepared, r) for n, r in seen.get("sets", {"network": res}).items()}
-        return seen["fine"].get(res.extras.get("hypothesis", "network"), fine(self, images, mods, prepared, res))
+        return seen["fine"][res.extras.get("hypothesis", "network")]  # the kept candidate's, not passed twice
 
     U.Matcher._check, U.Matcher._choose, U.Matcher._fine = spy_check, staticmethod(spy_choose), spy_fine
     try:

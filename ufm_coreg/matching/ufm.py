@@ -182,20 +182,12 @@ SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_h
 HYPOTHESIS_MAX_SHIFT = 32.0
 
 
-def _scope(value, name: str) -> str | None:
-    """A hypothesis's scope option: ``"sar"``, ``"always"`` or None (also ``"none"``, ``"never"``)."""
+def _scope(value, name: str, allowed=("sar", "always")) -> str | None:
+    """A scope option (a hypothesis's: ``"sar"`` or ``"always"``; the recheck's: ``"same-modality"``)
+    or None (also ``"none"``, ``"never"``)."""
     value = None if value in ("none", "never") else value
-    if value not in (None, "sar", "always"):
-        raise ConfigError(f"{name} must be 'sar', 'always' or None, got {value!r}")
-    return value
-
-
-def _recheck(value) -> str | None:
-    """The ``recheck`` option: ``"same-modality"`` or None (also ``"none"``, ``"never"``)."""
-    if value in (None, "none", "never"):
-        return None
-    if value != "same-modality":
-        raise ConfigError(f"recheck must be 'same-modality' or None, got {value!r}")
+    if value is not None and value not in allowed:
+        raise ConfigError(f"{name} must be {', '.join(repr(a) for a in allowed)} or None, got {value!r}")
     return value
 
 
@@ -325,7 +317,7 @@ class Matcher:
         self.structural_hypothesis = _scope(structural_hypothesis, "structural_hypothesis")
         self.scale_hypothesis = _scope(scale_hypothesis, "scale_hypothesis")
         self.hypothesis_sides = _sides(hypothesis_sides)
-        self.recheck = _recheck(recheck)
+        self.recheck = _scope(recheck, "recheck", ("same-modality",))
         self.recheck_sides = _sides(recheck_sides, "recheck_sides")
         self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
                                             f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
