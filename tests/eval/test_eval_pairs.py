@@ -225,3 +225,52 @@ def test_rotation_step_sets_the_searched_angles(shared_data, tmp_path):
     assert res["config"]["rotation_angles"] == [0.0, 120.0, 240.0]
     assert "--rotation-search --rotation-step 120" in res["config"]["command"]
     assert "image1 at 0/120/240°" in (tmp_path / "o" / "results.md").read_text()
+
+
+def test_published_similarity_range():
+    from ufm_coreg.eval.pairs import published_similarity
+
+    angles, scales, shifts = [], [], []
+    for i in range(400):
+        S = published_similarity(pair_rng(3, "t", i), (50.0, 40.0))
+        angles.append(math.degrees(math.atan2(S[1, 0], S[0, 0])))
+        scales.append(math.hypot(S[0, 0], S[1, 0]))
+        shifts.append(np.linalg.norm(apply_homography(S, np.array([[50.0, 40.0]]))[0] - [50.0, 40.0]))
+    a = np.abs(angles)
+    assert a.min() >= 1.0 and a.max() <= 90.0 and a.max() > 80 and a.min() < 10
+    assert 0.3 < np.mean(np.array(angles) > 0) < 0.7  # both senses
+    assert 0.95 <= min(scales) and max(scales) <= 1.05
+    assert max(shifts) <= 30.0 + 1e-9
+
+
+def test_same_grid_published_set_on_shared_data(shared_data):
+    prod = {s.id: s for s in make_pair_set("same-grid", root=shared_data)}
+    specs = make_pair_set("same-grid-published", root=shared_data, seed=0)
+    assert {s.id for s in specs} == set(prod) and {s.set_name for s in specs} == {"same-grid-published"}
+    assert not any(s.set_name == "same-grid-published" for s in make_pair_set("all", root=shared_data, limit=1))
+    sp = next(s for s in specs if s.id == "landsat8/B4-B7#1")
+    p = sp.load()
+    ang = math.degrees(math.atan2(p.H_gt[1, 0], p.H_gt[0, 0]))
+    assert 1.0 <= abs(ang) <= 90.0
+    # image1 holds the whole warped crop: every corner of image0 maps inside it
+    h, w = p.image0.shape
+    c = apply_homography(p.H_gt, np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float))
+    assert (c >= -1e-6).all() and (c[:, 0] <= p.image1.shape[1] - 1 + 1e-6).all()
+    assert (c[:, 1] <= p.image1.shape[0] - 1 + 1e-6).all()
+    assert p.image0 is not None and p.image1.shape != p.image0.shape
+    assert 0.05 < (~p.mask1).mean() < 0.9  # the rotation's invalid borders
+    back, v = warp_with_homography(p.image1, p.H_gt, p.image0.shape, src_valid=p.mask1)
+    m = v & p.mask0
+    assert m.mean() > 0.9
+
+    def ncc(a, b):
+        a, b = a[m] - a[m].mean(), b[m] - b[m].mean()
+        return float((a * b).sum() / np.sqrt((a * a).sum() * (b * b).sum()))
+
+    assert ncc(p.image0, back) > 0.85
+    assert ncc(np.roll(p.image0, 4, axis=1), back) < ncc(p.image0, back) - 0.2
+    # the seed moves the warp; the same seed repeats it
+    again = make_pair_set("same-grid-published", root=shared_data, seed=0)
+    other = make_pair_set("same-grid-published", root=shared_data, seed=1)
+    pick = lambda ss: next(s for s in ss if s.id == sp.id).load().H_gt  # noqa: E731
+    assert np.array_equal(pick(again), p.H_gt) and not np.allclose(pick(other), p.H_gt)

@@ -12,8 +12,10 @@ from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
 
 
 @click.command("evaluate")
-@click.option("--set", "set_name", type=click.Choice(["srif-product", "srif-published", "same-grid", "all"]),
-              default="srif-product", show_default=True, help="Evaluation pair set.")
+@click.option("--set", "set_name", type=click.Choice(["srif-product", "srif-published", "same-grid", "same-grid-published", "all"]),
+              default="srif-product", show_default=True,
+              help="Evaluation pair set (same-grid-published: the same-grid crops rotated 1-90° as SRIF's "
+              "published pairs, exact truth; all: the other three).")
 @click.option("--matchers", default=",".join(MATCHER_NAMES), show_default=True,
               help=f"Comma-separated matcher names ({', '.join(MATCHER_NAMES)}; also "
               f"{', '.join(EXTRA_MATCHER_NAMES)}: UFM without guided re-matching).")

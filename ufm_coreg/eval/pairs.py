@@ -26,6 +26,12 @@ Sets (all deterministic for a given seed; nothing here is trained on):
     (``more/glfcr_sen12mscr``) samples; Landsat-8 (``small_full_data_cloudy``) bottom 20 % of rows.
     Because the validation strips are short, crops are the strip height (120-128 rows) by 256-320
     columns; BigEarthNet patches are used whole (120×120).
+``same-grid-published``
+    The same crops warped as SRIF's published pairs are: a similarity about the crop's centre with a
+    rotation of 1-90° (either sense), scale 1 ± 5 % and a shift ≤ 30 px, image1 on the bounding box of
+    the warped crop (samples outside the source strip are invalid, like SRIF's black borders). The
+    truth is exact, so this is the published regime's Optical-SAR measure where SRIF's own Optical-SAR
+    truth is unusable; score it with the rotation search. Not part of ``all``.
 
 Images are read lazily: a set is a list of :class:`PairSpec`, and ``spec.load()`` builds the pair.
 """
@@ -45,6 +51,8 @@ __all__ = [
     "EvalPair",
     "PairSpec",
     "PAIR_SETS",
+    "EXTRA_SETS",
+    "published_similarity",
     "make_pair_set",
     "srif_published_pairs",
     "srif_product_pairs",
@@ -62,7 +70,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-PAIR_SETS = ("srif-product", "srif-published", "same-grid")
+PAIR_SETS = ("srif-product", "srif-published", "same-grid")  # the sets of ``all``
+EXTRA_SETS = ("same-grid-published",)
+PUBLISHED_ROTATION_DEG = (1.0, 90.0)
 
 
 @dataclass
@@ -115,6 +125,24 @@ def random_similarity(
     """3×3 similarity about ``center`` (x, y): rotation in ±max_rot_deg, scale in 1 ± max_scale, then
     a shift of length ≤ max_shift in a uniformly random direction."""
     th = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
+    s = 1.0 + rng.uniform(-max_scale, max_scale)
+    r = max_shift * math.sqrt(rng.uniform(0.0, 1.0))
+    phi = rng.uniform(0.0, 2 * math.pi)
+    cx, cy = center
+    R = np.array([[s * math.cos(th), -s * math.sin(th), 0.0], [s * math.sin(th), s * math.cos(th), 0.0], [0, 0, 1.0]])
+    return translation(cx + r * math.cos(phi), cy + r * math.sin(phi)) @ R @ translation(-cx, -cy)
+
+
+def published_similarity(
+    rng: np.random.Generator,
+    center: tuple[float, float],
+    rot_deg: tuple[float, float] = PUBLISHED_ROTATION_DEG,
+    max_scale: float = 0.05,
+    max_shift: float = 30.0,
+) -> np.ndarray:
+    """3×3 similarity about ``center`` as SRIF's published warps are: a rotation whose magnitude is
+    uniform in ``rot_deg`` (sense random), scale in 1 ± max_scale, a shift of length ≤ max_shift."""
+    th = math.radians(rng.uniform(*rot_deg)) * (1.0 if rng.uniform() < 0.5 else -1.0)
     s = 1.0 + rng.uniform(-max_scale, max_scale)
     r = max_shift * math.sqrt(rng.uniform(0.0, 1.0))
     phi = rng.uniform(0.0, 2 * math.pi)
@@ -378,7 +406,8 @@ def _same_grid_sources(root: Path) -> list[_GridSource]:
     return out
 
 
-def _grid_pairs(src: _GridSource, seed: int) -> list[PairSpec]:
+def _grid_pairs(src: _GridSource, seed: int, published: bool = False) -> list[PairSpec]:
+    set_name = "same-grid-published" if published else "same-grid"
     specs = []
     for k in range(src.n_crops):
         pid = f"{src.id}#{k}"
@@ -400,26 +429,37 @@ def _grid_pairs(src: _GridSource, seed: int) -> list[PairSpec]:
             cw = W if src.crop_w is None else min(src.crop_w, W)
             # crops spread evenly over the strip's width
             x0 = 0 if src.n_crops == 1 else int(round(k * (W - cw) / (src.n_crops - 1)))
-            rng = pair_rng(seed, "same-grid", pid)
-            H = random_homography(rng, (h, cw))
+            rng = pair_rng(seed, set_name, pid)
             img0, m0 = a[:, x0:x0 + cw].copy(), va[:, x0:x0 + cw].copy()
-            img1, m1 = warp_crop(b, (x0, 0), H, (h, cw), vb)
+            if published:
+                from .metrics import apply_homography
+
+                S = published_similarity(rng, ((cw - 1) / 2, (h - 1) / 2))
+                corners = apply_homography(S, np.array([[0, 0], [cw - 1, 0], [cw - 1, h - 1], [0, h - 1]], float))
+                lo, hi = np.floor(corners.min(axis=0)), np.ceil(corners.max(axis=0))
+                H = translation(-lo[0], -lo[1]) @ S
+                out_shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)
+            else:
+                H = random_homography(rng, (h, cw))
+                out_shape = (h, cw)
+            img1, m1 = warp_crop(b, (x0, 0), H, out_shape, vb)
             meta = {"source": f"{src.path0.name}[band {src.band0}] / {src.path1.name}[band {src.band1}]",
                     "rows": [r0, r1], "x0": x0}
-            return EvalPair("same-grid", src.category, pid, img0, img1, H, src.modalities, m0, m1, meta)
+            return EvalPair(set_name, src.category, pid, img0, img1, H, src.modalities, m0, m1, meta)
 
-        specs.append(PairSpec("same-grid", src.category, pid, src.modalities, load))
+        specs.append(PairSpec(set_name, src.category, pid, src.modalities, load))
     return specs
 
 
-def same_grid_pairs(root=None, limit: int | None = None, seed: int = 0) -> list[PairSpec]:
-    """Co-registered georeferenced pairs warped by a small known homography (see module doc)."""
+def same_grid_pairs(root=None, limit: int | None = None, seed: int = 0, published: bool = False) -> list[PairSpec]:
+    """Co-registered georeferenced pairs warped by a small known homography, or with ``published`` by
+    a similarity of SRIF's published range (see module doc)."""
     from ..datasets import data_root
 
     root = Path(root) if root is not None else data_root(required=True)
     specs: list[PairSpec] = []
     for src in _same_grid_sources(root):
-        specs += _grid_pairs(src, seed)
+        specs += _grid_pairs(src, seed, published)
     if limit is not None:
         out, seen = [], {}
         for s in specs:
@@ -431,7 +471,8 @@ def same_grid_pairs(root=None, limit: int | None = None, seed: int = 0) -> list[
 
 
 def make_pair_set(name: str, root=None, limit: int | None = None, seed: int = 0, categories=None) -> list[PairSpec]:
-    """Pair set by name: ``srif-product``, ``srif-published``, ``same-grid`` or ``all``.
+    """Pair set by name: ``srif-product``, ``srif-published``, ``same-grid``, ``same-grid-published`` or
+    ``all`` (the first three).
     ``limit``: at most this many pairs per category; ``categories``: category names to keep (SRIF
     categories, or same-grid ones such as ``"SAR-Optical (S1 VV / S2 red)"``)."""
     from ..errors import ConfigError
@@ -442,7 +483,7 @@ def make_pair_set(name: str, root=None, limit: int | None = None, seed: int = 0,
         return srif_product_pairs(root, categories, limit, seed)
     if name == "srif-published":
         return srif_published_pairs(root, categories, limit)
-    if name == "same-grid":
-        specs = same_grid_pairs(root, limit, seed)
+    if name in ("same-grid", "same-grid-published"):
+        specs = same_grid_pairs(root, limit, seed, published=name == "same-grid-published")
         return [s for s in specs if s.category in categories] if categories else specs
-    raise ConfigError(f"unknown evaluation set {name!r}; use one of {', '.join(PAIR_SETS)} or all")
+    raise ConfigError(f"unknown evaluation set {name!r}; use one of {', '.join(PAIR_SETS + EXTRA_SETS)} or all")
