@@ -25,5 +25,6 @@ def test_one_tile_each_setting(tmp_path):
         assert r["seconds"] > 0 and r["n_matches"] >= 6, r
     engine = next(r for r in rows if "engine default" in r["setting"])
     assert engine["options"] == {"max_side": 384, "guided_step": 64, "verify_px": None, "structural_hypothesis": None,
-                                 "scale_hypothesis": None, "recheck": None, "fine_template": None}
+                                 "scale_hypothesis": None, "recheck": None, "fine_template": None,
+                                 "crop_to_valid": False}
     assert engine["median_error_px"] < 1.5, engine

@@ -291,3 +291,22 @@ def test_the_ufm_matcher_runs_the_fine_pass_on_pairs_but_not_the_engines_tiles()
         Matcher(model, device="cpu", fine_template=31)
     with pytest.raises(ConfigError, match="search_radius must be"):
         Matcher(model, device="cpu", fine_radius=1)
+
+
+def test_the_engines_tiles_are_not_cut_to_their_valid_areas():
+    """Scene tiles share the reference grid: SCENE_TILE_OPTIONS turns crop_to_valid off, and the
+    engine's matcher gets it (a pair-level Matcher keeps the default, on)."""
+    from ufm_coreg.matching.ufm import CROP_MARGIN, SCENE_TILE_OPTIONS, Matcher
+    from ufm_coreg.model import UFM, UFMConfig
+
+    assert SCENE_TILE_OPTIONS["crop_to_valid"] is False
+    model = UFM(UFMConfig.preset("tiny"))
+    m = Matcher(model, device="cpu")
+    assert m.crop_to_valid and m.crop_margin == CROP_MARGIN == 24 and m.common_scale
+    assert not Matcher(model, device="cpu", **SCENE_TILE_OPTIONS).crop_to_valid
+    from ufm_coreg.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="crop_margin must be a whole number"):
+        Matcher(model, device="cpu", crop_margin=-1)
+    with pytest.raises(ConfigError, match="crop_margin must be a whole number"):
+        Matcher(model, device="cpu", crop_margin="wide")

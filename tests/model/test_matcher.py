@@ -67,7 +67,7 @@ class FakeUFM(torch.nn.Module):
 
 def test_matcher_maps_network_pixels_back_with_resize():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, device="cpu", max_side=32)
+    m = Matcher(fake, refine=None, device="cpu", max_side=32, common_scale=False)
     img0 = np.random.default_rng(1).random((64, 48))  # -> 32 x 24 (scale 0.5)
     img1 = np.random.default_rng(2).random((32, 32))  # unchanged
     r = m.match(img0, img1, ("optical", "sar"))
@@ -79,6 +79,53 @@ def test_matcher_maps_network_pixels_back_with_resize():
     np.testing.assert_allclose(r.keypoints1, [[4.5, 1.5], [12.5, 17.5]])
     np.testing.assert_allclose(r.sigma2, [1.0, 1.0])
     assert isinstance(r, MatchResult) and isinstance(m, BaseMatcher) and m.name == "ufm"
+
+
+def test_matcher_common_scale_shrinks_both_images_by_one_factor():
+    fake = FakeUFM()
+    m = Matcher(fake, refine=None, guided=False, device="cpu", max_side=32)
+    img0 = np.random.default_rng(1).random((64, 48))
+    img1 = np.random.default_rng(2).random((32, 32))
+    r = m.match(img0, img1, ("optical", "sar"))
+    assert fake.calls[0][:2] == ((1, 1, 32, 24), (1, 1, 16, 16))  # both at 0.5
+    # (3.5, 3.5) -> (7.5, 7.5) in both; (11.5, 19.5) + (1, -2) -> (25.5, 35.5) is outside image1
+    np.testing.assert_allclose(r.keypoints0, [[7.5, 7.5]])
+    np.testing.assert_allclose(r.keypoints1, [[9.5, 3.5]])
+
+
+def test_matcher_crops_invalid_margins_and_moves_matches_back():
+    fake = FakeUFM()
+    img0 = np.random.default_rng(1).random((40, 48))
+    img1 = np.full((60, 70), np.nan)
+    img1[13:53, 22:70] = np.random.default_rng(2).random((40, 48))  # nodata margins top and left
+    mask0 = np.ones(img0.shape, bool)
+    mask0[:, 40:] = False  # a masked right margin
+    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None, crop_margin=0).match(
+        img0, img1, ("optical", "sar"), mask0, None)
+    assert fake.calls[0][:2] == ((1, 1, 40, 40), (1, 1, 40, 48))  # both cut to their valid boxes
+    # (0, 0) + (1, -2) falls outside image1's valid box and is dropped
+    np.testing.assert_allclose(r.keypoints0, [[3.5, 3.5], [11.5, 19.5]])
+    np.testing.assert_allclose(r.keypoints1, [[26.5, 14.5], [34.5, 30.5]])
+    assert r.extras["crop_offsets"] == [[0, 0], [22, 13]]
+    # the default margin (CROP_MARGIN, 24 px) keeps margins up to 24 px: image1's 13 px at the top
+    # stays, its 22 px on the left too; image0's 8 masked columns too
+    fake.calls.clear()
+    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None).match(
+        img0, img1, ("optical", "sar"), mask0, None)
+    assert fake.calls[0][:2] == ((1, 1, 40, 48), (1, 1, 64, 72)) and "crop_offsets" not in r.extras
+    wide = np.full((100, 110), np.nan)
+    wide[50:90, 62:110] = img1[13:53, 22:70]  # 50 px above and 62 px left: cut to 24
+    fake.calls.clear()
+    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None).match(
+        img0, wide, ("optical", "sar"), None, None)
+    assert fake.calls[0][1] == (1, 1, 80, 72) and r.extras["crop_offsets"] == [[0, 0], [38, 26]]  # 74 rows, padded
+    assert len(r) == 0  # the fake's matches land in the 24 px kept above the valid area
+    # off: the network sees the images as given and the margins' matches are dropped
+    fake.calls.clear()
+    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None, crop_to_valid=False).match(
+        img0, img1, ("optical", "sar"), mask0, None)
+    assert fake.calls[0][:2] == ((1, 1, 40, 48), (1, 1, 64, 72))
+    assert len(r) == 0 and "crop_offsets" not in r.extras
 
 
 def test_matcher_drops_keypoints_on_invalid_pixels_and_large_shifts():

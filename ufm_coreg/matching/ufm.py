@@ -49,6 +49,9 @@ DEFAULT_MAX_SIDE = 384
 #: or not by chance (192 rescued three, 128, 160 and 224 none); the four together did as well there and
 #: best on the crops moved 24 px further (docs/MODEL.md, "Session 12")
 HYPOTHESIS_SIDES = (224, 192, 160, 128)
+#: invalid margins up to this many px are kept by ``Matcher(crop_to_valid=True)``: the training
+#: pairs' relative shift (``rel_shift_px`` of the stage configs)
+CROP_MARGIN = 24
 #: the sides of the recheck's network inputs (``Matcher(recheck_sides=...)``): the scale hypotheses'
 #: and 512, above :data:`DEFAULT_MAX_SIDE`, which lets the network see more of a large image (on the
 #: SRIF Optical-Optical validation pairs of seed 0 it found the warehouse pair 141, 192 found pair 150;
@@ -63,7 +66,8 @@ class Prepared:
     """One image ready for the network: ``image`` [Hp, Wp] float32 in [0, 1] (padded), ``cells``
     [Hp/8, Wp/8] bool valid coarse cells, ``valid`` [H, W] bool validity in input pixels, ``scale``
     (sx, sy) = network pixels per input pixel along x and y, ``size`` (H, W) of the input,
-    ``valid_net`` [h, w] bool validity at the network's scale (unpadded)."""
+    ``valid_net`` [h, w] bool validity at the network's scale (unpadded); ``origin`` (x0, y0): where
+    the input starts in the caller's image (``Matcher(crop_to_valid=True)`` cuts off invalid margins)."""
 
     image: np.ndarray
     cells: np.ndarray
@@ -71,6 +75,7 @@ class Prepared:
     scale: tuple[float, float]
     size: tuple[int, int]
     valid_net: np.ndarray
+    origin: tuple[int, int] = (0, 0)
 
 
 def to_input_pixels(kpts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
@@ -88,8 +93,11 @@ def to_input_pixels(kpts: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
 
 
 def prepare_image(image: np.ndarray, modality: str, mask: np.ndarray | None = None,
-                  max_side: int | None = None, multiple: int = 8) -> Prepared:
-    """Validity, normalisation, optional resize and padding (see :class:`Prepared`)."""
+                  max_side: int | None = None, multiple: int = 8, ref_side: int | None = None) -> Prepared:
+    """Validity, normalisation, optional resize and padding (see :class:`Prepared`).
+
+    ``max_side``: the image is shrunk so that ``ref_side`` (default: its own longer side) becomes at
+    most ``max_side``; a pair's two images given the longer side of the larger one keep one scale."""
     img = np.asarray(image)
     if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
         raise ConfigError(f"expected an H×W or H×W×C image, got shape {img.shape}; pass a 2-D or 3-D array")
@@ -104,10 +112,11 @@ def prepare_image(image: np.ndarray, modality: str, mask: np.ndarray | None = No
     norm = normalize(img, modality, valid)
     vf = valid.astype(np.float32)
     sx = sy = 1.0
-    if max_side is not None and max(h, w) > max_side:
+    side = max(h, w) if ref_side is None else max(int(ref_side), h, w)
+    if max_side is not None and side > max_side:
         import cv2
 
-        s = max_side / float(max(h, w))
+        s = max_side / float(side)
         nw, nh = max(1, int(round(w * s))), max(1, int(round(h * s)))
         norm = cv2.resize(norm, (nw, nh), interpolation=cv2.INTER_AREA)
         vf = cv2.resize(vf, (nw, nh), interpolation=cv2.INTER_AREA)
@@ -170,16 +179,50 @@ def _env_threads() -> int | None:
 
 
 #: the UFM matcher's options on the engine's scene tiles, unless the user gives them: every match is
-#: kept (no pair-level verification against one homography), and no structural or scale hypothesis
-#: and no fine pass runs
+#: kept (no pair-level verification against one homography), no structural or scale hypothesis
+#: and no fine pass runs, and the tiles are not cut to their valid areas (both lie on the
+#: reference grid: cutting one tile's nodata margin would move its content against the other's)
 SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_hypothesis": None,
-                      "recheck": None, "fine_template": None}
+                      "recheck": None, "fine_template": None, "crop_to_valid": False}
 
 #: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
 #: "Session 10": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 56 % against
 #: 44 % with the structural matcher's own 16 px, 52 % with 48 px and 32 % without the hypothesis;
 #: level on the crops as they are)
 HYPOTHESIS_MAX_SHIFT = 32.0
+
+
+def _validity(image: np.ndarray, mask) -> np.ndarray | None:
+    """Finite in every band and inside ``mask`` (None when the mask's shape does not fit)."""
+    valid = np.isfinite(image) if np.issubdtype(image.dtype, np.floating) else np.ones(image.shape, bool)
+    if valid.ndim == 3:
+        valid = valid.all(axis=2)
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape[:2] != valid.shape:
+            return None
+        valid = valid & (m if m.ndim == 2 else m.all(axis=2))
+    return valid
+
+
+def _valid_crop(image, mask, margin: int = 0) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
+    """``(image', mask', (x0, y0))``: the image and mask cut to the bounding box of the valid pixels
+    (finite in every band and inside ``mask``) grown by ``margin`` px, and where that box starts;
+    unchanged when the box is the whole image or empty."""
+    img = np.asarray(image)
+    valid = _validity(img, mask)
+    if valid is None:
+        return img, mask, (0, 0)  # prepare_image says what is wrong
+    rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
+    if not len(rows) or (rows[0] == 0 and cols[0] == 0 and rows[-1] == valid.shape[0] - 1
+                         and cols[-1] == valid.shape[1] - 1):
+        return img, mask, (0, 0)
+    h, w = valid.shape
+    y0, y1 = max(0, int(rows[0]) - margin), min(h, int(rows[-1]) + 1 + margin)
+    x0, x1 = max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + 1 + margin)
+    if (y0, y1, x0, x1) == (0, h, 0, w):
+        return img, mask, (0, 0)
+    return img[y0:y1, x0:x1], (None if mask is None else np.asarray(mask)[y0:y1, x0:x1]), (x0, y0)
 
 
 def _scope(value, name: str, allowed=("sar", "always")) -> str | None:
@@ -284,6 +327,15 @@ class Matcher:
     guided pass's 64-px ones and see less distortion each (measured: docs/MODEL.md, "Session 11");
     ``fine_template=None`` turns it off, as the engine does on scene tiles; it runs only with
     ``guided`` (both re-match around a model);
+    crop_to_valid, crop_margin: each image is first cut to the bounding box of its valid pixels
+    (finite, inside its mask) grown by ``crop_margin`` px (default :data:`CROP_MARGIN`, 24: the
+    relative shift of the training pairs), and the matches are moved back: invalid margins wider
+    than that would shift the content beyond what the network was trained on (a rotated image's
+    black borders; measured: docs/MODEL.md "Session 15"); the structural hypothesis still runs on
+    the pair as given;
+    common_scale: with ``max_side``, both images are shrunk by one factor, the one that brings the
+    larger image's longer side to ``max_side`` (False: each image to ``max_side`` by its own factor,
+    which gives two images of different sizes two scales);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -300,12 +352,16 @@ class Matcher:
                  hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT, fine_template: int | None = FINE_TEMPLATE,
                  fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS, scale_hypothesis: str | None = "sar",
                  hypothesis_sides=HYPOTHESIS_SIDES, recheck: str | None = "same-modality",
-                 recheck_sides=RECHECK_SIDES):
+                 recheck_sides=RECHECK_SIDES, crop_to_valid: bool = True, crop_margin: int = CROP_MARGIN,
+                 common_scale: bool = True):
         import torch
 
         if refine not in (None, "none", "structure"):
             raise ConfigError(f"refine must be 'structure' or None, got {refine!r}")
         self.refine = None if refine in (None, "none") else refine
+        self.crop_to_valid, self.common_scale = bool(crop_to_valid), bool(common_scale)
+        self.crop_margin = int(_pixels(crop_margin, lambda v: v >= 0 and float(v).is_integer(),
+                                       f"crop_margin must be a whole number of pixels >= 0, got {crop_margin!r}"))
         self.guided = bool(guided)
         if self.guided:
             from .structural import StructuralMatcher
@@ -369,7 +425,9 @@ class Matcher:
                 f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
                 f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift}, "
                 f"scale_hypothesis={self.scale_hypothesis}, hypothesis_sides={self.hypothesis_sides}, "
-                f"recheck={self.recheck}, recheck_sides={self.recheck_sides}, "
+                f"recheck={self.recheck}, recheck_sides={self.recheck_sides}, crop_to_valid={self.crop_to_valid}, "
+                f"crop_margin={self.crop_margin}, "
+                f"common_scale={self.common_scale}, "
                 f"fine_template={self.fine_template}, fine_step={self.fine_step}, fine_radius={self.fine_radius})")
 
     # ------------------------------------------------------------------ matching
@@ -393,10 +451,34 @@ class Matcher:
             if len(mods) != len(pairs):
                 raise ConfigError(f"got {len(mods)} modality pairs for {len(pairs)} image pairs")
         mods = [(get_modality(a).name, get_modality(b).name) for a, b in mods]
-        prepared = [
-            (prepare_image(i0, mods[k][0], m0, self.max_side), prepare_image(i1, mods[k][1], m1, self.max_side))
-            for k, ((i0, i1), (m0, m1)) in enumerate(zip(pairs, masks))
-        ]
+        offsets = [((0, 0), (0, 0))] * len(pairs)
+        originals = list(zip(pairs, masks))  # the structural hypothesis's one grid (see _structural)
+        if self.crop_to_valid:
+            cut = [(_valid_crop(i0, m0, self.crop_margin), _valid_crop(i1, m1, self.crop_margin))
+                   for (i0, i1), (m0, m1) in zip(pairs, masks)]
+            pairs = [(a[0], b[0]) for a, b in cut]
+            masks = [(a[1], b[1]) for a, b in cut]
+            offsets = [(a[2], b[2]) for a, b in cut]
+        results = self._match_cropped(pairs, mods, masks, offsets, originals)
+        for res, (o0, o1) in zip(results, offsets):
+            if o0 != (0, 0) or o1 != (0, 0):
+                res.keypoints0 = res.keypoints0 + np.asarray(o0, np.float64)
+                res.keypoints1 = res.keypoints1 + np.asarray(o1, np.float64)
+                res.extras["crop_offsets"] = [list(o0), list(o1)]
+        return results
+
+    def _prepare(self, pair, mods, masks, side, origins) -> tuple[Prepared, Prepared]:
+        """Both images of a pair for the network with the longer side at most ``side``: with
+        ``common_scale`` the longer side of the larger image sets one scale for both."""
+        ref = max(max(np.shape(pair[0])[:2]), max(np.shape(pair[1])[:2])) if self.common_scale else None
+        out = tuple(prepare_image(pair[i], mods[i], masks[i], side, ref_side=ref) for i in (0, 1))
+        for p, o in zip(out, origins):
+            p.origin = tuple(o)
+        return out
+
+    def _match_cropped(self, pairs, mods, masks, offsets, originals) -> list[MatchResult]:
+        """:meth:`match_batch` on pairs already cropped to their valid areas (``crop_to_valid``)."""
+        prepared = [self._prepare(pairs[k], mods[k], masks[k], self.max_side, offsets[k]) for k in range(len(pairs))]
         results = self._network(prepared, mods)
         if self.guided:
             for k, res in enumerate(results):
@@ -413,9 +495,11 @@ class Matcher:
             for k, r in self._scaled(pairs, mods, masks, prepared, side, todo).items():
                 candidates[k]["network@%d" % side] = r
         for k, (p0, p1) in enumerate(prepared):
+            g0, g1 = originals[k][0]
             if ((recheck[k] or self._runs(self.structural_hypothesis, mods[k])) and p0.cells.any()
-                    and p1.cells.any() and p0.valid.shape == p1.valid.shape):
-                candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k])
+                    and p1.cells.any() and np.shape(g0)[:2] == np.shape(g1)[:2]):
+                candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k],
+                                                               offsets[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
         if self.guided and self.fine_template is not None:
             results = [self._fine(pairs[k], mods[k], prepared[k], res) for k, res in enumerate(results)]
@@ -461,7 +545,7 @@ class Matcher:
             (i0, i1), (m0, m1), (p0, p1) = pairs[k], masks[k], prepared[k]
             if not p0.cells.any() or not p1.cells.any():
                 continue
-            q = (prepare_image(i0, mods[k][0], m0, side), prepare_image(i1, mods[k][1], m1, side))
+            q = self._prepare(pairs[k], mods[k], masks[k], side, (p0.origin, p1.origin))
             if all(a.image.shape == b.image.shape for a, b in zip(q, prepared[k])):
                 continue  # the same network input as the first pass
             todo.append(k)
@@ -496,13 +580,22 @@ class Matcher:
         """Whether a hypothesis of this scope (``"sar"``, ``"always"``, None) runs on a pair of ``mods``."""
         return self.guided and scope is not None and (scope == "always" or "sar" in mods)
 
-    def _structural(self, images, mods, prepared) -> MatchResult:
+    def _structural(self, images, mods, prepared, original, offsets) -> MatchResult:
         """The structural matcher's result on the pair, re-matched guided and verified like the
-        network's (see ``structural_hypothesis``)."""
+        network's (see ``structural_hypothesis``). It runs on the pair as given (``original``: its
+        two images on one grid and their masks, before ``crop_to_valid``), its matches moved by
+        ``offsets`` into the cropped images."""
         from .structural import StructuralMatcher
 
-        (p0, p1), (i0, i1) = prepared, images
-        res = StructuralMatcher(max_shift=self.hypothesis_max_shift).match(i0, i1, mods, p0.valid, p1.valid)
+        (g0, g1), (m0, m1) = original
+        res = StructuralMatcher(max_shift=self.hypothesis_max_shift).match(
+            np.asarray(g0), np.asarray(g1), mods, _validity(np.asarray(g0), m0), _validity(np.asarray(g1), m1))
+        (o0, o1) = offsets
+        if len(res) and (o0 != (0, 0) or o1 != (0, 0)):
+            res = MatchResult(res.keypoints0 - np.asarray(o0, np.float64), res.keypoints1 - np.asarray(o1, np.float64),
+                              res.confidence, res.sigma2, res.extras)
+            (p0, p1) = prepared
+            res = drop_invalid(res, p0.valid, p1.valid)
         if len(res):
             res = self._guide(images, mods, prepared, res)
         return self._verify(res)
@@ -545,8 +638,9 @@ class Matcher:
 
     def _keep_valid(self, res: MatchResult, p0: Prepared, p1: Prepared) -> MatchResult:
         """Drop matches displaced by more than ``max_shift`` and those on invalid pixels."""
-        if self.max_shift is not None:
-            res = res.subset(np.linalg.norm(res.keypoints1 - res.keypoints0, axis=1) <= self.max_shift)
+        if self.max_shift is not None:  # the displacement in the caller's images (see ``origin``)
+            d = (res.keypoints1 + np.asarray(p1.origin, np.float64)) - (res.keypoints0 + np.asarray(p0.origin, np.float64))
+            res = res.subset(np.linalg.norm(d, axis=1) <= self.max_shift)
         return drop_invalid(res, p0.valid, p1.valid)
 
     def _batch_for(self, key) -> int:
