@@ -147,6 +147,36 @@ def test_rotation_search_finds_the_quarter_turn():
     assert out["pairs"][0]["rotation"] == 270.0 and out["config"]["rotation_search"] is True
 
 
+def test_rotation_search_ranks_by_a_matchers_own_support():
+    """A matcher that reports extras["support"] (UFM: its evidence before the fine pass) is ranked by
+    it, not by the size of the set it returns: a big set with little support loses."""
+    img0 = texture(96, 96, seed=6)
+    pair = EvalPair("synthetic", "rot", "0", img0, img0.copy(), np.eye(3), ("optical", "optical"))
+
+    class Padded:
+        """At 0°: 40 exact matches with support 40. At other angles: 200 matches on one wrong shift
+        (all inliers of their own fit) that report support 10, or none."""
+
+        name = "padded"
+
+        def __init__(self, report):
+            self.report = report
+
+        def match(self, i0, i1, mods, m0=None, m1=None):
+            rng = np.random.default_rng(i1.shape[0] * 7 + int(i1[5, 7] * 1000))
+            same = i1.shape == img0.shape and np.array_equal(i1, img0)
+            n = 40 if same else 200
+            k0 = rng.uniform(10, 80, (n, 2))
+            k1 = k0 if same else k0 + 3.0
+            extras = {"support": n if same else 10} if self.report else {}
+            return MatchResult(k0, k1, np.ones(n), None, extras)
+
+    _, _, info = match_pair(Padded(report=True), pair, rotation_search=True)
+    assert info["rotation"] == 0.0
+    _, _, info = match_pair(Padded(report=False), pair, rotation_search=True)
+    assert info["rotation"] != 0.0  # without it the biggest consistent set wins
+
+
 def test_outputs_markdown_json_png(tmp_path):
     pairs, H_of = make_pairs()
     res = evaluate({"truth": Oracle("truth", H_of), "off20": Oracle("off20", H_of, (20.0, 0.0))}, pairs)

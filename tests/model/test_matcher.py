@@ -67,7 +67,7 @@ class FakeUFM(torch.nn.Module):
 
 def test_matcher_maps_network_pixels_back_with_resize():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, device="cpu", max_side=32, common_scale=False)
+    m = Matcher(fake, refine=None, device="cpu", max_side=32)  # common_scale=False, the default
     img0 = np.random.default_rng(1).random((64, 48))  # -> 32 x 24 (scale 0.5)
     img1 = np.random.default_rng(2).random((32, 32))  # unchanged
     r = m.match(img0, img1, ("optical", "sar"))
@@ -83,7 +83,7 @@ def test_matcher_maps_network_pixels_back_with_resize():
 
 def test_matcher_common_scale_shrinks_both_images_by_one_factor():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, guided=False, device="cpu", max_side=32)
+    m = Matcher(fake, refine=None, guided=False, device="cpu", max_side=32, common_scale=True)
     img0 = np.random.default_rng(1).random((64, 48))
     img1 = np.random.default_rng(2).random((32, 32))
     r = m.match(img0, img1, ("optical", "sar"))
@@ -286,6 +286,13 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     err = np.abs(res.keypoints0 - res.keypoints1 - np.array(shift))
     # 16-px lattice: the templates nearest the border are the least precise (max 0.51 px measured)
     assert np.median(err) < 0.1 and np.quantile(err, 0.95) < 0.4 and err.max() < 0.6, np.quantile(err, [0.95, 1])
+    # extras["support"]: the set's matches on one homography before the fine pass densified it
+    from ufm_coreg.matching.ufm import _support
+
+    nofine = Matcher(net, device="cpu", refine=None, recheck=None, fine_template=None).match(mov, ref, ("optical", "optical"))
+    assert "support" not in nofine.extras and "fine" not in nofine.extras
+    assert res.extras["support"] == _support(nofine) > 0 and res.extras["fine_added"] > 0
+    assert len(res) > res.extras["support"]
     off = Matcher(net, device="cpu", refine=None, guided=False)
     assert off.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras
     # ± 2 px network matches already agree with one homography at 3 px: left as they are

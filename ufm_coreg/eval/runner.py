@@ -9,7 +9,9 @@ matcher has a weights file (attribute ``weights_path``).
 
 Rotation search (``rotation_search=True``): image1 is also matched at 90/180/270° (and any extra
 ``rotation_angles``); keypoints are mapped back to image1's frame and the rotation whose MAGSAC fit has
-the most inliers is kept. Time per pair then includes every rotation.
+the most inliers is kept, or, for a matcher that reports ``extras["support"]`` (UFM: its matches on one
+homography before the fine pass, which densifies any model), the one with the most support. Time per
+pair then includes every rotation.
 """
 from __future__ import annotations
 
@@ -95,7 +97,8 @@ def match_pair(
     """Match one :class:`~ufm_coreg.eval.pairs.EvalPair`; returns ``(result, seconds, info)``.
 
     With ``rotation_search`` image1 is matched at each angle, keypoints1 are mapped back to image1's
-    frame, and the result with the most MAGSAC inliers (ties: the highest summed inlier confidence) is
+    frame, and the result with the most MAGSAC inliers, or the most ``extras["support"]`` where the
+    matcher reports it (ties: the highest summed inlier confidence), is
     returned (``info["rotation"]`` = the angle image1 was rotated by, counter-clockwise as displayed).
     """
     angles = list(rotation_angles) if rotation_search else [0]
@@ -118,8 +121,9 @@ def match_pair(
                               res.confidence, res.sigma2, res.extras)
         if len(angles) > 1:
             _, inl = _fit(res, ransac_threshold)
-            # most inliers; ties broken by the inliers' summed confidence
-            n_inl = (int(inl.sum()), float(res.confidence[inl].sum()))
+            # most inliers (a matcher's own ``support`` where it reports one: UFM's count before its
+            # fine pass, which densifies any model); ties broken by the inliers' summed confidence
+            n_inl = (int(res.extras.get("support", inl.sum())), float(res.confidence[inl].sum()))
         else:
             n_inl = (0, 0.0)
         if best is None or n_inl > best_inl:

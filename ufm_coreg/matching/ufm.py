@@ -192,6 +192,13 @@ SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_h
 HYPOTHESIS_MAX_SHIFT = 32.0
 
 
+def _support(res: MatchResult) -> int:
+    """How many of a set's matches lie on one MAGSAC++ homography at 3 px (0 below 4 matches)."""
+    from ..eval.metrics import estimate_homography
+
+    return int(estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)[1].sum()) if len(res) >= 4 else 0
+
+
 def _validity(image: np.ndarray, mask) -> np.ndarray | None:
     """Finite in every band and inside ``mask`` (None when the mask's shape does not fit)."""
     valid = np.isfinite(image) if np.issubdtype(image.dtype, np.floating) else np.ones(image.shape, bool)
@@ -326,7 +333,10 @@ class Matcher:
     pair's and are verified (``verify_px``). Small dense templates reach nearer the borders than the
     guided pass's 64-px ones and see less distortion each (measured: docs/MODEL.md, "Session 11");
     ``fine_template=None`` turns it off, as the engine does on scene tiles; it runs only with
-    ``guided`` (both re-match around a model);
+    ``guided`` (both re-match around a model). Its ± ``fine_radius`` search finds matches around
+    any model, a wrong one too, so it says nothing for the model: ``extras["support"]`` keeps the
+    set's matches on one homography before it (what the evaluation's rotation search ranks
+    rotations by, :func:`ufm_coreg.eval.runner.match_pair`);
     crop_to_valid, crop_margin: each image is first cut to the bounding box of its valid pixels
     (finite, inside its mask) grown by ``crop_margin`` px (default :data:`CROP_MARGIN`, 24: the
     relative shift of the training pairs), and the matches are moved back: invalid margins wider
@@ -334,8 +344,10 @@ class Matcher:
     black borders; measured: docs/MODEL.md "Session 15"); the structural hypothesis still runs on
     the pair as given;
     common_scale: with ``max_side``, both images are shrunk by one factor, the one that brings the
-    larger image's longer side to ``max_side`` (False: each image to ``max_side`` by its own factor,
-    which gives two images of different sizes two scales);
+    larger image's longer side to ``max_side``, as images of one pixel size need; False (default):
+    each image to ``max_side`` by its own factor, so two images of different sizes get two scales
+    (measured both ways: docs/MODEL.md "Session 15"; on SRIF's published Optical-Optical pairs,
+    scales 0.5-2, one factor loses what the two factors happen to undo);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -353,7 +365,7 @@ class Matcher:
                  fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS, scale_hypothesis: str | None = "sar",
                  hypothesis_sides=HYPOTHESIS_SIDES, recheck: str | None = "same-modality",
                  recheck_sides=RECHECK_SIDES, crop_to_valid: bool = True, crop_margin: int = CROP_MARGIN,
-                 common_scale: bool = True):
+                 common_scale: bool = False):
         import torch
 
         if refine not in (None, "none", "structure"):
@@ -502,6 +514,9 @@ class Matcher:
                                                                offsets[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
         if self.guided and self.fine_template is not None:
+            for res in results:  # the evidence for the model, before the fine pass densifies the set
+                ex = res.extras
+                ex["support"] = ex["hypothesis_support"][ex["hypothesis"]] if "hypothesis" in ex else _support(res)
             results = [self._fine(pairs[k], mods[k], prepared[k], res) for k, res in enumerate(results)]
         for res, check in zip(results, checks):
             if check is not None:
@@ -604,12 +619,7 @@ class Matcher:
     def _choose(candidates: dict) -> MatchResult:
         """Of named candidate sets (the first is the network's), the one with the most matches on one
         MAGSAC++ homography at 3 px; ties keep the earlier."""
-        from ..eval.metrics import estimate_homography
-
-        def support(r: MatchResult) -> int:
-            return int(estimate_homography(r.keypoints0, r.keypoints1, "magsac", 3.0)[1].sum()) if len(r) >= 4 else 0
-
-        counts = {name: support(r) for name, r in candidates.items()}
+        counts = {name: _support(r) for name, r in candidates.items()}
         best = max(counts, key=lambda name: counts[name])  # the first of equal counts
         out = candidates[best]
         out.extras.update(hypothesis=best, hypothesis_support=counts)
