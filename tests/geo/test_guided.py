@@ -302,7 +302,7 @@ def test_the_engines_tiles_are_not_cut_to_their_valid_areas():
     assert SCENE_TILE_OPTIONS["crop_to_valid"] is False
     model = UFM(UFMConfig.preset("tiny"))
     m = Matcher(model, device="cpu")
-    assert m.crop_to_valid and m.crop_margin == CROP_MARGIN == 24 and not m.common_scale
+    assert m.crop_to_valid and m.crop_margin == CROP_MARGIN == 24 and m.common_scale
     assert not Matcher(model, device="cpu", **SCENE_TILE_OPTIONS).crop_to_valid
     from ufm_coreg.errors import ConfigError
 

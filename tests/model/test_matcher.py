@@ -67,7 +67,7 @@ class FakeUFM(torch.nn.Module):
 
 def test_matcher_maps_network_pixels_back_with_resize():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, device="cpu", max_side=32)  # common_scale=False, the default
+    m = Matcher(fake, refine=None, device="cpu", max_side=32, common_scale=False)
     img0 = np.random.default_rng(1).random((64, 48))  # -> 32 x 24 (scale 0.5)
     img1 = np.random.default_rng(2).random((32, 32))  # unchanged
     r = m.match(img0, img1, ("optical", "sar"))
@@ -83,7 +83,7 @@ def test_matcher_maps_network_pixels_back_with_resize():
 
 def test_matcher_common_scale_shrinks_both_images_by_one_factor():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, guided=False, device="cpu", max_side=32, common_scale=True)
+    m = Matcher(fake, refine=None, guided=False, device="cpu", max_side=32)  # common_scale=True, the default
     img0 = np.random.default_rng(1).random((64, 48))
     img1 = np.random.default_rng(2).random((32, 32))
     r = m.match(img0, img1, ("optical", "sar"))

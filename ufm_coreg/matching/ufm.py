@@ -343,11 +343,11 @@ class Matcher:
     than that would shift the content beyond what the network was trained on (a rotated image's
     black borders; measured: docs/MODEL.md "Session 15"); the structural hypothesis still runs on
     the pair as given;
-    common_scale: with ``max_side``, both images are shrunk by one factor, the one that brings the
-    larger image's longer side to ``max_side``, as images of one pixel size need; False (default):
-    each image to ``max_side`` by its own factor, so two images of different sizes get two scales
-    (measured both ways: docs/MODEL.md "Session 15"; on SRIF's published Optical-Optical pairs,
-    scales 0.5-2, one factor loses what the two factors happen to undo);
+    common_scale: with ``max_side`` and the scale hypotheses' sides, both images are shrunk by one
+    factor, the one that brings the larger image's longer side to that side, as images of one
+    pixel size need (default); False: each image by its own factor, so two images of different
+    sizes get two scales (measured both ways: docs/MODEL.md "Session 15"; on SRIF's published
+    Optical-Optical pairs, scales 0.5-2, the two factors happen to undo part of the scale);
     threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
     available to this process).
     """
@@ -365,7 +365,7 @@ class Matcher:
                  fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS, scale_hypothesis: str | None = "sar",
                  hypothesis_sides=HYPOTHESIS_SIDES, recheck: str | None = "same-modality",
                  recheck_sides=RECHECK_SIDES, crop_to_valid: bool = True, crop_margin: int = CROP_MARGIN,
-                 common_scale: bool = False):
+                 common_scale: bool = True):
         import torch
 
         if refine not in (None, "none", "structure"):
