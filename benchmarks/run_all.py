@@ -5,7 +5,7 @@ and the tables.
     python benchmarks/run_all.py                 # the full run (hours on a 2-core CPU machine)
     python benchmarks/run_all.py --quick         # fewer cases, sizes and pairs: checks that it all works
     python benchmarks/run_all.py --out DIR       # keep every JSON/markdown/PNG in DIR
-    python benchmarks/run_all.py --skip eval     # leave a part out (scenes, speed, eval)
+    python benchmarks/run_all.py --skip eval     # leave a part out (scenes, speed, eval, published)
     python benchmarks/run_all.py --out DIR --reuse --skip scenes speed --ufm-weights W
                                                  # rerun only the evaluation (UFM with weights W joins it);
                                                  # the skipped parts come from DIR's earlier run, with its dates
@@ -34,7 +34,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
-PARTS = ("scenes", "speed", "eval")  #: the parts, in the order they run and appear
+PARTS = ("scenes", "speed", "eval", "published")  #: the parts, in the order they run and appear
+#: the published regime on exact truth: the rotated same-grid pairs, every 10° searched
+PUBLISHED_STEP = 10
 
 AROSICS_RECIPE = """\
 AROSICS needs GDAL's Python bindings, built against the system GDAL, in an environment of its own
@@ -203,7 +205,13 @@ def plan(args, out: Path, ufm: bool) -> dict:
         ev += ["--limit", str(1 if args.quick else args.eval_limit)]
     if args.device:
         ev += ["--device", args.device]
-    steps = {"scenes": scenes, "speed": speed, "eval": ev}
+    # the published regime where the truth is exact: same-grid pairs rotated 1-90°, with the rotation search
+    pub = [cli, "evaluate", "--set", "same-grid-published", "--rotation-search", "--rotation-step",
+           str(90 if args.quick else PUBLISHED_STEP), "--matchers", matchers, "--out", str(out / "published")]
+    for flag in ("--weights", "--limit", "--device"):
+        if flag in ev:
+            pub += [flag, ev[ev.index(flag) + 1]]
+    steps = {"scenes": scenes, "speed": speed, "eval": ev, "published": pub}
     return {k: v for k, v in steps.items() if k not in args.skip}
 
 
@@ -275,6 +283,13 @@ def render(meta: dict, parts: dict, out: Path) -> str:
         L += ["## Pair-level evaluation (`ufm-coreg evaluate`)", "",
               f"{parts['eval']['seconds'] / 60:.1f} min. MMA-curve plots are written next to `results.json` in "
               "the run's output folder (not kept in the repository).", "", md, ""]
+    if "published" in parts and not parts["published"]["exit_code"]:
+        md = (out / "published" / "results.md").read_text().strip()
+        L += ["## Published regime on exact truth (`ufm-coreg evaluate --set same-grid-published --rotation-search`)", "",
+              f"{parts['published']['seconds'] / 60:.1f} min. The same-grid validation crops warped as SRIF's "
+              "published pairs are (rotation 1–90°, scale 1 ± 5 %, shift ≤ 30 px; `ufm_coreg/eval/pairs.py`), "
+              "matched with the rotation search: the published regime's Optical-SAR measure where SRIF's own "
+              "Optical-SAR truth is unusable. Warp seed 0; docs/MODEL.md pools five seeds.", "", md, ""]
     L += ["## AROSICS environment", "", AROSICS_RECIPE]
     return "\n".join(L).rstrip() + "\n"
 

@@ -96,6 +96,13 @@ def test_tables_and_document_render(bs, shift_rows, tmp_path):
     doc = ra.render(dict(meta, ufm_weights="stage2.pt"), parts, tmp_path)
     assert "scenes (run of 2025-12-31 10:00 UTC, commit `0123456789`)" in doc
     assert "the pair-level evaluation's `ufm` rows use `stage2.pt`" in doc and "UFM rows absent" not in doc
+    # the published part renders its table under its own heading
+    (tmp_path / "published").mkdir()
+    (tmp_path / "published" / "results.md").write_text("### same-grid-published\n\n| x | ufm | 1 |\n")
+    parts["published"] = {"command": "ufm-coreg evaluate --set same-grid-published", "exit_code": 0, "seconds": 90.0,
+                          "load_after": [1.0]}
+    doc = ra.render(meta, parts, tmp_path)
+    assert "## Published regime on exact truth" in doc and "| x | ufm | 1 |" in doc and "1.5 min." in doc
 
 
 def test_unknown_warp_is_rejected(bs):
@@ -134,17 +141,23 @@ def test_plan_and_reuse(bs, shift_rows, tmp_path):
     ev = ra.plan(args, tmp_path, ufm=False)["eval"]
     assert ev[ev.index("--limit") + 1] == "7"
     assert ev[ev.index("--matchers") + 1] == "ufm,classical,structural,sift,orb,akaze" and ev[ev.index("--weights") + 1] == "w.pt"
+    pub = ra.plan(args, tmp_path, ufm=False)["published"]
+    assert pub[pub.index("--set") + 1] == "same-grid-published" and "--rotation-search" in pub
+    assert pub[pub.index("--rotation-step") + 1] == "10" and pub[pub.index("--limit") + 1] == "7"
+    assert pub[pub.index("--weights") + 1] == "w.pt"
     (tmp_path / "scenes.json").write_text(json.dumps({"rows": shift_rows, "arosics": {"python": None, "info": "x"}}))
     prev = {"meta": {"date": "2025-12-31 10:00", "git": {"commit": "feedbeef00"}},
             "parts": {"scenes": {"name": "scenes", "command": "python benchmarks/bench_scenes.py", "exit_code": 0,
                                  "seconds": 120.0, "load_after": [1.0]}}}
     (tmp_path / "run_all.json").write_text(json.dumps(prev))
     doc_path = tmp_path / "doc.md"
-    assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "--doc", str(doc_path)]) == 0
+    assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "published",
+                    "--doc", str(doc_path)]) == 0
     doc = doc_path.read_text()
     assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc and "| tiny | shift | 2.865 |" in doc
     # reused a second time, the part keeps its own run's date and commit, not those of the run that reused it
-    assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "--doc", str(doc_path)]) == 0
+    assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "published",
+                    "--doc", str(doc_path)]) == 0
     assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc_path.read_text()
     assert json.loads((tmp_path / "run_all.json").read_text())["parts"]["scenes"]["reused_commit"] == "feedbeef00"
     with pytest.raises(SystemExit):
