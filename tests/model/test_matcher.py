@@ -107,19 +107,19 @@ def test_matcher_crops_invalid_margins_and_moves_matches_back():
     np.testing.assert_allclose(r.keypoints0, [[3.5, 3.5], [11.5, 19.5]])
     np.testing.assert_allclose(r.keypoints1, [[26.5, 14.5], [34.5, 30.5]])
     assert r.extras["crop_offsets"] == [[0, 0], [22, 13]]
-    # the default margin (CROP_MARGIN, 24 px) keeps margins up to 24 px: image1's 13 px at the top
-    # stays, its 22 px on the left too; image0's 8 masked columns too
+    # the default (CROP_MARGIN, 24 px) keeps margins up to 24 px: image1's 13 px at the top and
+    # 22 px on the left stay, image0's 8 masked columns too; wider ones are cut off entirely
     fake.calls.clear()
     r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None).match(
         img0, img1, ("optical", "sar"), mask0, None)
     assert fake.calls[0][:2] == ((1, 1, 40, 48), (1, 1, 64, 72)) and "crop_offsets" not in r.extras
     wide = np.full((100, 110), np.nan)
-    wide[50:90, 62:110] = img1[13:53, 22:70]  # 50 px above and 62 px left: cut to 24
+    wide[50:90, 62:110] = img1[13:53, 22:70]  # 50 px above and 62 px left: cut; 10 px below: kept
     fake.calls.clear()
     r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None).match(
         img0, wide, ("optical", "sar"), None, None)
-    assert fake.calls[0][1] == (1, 1, 80, 72) and r.extras["crop_offsets"] == [[0, 0], [38, 26]]  # 74 rows, padded
-    assert len(r) == 0  # the fake's matches land in the 24 px kept above the valid area
+    assert fake.calls[0][1] == (1, 1, 56, 48) and r.extras["crop_offsets"] == [[0, 0], [62, 50]]  # 50 rows, padded
+    np.testing.assert_allclose(r.keypoints1[0], [3.5 + 1 + 62, 3.5 - 2 + 50])
     # off: the network sees the images as given and the margins' matches are dropped
     fake.calls.clear()
     r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None, crop_to_valid=False).match(

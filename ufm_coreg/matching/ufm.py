@@ -49,8 +49,8 @@ DEFAULT_MAX_SIDE = 384
 #: or not by chance (192 rescued three, 128, 160 and 224 none); the four together did as well there and
 #: best on the crops moved 24 px further (docs/MODEL.md, "Session 12")
 HYPOTHESIS_SIDES = (224, 192, 160, 128)
-#: invalid margins up to this many px are kept by ``Matcher(crop_to_valid=True)``: the training
-#: pairs' relative shift (``rel_shift_px`` of the stage configs)
+#: ``Matcher(crop_to_valid=True)`` cuts off invalid margins wider than this many px and keeps
+#: narrower ones: the training pairs' relative shift (``rel_shift_px`` of the stage configs)
 CROP_MARGIN = 24
 #: the sides of the recheck's network inputs (``Matcher(recheck_sides=...)``): the scale hypotheses'
 #: and 512, above :data:`DEFAULT_MAX_SIDE`, which lets the network see more of a large image (on the
@@ -213,9 +213,10 @@ def _validity(image: np.ndarray, mask) -> np.ndarray | None:
 
 
 def _valid_crop(image, mask, margin: int = 0) -> tuple[np.ndarray, np.ndarray | None, tuple[int, int]]:
-    """``(image', mask', (x0, y0))``: the image and mask cut to the bounding box of the valid pixels
-    (finite in every band and inside ``mask``) grown by ``margin`` px, and where that box starts;
-    unchanged when the box is the whole image or empty."""
+    """``(image', mask', (x0, y0))``: the image and mask with every invalid margin wider than
+    ``margin`` px cut off (invalid: not finite in every band, or outside ``mask``; a margin: the
+    rows or columns outside the valid pixels' bounding box, on one side), and where the result starts
+    in the image; unchanged when no margin is that wide or nothing is valid."""
     img = np.asarray(image)
     valid = _validity(img, mask)
     if valid is None:
@@ -225,8 +226,9 @@ def _valid_crop(image, mask, margin: int = 0) -> tuple[np.ndarray, np.ndarray | 
                          and cols[-1] == valid.shape[1] - 1):
         return img, mask, (0, 0)
     h, w = valid.shape
-    y0, y1 = max(0, int(rows[0]) - margin), min(h, int(rows[-1]) + 1 + margin)
-    x0, x1 = max(0, int(cols[0]) - margin), min(w, int(cols[-1]) + 1 + margin)
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    y0, y1 = (r0 if r0 > margin else 0), (r1 if h - r1 > margin else h)
+    x0, x1 = (c0 if c0 > margin else 0), (c1 if w - c1 > margin else w)
     if (y0, y1, x0, x1) == (0, h, 0, w):
         return img, mask, (0, 0)
     return img[y0:y1, x0:x1], (None if mask is None else np.asarray(mask)[y0:y1, x0:x1]), (x0, y0)
@@ -337,12 +339,13 @@ class Matcher:
     any model, a wrong one too, so it says nothing for the model: ``extras["support"]`` keeps the
     set's matches on one homography before it (what the evaluation's rotation search ranks
     rotations by, :func:`ufm_coreg.eval.runner.match_pair`);
-    crop_to_valid, crop_margin: each image is first cut to the bounding box of its valid pixels
-    (finite, inside its mask) grown by ``crop_margin`` px (default :data:`CROP_MARGIN`, 24: the
-    relative shift of the training pairs), and the matches are moved back: invalid margins wider
-    than that would shift the content beyond what the network was trained on (a rotated image's
-    black borders; measured: docs/MODEL.md "Session 15"); the structural hypothesis still runs on
-    the pair as given;
+    crop_to_valid, crop_margin: each image first loses every invalid margin (the rows or columns
+    on one side outside its valid pixels' bounding box; valid: finite, inside its mask) wider than
+    ``crop_margin`` px (default :data:`CROP_MARGIN`, 24: the relative shift of the training pairs),
+    and the matches are moved back: such a margin moves the content farther than the network was
+    trained on (a rotated image's black borders), a narrower one is left as the training pairs
+    had it (measured: docs/MODEL.md "Session 15"); the structural hypothesis still runs on the
+    pair as given;
     common_scale: with ``max_side`` and the scale hypotheses' sides, both images are shrunk by one
     factor, the one that brings the larger image's longer side to that side, as images of one
     pixel size need (default); False: each image by its own factor, so two images of different
