@@ -1,5 +1,5 @@
 """Pool ``ufm-coreg evaluate`` runs of several warp seeds into one table: every pair of every run
-counts once, per matcher, set and category (``ufm_coreg.eval.runner.aggregate`` over the pooled rows).
+counts once, per matcher, set and category (``ufm_coreg.eval.runner.summarize`` over the pooled rows).
 
     python benchmarks/pool_seeds.py OUT_S0/results.json OUT_S1/results.json ... --out POOLED
 
@@ -13,7 +13,7 @@ import json
 import sys
 
 from ufm_coreg.eval.report import markdown_table
-from ufm_coreg.eval.runner import aggregate
+from ufm_coreg.eval.runner import summarize
 
 SAME = ("set", "rotation_search", "rotation_angles", "categories", "limit", "fit_model", "ufm_options")
 
@@ -35,18 +35,9 @@ def pool(runs: list[dict]) -> dict:
             raise ValueError(f"seed {cfg.get('seed')} appears twice; pool each seed once")
         seeds.append(cfg.get("seed"))
     rows = [dict(p, id=f"{p['id']}@{r['config'].get('seed')}") for r in runs for p in r["pairs"]]
-    summary: dict = {}
-    for name in dict.fromkeys(p["matcher"] for p in rows):
-        mrows = [p for p in rows if p["matcher"] == name]
-        wmb = next((e.get("overall", {}).get("weights_mb") for e in runs[0]["summary"].get(name, {}).values()), None)
-        per_set = {}
-        for set_name in dict.fromkeys(p["set"] for p in mrows):
-            srows = [p for p in mrows if p["set"] == set_name]
-            entry = {c: aggregate([p for p in srows if p["category"] == c], wmb)
-                     for c in dict.fromkeys(p["category"] for p in srows)}
-            entry["overall"] = aggregate(srows, wmb)
-            per_set[set_name] = entry
-        summary[name] = per_set
+    weights = {name: next((e.get("overall", {}).get("weights_mb") for e in per_set.values()), None)
+               for name, per_set in runs[0]["summary"].items()}
+    summary = summarize(rows, weights)
     config = dict(first, seed=seeds, seeds=seeds)
     notes = list(runs[0].get("notes", [])) + [f"Pooled over warp seeds {', '.join(map(str, seeds))} "
                                                f"({len(rows)} pair rows; benchmarks/pool_seeds.py)."]

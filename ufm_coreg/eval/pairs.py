@@ -125,6 +125,12 @@ def random_similarity(
     """3×3 similarity about ``center`` (x, y): rotation in ±max_rot_deg, scale in 1 ± max_scale, then
     a shift of length ≤ max_shift in a uniformly random direction."""
     th = math.radians(rng.uniform(-max_rot_deg, max_rot_deg))
+    return _similarity(rng, th, center, max_scale, max_shift)
+
+
+def _similarity(rng: np.random.Generator, th: float, center, max_scale: float, max_shift: float) -> np.ndarray:
+    """The rotation ``th`` (radians) about ``center``, a scale drawn in 1 ± max_scale, then a shift of
+    length ≤ max_shift in a uniformly random direction (drawn in this order)."""
     s = 1.0 + rng.uniform(-max_scale, max_scale)
     r = max_shift * math.sqrt(rng.uniform(0.0, 1.0))
     phi = rng.uniform(0.0, 2 * math.pi)
@@ -143,12 +149,7 @@ def published_similarity(
     """3×3 similarity about ``center`` as SRIF's published warps are: a rotation whose magnitude is
     uniform in ``rot_deg`` (sense random), scale in 1 ± max_scale, a shift of length ≤ max_shift."""
     th = math.radians(rng.uniform(*rot_deg)) * (1.0 if rng.uniform() < 0.5 else -1.0)
-    s = 1.0 + rng.uniform(-max_scale, max_scale)
-    r = max_shift * math.sqrt(rng.uniform(0.0, 1.0))
-    phi = rng.uniform(0.0, 2 * math.pi)
-    cx, cy = center
-    R = np.array([[s * math.cos(th), -s * math.sin(th), 0.0], [s * math.sin(th), s * math.cos(th), 0.0], [0, 0, 1.0]])
-    return translation(cx + r * math.cos(phi), cy + r * math.sin(phi)) @ R @ translation(-cx, -cy)
+    return _similarity(rng, th, center, max_scale, max_shift)
 
 
 def random_homography(

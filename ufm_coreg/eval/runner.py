@@ -203,6 +203,24 @@ def aggregate(rows: Sequence[dict], weights_mb: float | None = None) -> dict:
     }
 
 
+def summarize(rows: Sequence[dict], weights_mb: Mapping[str, float | None] | None = None) -> dict:
+    """``summary[matcher][set]["overall" | category]`` = :func:`aggregate` of per-pair rows (each
+    with ``matcher``, ``set`` and ``category``); ``weights_mb``: matcher -> weights size."""
+    summary: dict = {}
+    for name in dict.fromkeys(r["matcher"] for r in rows):
+        wmb = (weights_mb or {}).get(name)
+        mrows = [r for r in rows if r["matcher"] == name]
+        per_set: dict = {}
+        for set_name in dict.fromkeys(r["set"] for r in mrows):
+            srows = [r for r in mrows if r["set"] == set_name]
+            entry = {cat: aggregate([r for r in srows if r["category"] == cat], wmb)
+                     for cat in dict.fromkeys(r["category"] for r in srows)}
+            entry["overall"] = aggregate(srows, wmb)
+            per_set[set_name] = entry
+        summary[name] = per_set
+    return summary
+
+
 def _weights_mb(matcher) -> float | None:
     for attr in ("weights_path", "weights_file"):
         p = getattr(matcher, attr, None)
@@ -288,18 +306,7 @@ def evaluate(
             log.info("%s %s/%s/%s: %d matches, corner error %.2f px", name, pair.set_name, pair.category,
                      pair.id, row["n_matches"], row["corner_error"])
     reporter.progress(1.0, "evaluation done")
-    summary: dict = {}
-    for name, matcher in matchers.items():
-        wmb = _weights_mb(matcher)
-        mrows = [r for r in rows if r["matcher"] == name]
-        per_set: dict = {}
-        for set_name in dict.fromkeys(r["set"] for r in mrows):
-            srows = [r for r in mrows if r["set"] == set_name]
-            entry = {cat: aggregate([r for r in srows if r["category"] == cat], wmb)
-                     for cat in dict.fromkeys(r["category"] for r in srows)}
-            entry["overall"] = aggregate(srows, wmb)
-            per_set[set_name] = entry
-        summary[name] = per_set
+    summary = summarize(rows, {name: _weights_mb(m) for name, m in matchers.items()})
     notes = [note for (set_prefix, category), note in TRUTH_NOTES.items()
              if any(r["set"].startswith(set_prefix) and r["category"] == category for r in rows)]
     return {
