@@ -9,10 +9,11 @@ import numpy as np
 
 from ..errors import UfmError
 from ..eval.matchers import EXTRA_MATCHER_NAMES, MATCHER_NAMES
+from ..eval.pairs import EXTRA_SETS, PAIR_SETS
 
 
 @click.command("evaluate")
-@click.option("--set", "set_name", type=click.Choice(["srif-product", "srif-published", "same-grid", "same-grid-published", "all"]),
+@click.option("--set", "set_name", type=click.Choice([*PAIR_SETS, *EXTRA_SETS, "all"]),
               default="srif-product", show_default=True,
               help="Evaluation pair set (same-grid-published: the same-grid crops rotated 1-90° as SRIF's "
               "published pairs, exact truth; all: the other three).")

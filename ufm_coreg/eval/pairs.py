@@ -433,10 +433,10 @@ def _grid_pairs(src: _GridSource, seed: int, published: bool = False) -> list[Pa
             rng = pair_rng(seed, set_name, pid)
             img0, m0 = a[:, x0:x0 + cw].copy(), va[:, x0:x0 + cw].copy()
             if published:
-                from .metrics import apply_homography
+                from .metrics import apply_homography, image_corners
 
                 S = published_similarity(rng, ((cw - 1) / 2, (h - 1) / 2))
-                corners = apply_homography(S, np.array([[0, 0], [cw - 1, 0], [cw - 1, h - 1], [0, h - 1]], float))
+                corners = apply_homography(S, image_corners((h, cw)))
                 lo, hi = np.floor(corners.min(axis=0)), np.ceil(corners.max(axis=0))
                 H = translation(-lo[0], -lo[1]) @ S
                 out_shape = (int(hi[1] - lo[1]) + 1, int(hi[0] - lo[0]) + 1)

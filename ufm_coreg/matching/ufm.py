@@ -102,13 +102,9 @@ def prepare_image(image: np.ndarray, modality: str, mask: np.ndarray | None = No
     if img.ndim not in (2, 3) or img.shape[0] < 1 or img.shape[1] < 1:
         raise ConfigError(f"expected an H×W or H×W×C image, got shape {img.shape}; pass a 2-D or 3-D array")
     h, w = img.shape[:2]
-    finite = np.isfinite(img) if np.issubdtype(img.dtype, np.floating) else np.ones(img.shape, bool)
-    valid = finite.all(axis=2) if img.ndim == 3 else finite
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape[:2] != (h, w):
-            raise ConfigError(f"mask shape {mask.shape} does not match the image {img.shape[:2]}; pass an H×W mask")
-        valid = valid & (mask if mask.ndim == 2 else mask.all(axis=2))
+    valid = _validity(img, mask)
+    if valid is None:
+        raise ConfigError(f"mask shape {np.shape(mask)} does not match the image {img.shape[:2]}; pass an H×W mask")
     norm = normalize(img, modality, valid)
     vf = valid.astype(np.float32)
     sx = sy = 1.0
@@ -222,8 +218,7 @@ def _valid_crop(image, mask, margin: int = 0) -> tuple[np.ndarray, np.ndarray | 
     if valid is None:
         return img, mask, (0, 0)  # prepare_image says what is wrong
     rows, cols = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
-    if not len(rows) or (rows[0] == 0 and cols[0] == 0 and rows[-1] == valid.shape[0] - 1
-                         and cols[-1] == valid.shape[1] - 1):
+    if not len(rows):
         return img, mask, (0, 0)
     h, w = valid.shape
     r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
@@ -513,8 +508,7 @@ class Matcher:
             g0, g1 = originals[k][0]
             if ((recheck[k] or self._runs(self.structural_hypothesis, mods[k])) and p0.cells.any()
                     and p1.cells.any() and np.shape(g0)[:2] == np.shape(g1)[:2]):
-                candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k],
-                                                               offsets[k])
+                candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
         if self.guided and self.fine_template is not None:
             for res in results:  # the evidence for the model, before the fine pass densifies the set
@@ -598,21 +592,20 @@ class Matcher:
         """Whether a hypothesis of this scope (``"sar"``, ``"always"``, None) runs on a pair of ``mods``."""
         return self.guided and scope is not None and (scope == "always" or "sar" in mods)
 
-    def _structural(self, images, mods, prepared, original, offsets) -> MatchResult:
+    def _structural(self, images, mods, prepared, original) -> MatchResult:
         """The structural matcher's result on the pair, re-matched guided and verified like the
         network's (see ``structural_hypothesis``). It runs on the pair as given (``original``: its
-        two images on one grid and their masks, before ``crop_to_valid``), its matches moved by
-        ``offsets`` into the cropped images."""
+        two images on one grid and their masks, before ``crop_to_valid``), its matches moved into
+        the cropped images (by the prepared images' ``origin``)."""
         from .structural import StructuralMatcher
 
         (g0, g1), (m0, m1) = original
         res = StructuralMatcher(max_shift=self.hypothesis_max_shift).match(
             np.asarray(g0), np.asarray(g1), mods, _validity(np.asarray(g0), m0), _validity(np.asarray(g1), m1))
-        (o0, o1) = offsets
-        if len(res) and (o0 != (0, 0) or o1 != (0, 0)):
-            res = MatchResult(res.keypoints0 - np.asarray(o0, np.float64), res.keypoints1 - np.asarray(o1, np.float64),
-                              res.confidence, res.sigma2, res.extras)
-            (p0, p1) = prepared
+        (p0, p1) = prepared
+        if len(res) and (p0.origin != (0, 0) or p1.origin != (0, 0)):
+            res = MatchResult(res.keypoints0 - np.asarray(p0.origin, np.float64),
+                              res.keypoints1 - np.asarray(p1.origin, np.float64), res.confidence, res.sigma2, res.extras)
             res = drop_invalid(res, p0.valid, p1.valid)
         if len(res):
             res = self._guide(images, mods, prepared, res)
