@@ -467,9 +467,22 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
     min_valid_of = trust.task_min_valid(masks, selected, tcfg.min_valid)
     timer.lap("masks")
 
+    # 3b. coarse search: one displacement for the whole overlap, when the tiles could not search it
+    from .coarse import coarse_offset
+
+    reporter.progress(0.02, "coarse search")
+    check_cancelled(reporter)
+    coarse = coarse_offset((mov.path, mov_bands), (ref.path, ref_bands), grid, (mod_m, mod_r), mcfg.max_shift,
+                           mcfg.coarse_search, masks)
+    offset = tuple(coarse["offset"])
+    if coarse["applied"]:
+        reporter.info(f"coarse search: {coarse['reason']}")
+    timer.lap("coarse")
+
     # 4. match tiles through the executor ---------------------------------------------------------
     tasks = [TileTask(t, (mov.path, mov_bands.bands), (ref.path, ref_bands.bands), grid, (mod_m, mod_r), spec,
-                      min_valid_of[t.id], "bilinear", cfg.input.gdal_cache_mb, trust.task_masks(masks, t))
+                      min_valid_of[t.id], "bilinear", cfg.input.gdal_cache_mb, trust.task_masks(masks, t, offset),
+                      offset)
              for t in selected]
     if executor is not None:
         try:  # a bare dask.distributed.Client becomes a DaskExecutor (ufm_coreg.execute.dask)
@@ -516,16 +529,17 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
 
     reporter.progress(0.76, "filtering GCPs and fitting the transform")
     by_id = {t.id: t for t in selected}
-    sets = [GCPSet.from_match(r.match_result(), (by_id[r.tile_id].col, by_id[r.tile_id].row), r.tile_id)
+    sets = [GCPSet.from_match(r.match_result(), (by_id[r.tile_id].col, by_id[r.tile_id].row), r.tile_id,
+                              (by_id[r.tile_id].col + offset[0], by_id[r.tile_id].row + offset[1]))
             for r in results.values() if r.n_matches]
     raw = GCPSet.concat(sets)
     n_raw = len(raw)
     qcfg = cfg.quality
     context = {"max_shift": dict(spec.options).get("max_shift"), "modalities": [mod_m, mod_r],
                "modality_sources": {"moving": src_m, "reference": src_r}, "matcher": mname,
-               "masks": bool(masks and masks.any()), "work_res": grid.res,
-               "global_shifts": [r.extras.get("global_shift") for r in results.values()
-                                 if isinstance(r.extras.get("global_shift"), list)]}
+               "masks": bool(masks and masks.any()), "work_res": grid.res, "coarse": coarse,
+               "global_shifts": [[g[0] + offset[0], g[1] + offset[1]] for g in
+                                 (r.extras.get("global_shift") for r in results.values()) if isinstance(g, list)]}
 
     def tile_rows_for(final_set):
         kept_per_tile = {}
@@ -558,6 +572,7 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
             "matcher": {"name": mname, "reason": mreason, "weights": mcfg.weights, "device": mcfg.device,
                         "options": dict(spec.options), "executor": getattr(ex, "name", type(ex).__name__)},
             "masks": masks.report if masks else None,
+            "coarse_search": coarse,
             "tiles": {"n_total": len(tiles), "n_selected": len(selected),
                       "n_matched": sum(1 for r in results.values() if r.n_matches),
                       "tile_size": tcfg.tile_size, "tile_overlap": tcfg.tile_overlap, "items": rows},

@@ -37,6 +37,7 @@ TRANSFORMS = ("auto", "shift", "affine", "poly2", "poly3", "tps")
 RESAMPLINGS = ("nearest", "bilinear", "cubic", "lanczos")
 OUTPUT_FORMATS = ("COG", "GTiff")
 FALLBACKS = ("none", "shift")
+COARSE_SEARCH = ("auto", "off")
 
 
 def _check_choice(name: str, value, choices) -> None:
@@ -124,7 +125,10 @@ class MatchingConfig:
     """Which matcher runs on every tile (``auto`` asks the matcher registry) and its options.
 
     ``matcher`` is a registry name or, from Python, a matcher object (picklable for process pools).
-    ``max_shift`` (work px) is passed to matchers that search a bounded displacement.
+    ``max_shift`` (work px) is passed to matchers that search a bounded displacement, and bounds the
+    coarse search. ``coarse_search``: ``"auto"`` (default) estimates one displacement for the whole
+    overlap on a coarse grid before the tiles are matched and reads the moving tiles displaced by
+    it when it is confident and at least 16 px (:mod:`ufm_coreg.coarse`); ``"off"`` skips it.
     """
 
     matcher: Any = "auto"
@@ -132,6 +136,7 @@ class MatchingConfig:
     device: str = "auto"
     max_shift: float | None = None
     matcher_options: Mapping[str, Any] = field(default_factory=dict)
+    coarse_search: str = "auto"
 
     def __post_init__(self):
         if isinstance(self.matcher, str):
@@ -140,6 +145,7 @@ class MatchingConfig:
             raise ConfigError(f"matcher must be a name ({', '.join(MATCHERS)}) or an object with a match method")
         _check_positive("max_shift", self.max_shift, allow_none=True)
         _check_choice("device", self.device, ("auto", "cpu", "cuda"))
+        _check_choice("coarse_search", self.coarse_search, COARSE_SEARCH)
         if not isinstance(self.matcher_options, Mapping):
             raise ConfigError(f"matcher_options must be a mapping, got {self.matcher_options!r}")
 

@@ -58,15 +58,21 @@ def task_min_valid(masks, tiles, min_valid: float) -> dict:
     return out
 
 
-def task_masks(masks, tile) -> tuple:
+def task_masks(masks, tile, moving_offset=(0, 0)) -> tuple:
     """``(moving, reference)`` masks a tile task carries: the tile's window of each side's work-grid
-    mask as a :class:`~ufm_coreg.geo.masks.MaskWindow` (None where a side has no mask), so a worker
-    on another machine never needs the temporary mask rasters of this process."""
+    mask as a :class:`~ufm_coreg.geo.masks.MaskWindow` (None where a side has no mask; the moving
+    one displaced by ``moving_offset``, the task's), so a worker on another machine never needs the
+    temporary mask rasters of this process."""
     if masks is None or not masks.any():
         return (None, None)
+    from rasterio.windows import Window
+
     from .geo.masks import MaskWindow
 
-    return tuple(MaskWindow.from_file(masks.path(role), tile.window) if masks.path(role) else None
+    w = tile.window
+    dx, dy = (int(v) for v in moving_offset)
+    wins = {"moving": Window(w.col_off + dx, w.row_off + dy, w.width, w.height), "reference": w}
+    return tuple(MaskWindow.from_file(masks.path(role), wins[role]) if masks.path(role) else None
                  for role in ("moving", "reference"))
 
 
@@ -122,7 +128,9 @@ def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int 
         c1, r1 = min(grid.width, t.col + t.width + m), min(grid.height, t.row + t.height + m)
         big = Tile(t.id, c0, r0, c1 - c0, r1 - r0)
         try:
-            mov, mv, ref, rv = read_tile_pair(replace(task, tile=big))
+            # in the work grid's own frame (the fitted T includes any coarse offset the task carried;
+            # a mask window is in that frame too, whatever the task's offset)
+            mov, mv, ref, rv = read_tile_pair(replace(task, tile=big, moving_offset=(0, 0)))
         except Exception as exc:  # a failed read only costs this piece of evidence
             log.warning("similarity check: tile %d could not be read (%s)", t.id, exc)
             continue

@@ -70,3 +70,22 @@ def test_a_refused_run_keeps_an_explicit_report_and_its_tile_map(pairs, tmp_path
     tiles = json.loads((tmp_path / "evidence.tiles.geojson").read_text())
     assert len(tiles["features"]) == report["tiles"]["n_total"]
     assert report["outputs"]["tile_map"] == str(tmp_path / "evidence.tiles.geojson")
+
+
+def test_the_coarse_search_trusts_no_displacement_between_unmatchable_images(pairs):
+    """ufm_coreg.coarse: on none of the 24 pairs do enough templates agree on one displacement for it
+    to move the tiles (measured: of the pairs with at least 8 matched templates, at most 57 % agree;
+    the threshold is 75 %)."""
+    from ufm_coreg.coarse import MIN_AGREEING, MIN_AGREEMENT, coarse_offset
+    from ufm_coreg.geo.grid import GridSpec
+    from ufm_coreg.geo.raster import open_raster, select_bands
+
+    shares = {}
+    for name, (mov, ref, mods) in pairs.items():
+        m, r = open_raster(mov, "moving"), open_raster(ref, "reference")
+        out = coarse_offset((m.path, select_bands(m, 1, False, "")), (r.path, select_bands(r, 1, False, "")),
+                            GridSpec.of_raster(r), mods)
+        assert not out["confident"] and not out["applied"] and out["offset"] == [0, 0], (name, out)
+        if out["n_matches"] >= MIN_AGREEING:  # fewer fail the count before the share counts
+            shares[name] = out["n_agreeing"] / out["n_matches"]
+    assert len(shares) >= 15 and max(shares.values()) < MIN_AGREEMENT

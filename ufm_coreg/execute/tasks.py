@@ -46,7 +46,9 @@ class TileTask:
     :class:`~ufm_coreg.geo.grid.GridSpec`; ``tile``: a :class:`~ufm_coreg.geo.tiling.Tile`;
     ``masks``: (moving, reference) work-grid masks, each a :class:`~ufm_coreg.geo.masks.MaskWindow`
     (the tile's window, carried with the task), the path of a work-grid mask raster (0 = masked), or
-    None: masked pixels are invalid for the matcher."""
+    None: masked pixels are invalid for the matcher. ``moving_offset``: (dx, dy) whole work px the
+    moving tile is read displaced by (the coarse search's finding, :mod:`ufm_coreg.coarse`): its
+    pixel (x, y) is the work grid's (x + dx, y + dy); the moving mask window moves with it."""
 
     tile: Any
     moving: tuple
@@ -58,6 +60,7 @@ class TileTask:
     resampling: str = "bilinear"
     gdal_cache_mb: int = 64
     masks: tuple = (None, None)
+    moving_offset: tuple = (0, 0)
 
 
 @dataclass
@@ -176,18 +179,27 @@ def close_cached_readers() -> None:
 
 def read_tile_pair(task: TileTask):
     """``(moving image, moving valid, reference image, reference valid)`` of the task's window."""
+    from rasterio.windows import Window
+
     from ..geo.raster import BandSelection, read_on_grid
 
     win = task.tile.window
+    dx, dy = (int(v) for v in (task.moving_offset or (0, 0)))
     out = []
     masks = tuple(task.masks or (None, None)) + (None, None)
-    for (path, bands), mask in zip((task.moving, task.reference), masks):
-        src, vrt = _reader(path, task.grid, task.resampling)
-        img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win, src, task.grid)
+    for side, ((path, bands), mask) in enumerate(zip((task.moving, task.reference), masks)):
+        grid, mwin = task.grid, win
+        if side == 0 and (dx or dy):
+            # the moving raster on the work grid moved by (dx, dy) px: its window `win` is the work
+            # grid's window moved by (dx, dy), read without leaving the grid's own extent behind
+            grid = task.grid.shifted(dx, dy)
+            mwin = Window(win.col_off + dx, win.row_off + dy, win.width, win.height)
+        src, vrt = _reader(path, grid, task.resampling)
+        img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win, src, grid)
         if mask:
             from ..geo.masks import mask_valid
 
-            valid &= mask_valid(mask, win)
+            valid &= mask_valid(mask, mwin)
         out += [img, valid]
     return tuple(out)
 

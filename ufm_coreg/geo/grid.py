@@ -113,6 +113,11 @@ class GridSpec:
     def to_map(self, xy: np.ndarray) -> np.ndarray:
         return pixel_to_map(self.transform, xy)
 
+    def shifted(self, dx: float, dy: float) -> "GridSpec":
+        """This grid moved by (dx, dy) of its own pixels: its pixel (x, y) is this one's (x + dx, y + dy)."""
+        a, b, c, d, e, f = self.transform[:6]
+        return GridSpec(self.crs_wkt, (a, b, c + a * dx + b * dy, d, e, f + d * dx + e * dy), self.width, self.height)
+
     def to_pixel(self, XY: np.ndarray) -> np.ndarray:
         return map_to_pixel(self.transform, XY)
 

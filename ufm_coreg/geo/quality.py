@@ -628,7 +628,8 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
     """Next steps for a refused (or weak) run, from its evidence and ``context``.
 
     context keys (all optional): ``tiles`` (the report's tile rows), ``max_shift`` (px),
-    ``global_shifts`` (per tile (dx, dy) of the matcher's coarse search), ``modality_sources``
+    ``global_shifts`` (per tile (dx, dy) of the matcher's coarse search), ``coarse`` (the engine's
+    coarse search, :func:`ufm_coreg.coarse.coarse_offset`), ``modality_sources``
     ({side: "given"|"guessed"}), ``modalities``, ``matcher``, ``masks`` (bool), ``work_res``.
     """
     out = []
@@ -645,6 +646,13 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
         if len(no_match) > 0.5 * len(rows):
             out.append(f"matching failed in {len(no_match)} of {len(rows)} tiles (see the tile map): try another "
                        "band (--moving-band / --reference-band) that looks more like the other image")
+    coarse = context.get("coarse") or {}
+    if coarse.get("applied"):
+        out.append(f"the coarse search moved the moving tiles by {coarse.get('offset')} px before matching; if the "
+                   "georeferencing is known to be closer than that, run with --coarse-search off")
+    elif coarse.get("search_px") and not coarse.get("confident"):
+        out.append(f"the coarse search (± {coarse['search_px']:g} px) found no displacement it trusts; if the "
+                   "georeferencing may be off by more, give a larger --max-shift")
     ms = context.get("max_shift")
     gs = [np.hypot(*g) for g in context.get("global_shifts", []) if g is not None]
     if ms and gs and max(gs) > 0.7 * ms:

@@ -17,7 +17,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Tile", "lay_tiles", "Coverage", "read_coverage", "select_tiles", "COVERAGE_MAX_PX"]
+__all__ = ["Tile", "lay_tiles", "Coverage", "read_coverage", "select_tiles", "coarse_grid", "COVERAGE_MAX_PX"]
 
 #: the coarse coverage read has at most this many pixels on its longer side
 COVERAGE_MAX_PX = 1024
@@ -89,7 +89,9 @@ class Coverage:
         return float(sub.mean()) if sub.size else 0.0
 
 
-def _coarse_grid(grid, factor: float):
+def coarse_grid(grid, factor: float):
+    """``(grid at about 1/factor of its resolution, the exact factor)``: same origin and extent,
+    ``ceil(size / factor)`` pixels a side."""
     from .grid import GridSpec
 
     w = max(1, int(math.ceil(grid.width / factor)))
@@ -105,7 +107,7 @@ def read_coverage(moving_path: str, moving_bands, reference_path: str, reference
     from .raster import read_on_grid, warped_vrt
 
     factor = max(1.0, max(grid.width, grid.height) / COVERAGE_MAX_PX)
-    coarse, factor = _coarse_grid(grid, factor)
+    coarse, factor = coarse_grid(grid, factor)
     from rasterio.windows import Window
 
     win = Window(0, 0, coarse.width, coarse.height)
