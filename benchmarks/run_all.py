@@ -5,7 +5,7 @@ and the tables.
     python benchmarks/run_all.py                 # the full run (hours on a 2-core CPU machine)
     python benchmarks/run_all.py --quick         # fewer cases, sizes and pairs: checks that it all works
     python benchmarks/run_all.py --out DIR       # keep every JSON/markdown/PNG in DIR
-    python benchmarks/run_all.py --skip eval     # leave a part out (scenes, speed, eval, published)
+    python benchmarks/run_all.py --skip eval     # leave a part out (scenes, speed, eval, published, coarse)
     python benchmarks/run_all.py --out DIR --reuse --skip scenes speed --ufm-weights W
                                                  # rerun only the evaluation (UFM with weights W joins it);
                                                  # the skipped parts come from DIR's earlier run, with its dates
@@ -34,7 +34,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
-PARTS = ("scenes", "speed", "eval", "published")  #: the parts, in the order they run and appear
+PARTS = ("scenes", "speed", "eval", "published", "coarse")  #: the parts, in the order they run and appear
 #: the published regime on exact truth: the rotated same-grid pairs, every 10° searched
 PUBLISHED_STEP = 10
 
@@ -211,7 +211,12 @@ def plan(args, out: Path, ufm: bool) -> dict:
     for flag in ("--weights", "--limit", "--device"):
         if flag in ev:
             pub += [flag, ev[ev.index(flag) + 1]]
-    steps = {"scenes": scenes, "speed": speed, "eval": ev, "published": pub}
+    # the engine against georeferencing off by more than its tiles search (ufm_coreg/coarse.py)
+    coarse = [py, str(HERE / "bench_coarse_search.py"), "--json", str(out / "coarse.json"), "--markdown",
+              str(out / "coarse.md")]
+    if args.quick:
+        coarse += ["--offsets", "0", "50", "--cases", "s1-s2red"]
+    steps = {"scenes": scenes, "speed": speed, "eval": ev, "published": pub, "coarse": coarse}
     return {k: v for k, v in steps.items() if k not in args.skip}
 
 
@@ -290,6 +295,17 @@ def render(meta: dict, parts: dict, out: Path) -> str:
               "published pairs are (rotation 1–90°, scale 1 ± 5 %, shift ≤ 30 px; `ufm_coreg/eval/pairs.py`), "
               "matched with the rotation search: the published regime's Optical-SAR measure where SRIF's own "
               "Optical-SAR truth is unusable. Warp seed 0; docs/MODEL.md pools five seeds.", "", md, ""]
+    if "coarse" in parts and not parts["coarse"]["exit_code"]:
+        md = (out / "coarse.md").read_text().strip()
+        L += ["## Coarse search: georeferencing off by more than the tiles search (`benchmarks/bench_coarse_search.py`)",
+              "", f"{parts['coarse']['seconds'] / 60:.1f} min. Real georeferenced pairs of one grid (Sen1Floods11 "
+              "S1 VV → S2 red; Landsat-8 NIR B5 and thermal B10 → red B4, their BQA clouds masked on both sides), "
+              "the moving raster's geotransform moved by the offset (a pure georeferencing error, so the true "
+              "correction is known), aligned by `ufm_coreg.coregister` with default settings, with the coarse "
+              "search (`auto`, the default) and without (`--coarse-search off`). Check RMSE: the fitted "
+              "transform against the known correction at 49 check points (the offset-0 rows show the pairs' "
+              "own band-to-band and S1/S2 misregistration, part of the truth); – where the run was refused.",
+              "", md, ""]
     L += ["## AROSICS environment", "", AROSICS_RECIPE]
     return "\n".join(L).rstrip() + "\n"
 

@@ -103,6 +103,12 @@ def test_tables_and_document_render(bs, shift_rows, tmp_path):
                           "load_after": [1.0]}
     doc = ra.render(meta, parts, tmp_path)
     assert "## Published regime on exact truth" in doc and "| x | ufm | 1 |" in doc and "1.5 min." in doc
+    # and the coarse-search part its own
+    (tmp_path / "coarse.md").write_text("| case | offset px |\n|---|---:|\n| s1-s2red | 50 |\n")
+    parts["coarse"] = {"command": "python benchmarks/bench_coarse_search.py", "exit_code": 0, "seconds": 60.0,
+                       "load_after": [1.0]}
+    doc = ra.render(meta, parts, tmp_path)
+    assert "## Coarse search: georeferencing off" in doc and "| s1-s2red | 50 |" in doc
 
 
 def test_unknown_warp_is_rejected(bs):
@@ -145,6 +151,8 @@ def test_plan_and_reuse(bs, shift_rows, tmp_path):
     assert pub[pub.index("--set") + 1] == "same-grid-published" and "--rotation-search" in pub
     assert pub[pub.index("--rotation-step") + 1] == "10" and pub[pub.index("--limit") + 1] == "7"
     assert pub[pub.index("--weights") + 1] == "w.pt"
+    coarse = ra.plan(args, tmp_path, ufm=False)["coarse"]
+    assert coarse[1].endswith("bench_coarse_search.py") and coarse[coarse.index("--json") + 1].endswith("coarse.json")
     (tmp_path / "scenes.json").write_text(json.dumps({"rows": shift_rows, "arosics": {"python": None, "info": "x"}}))
     prev = {"meta": {"date": "2025-12-31 10:00", "git": {"commit": "feedbeef00"}},
             "parts": {"scenes": {"name": "scenes", "command": "python benchmarks/bench_scenes.py", "exit_code": 0,
@@ -152,12 +160,12 @@ def test_plan_and_reuse(bs, shift_rows, tmp_path):
     (tmp_path / "run_all.json").write_text(json.dumps(prev))
     doc_path = tmp_path / "doc.md"
     assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "published",
-                    "--doc", str(doc_path)]) == 0
+                    "coarse", "--doc", str(doc_path)]) == 0
     doc = doc_path.read_text()
     assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc and "| tiny | shift | 2.865 |" in doc
     # reused a second time, the part keeps its own run's date and commit, not those of the run that reused it
     assert ra.main(["--out", str(tmp_path), "--reuse", "--skip", "scenes", "speed", "eval", "published",
-                    "--doc", str(doc_path)]) == 0
+                    "coarse", "--doc", str(doc_path)]) == 0
     assert "scenes (run of 2025-12-31 10:00 UTC, commit `feedbeef00`)" in doc_path.read_text()
     assert json.loads((tmp_path / "run_all.json").read_text())["parts"]["scenes"]["reused_commit"] == "feedbeef00"
     with pytest.raises(SystemExit):
