@@ -210,3 +210,17 @@ def test_the_run_masks_reach_the_coarse_search(far_pair, tmp_path):
     out = coarse.coarse_offset((mov.path, select_bands(mov, 1, False, "")), (ref.path, select_bands(ref, 1, False, "")),
                                grid, ("optical", "optical"), masks=Masks())
     assert not out["applied"] and out["n_matches"] == 0 and out["reason"].startswith("no match")
+
+
+def test_a_refused_run_says_what_the_coarse_search_did():
+    from ufm_coreg.geo.quality import Verdict, suggest
+
+    v = Verdict("refused", ["only 0 good GCPs"])
+    moved = suggest(v, {"coarse": {"applied": True, "offset": [40, -30], "confident": True, "search_px": 102.4}})
+    assert any("moved the moving tiles by [40, -30] px" in s and "--coarse-search off" in s for s in moved)
+    unsure = suggest(v, {"coarse": {"applied": False, "confident": False, "search_px": 102.4}})
+    assert any("± 102.4 px" in s and "larger --max-shift" in s for s in unsure)
+    small = suggest(v, {"coarse": {"applied": False, "confident": True, "search_px": 102.4}})
+    assert not any("coarse search" in s for s in small)
+    off = suggest(v, {"coarse": {"applied": False, "confident": False, "search_px": None}})
+    assert not any("coarse search" in s for s in off)
