@@ -38,7 +38,7 @@ __all__ = ["coarse_offset", "search_radius", "COARSE_MAX_PX", "COARSE_MAX_SEARCH
            "SEARCH_MIN_PX", "SEARCH_MAX_PX", "APPLY_MIN_PX", "AGREE_PX", "MIN_AGREEING", "MIN_AGREEMENT"]
 
 #: the coarse grid has at most this many pixels on its longer side ...
-COARSE_MAX_PX = 768
+COARSE_MAX_PX = 512
 #: ... and is coarse enough for the search to span at most this many of its pixels (memory and time
 #: of the template vote grow with the square of the search window)
 COARSE_MAX_SEARCH_PX = 96

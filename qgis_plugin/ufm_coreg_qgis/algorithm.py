@@ -161,6 +161,7 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     TILE_SIZE = "TILE_SIZE"
     MAX_TILES = "MAX_TILES"
     MAX_SHIFT = "MAX_SHIFT"
+    COARSE_SEARCH = "COARSE_SEARCH"
     WORK_RESOLUTION = "WORK_RESOLUTION"
     DEVICE = "DEVICE"
     MATCHER_OPTIONS = "MATCHER_OPTIONS"
@@ -245,6 +246,9 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             QgsProcessingParameterNumber(
                 self.MAX_SHIFT, tr("Maximum shift searched, in work pixels (empty: engine default)"),
                 QgsProcessingParameterNumber.Double, None, True, 0.0),
+            QgsProcessingParameterBoolean(
+                self.COARSE_SEARCH, tr("Coarse search: find a large displacement on a coarse grid first"),
+                True, False),
             QgsProcessingParameterDistance(
                 self.WORK_RESOLUTION, tr("Work resolution, in reference CRS units (empty: the coarser "
                                          "raster's)"), None, self.REFERENCE, True, 0.0),
@@ -504,6 +508,8 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             value = self._optional_number(parameters, name, context)
             if value is not None:
                 args += [flag, value]
+        if not self.parameterAsBoolean(parameters, self.COARSE_SEARCH, context):
+            args += ["--coarse-search", "off"]
         for item in self._matcher_options(parameters, context):
             args += ["--matcher-option", item]
         for name, flag in ((self.MOVING_MASK, "--moving-mask"), (self.REFERENCE_MASK, "--reference-mask")):

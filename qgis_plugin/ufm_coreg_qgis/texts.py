@@ -17,6 +17,7 @@ OPTION_LABELS = {
     "--moving-qa-type": "Moving quality band type", "--reference-qa-type": "Reference quality band type",
     "--cloud-screen": "Built-in cloud screen", "--strict": "Strict",
     "--max-shift": "Maximum shift searched", "--work-resolution": "Work resolution",
+    "--coarse-search": "Coarse search",
     "--matcher-option": "Matcher options",
     "--moving-mask": "Moving mask raster", "--reference-mask": "Reference mask raster",
     "--qa-classes": "Quality band classes to mask", "--min-quality": "Lowest verdict whose result is written",
@@ -58,6 +59,11 @@ PARAM_HELP = {
     "MAX_SHIFT": "The largest displacement searched, in work pixels; give it when the rasters are "
                  "known to be far apart, or to keep the search small. Empty: the engine's default "
                  "(--max-shift).",
+    "COARSE_SEARCH": "Before the tiles are matched, both rasters are read onto a coarse grid and one "
+                     "displacement is searched for the whole overlap (± 20 % of it, 64-256 work "
+                     "pixels; Maximum shift sets it); when it is trusted and 16 pixels or more, every "
+                     "tile is read displaced by it, so rasters whose georeferencing is far off still "
+                     "align. Off: the tiles search on their own (--coarse-search off).",
     "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces, e.g. for UFM "
                        "max_side=none (its network at full tile size; the default is 384 px), "
                        "guided_step=32 (sparser, faster guided re-matching; default 16) or guided=false. Empty: the "

@@ -86,7 +86,8 @@ def test_parameters(plugin):
     assert set(params) == {
         "MOVING", "MOVING_BAND", "MOVING_MODALITY", "REFERENCE", "REFERENCE_BAND",
         "REFERENCE_MODALITY", "TRANSFORM", "RESAMPLING", "MATCHER", "TILE_SIZE", "MAX_TILES",
-        "MAX_SHIFT", "WORK_RESOLUTION", "DEVICE", "MATCHER_OPTIONS", "MOVING_MASK", "REFERENCE_MASK", "MOVING_QA",
+        "MAX_SHIFT", "COARSE_SEARCH", "WORK_RESOLUTION", "DEVICE", "MATCHER_OPTIONS", "MOVING_MASK", "REFERENCE_MASK",
+        "MOVING_QA",
         "MOVING_QA_TYPE", "REFERENCE_QA", "REFERENCE_QA_TYPE", "QA_CLASSES", "CLOUD_SCREEN",
         "MIN_QUALITY", "STRICT", "MIN_CORRECTION", "FORCE", "OUTPUT", "GCPS", "POINTS", "REPORT",
         "TILE_MAP"}
@@ -94,8 +95,8 @@ def test_parameters(plugin):
                "REFERENCE_QA_TYPE", "QA_CLASSES", "CLOUD_SCREEN", "MIN_QUALITY", "STRICT",
                "MIN_CORRECTION", "FORCE"}
     advanced = {n for n, p in params.items() if p.flags() & QgsProcessingParameterDefinition.FlagAdvanced}
-    assert advanced == {"MATCHER", "TILE_SIZE", "MAX_TILES", "MAX_SHIFT", "WORK_RESOLUTION", "DEVICE",
-                        "MATCHER_OPTIONS"} | quality
+    assert advanced == {"MATCHER", "TILE_SIZE", "MAX_TILES", "MAX_SHIFT", "COARSE_SEARCH", "WORK_RESOLUTION",
+                        "DEVICE", "MATCHER_OPTIONS"} | quality
     optional = {n for n, p in params.items() if p.flags() & QgsProcessingParameterDefinition.FlagOptional}
     # every new option may stay empty, and then passes nothing to the engine (its default applies)
     assert optional == {"GCPS", "POINTS", "REPORT", "TILE_MAP", "MOVING_BAND", "REFERENCE_BAND",
@@ -103,7 +104,7 @@ def test_parameters(plugin):
                         "MIN_QUALITY", "MAX_SHIFT", "WORK_RESOLUTION", "MIN_CORRECTION", "MATCHER_OPTIONS"}
     for name in ("MAX_SHIFT", "WORK_RESOLUTION", "MIN_QUALITY", "MIN_CORRECTION", "QA_CLASSES", "MATCHER_OPTIONS"):
         assert params[name].defaultValue() is None, name
-    for name in quality | {"MATCHER", "MAX_SHIFT", "WORK_RESOLUTION", "TILE_MAP", "MATCHER_OPTIONS"}:
+    for name in quality | {"MATCHER", "MAX_SHIFT", "COARSE_SEARCH", "WORK_RESOLUTION", "TILE_MAP", "MATCHER_OPTIONS"}:
         assert len(params[name].help()) > 40, name  # each option explains itself in the dialog
     assert isinstance(params["MOVING_MASK"], QgsProcessingParameterRasterLayer)
     assert isinstance(params["QA_CLASSES"], QgsProcessingParameterEnum) and params["QA_CLASSES"].allowMultiple()
@@ -115,6 +116,8 @@ def test_parameters(plugin):
     assert isinstance(params["MOVING_QA"], QgsProcessingParameterRasterLayer)
     assert isinstance(params["STRICT"], QgsProcessingParameterBoolean) and params["STRICT"].defaultValue() is False
     assert params["CLOUD_SCREEN"].defaultValue() is False
+    assert isinstance(params["COARSE_SEARCH"], QgsProcessingParameterBoolean)
+    assert params["COARSE_SEARCH"].defaultValue() is True
     assert params["MOVING_QA_TYPE"].options()[params["MOVING_QA_TYPE"].defaultValue()].startswith("auto")
     assert isinstance(params["OUTPUT"], QgsProcessingParameterRasterDestination)
     assert isinstance(params["GCPS"], QgsProcessingParameterVectorDestination)

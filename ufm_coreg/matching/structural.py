@@ -70,6 +70,10 @@ _EXCLUDE_PX = 3
 _MAX_VOTES = 36
 #: templates processed per FFT batch (bounds the memory to ~30 MB per batch at the defaults)
 _BATCH = 32
+#: ... and fewer when their search windows are large: each batch's stack of windows (C × n × n
+#: float32) stays within this many bytes (a vote searching ± 96 px holds 256² windows; the tiles' own
+#: searches, ± 8 and ± 16 px around 96-px templates, keep the 32)
+_BATCH_BYTES = 16 * 1024 * 1024
 
 
 def cfog_features(
@@ -376,8 +380,9 @@ class StructuralMatcher(PerPairBatch):
         curv = np.zeros(len(ys))
         yy, xx = np.mgrid[0:k, 0:k]
         workers = _fft_workers()
-        for a in range(0, len(ys), _BATCH):
-            sl = slice(a, a + _BATCH)
+        batch = max(1, min(_BATCH, _BATCH_BYTES // (f0.shape[0] * n * n * 4)))
+        for a in range(0, len(ys), batch):
+            sl = slice(a, a + batch)
             sy, sx = ys[sl] + off[sl, 1] + lead, xs[sl] + off[sl, 0] + lead
             T = np.ascontiguousarray(view1[:, ys[sl], xs[sl]].transpose(1, 0, 2, 3))  # (B, C, t, t)
             S = np.ascontiguousarray(view0[:, sy, sx].transpose(1, 0, 2, 3))  # (B, C, n, n)
