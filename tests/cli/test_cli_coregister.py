@@ -100,3 +100,27 @@ def test_batch_goes_on_after_a_failure(runner, pair, tmp_path):
     assert sorted(os.listdir(tmp_path / "out")) == ["moving_aligned.gcps.gpkg", "moving_aligned.points",
                                                      "moving_aligned.report.json", "moving_aligned.tif", "summary.csv",
                                                      "summary.md"]
+
+
+def test_coarse_search_option(runner, tmp_path):
+    """--coarse-search: a pair 50 px apart (beyond the classical tiles' ± 16 px) is aligned by default
+    and refused with the search off (exit 1, nothing written); batch takes the option too."""
+    from ufm_coreg.demo import make_demo_pair
+
+    far = make_demo_pair(tmp_path / "far", size=384, shift=(40.0, -30.0), rotation_deg=0.0)
+    on, off = tmp_path / "on.tif", tmp_path / "off.tif"
+    r = runner.invoke(cli, [far.moving, far.reference, "-o", str(on), "--matcher", "classical", "--json"])
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(summary["shift_px"], [-40.0, 30.0], atol=0.15)
+    assert json.loads((tmp_path / "on.report.json").read_text())["coarse_search"]["applied"]
+    r = runner.invoke(cli, [far.moving, far.reference, "-o", str(off), "--matcher", "classical",
+                            "--coarse-search", "off"])
+    assert r.exit_code == 1 and "refused" in r.output and not off.exists()
+    r = runner.invoke(cli, [far.moving, far.reference, "-o", str(off), "--coarse-search", "always"])
+    assert r.exit_code == 2 and "always" in r.output
+    r = runner.invoke(cli, ["batch", far.reference, far.moving, "-d", str(tmp_path / "b"), "--matcher", "classical",
+                            "--coarse-search", "off"])
+    assert r.exit_code == 1, r.output
+    r = runner.invoke(cli, ["batch", far.reference, far.moving, "-d", str(tmp_path / "b2"), "--matcher", "classical"])
+    assert r.exit_code == 0, r.output
