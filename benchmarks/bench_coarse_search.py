@@ -111,7 +111,8 @@ def run_case(name: str, i: int, k: float, tmp: Path, data: Path, mode: str) -> d
     row["seconds"] = round(time.perf_counter() - t0, 2)
     row["status"] = status
     cs = (report or {}).get("coarse_search") or {}
-    row["coarse"] = {k2: cs.get(k2) for k2 in ("applied", "offset", "estimate_px", "confident", "reason", "seconds")}
+    row["coarse"] = {k2: cs.get(k2) for k2 in ("applied", "offset", "estimate_px", "confident", "reason", "n_matches",
+                                               "n_agreeing", "seconds")}
     grid = (report or {}).get("work_grid") or {}
     row["check_rmse_px"] = (check_error(T, d, grid["width"], grid["height"]) if T is not None and grid else None)
     row["matcher"] = ((report or {}).get("matcher") or {}).get("name")

@@ -165,9 +165,9 @@ def coarse_offset(moving, reference, grid, modalities, max_shift: float | None =
     # coarse px): around a right estimate the clear templates peak on one displacement, around a wrong
     # one on scattered ones. The vote's own agreement is reported, not required: on a clouded scene
     # most of its wide-search templates see cloud edges (13-44 % agreeing on the Landsat-8 subset with
-    # its clouds masked, every estimate within 0.3 px of the truth). Measured (docs/benchmarks.md,
-    # "Coarse search"): genuine pairs 96-100 % of the matched templates agree, the 24 unmatchable
-    # pairs of tests/trust at most 57 % (8 of 14)
+    # its clouds masked, every estimate within 0.3 px of the truth). Measured: on the pairs of
+    # benchmarks/bench_coarse_search.py 96-100 % of the matched templates agree (its JSON rows), on the
+    # 24 unmatchable pairs of tests/trust/test_refusals.py at most 57 % (8 of 14)
     why = []
     if n_agree < MIN_AGREEING or n_agree < MIN_AGREEMENT * len(res):
         why.append(f"{n_agree} of {len(res)} templates agree within {AGREE_PX:g} px "
