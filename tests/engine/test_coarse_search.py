@@ -224,3 +224,14 @@ def test_a_refused_run_says_what_the_coarse_search_did():
     assert not any("coarse search" in s for s in small)
     off = suggest(v, {"coarse": {"applied": False, "confident": False, "search_px": None}})
     assert not any("coarse search" in s for s in off)
+
+
+def test_a_process_pool_reads_the_displaced_tiles_too(far_pair, tmp_path):
+    """The offset travels inside the pickled tile task: two worker processes give the in-process result."""
+    one = coregister(far_pair.moving, far_pair.reference, output=None, matcher="classical", tile_size=256)
+    two = coregister(far_pair.moving, far_pair.reference, output=None, matcher="classical", tile_size=256, workers=2)
+    assert one.report["coarse_search"]["applied"] and two.report["matcher"]["executor"] == "local-pool"
+    assert one.report["coarse_search"]["offset"] == two.report["coarse_search"]["offset"]
+    q = np.array([[100.0, 100.0], [400.0, 300.0]])
+    np.testing.assert_allclose(two.transform(q), one.transform(q), atol=1e-9)
+    assert check_point_errors(far_pair, two.transform)["rmse_px"] < 0.2
