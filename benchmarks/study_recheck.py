@@ -14,7 +14,10 @@ ties to the earlier) among those they allow:
   orientation gate (below; not shipped);
 - ``always``: every candidate on every pair;
 - ``recheck, no structural`` and ``recheck, shipped sides only``: the recheck without the structural
-  candidate, or without the 512-px side.
+  candidate, or without the 512-px side;
+- ``recheck, chosen by the images``: the recheck, but among the candidates the one whose homography
+  the images confirm best (the smallest phase-correlation residual in at least 8 windows, the
+  recheck's own measure; the most-supported when none is measured), on one-modality pairs.
 
 Scores: homography AUC@3/5/10 and success (< 10 px) after the fine pass, per seed and pooled (per
 category and pooled when several categories are studied); and how many pairs each rule searched
@@ -32,7 +35,8 @@ deviations out of the surface. It is a candidate rule, not what the matcher runs
     python benchmarks/study_recheck.py --seeds 0 1 --categories Optical-Map Optical-Depth Optical-Infrared Nighttime
 
 Reads the data folder only (``UFM_COREG_DATA`` or ``../shared/data``). At most 12 min a seed on the
-20 SRIF Optical-Optical validation pairs (product regime) and 8 min a seed on the four cross-modal
+20 SRIF Optical-Optical validation pairs (product regime; 10.3 min a seed in session 17 with the
+images rule's residuals) and 8 min a seed on the four cross-modal
 categories' 80 on this project's 2-core machine (measured in session 14 before a redundant fine pass
 of the kept candidate was removed from the script; its tables are unchanged by that).
 """
@@ -78,18 +82,32 @@ def _orientation_peaks(images, mods, prepared, res) -> list:
     return window_peaks(mn, p0.valid, (0, 0), rn, p1.valid, (0, 0), lambda q: apply_homography(Hi, q), ORIENT_SEARCH)
 
 
+#: the "by the images" rule: a candidate's own phase-correlation residual counts with at least this
+#: many windows (the recheck's confirmation needs 8)
+IMAGES_MIN_WINDOWS = 8
+
+
 def rules() -> dict:
-    """name -> (allowed candidates, whether the images' confirmation keeps the first set)."""
+    """name -> (allowed candidates, whether the images' confirmation keeps the first set[, choice])."""
     return {"first set only": (("network",), True), "recheck": (ALL, True), "always": (ALL, False),
-            "recheck, no structural": (ALL[:-1], True), "recheck, shipped sides only": (ALL[:5], True)}
+            "recheck, no structural": (ALL[:-1], True), "recheck, shipped sides only": (ALL[:5], True),
+            "recheck, chosen by the images": (ALL, True, "images")}
 
 
-def pick(row: dict, allowed, gated: bool) -> str:
+def pick(row: dict, allowed, gated: bool, choice: str = "support") -> str:
     """The candidate a rule keeps for one pair ``row`` (``{"check": {...}, "candidates": {name:
-    {"support", "error"}}}``)."""
+    {"support", "error"[, "residual_px", "windows"]}}}``): the most-supported (``choice="support"``,
+    the matcher's ``_choose``), or (``"images"``) the one whose homography leaves the smallest
+    phase-correlation residual in at least ``IMAGES_MIN_WINDOWS`` windows, the most-supported when
+    none has that many."""
     if gated and row["check"]["confirmed"]:
         return "network"
     names = [n for n in row["candidates"] if n in allowed]  # the matcher's order: ties keep the earlier
+    if choice == "images":
+        measured = [n for n in names if (row["candidates"][n].get("windows") or 0) >= IMAGES_MIN_WINDOWS
+                    and row["candidates"][n].get("residual_px") is not None]
+        if measured:
+            return min(measured, key=lambda n: row["candidates"][n]["residual_px"])
     return max(names, key=lambda n: row["candidates"][n]["support"])
 
 
@@ -99,11 +117,11 @@ def table(rows: list) -> str:
     key, groups = ("category", cats) if len(cats) > 1 else ("seed", sorted({r["seed"] for r in rows}))
     head = [str(g) if key == "category" else f"seed {g}" for g in groups] + ["pooled", "pairs searched further"]
     lines = ["| rule | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
-    for name, (allowed, gated) in rules().items():
+    for name, (allowed, gated, *choice) in rules().items():
         cells = []
         for g in groups + [None]:
             rr = [r for r in rows if g is None or r[key] == g]
-            cells.append(auc_cell(r["candidates"][pick(r, allowed, gated)]["error"] for r in rr))
+            cells.append(auc_cell(r["candidates"][pick(r, allowed, gated, *choice)]["error"] for r in rr))
         further = sum(len(allowed) > 1 and not (gated and r["check"]["confirmed"]) for r in rows)
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {further} of {len(rows)} |")
     return "\n".join(lines)
@@ -140,7 +158,10 @@ def main(argv=None) -> int:
         return out
 
     def spy_fine(self, images, mods, prepared, res):
-        seen["fine"] = {n: fine(self, images, mods, prepared, r) for n, r in seen.get("sets", {"network": res}).items()}
+        sets = seen.get("sets", {"network": res})
+        if mods[0] == mods[1]:  # each candidate's own residual by the images (the recheck's measure)
+            seen["images"] = {n: check(self, images, mods, prepared, r) for n, r in sets.items()}
+        seen["fine"] = {n: fine(self, images, mods, prepared, r) for n, r in sets.items()}
         return seen["fine"][res.extras.get("hypothesis", "network")]  # the kept candidate's, not passed twice
 
     U.Matcher._check, U.Matcher._choose, U.Matcher._fine = spy_check, staticmethod(spy_choose), spy_fine
@@ -158,7 +179,9 @@ def main(argv=None) -> int:
                 shape = p.image0.shape[:2]
                 if "sets" in seen:
                     cands = {n: {"support": int(seen["support"][n]),
-                                 "error": corner_error(seen["fine"][n], p.H_gt, shape)} for n in seen["sets"]}
+                                 "error": corner_error(seen["fine"][n], p.H_gt, shape),
+                                 **{k: (seen.get("images") or {}).get(n, {}).get(k) for k in ("residual_px", "windows")}}
+                             for n in seen["sets"]}
                 else:  # no hypothesis changed the network's input: one candidate
                     cands = {"network": {"support": 0, "error": corner_error(final, p.H_gt, shape)}}
                 rows.append({"category": spec.category, "pair": spec.id, "seed": seed, "check": seen["check"],

@@ -37,6 +37,21 @@ def test_gated_rules_keep_a_confirmed_first_set(study):
     assert study.pick(tie, *rules["always"]) == "network"
 
 
+def test_chosen_by_the_images_takes_the_smallest_measured_residual(study):
+    rules = study.rules()
+    row = _row(False, **_cands(**ROW))
+    row["candidates"]["network"].update(residual_px=6.0, windows=20)
+    row["candidates"]["network@224"].update(residual_px=1.5, windows=9)
+    row["candidates"]["network@512"].update(residual_px=0.5, windows=7)  # too few windows to count
+    row["candidates"]["structural"].update(residual_px=None, windows=0)
+    assert study.pick(row, *rules["recheck, chosen by the images"]) == "network@224"
+    for c in row["candidates"].values():
+        c.update(windows=3)
+    assert study.pick(row, *rules["recheck, chosen by the images"]) == "structural"  # none measured: support
+    confirmed = _row(True, **_cands(**ROW))
+    assert study.pick(confirmed, *rules["recheck, chosen by the images"]) == "network"
+
+
 def test_table_scores_the_picks_and_counts_the_searches(study):
     rows = [_row(True, 0, **_cands(**ROW)), _row(False, 1, **_cands(**ROW))]
     out = study.table(rows).splitlines()
