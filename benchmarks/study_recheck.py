@@ -82,9 +82,9 @@ def _orientation_peaks(images, mods, prepared, res) -> list:
     return window_peaks(mn, p0.valid, (0, 0), rn, p1.valid, (0, 0), lambda q: apply_homography(Hi, q), ORIENT_SEARCH)
 
 
-#: the "by the images" rule: a candidate's own phase-correlation residual counts with at least this
-#: many windows (the recheck's confirmation needs 8)
-IMAGES_MIN_WINDOWS = 8
+#: the "by the images" rule: a candidate's own phase-correlation residual counts with at least as
+#: many windows as the recheck's confirmation needs
+from ufm_coreg.matching.content import MIN_WINDOWS as IMAGES_MIN_WINDOWS  # noqa: E402
 
 
 def rules() -> dict:
