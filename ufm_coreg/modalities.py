@@ -21,6 +21,7 @@ from .errors import ModalityError
 __all__ = [
     "Modality",
     "MODALITIES",
+    "modalities_with",
     "known_modalities",
     "get_modality",
     "pair_key",
@@ -39,22 +40,43 @@ class Modality:
     high_pct: float = 99.0
     #: convert linear power to dB before stretching when the data look linear
     log_if_linear: bool = False
+    #: a band of reflected sunlight (optical, NIR, SWIR): pairs of such bands share edges closely enough
+    #: for sub-pixel phase correlation (``--matcher auto`` picks the classical matcher), and their clouds
+    #: and haze are bright, so the default cloud screen runs on them
+    reflective: bool = False
+    #: optical-family band (reflective or an infrared photograph): band pairs among them share geometry
+    #: and most edges, so the smallest correction worth applying is lower (``geo.quality.systematic_floor``)
+    optical_family: bool = False
+    #: clouds show bright in this modality: an explicitly requested cloud screen may run on it
+    bright_clouds: bool = False
+    #: side-looking radar (speckle, layover): UFM's pair-level search tries its structural and scale
+    #: hypotheses on pairs with such a side
+    radar: bool = False
 
 
+_REFLECTIVE = dict(reflective=True, optical_family=True, bright_clouds=True)
 MODALITIES: dict[str, Modality] = {
     m.name: m
     for m in (
-        Modality("optical", "visible bands (RGB, panchromatic, red, green, blue)"),
-        Modality("sar", "synthetic aperture radar backscatter (dB or linear)", 1.0, 99.0, True),
-        Modality("nir", "near infrared (Landsat B5, Sentinel-2 B8/B8A)"),
-        Modality("swir", "short-wave infrared (Landsat B6/B7, Sentinel-2 B11/B12)"),
+        Modality("optical", "visible bands (RGB, panchromatic, red, green, blue)", **_REFLECTIVE),
+        Modality("sar", "synthetic aperture radar backscatter (dB or linear)", 1.0, 99.0, True, radar=True),
+        Modality("nir", "near infrared (Landsat B5, Sentinel-2 B8/B8A)", **_REFLECTIVE),
+        Modality("swir", "short-wave infrared (Landsat B6/B7, Sentinel-2 B11/B12)", **_REFLECTIVE),
         Modality("thermal", "thermal infrared (Landsat B10/B11)"),
-        Modality("infrared", "infrared photographs of unknown band (SRIF Optical-Infrared)"),
+        Modality("infrared", "infrared photographs of unknown band (SRIF Optical-Infrared)",
+                 optical_family=True, bright_clouds=True),
         Modality("depth", "depth or elevation rendered as an image"),
         Modality("map", "rendered maps"),
-        Modality("night", "night-time visible imagery"),
+        Modality("night", "night-time visible imagery", bright_clouds=True),
     )
 }
+
+
+def modalities_with(trait: str) -> frozenset[str]:
+    """The names of the modalities that have ``trait`` (a boolean field of :class:`Modality`)."""
+    if trait not in {"reflective", "optical_family", "bright_clouds", "radar"}:
+        raise ValueError(f"unknown modality trait {trait!r}")
+    return frozenset(name for name, m in MODALITIES.items() if getattr(m, trait))
 
 
 def known_modalities() -> list[str]:

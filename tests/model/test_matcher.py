@@ -516,3 +516,20 @@ def test_hypothesis_gate_skips_the_hypotheses_on_a_strongly_supported_first_set(
     for bad in (0, 1.5, "most"):
         with pytest.raises(ConfigError, match="hypothesis_gate must be a fraction"):
             Matcher(net, device="cpu", hypothesis_gate=bad)
+
+
+def test_modality_traits_drive_the_engine_constants():
+    """The per-modality facts live on Modality; the engine's constants are derived from them."""
+    from ufm_coreg.geo import masks, quality
+    from ufm_coreg.matching import registry, ufm
+    from ufm_coreg.modalities import MODALITIES, modalities_with
+
+    assert registry.REFLECTIVE_BANDS == {"optical", "nir", "swir"} == masks._AUTO_SCREEN_MODALITIES
+    assert quality._OPTICAL_FAMILY == {"optical", "nir", "swir", "infrared"}
+    assert masks._SCREEN_MODALITIES == {"optical", "nir", "swir", "infrared", "night"}
+    assert ufm.RADAR == {"sar"}
+    assert quality.systematic_floor(("infrared", "optical")) == 0.35
+    assert quality.systematic_floor(("thermal", "optical")) == 0.5
+    assert all(MODALITIES[m].optical_family for m in modalities_with("reflective"))
+    with pytest.raises(ValueError, match="unknown modality trait"):
+        modalities_with("colourful")

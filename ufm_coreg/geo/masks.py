@@ -53,6 +53,7 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..modalities import modalities_with
 
 log = logging.getLogger(__name__)
 
@@ -104,13 +105,13 @@ _CONFIDENCES = ("medium", "high")
 _SCREEN_SIDES = ("auto", "none", "moving", "reference", "both")
 #: the modalities the screen runs on by default (``cloud_screen="auto"``): reflective bands, whose
 #: clouds and haze are bright (thermal and infrared ones show clouds cold or dark: not screened)
-_AUTO_SCREEN_MODALITIES = ("optical", "nir", "swir")
+_AUTO_SCREEN_MODALITIES = modalities_with("reflective")
 #: the default screen runs when at least this share of the overlap is bright in both bands
 #: (:func:`cloud_pair_fraction`): the cloudy Landsat-8 red/NIR, red/SWIR1 and red/pan pairs 13-18 %,
 #: the clear Sentinel-2 red/NIR chip 3.5 % (there the screen's scattered mask left the classical
 #: matcher few windows: docs/trust.md)
 AUTO_CLOUD_FRACTION = 0.10
-_SCREEN_MODALITIES = ("optical", "nir", "swir", "infrared", "night")
+_SCREEN_MODALITIES = modalities_with("bright_clouds")
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import ConfigError, TooFewGCPsError
+from ..modalities import modalities_with
 from .gcps import SIGMA2_FLOOR, GCPSet
 from .significance import _block_size, _cells, _fit, _lattice, _n_params  # shared fitting helpers
 from .significance import do_no_harm_evidence, significance  # noqa: F401 (re-exported)
@@ -93,7 +94,7 @@ __all__ = [
 STATUSES = ("aligned", "aligned-with-warnings", "refused")
 _SIM_KINDS = ("auto", "ncc", "gradient", "orientation", "none")
 #: optical-family modalities: band-to-band pairs among them share geometry and most edges
-_OPTICAL_FAMILY = ("optical", "nir", "swir", "infrared")
+_OPTICAL_FAMILY = modalities_with("optical_family")
 def _num(name, v, lo=0.0, allow_none=False, integer=False):
     if v is None and allow_none:
         return

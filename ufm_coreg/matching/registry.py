@@ -14,6 +14,7 @@ import logging
 
 from ..config import MATCHERS
 from ..errors import ConfigError
+from ..modalities import modalities_with
 
 __all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
 
@@ -21,7 +22,7 @@ log = logging.getLogger(__name__)
 
 MATCHER_NAMES = MATCHERS  # one list for the config, the CLI, the QGIS enum and this registry
 #: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
-REFLECTIVE_BANDS = frozenset({"optical", "nir", "swir"})
+REFLECTIVE_BANDS = modalities_with("reflective")
 
 
 def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str, str]:

@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import ConfigError
-from ..modalities import get_modality, normalize
+from ..modalities import get_modality, modalities_with, normalize
 from .base import MatchResult, drop_invalid
 from .guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
@@ -65,6 +65,8 @@ RECHECK_SIDES = (512,) + HYPOTHESIS_SIDES
 HYPOTHESIS_GATE = 0.25
 
 log = logging.getLogger(__name__)
+#: modalities on whose pairs the pair-level search tries its structural and scale hypotheses (scope "sar")
+RADAR = modalities_with("radar")
 
 
 @dataclass
@@ -626,7 +628,7 @@ class Matcher:
 
     def _runs(self, scope: str | None, mods) -> bool:
         """Whether a hypothesis of this scope (``"sar"``, ``"always"``, None) runs on a pair of ``mods``."""
-        return self.guided and scope is not None and (scope == "always" or "sar" in mods)
+        return self.guided and scope is not None and (scope == "always" or any(m in RADAR for m in mods))
 
     def _structural(self, images, mods, prepared, original) -> MatchResult:
         """The structural matcher's result on the pair, re-matched guided and verified like the
