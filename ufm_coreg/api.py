@@ -28,7 +28,11 @@ log = logging.getLogger(__name__)
 #: reaches the user once; Python callers without a Reporter get them through logging
 REPORTED = {"ufm_reported": True}
 
-__all__ = ["coregister", "apply_solution", "CoregResult", "resolve_matcher", "resolve_modality"]
+__all__ = ["coregister", "apply_solution", "CoregResult", "resolve_matcher", "resolve_modality", "SUMMARY_PROTOCOL"]
+
+#: version of the ``--json`` summary's layout (:meth:`CoregResult.summary`); front ends that read it
+#: (the QGIS plugin) check it. Raised when a key they read changes meaning or disappears.
+SUMMARY_PROTOCOL = 1
 
 
 @dataclass
@@ -98,10 +102,14 @@ class CoregResult:
         """The ``--json`` summary: status, output, report, transform, n_gcps, rmse_px, shift_px, verdict,
         applied (``fitted`` | ``identity`` | ``none``: what the output received; ``transform`` and
         ``shift_px`` describe the fit), moving and reference (the input paths: the moving one is the
-        raster that was changed), correction (:meth:`correction`)."""
+        raster that was changed), correction (:meth:`correction`); protocol (:data:`SUMMARY_PROTOCOL`,
+        the version of this object's layout) and outputs (kind -> path of every file written: ``raster``,
+        ``report``, ``tile_map``, ``points``, ``gcps``, ``gcp_csv``, ``vrt``)."""
         acc = self.accuracy
         inputs = self.report.get("inputs") or {}
         return {
+            "protocol": SUMMARY_PROTOCOL,
+            "outputs": dict(self.outputs),
             "status": self.status,
             "output": self.output,
             "report": self.report_path,
@@ -547,25 +555,11 @@ def _coregister(moving, reference, output, cfg, reporter, executor, timer, scrat
         options = dict(mcfg.matcher_options)
         if mcfg.max_shift is not None:
             options.setdefault("max_shift", float(mcfg.max_shift))
-        from .matching.registry import check_matcher_options
+        from .matching.registry import check_matcher_options, scene_tile_options
 
         check_matcher_options(mname, options)
         pair_options = dict(options)  # the pair-level search's: the matcher's own cascade
-        if mname == "ufm":
-            # scene tiles keep every match: the engine fits the scene's warp and filters the GCPs itself
-            # (a tile's matches need not follow one homography: relief, polynomial sensor geometry),
-            # and runs its own fallbacks (no second, structural hypothesis and no fine pass per tile: the
-            # guided lattice, thinned to what the fit can use, is the tile's density)
-            from .matching.ufm import SCENE_TILE_OPTIONS
-
-            for k, v in SCENE_TILE_OPTIONS.items():
-                options.setdefault(k, v)
-            if "guided_step" not in options:
-                # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
-                from .matching.guided import TEMPLATE, scene_guided_step
-
-                options["guided_step"] = scene_guided_step(len(selected), tcfg.tile_size, fit_cfg.max_points,
-                                                           int(options.get("guided_template", TEMPLATE)))
+        options = scene_tile_options(mname, options, len(selected), tcfg.tile_size, fit_cfg.max_points)
         spec = MatcherSpec(mname, mcfg.weights, mcfg.device, tuple(sorted(options.items())))
         pair_spec = MatcherSpec(mname, mcfg.weights, mcfg.device, tuple(sorted(pair_options.items())))
     else:  # a matcher object given through the Python API

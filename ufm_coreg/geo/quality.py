@@ -61,6 +61,7 @@ import numpy as np
 from ..errors import ConfigError, TooFewGCPsError
 from ..modalities import modalities_with
 from .gcps import SIGMA2_FLOOR, GCPSet
+from .reasons import codes_of
 from .significance import _block_size, _cells, _fit, _lattice, _n_params  # shared fitting helpers
 from .significance import do_no_harm_evidence, significance  # noqa: F401 (re-exported)
 from .similarity import image_similarity, similarity_change, similarity_kind  # noqa: F401 (re-exported)
@@ -212,6 +213,7 @@ class Verdict:
 
     def to_dict(self) -> dict:
         return {"status": self.status, "reasons": list(self.reasons), "warnings": list(self.warnings),
+                "reason_codes": codes_of(self.reasons), "warning_codes": codes_of(self.warnings),
                 "already_aligned": self.already_aligned, "applied": self.applied,
                 "suggestions": list(self.suggestions), "evidence": self.evidence}
 

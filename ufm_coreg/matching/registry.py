@@ -16,7 +16,7 @@ from ..config import MATCHERS
 from ..errors import ConfigError
 from ..modalities import modalities_with
 
-__all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher"]
+__all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher", "scene_tile_options"]
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +64,29 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
     if modalities is not None:
         return "ufm", f"cross-modal pair ({modalities[0]}-{modalities[1]}) and trained UFM default weights are installed"
     return "ufm", "trained UFM default weights are installed"
+
+
+def scene_tile_options(name: str, options: dict, n_tiles: int, tile_size: int, max_points: int) -> dict:
+    """The options a matcher runs with in the engine's scene tiles, from the caller's ``options``.
+
+    UFM's scene tiles keep every match: the engine fits the scene's warp and filters the GCPs itself
+    (a tile's matches need not follow one homography: relief, polynomial sensor geometry), and runs its
+    own fallbacks (no second, structural hypothesis and no fine pass per tile: the guided lattice,
+    thinned to what the fit can use, is the tile's density). Other matchers run as given."""
+    options = dict(options)
+    if name != "ufm":
+        return options
+    from .ufm import SCENE_TILE_OPTIONS
+
+    for k, v in SCENE_TILE_OPTIONS.items():
+        options.setdefault(k, v)
+    if "guided_step" not in options:
+        # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
+        from .guided import TEMPLATE, scene_guided_step
+
+        options["guided_step"] = scene_guided_step(n_tiles, tile_size, max_points,
+                                                   int(options.get("guided_template", TEMPLATE)))
+    return options
 
 
 def _matcher_class(key: str):
