@@ -6,15 +6,15 @@ import math
 import numpy as np
 import pytest
 
+from ufm_coreg.eval import metrics
 from ufm_coreg.eval.metrics import (
-    apply_homography,
     corner_error,
-    estimate_homography,
     homography_auc,
     hv_rmse,
     mma,
     reprojection_errors,
 )
+from ufm_coreg.geo.homography import apply_homography, estimate_homography
 from ufm_coreg.eval.pairs import translation
 
 
@@ -121,8 +121,6 @@ def test_estimate_homography_failures():
 
 
 def _noisy_matches(H, n, rng, sigma=1.0, box=(0, 0, 300, 300), outliers=0):
-    from ufm_coreg.eval.metrics import apply_homography
-
     x0, y0, x1, y1 = box
     k0 = np.column_stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)])
     k1 = apply_homography(H, k0) + rng.normal(0, sigma, (n, 2))
@@ -134,7 +132,7 @@ def _noisy_matches(H, n, rng, sigma=1.0, box=(0, 0, 300, 300), outliers=0):
 def test_select_model_keeps_a_similarity_when_the_matches_cover_a_corner():
     """Noisy matches of a 3° similarity, all in the top-left third of a 900² image: the free
     homography extrapolates its noise to the far corners, the GRIC choice does not."""
-    from ufm_coreg.eval.metrics import corner_error, estimate_homography, select_model
+    from ufm_coreg.eval.metrics import select_model
 
     c, s = math.cos(math.radians(3)), math.sin(math.radians(3))
     H = np.array([[1.03 * c, -1.03 * s, 12.0], [1.03 * s, 1.03 * c, -7.0], [0, 0, 1.0]])
@@ -151,7 +149,7 @@ def test_select_model_keeps_a_similarity_when_the_matches_cover_a_corner():
 
 
 def test_select_model_keeps_the_perspective_that_is_there():
-    from ufm_coreg.eval.metrics import corner_error, select_model
+    from ufm_coreg.eval.metrics import select_model
 
     H = np.array([[0.95, 0.08, 20.0], [-0.05, 1.1, 5.0], [4e-4, 2e-4, 1.0]])
     rng = np.random.default_rng(5)
@@ -164,3 +162,9 @@ def test_select_model_keeps_the_perspective_that_is_there():
     assert name == "affine"
     H3, inl3, name3 = select_model(k0[:3], k1[:3], 3.0)
     assert H3 is None and name3 is None and not inl3.any()
+
+
+def test_the_homography_functions_are_reexported_from_eval_metrics():
+    """ufm_coreg.eval.metrics re-exports the geometry functions of ufm_coreg.geo.homography."""
+    assert metrics.estimate_homography is estimate_homography
+    assert metrics.apply_homography is apply_homography

@@ -93,7 +93,8 @@ class Validator:
         ``matches`` (mean per pair), ``n_pairs``, ``seconds``."""
         import torch
 
-        from ..eval.metrics import corner_error, estimate_homography, homography_auc, mma
+        from ..eval.metrics import corner_error, homography_auc, mma
+        from ..geo.homography import estimate_homography
 
         t0 = time.time()
         was_training = model.training
