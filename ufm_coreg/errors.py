@@ -47,8 +47,11 @@ class WeightsError(UfmError):
     """Model weights missing, corrupt, with a wrong hash or an unsupported format."""
 
 
-class ConfigError(UfmError):
-    """An option has an invalid value or an unknown key."""
+class ConfigError(UfmError, ValueError):
+    """An option has an invalid value or an unknown key.
+
+    Also a :class:`ValueError`, so that code written against the standard library's convention for
+    a bad argument value catches it too."""
 
 
 class CoregistrationError(UfmError):
