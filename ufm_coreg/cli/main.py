@@ -30,15 +30,10 @@ class DefaultLazyGroup(click.Group):
     command name, is handed to the default command (``ufm-coreg a.tif b.tif -o c.tif``)."""
 
     def list_commands(self, ctx):
-        return [name for name in COMMANDS if self._available(name)]
-
-    @staticmethod
-    def _available(name):
-        module, _ = COMMANDS[name]
-        return importlib.util.find_spec(module) is not None
+        return list(COMMANDS)
 
     def get_command(self, ctx, name):
-        if name not in COMMANDS or not self._available(name):
+        if name not in COMMANDS:
             return None
         module, attr = COMMANDS[name]
         return getattr(importlib.import_module(module), attr)

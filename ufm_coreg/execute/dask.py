@@ -98,10 +98,8 @@ def worker_environment() -> dict:
 
 
 def _worker_has_cuda() -> bool:
-    try:
-        import torch
-    except ImportError:
-        return False
+    import torch
+
     return bool(torch.cuda.is_available())
 
 

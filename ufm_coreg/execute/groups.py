@@ -107,10 +107,8 @@ def _cuda_visible(spec, executor) -> bool:
     has = getattr(executor, "has_cuda", None)
     if callable(has):  # a remote cluster: ask the workers
         return bool(has())
-    try:
-        import torch
-    except ImportError:
-        return False
+    import torch
+
     return bool(torch.cuda.is_available())
 
 

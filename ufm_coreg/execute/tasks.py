@@ -109,27 +109,11 @@ _MAX_READERS = 4
 
 
 def build_matcher(name: str, weights: str | None = None, device: str = "auto", **options):
-    """A matcher by registry name (``ufm``, ``classical``, ``sift``, ``orb``, ``akaze``).
+    """A matcher by registry name (``ufm``, ``classical``, ``sift``, ``orb``, ``akaze``), built by
+    :func:`ufm_coreg.matching.registry.get_matcher`."""
+    from ..matching.registry import get_matcher
 
-    Uses :func:`ufm_coreg.matching.registry.get_matcher` when the registry exists; without it only
-    the classical and OpenCV matchers can be built.
-    """
-    try:
-        from ..matching.registry import get_matcher
-    except ImportError:
-        get_matcher = None
-    if get_matcher is not None:
-        return get_matcher(name, weights=weights, device=device, **options)
-    if name == "classical":
-        from ..matching.classical import ClassicalMatcher
-
-        return ClassicalMatcher(**options)
-    if name in ("sift", "orb", "akaze"):
-        from ..matching import opencv
-
-        cls = {"sift": opencv.SiftMatcher, "orb": opencv.OrbMatcher, "akaze": opencv.AkazeMatcher}[name]
-        return cls(**options)
-    raise ConfigError(f"matcher {name!r} is not available in this installation; use --matcher classical")
+    return get_matcher(name, weights=weights, device=device, **options)
 
 
 def _matcher(spec: MatcherSpec):
