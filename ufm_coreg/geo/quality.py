@@ -61,9 +61,9 @@ import numpy as np
 from ..errors import ConfigError, TooFewGCPsError
 from ..modalities import modalities_with
 from .gcps import SIGMA2_FLOOR, GCPSet
-from .reasons import codes_of
-from .significance import _block_size, _cells, _fit, _lattice, _n_params  # shared fitting helpers
-from .significance import do_no_harm_evidence, significance  # noqa: F401 (re-exported)
+from .fitting import block_cells, block_size, check_lattice, fit_kind, n_params
+from .reasons import Reason, codes_of
+from .significance import already_aligned_reason, do_no_harm_evidence, significance  # noqa: F401 (re-exported)
 from .similarity import image_similarity, similarity_change, similarity_kind  # noqa: F401 (re-exported)
 
 log = logging.getLogger(__name__)
@@ -215,7 +215,8 @@ class Verdict:
         return {"status": self.status, "reasons": list(self.reasons), "warnings": list(self.warnings),
                 "reason_codes": codes_of(self.reasons), "warning_codes": codes_of(self.warnings),
                 "already_aligned": self.already_aligned, "applied": self.applied,
-                "suggestions": list(self.suggestions), "evidence": self.evidence}
+                "suggestions": list(self.suggestions), "suggestion_codes": codes_of(self.suggestions),
+                "evidence": self.evidence}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -265,12 +266,12 @@ def cross_validate(kind: str, gcps: GCPSet, folds: int = 5, seed: int = 0, block
     "residuals"}`` (residuals: (N, 2) array, NaN where a fold could not be fitted).
     """
     n = len(gcps)
-    block_px = block_px or _block_size(gcps.ref_xy)
+    block_px = block_px or block_size(gcps.ref_xy)
     out = {"kind": kind, "rmse_px": None, "median_px": None, "p90_px": None, "n": n, "n_predicted": 0,
            "folds": 0, "block_px": float(block_px), "residuals": np.full((n, 2), np.nan)}
     if n < 3:
         return out
-    cells = _cells(gcps.ref_xy, block_px)
+    cells = block_cells(gcps.ref_xy, block_px)
     n_cells = int(cells.max()) + 1
     k = int(min(folds, n_cells))
     if k < 2:  # one cell: fall back to point folds
@@ -285,7 +286,7 @@ def cross_validate(kind: str, gcps: GCPSet, folds: int = 5, seed: int = 0, block
     for f in range(k):
         test = fold == f
         try:
-            t = _fit(kind, gcps.ref_xy[~test], gcps.mov_xy[~test], w[~test], tps_opts)
+            t = fit_kind(kind, gcps.ref_xy[~test], gcps.mov_xy[~test], w[~test], tps_opts)
         except (TooFewGCPsError, np.linalg.LinAlgError):
             continue
         res[test] = t(gcps.ref_xy[test]) - gcps.mov_xy[test]
@@ -359,7 +360,7 @@ def plausibility(T, valid: np.ndarray, factor: float, expected_rotation_deg: flo
     correction is a shift plus small distortions; large rotations, scale changes or a mirror mean
     the GCPs follow something else (a rotated or flipped image, repeated structures). The rotation
     is measured from ``expected_rotation_deg`` (the one the rotation search found, :mod:`ufm_coreg.rotation`)."""
-    q = _lattice(valid, factor, 11)
+    q = check_lattice(valid, factor, 11)
     h = 1.0
     jx = (T(q + [h, 0]) - T(q - [h, 0])) / (2 * h)  # d T / dx: (N, 2)
     jy = (T(q + [0, h]) - T(q - [0, h])) / (2 * h)
@@ -401,7 +402,7 @@ def gcp_sigma(T, gcps: GCPSet) -> tuple[np.ndarray, float]:
         return np.zeros(0), float("nan")
     v = np.maximum(gcps.sigma2, SIGMA2_FLOOR) / np.maximum(gcps.confidence, 1e-6)
     r = T(gcps.ref_xy) - gcps.mov_xy
-    dof = max(2.0 * n - _n_params(T), 1.0)
+    dof = max(2.0 * n - n_params(T), 1.0)
     f = float(((r ** 2).sum(1) / v).sum() / dof)
     return np.sqrt(max(f, 1e-12) * v), f
 
@@ -476,6 +477,197 @@ def outlier_survival(stages: Sequence[dict]) -> float | None:
     return ratio if seen else None
 
 
+@dataclass
+class _Findings:
+    """What the evidence steps of :func:`assess` collect: refusals, warnings, notes (the "already
+    aligned" reason) and the evidence itself."""
+
+    refuse: list
+    warn: list
+    ev: dict
+    notes: list = field(default_factory=list)
+    already: bool = False
+
+
+def _count_step(f: _Findings, gcps: GCPSet, cfg: QualityConfig, n_raw: int, dedup: dict | None,
+                inlier_ratio: float | None) -> None:
+    """Independent GCPs and the inlier ratio."""
+    n = len(gcps)
+    f.ev["gcps"] = {"n_raw": n_raw, "n_independent": n, "duplicates_merged": (dedup or {}).get("n_in", n) - n,
+                    "inlier_ratio": (round(float(inlier_ratio), 4) if inlier_ratio is not None
+                                     else round(n / n_raw, 4) if n_raw else None)}
+    merged = f.ev["gcps"]["duplicates_merged"]
+    if n < cfg.min_independent_gcps:
+        f.refuse.append(Reason("few_independent_gcps",
+                               f"only {n} independent GCPs (after merging {merged} duplicates), "
+                               f"fewer than the {cfg.min_independent_gcps} required",
+                               n=n, merged=merged, minimum=int(cfg.min_independent_gcps)))
+    elif n < cfg.warn_independent_gcps:
+        f.warn.append(Reason("limited_independent_gcps", f"only {n} independent GCPs: the fit rests on little evidence",
+                             n=n, recommended=int(cfg.warn_independent_gcps)))
+    ratio = f.ev["gcps"]["inlier_ratio"]
+    if ratio is not None and n_raw >= 20:
+        if ratio < cfg.min_inlier_ratio:
+            f.refuse.append(Reason("low_inlier_ratio", f"only {ratio:.1%} of the {n_raw} matches survived filtering "
+                                   f"(minimum {cfg.min_inlier_ratio:.0%}): most matches are wrong",
+                                   ratio=ratio, n_raw=n_raw, minimum=float(cfg.min_inlier_ratio)))
+        elif ratio < cfg.warn_inlier_ratio:
+            f.warn.append(Reason("weak_inlier_ratio", f"only {ratio:.1%} of the {n_raw} matches survived filtering",
+                                 ratio=ratio, n_raw=n_raw, recommended=float(cfg.warn_inlier_ratio)))
+
+
+def _held_out_step(f: _Findings, gcps: GCPSet, T, cfg: QualityConfig) -> None:
+    """Spatial-block cross-validation of ``T``'s kind (:func:`cross_validate`, at least 3 GCPs)."""
+    n = len(gcps)
+    if n < 3:
+        return
+    tps_opts = None
+    if T.kind == "tps":
+        tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 150}
+    cv = {k: v for k, v in cross_validate(T.kind, gcps, tps_opts=tps_opts).items() if k != "residuals"}
+    cv["identity_rmse_px"] = float(np.sqrt((gcps.displacement() ** 2).sum(1).mean()))
+    f.ev["cross_validation"] = cv
+    rmse = cv["rmse_px"]
+    if rmse is None:
+        f.refuse.append(Reason("cross_validation_failed", f"the {T.kind} model could not be cross-validated on {n} GCPs",
+                               kind=T.kind, n=n))
+    elif rmse > cfg.max_cv_rmse_px:
+        f.refuse.append(Reason("held_out_misfit", f"held-out GCPs miss the {T.kind} fit by {rmse:.2f} px RMS "
+                               f"(maximum {cfg.max_cv_rmse_px:g} px): the GCPs do not agree on one correction",
+                               kind=T.kind, rmse_px=rmse, maximum_px=float(cfg.max_cv_rmse_px)))
+    elif rmse > cfg.warn_cv_rmse_px:
+        f.warn.append(Reason("held_out_miss", f"held-out GCPs miss the fit by {rmse:.2f} px RMS",
+                             rmse_px=rmse, limit_px=float(cfg.warn_cv_rmse_px)))
+
+
+def _coverage_step(f: _Findings, gcps: GCPSet, T, cfg: QualityConfig, valid: np.ndarray, factor: float) -> None:
+    """Convex-hull share of the overlap and empty quadrants (:func:`coverage_evidence`)."""
+    cov = coverage_evidence(gcps.ref_xy, valid, factor)
+    f.ev["coverage"] = cov
+    if len(gcps) < 3:
+        return
+    hull = cov["hull_fraction"]
+    if T.kind != "shift" and hull < cfg.min_hull_fraction:
+        f.refuse.append(Reason("small_coverage", f"the GCPs span {hull:.1%} of the overlap, too little for a {T.kind} "
+                               f"model (minimum {cfg.min_hull_fraction:.0%})",
+                               kind=T.kind, hull_fraction=hull, minimum=float(cfg.min_hull_fraction)))
+    elif hull < cfg.warn_hull_fraction:
+        f.warn.append(Reason("partial_coverage", f"the GCPs span only {hull:.0%} of the overlap: the correction "
+                             "elsewhere is extrapolated", hull_fraction=hull, recommended=float(cfg.warn_hull_fraction)))
+    if T.kind != "shift" and cov["empty_quadrants"]:
+        f.warn.append(Reason("empty_quadrants", f"no GCP in the {', '.join(cov['empty_quadrants'])} quadrant(s) of "
+                             "the overlap", quadrants=list(cov["empty_quadrants"])))
+
+
+def _plausibility_step(f: _Findings, gcps: GCPSet, T, cfg: QualityConfig, valid: np.ndarray, factor: float,
+                       expected_rotation_deg: float) -> None:
+    """Mirror, rotation and scale of the model (:func:`plausibility`; not for a shift)."""
+    if len(gcps) < 3 or T.kind == "shift":
+        return
+    pl = plausibility(T, valid, factor, expected_rotation_deg)
+    f.ev["plausibility"] = pl
+    if pl["mirrored"]:
+        f.refuse.append(Reason("mirrored_model", f"the fitted {T.kind} model mirrors the image: the GCPs follow a "
+                               "flipped or unrelated image", kind=T.kind))
+    elif pl["max_rotation_deg"] > cfg.max_rotation_deg:
+        f.refuse.append(Reason("implausible_rotation", f"the fitted {T.kind} model rotates the image by up to "
+                               f"{pl['max_rotation_deg']:.1f}° (maximum {cfg.max_rotation_deg:g}°): implausible "
+                               "between georeferenced rasters", kind=T.kind, rotation_deg=pl["max_rotation_deg"],
+                               maximum_deg=float(cfg.max_rotation_deg)))
+    elif max(pl["max_scale"] - 1.0, 1.0 - pl["min_scale"]) > cfg.max_scale_change:
+        f.refuse.append(Reason("implausible_scale", f"the fitted {T.kind} model scales the image by "
+                               f"{pl['min_scale']:.2f}-{pl['max_scale']:.2f} (maximum change "
+                               f"{cfg.max_scale_change:.0%}): implausible between georeferenced rasters",
+                               kind=T.kind, min_scale=pl["min_scale"], max_scale=pl["max_scale"],
+                               maximum_change=float(cfg.max_scale_change)))
+
+
+def _tile_step(f: _Findings, T, gcps: GCPSet, cfg: QualityConfig) -> None:
+    """Each tile's median residual against the fit (:func:`tile_agreement`)."""
+    ta = tile_agreement(T, gcps)
+    f.ev["tiles"] = ta
+    if ta["n_tiles"] >= 2 and ta["max_px"] is not None and ta["max_px"] > cfg.max_tile_disagreement_px:
+        f.warn.append(Reason("tile_disagreement", f"tile {ta['worst_tile']} disagrees with the fit by "
+                             f"{ta['max_px']:.2f} px (median residual)", tile=int(ta["worst_tile"]),
+                             median_residual_px=ta["max_px"], limit_px=float(cfg.max_tile_disagreement_px)))
+
+
+def _significance_step(f: _Findings, gcps: GCPSet, T, cfg: QualityConfig, valid: np.ndarray, factor: float,
+                       floor: float) -> None:
+    """Extrapolation, significance and do no harm (:mod:`ufm_coreg.geo.significance`): sets ``already``."""
+    n = len(gcps)
+    sig = significance(T, gcps, valid, factor, cfg.bootstrap) if n else {}
+    f.ev["significance"] = sig
+    if T.kind != "shift" and sig.get("unsupported_fraction", 0) > 0.2 and \
+            sig.get("extrapolated_max_px", 0) > max(0.5, 2.0 * sig.get("correction_max_px", 0)):
+        f.warn.append(Reason("extrapolated_model", f"the {T.kind} model is extrapolated over "
+                             f"{sig['unsupported_fraction']:.0%} of the overlap (no GCP within "
+                             f"{sig['support_px']:.0f} px), where it reaches {sig['extrapolated_max_px']:.2f} px "
+                             f"against {sig['correction_max_px']:.2f} px near the GCPs", kind=T.kind,
+                             unsupported_fraction=sig["unsupported_fraction"], support_px=sig["support_px"],
+                             extrapolated_max_px=sig["extrapolated_max_px"],
+                             correction_max_px=sig["correction_max_px"]))
+    harm = do_no_harm_evidence(sig, cfg, floor)
+    f.ev["do_no_harm"] = harm
+    if cfg.do_no_harm and n >= cfg.min_independent_gcps and not f.refuse:
+        why = already_aligned_reason(sig, harm, cfg, floor)
+        if why is not None:
+            f.already = True
+            f.notes.append(why)
+
+
+def _similarity_step(f: _Findings, cfg: QualityConfig, similarity: Sequence[dict] | None) -> None:
+    """Image similarity after versus before the warp (:func:`_summarise_similarity`)."""
+    sim = _summarise_similarity(similarity)
+    f.ev["similarity"] = sim
+    if sim is None or f.already or f.refuse:
+        return
+    if sim["mean_correction_px"] >= cfg.similarity_min_shift_px and sim["gain"] < -cfg.similarity_tol:
+        f.refuse.append(Reason("similarity_lowered", f"the warp lowers the image similarity ({sim['kind']} "
+                               f"{sim['before']:.3f} -> {sim['after']:.3f}): it would misalign the images",
+                               kind=sim["kind"], before=sim["before"], after=sim["after"],
+                               mean_correction_px=sim["mean_correction_px"]))
+    elif sim["after"] < cfg.min_similarity:
+        f.warn.append(Reason("low_similarity", f"the images are barely similar after the warp ({sim['kind']} "
+                             f"{sim['after']:.3f})", kind=sim["kind"], after=sim["after"],
+                             minimum=float(cfg.min_similarity)))
+
+
+def _content_step(f: _Findings, cfg: QualityConfig, similarity: Sequence[dict] | None) -> None:
+    """Windows whose content is aligned elsewhere than the warp (:func:`content_check`)."""
+    content = content_check(similarity, cfg)
+    f.ev["content"] = content
+    if content is None or not content["n_contradicted"] or f.already or f.refuse:
+        return
+    w0 = content["contradicted"][0]
+    where = (f"e.g. the window at column {w0['window'][0]}, row {w0['window'][1]}: moved by "
+             f"({w0['offset_px'][0]:+.0f}, {w0['offset_px'][1]:+.0f}) px, orientation similarity "
+             f"{w0['at_warp']:.2f} -> {w0['best']:.2f}")
+    msg = (f"the image content contradicts the warp in {content['n_contradicted']} of {content['n_windows']} "
+           f"checked windows ({where})")
+    data = dict(n_contradicted=content["n_contradicted"], n_windows=content["n_windows"], share=content["share"],
+                window=[int(v) for v in w0["window"]], offset_px=[float(v) for v in w0["offset_px"]],
+                at_warp=float(w0["at_warp"]), best=float(w0["best"]))
+    if content["n_contradicted"] >= 2 and content["share"] >= cfg.max_contradicted_share:
+        f.refuse.append(Reason("content_contradicts_warp", msg + ": the GCPs there follow something other than the "
+                               "ground (clouds, a repeated pattern, wrong matches), and the warp would misalign it",
+                               maximum_share=float(cfg.max_contradicted_share), **data))
+    else:
+        f.warn.append(Reason("some_windows_contradict_warp", msg, **data))
+
+
+def _decide(f: _Findings, cfg: QualityConfig) -> Verdict:
+    """The status from the findings; ``--strict`` (``min_quality="aligned"``) refuses any warning."""
+    status = "refused" if f.refuse else ("aligned-with-warnings" if f.warn else "aligned")
+    if status == "aligned-with-warnings" and cfg.min_quality == "aligned":
+        f.refuse.append(Reason("warnings_not_accepted", "warnings are not accepted (--strict): " + "; ".join(f.warn),
+                               warnings=[getattr(w, "code", "other") for w in f.warn]))
+        status = "refused"
+    refused = status == "refused"
+    return Verdict(status, f.refuse if refused else f.notes, f.warn, f.ev, already_aligned=f.already and not f.refuse,
+                   applied=("none" if refused else ("identity" if f.already else "fitted")))
+
+
 def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.ndarray, factor: float = 1.0,
            modalities: Sequence[str] = ("optical", "optical"), n_raw: int | None = None,
            dedup: dict | None = None, similarity: Sequence[dict] | None = None,
@@ -493,134 +685,24 @@ def assess(gcps: GCPSet, T, config: QualityConfig | None = None, *, valid: np.nd
     every filtered GCP when the fit used a spatially capped subset, so that a tile's median rests on
     all its points rather than on the few the cap kept (4 noisy SAR GCPs can miss by 1 px by chance).
     The verdict does not change ``T``: when ``already_aligned`` the caller applies the identity.
+
+    The evidence steps run in this order, each adding its refusals and warnings
+    (:mod:`ufm_coreg.geo.reasons` codes): GCP counts and inliers, held-out residuals, coverage,
+    plausibility, tile agreement, significance and do no harm, image similarity, content check.
     """
     cfg = config or QualityConfig()
-    n = len(gcps)
-    n_raw = n if n_raw is None else int(n_raw)
-    refuse, warn, notes = [], list(prior_warnings), []
+    n_raw = len(gcps) if n_raw is None else int(n_raw)
     floor = cfg.min_correction_px if cfg.min_correction_px is not None else systematic_floor(modalities)
-    ev: dict[str, Any] = {"thresholds": {**cfg.to_dict(), "min_correction_px": floor}}
-
-    d = gcps.displacement()
-    ev["gcps"] = {"n_raw": n_raw, "n_independent": n, "duplicates_merged": (dedup or {}).get("n_in", n) - n,
-                  "inlier_ratio": (round(float(inlier_ratio), 4) if inlier_ratio is not None
-                                   else round(n / n_raw, 4) if n_raw else None)}
-    if n < cfg.min_independent_gcps:
-        refuse.append(f"only {n} independent GCPs (after merging {ev['gcps']['duplicates_merged']} duplicates), "
-                      f"fewer than the {cfg.min_independent_gcps} required")
-    elif n < cfg.warn_independent_gcps:
-        warn.append(f"only {n} independent GCPs: the fit rests on little evidence")
-    ratio = ev["gcps"]["inlier_ratio"]
-    if ratio is not None and n_raw >= 20:
-        if ratio < cfg.min_inlier_ratio:
-            refuse.append(f"only {ratio:.1%} of the {n_raw} matches survived filtering (minimum "
-                          f"{cfg.min_inlier_ratio:.0%}): most matches are wrong")
-        elif ratio < cfg.warn_inlier_ratio:
-            warn.append(f"only {ratio:.1%} of the {n_raw} matches survived filtering")
-
-    tps_opts = None
-    if T.kind == "tps":
-        tps_opts = {"smoothing": float(getattr(T, "smoothing", 0.0)) or "auto", "max_points": 150}
-    cv = cross_validate(T.kind, gcps, tps_opts=tps_opts) if n >= 3 else None
-    if cv is not None:
-        cv = {k: v for k, v in cv.items() if k != "residuals"}
-        cv["identity_rmse_px"] = float(np.sqrt((d ** 2).sum(1).mean())) if n else None
-        ev["cross_validation"] = cv
-        if cv["rmse_px"] is None:
-            refuse.append(f"the {T.kind} model could not be cross-validated on {n} GCPs")
-        elif cv["rmse_px"] > cfg.max_cv_rmse_px:
-            refuse.append(f"held-out GCPs miss the {T.kind} fit by {cv['rmse_px']:.2f} px RMS "
-                          f"(maximum {cfg.max_cv_rmse_px:g} px): the GCPs do not agree on one correction")
-        elif cv["rmse_px"] > cfg.warn_cv_rmse_px:
-            warn.append(f"held-out GCPs miss the fit by {cv['rmse_px']:.2f} px RMS")
-
-    cov = coverage_evidence(gcps.ref_xy, valid, factor)
-    ev["coverage"] = cov
-    if n >= 3:
-        if T.kind != "shift" and cov["hull_fraction"] < cfg.min_hull_fraction:
-            refuse.append(f"the GCPs span {cov['hull_fraction']:.1%} of the overlap, too little for a {T.kind} "
-                          f"model (minimum {cfg.min_hull_fraction:.0%})")
-        elif cov["hull_fraction"] < cfg.warn_hull_fraction:
-            warn.append(f"the GCPs span only {cov['hull_fraction']:.0%} of the overlap: the correction elsewhere "
-                        "is extrapolated")
-        if T.kind != "shift" and cov["empty_quadrants"]:
-            warn.append(f"no GCP in the {', '.join(cov['empty_quadrants'])} quadrant(s) of the overlap")
-
-    if n >= 3 and T.kind != "shift":
-        pl = plausibility(T, valid, factor, expected_rotation_deg)
-        ev["plausibility"] = pl
-        if pl["mirrored"]:
-            refuse.append(f"the fitted {T.kind} model mirrors the image: the GCPs follow a flipped or unrelated image")
-        elif pl["max_rotation_deg"] > cfg.max_rotation_deg:
-            refuse.append(f"the fitted {T.kind} model rotates the image by up to {pl['max_rotation_deg']:.1f}° "
-                          f"(maximum {cfg.max_rotation_deg:g}°): implausible between georeferenced rasters")
-        elif max(pl["max_scale"] - 1.0, 1.0 - pl["min_scale"]) > cfg.max_scale_change:
-            refuse.append(f"the fitted {T.kind} model scales the image by {pl['min_scale']:.2f}-{pl['max_scale']:.2f} "
-                          f"(maximum change {cfg.max_scale_change:.0%}): implausible between georeferenced rasters")
-
-    ta = tile_agreement(T, gcps if tile_gcps is None else tile_gcps)
-    ev["tiles"] = ta
-    if ta["n_tiles"] >= 2 and ta["max_px"] is not None and ta["max_px"] > cfg.max_tile_disagreement_px:
-        warn.append(f"tile {ta['worst_tile']} disagrees with the fit by {ta['max_px']:.2f} px (median residual)")
-
-    sig = significance(T, gcps, valid, factor, cfg.bootstrap) if n else {}
-    ev["significance"] = sig
-    if T.kind != "shift" and sig.get("unsupported_fraction", 0) > 0.2 and \
-            sig.get("extrapolated_max_px", 0) > max(0.5, 2.0 * sig.get("correction_max_px", 0)):
-        warn.append(f"the {T.kind} model is extrapolated over {sig['unsupported_fraction']:.0%} of the overlap "
-                    f"(no GCP within {sig['support_px']:.0f} px), where it reaches {sig['extrapolated_max_px']:.2f} px "
-                    f"against {sig['correction_max_px']:.2f} px near the GCPs")
-    already = False
-    harm = do_no_harm_evidence(sig, cfg, floor)
-    ev["do_no_harm"] = harm
-    if cfg.do_no_harm and n >= cfg.min_independent_gcps and not refuse:
-        why = []
-        rms = sig.get("correction_rms_px")
-        if harm["f_test_passed"] is False:
-            why.append(f"the fitted correction is not significant (F test p = {sig['p_value']:.3g} ≥ "
-                       f"{cfg.significance_alpha:g})")
-        if harm["measured"] is False:
-            why.append(f"the fitted correction, {rms:.3f} px RMS at {sig['n_check']} check points (mean "
-                       f"{np.hypot(*sig['correction_mean_px']):.3f} px), is within {cfg.significance_z:g} standard "
-                       f"errors of zero (SE {sig['se_rms_px']:.3f} px RMS, z = {sig['z_rms']:.2f}; mean: SE "
-                       f"{sig['se_mean_px']:.3f} px, z = {sig['z_mean']:.2f}): the GCPs do not measure it")
-        if harm["below_minimum"]:
-            why.append(f"the fitted correction, {rms:.3f} px RMS where GCPs support it, is below "
-                       f"the {floor:g} px minimum correction of this modality pair (the systematic floor, "
-                       "min_correction_px)")
-        if why:
-            already = True
-            notes.append("already aligned: " + "; ".join(why) + "; the identity is applied")
-
-    sim = _summarise_similarity(similarity)
-    ev["similarity"] = sim
-    if sim is not None and not already and not refuse:
-        if sim["mean_correction_px"] >= cfg.similarity_min_shift_px and sim["gain"] < -cfg.similarity_tol:
-            refuse.append(f"the warp lowers the image similarity ({sim['kind']} {sim['before']:.3f} -> "
-                          f"{sim['after']:.3f}): it would misalign the images")
-        elif sim["after"] < cfg.min_similarity:
-            warn.append(f"the images are barely similar after the warp ({sim['kind']} {sim['after']:.3f})")
-    content = content_check(similarity, cfg)
-    ev["content"] = content
-    if content is not None and content["n_contradicted"] and not already and not refuse:
-        w0 = content["contradicted"][0]
-        where = (f"e.g. the window at column {w0['window'][0]}, row {w0['window'][1]}: moved by "
-                 f"({w0['offset_px'][0]:+.0f}, {w0['offset_px'][1]:+.0f}) px, orientation similarity "
-                 f"{w0['at_warp']:.2f} -> {w0['best']:.2f}")
-        msg = (f"the image content contradicts the warp in {content['n_contradicted']} of {content['n_windows']} "
-               f"checked windows ({where})")
-        if content["n_contradicted"] >= 2 and content["share"] >= cfg.max_contradicted_share:
-            refuse.append(msg + ": the GCPs there follow something other than the ground (clouds, a repeated "
-                          "pattern, wrong matches), and the warp would misalign it")
-        else:
-            warn.append(msg)
-
-    status = "refused" if refuse else ("aligned-with-warnings" if warn else "aligned")
-    if status == "aligned-with-warnings" and cfg.min_quality == "aligned":
-        refuse.append("warnings are not accepted (--strict): " + "; ".join(warn))
-        status = "refused"
-    return Verdict(status, refuse if status == "refused" else notes, warn, ev, already_aligned=already and not refuse,
-                   applied=("none" if status == "refused" else ("identity" if already else "fitted")))
+    f = _Findings([], list(prior_warnings), {"thresholds": {**cfg.to_dict(), "min_correction_px": floor}})
+    _count_step(f, gcps, cfg, n_raw, dedup, inlier_ratio)
+    _held_out_step(f, gcps, T, cfg)
+    _coverage_step(f, gcps, T, cfg, valid, factor)
+    _plausibility_step(f, gcps, T, cfg, valid, factor, expected_rotation_deg)
+    _tile_step(f, T, gcps if tile_gcps is None else tile_gcps, cfg)
+    _significance_step(f, gcps, T, cfg, valid, factor, floor)
+    _similarity_step(f, cfg, similarity)
+    _content_step(f, cfg, similarity)
+    return _decide(f, cfg)
 
 
 def refused_verdict(reason: str, evidence: dict | None = None, warnings: Sequence[str] = ()) -> Verdict:
@@ -628,8 +710,13 @@ def refused_verdict(reason: str, evidence: dict | None = None, warnings: Sequenc
     return Verdict("refused", [reason], list(warnings), evidence or {}, False, "none")
 
 
+def _codes(messages) -> set:
+    return {getattr(m, "code", "other") for m in messages}
+
+
 def suggest(verdict: Verdict, context: dict) -> list[str]:
-    """Next steps for a refused (or weak) run, from its evidence and ``context``.
+    """Next steps for a refused (or weak) run, from its evidence and ``context``, each a
+    :class:`~ufm_coreg.geo.reasons.Reason` (codes in :data:`~ufm_coreg.geo.reasons.CODES`).
 
     context keys (all optional): ``tiles`` (the report's tile rows), ``max_shift`` (px),
     ``global_shifts`` (per tile (dx, dy) of the matcher's coarse search), ``coarse`` (the engine's
@@ -638,52 +725,61 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
     ``rotation`` (the rotation search's finding, None when it was not asked for).
     """
     out = []
-    if any(str(r).startswith("warnings are not accepted") for r in verdict.reasons):
-        out.append("review the warnings above; run without --strict (--min-quality aligned-with-warnings) to accept "
-                   "them, or --force to write this result")
+    reasons = _codes(verdict.reasons)
+    if "warnings_not_accepted" in reasons:
+        out.append(Reason("accept_warnings", "review the warnings above; run without --strict (--min-quality "
+                          "aligned-with-warnings) to accept them, or --force to write this result"))
     cov = (verdict.evidence or {}).get("coverage") or {}
     if cov.get("hull_fraction") is not None and cov["hull_fraction"] < 0.1:
-        out.append("the GCPs cover a small part of the overlap: mask less (masks, --min-valid), use more tiles "
-                   "(--max-tiles) or a simpler --transform (shift)")
+        out.append(Reason("widen_coverage", "the GCPs cover a small part of the overlap: mask less (masks, "
+                          "--min-valid), use more tiles (--max-tiles) or a simpler --transform (shift)",
+                          hull_fraction=cov["hull_fraction"]))
     rows = [t for t in context.get("tiles", []) if not str(t.get("status", "")).startswith(("skipped", "not selected"))]
     if rows:
         no_match = [t for t in rows if not t.get("n_kept")]
         if len(no_match) > 0.5 * len(rows):
-            out.append(f"matching failed in {len(no_match)} of {len(rows)} tiles (see the tile map): try another "
-                       "band (--moving-band / --reference-band) that looks more like the other image")
+            out.append(Reason("try_another_band", f"matching failed in {len(no_match)} of {len(rows)} tiles (see the "
+                              "tile map): try another band (--moving-band / --reference-band) that looks more like "
+                              "the other image", n_failed=len(no_match), n_tiles=len(rows)))
     coarse = context.get("coarse") or {}
     if coarse.get("applied"):
-        out.append(f"the coarse search moved the moving tiles by {coarse.get('offset')} px before matching; if the "
-                   "georeferencing is known to be closer than that, run with --coarse-search off")
+        out.append(Reason("coarse_search_moved", f"the coarse search moved the moving tiles by {coarse.get('offset')} "
+                          "px before matching; if the georeferencing is known to be closer than that, run with "
+                          "--coarse-search off", offset=coarse.get("offset")))
     elif coarse.get("search_px") and not coarse.get("confident"):
-        out.append(f"the coarse search (± {coarse['search_px']:g} px) found no displacement it trusts; if the "
-                   "georeferencing may be off by more, give a larger --max-shift")
-    rotated = any("rotates the image" in str(r) or "mirrors the image" in str(r) for r in verdict.reasons)
+        out.append(Reason("coarse_search_unsure", f"the coarse search (± {coarse['search_px']:g} px) found no "
+                          "displacement it trusts; if the georeferencing may be off by more, give a larger "
+                          "--max-shift", search_px=float(coarse["search_px"])))
+    rotated = bool(reasons & {"implausible_rotation", "mirrored_model"})
     if "rotation" in context and context["rotation"] is None and (
             rotated or (coarse.get("search_px") and not coarse.get("confident"))):
-        out.append("if the moving raster may be rotated (by 90°, 180° or 270°), run with --rotation-search")
+        out.append(Reason("try_rotation_search", "if the moving raster may be rotated (by 90°, 180° or 270°), run "
+                          "with --rotation-search"))
     ms = context.get("max_shift")
     gs = [np.hypot(*g) for g in context.get("global_shifts", []) if g is not None]
     if ms and gs and max(gs) > 0.7 * ms:
-        out.append(f"the coarse search hit {max(gs):.1f} px of the {ms:g} px limit: give a larger --max-shift")
+        out.append(Reason("raise_max_shift", f"the coarse search hit {max(gs):.1f} px of the {ms:g} px limit: give "
+                          "a larger --max-shift", found_px=float(max(gs)), max_shift_px=float(ms)))
     elif not ms and gs and max(gs) > 10:
-        out.append("large shifts were found: give --max-shift explicitly and check the georeferencing")
+        out.append(Reason("give_max_shift", "large shifts were found: give --max-shift explicitly and check the "
+                          "georeferencing", found_px=float(max(gs))))
     mods = tuple(context.get("modalities") or ())
     if any(v == "guessed" for v in (context.get("modality_sources") or {}).values()):
-        out.append(f"the modalities were guessed ({' / '.join(mods)}): set --moving-modality and "
-                   "--reference-modality")
+        out.append(Reason("set_modalities", f"the modalities were guessed ({' / '.join(mods)}): set "
+                          "--moving-modality and --reference-modality", modalities=list(mods)))
     if len(mods) == 2 and mods[0] != mods[1]:
         res = context.get("work_res")
-        out.append("cross-modal pairs match better at a coarser grid: try --work-resolution "
-                   + (f"{2 * res:g}" if res else "twice the pixel size") + (
-                       "; or --matcher structural" if context.get("matcher") == "classical" else ""))
+        out.append(Reason("coarser_work_resolution", "cross-modal pairs match better at a coarser grid: try "
+                          "--work-resolution " + (f"{2 * res:g}" if res else "twice the pixel size") + (
+                              "; or --matcher structural" if context.get("matcher") == "classical" else ""),
+                          work_resolution=(2 * res if res else None)))
     if not context.get("masks") and ("optical" in mods or "nir" in mods or "swir" in mods):
         ev = verdict.evidence or {}
         if ev.get("tiles", {}).get("max_px") or ev.get("coverage", {}).get("empty_quadrants"):
-            out.append("clouds or water may hold wrong GCPs: mask them (--moving-qa FILE, --cloud-screen, "
-                       "--moving-mask FILE)")
+            out.append(Reason("mask_clouds", "clouds or water may hold wrong GCPs: mask them (--moving-qa FILE, "
+                              "--cloud-screen, --moving-mask FILE)"))
     if not out:
-        out.append("check that the two rasters show the same area, and that they overlap")
+        out.append(Reason("check_overlap", "check that the two rasters show the same area, and that they overlap"))
     return out
 
 

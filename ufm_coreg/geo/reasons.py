@@ -17,6 +17,58 @@ __all__ = ["Reason", "CODES", "codes_of", "reason"]
 #: every code a verdict reason or warning can carry, with what it means
 CODES: dict[str, str] = {
     "other": "a message without a code of its own",
+    # refusals of the quality verdict (ufm_coreg.geo.quality.assess)
+    "few_independent_gcps": "fewer independent GCPs than min_independent_gcps (n, merged, minimum)",
+    "low_inlier_ratio": "too few matches survived the outlier filters (ratio, n_raw, minimum)",
+    "cross_validation_failed": "the model could not be fitted on the held-out folds (kind, n)",
+    "held_out_misfit": "held-out GCPs miss the fit by more than max_cv_rmse_px (kind, rmse_px, maximum_px)",
+    "small_coverage": ("the GCPs' convex hull is too small a share of the overlap for the model"
+                       " (kind, hull_fraction, minimum)"),
+    "mirrored_model": "the fitted model mirrors the image (kind)",
+    "implausible_rotation": ("the fitted model rotates the image by more than max_rotation_deg"
+                             " (kind, rotation_deg, maximum_deg)"),
+    "implausible_scale": ("the fitted model scales the image by more than max_scale_change"
+                          " (kind, min_scale, max_scale, maximum_change)"),
+    "similarity_lowered": "the warp makes the images less similar (kind, before, after, mean_correction_px)",
+    "content_contradicts_warp": ("enough image windows are aligned elsewhere than the warp"
+                                 " (n_contradicted, n_windows, share, maximum_share,"
+                                 " window, offset_px, at_warp, best)"),
+    "warnings_not_accepted": "--strict: the verdict had warnings (warnings: their codes)",
+    # the reason of an "already aligned" verdict, and its parts (under "because")
+    "already_aligned": "the correction is not applied, the identity is (decided_by, because)",
+    "correction_not_significant": "the F test against the identity does not reject it (p_value, alpha)",
+    "correction_not_measured": ("the correction is within significance_z standard errors of zero"
+                                " (correction_rms_px, correction_mean_px, n_check,"
+                                " se_rms_px, z_rms, se_mean_px, z_mean, significance_z)"),
+    "correction_below_minimum": "the correction is below min_correction_px (correction_rms_px, minimum_px)",
+    # warnings of the quality verdict
+    "limited_independent_gcps": "fewer independent GCPs than warn_independent_gcps (n, recommended)",
+    "weak_inlier_ratio": ("fewer matches survived the outlier filters than warn_inlier_ratio"
+                          " (ratio, n_raw, recommended)"),
+    "held_out_miss": "held-out GCPs miss the fit by more than warn_cv_rmse_px (rmse_px, limit_px)",
+    "partial_coverage": ("the GCPs' convex hull is below warn_hull_fraction of the overlap"
+                         " (hull_fraction, recommended)"),
+    "empty_quadrants": "quadrants of the overlap without a GCP (quadrants)",
+    "tile_disagreement": ("a tile's median residual exceeds max_tile_disagreement_px"
+                          " (tile, median_residual_px, limit_px)"),
+    "extrapolated_model": ("the model reaches far more where no GCP supports it"
+                           " (kind, unsupported_fraction, support_px, extrapolated_max_px, correction_max_px)"),
+    "low_similarity": "the images are barely similar after the warp (kind, after, minimum)",
+    "some_windows_contradict_warp": ("image windows aligned elsewhere than the warp, too few to refuse"
+                                     " (n_contradicted, n_windows, share, window, offset_px, at_warp, best)"),
+    # suggestions: the next step of a refused or weak run (ufm_coreg.geo.quality.suggest)
+    "accept_warnings": "--strict refused warnings: review them, or accept them (--min-quality) or --force",
+    "widen_coverage": "the GCPs cover little: mask less, use more tiles or a simpler model (hull_fraction)",
+    "try_another_band": "matching failed in most tiles: try other bands (n_failed, n_tiles)",
+    "coarse_search_moved": "the coarse search moved the tiles: --coarse-search off if that is too far (offset)",
+    "coarse_search_unsure": "the coarse search trusted no displacement: a larger --max-shift (search_px)",
+    "try_rotation_search": "the moving raster may be rotated: --rotation-search",
+    "raise_max_shift": "a tile's search reached its limit: a larger --max-shift (found_px, max_shift_px)",
+    "give_max_shift": "large shifts were found: give --max-shift and check the georeferencing (found_px)",
+    "set_modalities": "the modalities were guessed: set them (modalities)",
+    "coarser_work_resolution": "a cross-modal pair: a coarser --work-resolution (work_resolution, None if unknown)",
+    "mask_clouds": "clouds or water may hold wrong GCPs: mask them",
+    "check_overlap": "no specific advice: check that the rasters show the same area and overlap",
 }
 
 

@@ -3,67 +3,29 @@
 :func:`significance` measures the correction ``T(q) - q`` at check points over the overlap and its
 standard error (spatial block bootstrap of the GCPs and the sandwich covariance of the fit, the
 larger), with an F test against the identity; :func:`do_no_harm_evidence` turns that into the
-"already aligned" decision of :func:`ufm_coreg.geo.quality.assess` (docs/trust.md, "significance").
-The fitting helpers shared with :mod:`ufm_coreg.geo.quality` (block cells, the correction lattice,
-parameter counts) live here too.
+"already aligned" decision of :func:`ufm_coreg.geo.quality.assess` (docs/trust.md, "significance")
+and :func:`already_aligned_reason` into its reason (code ``already_aligned``, :mod:`ufm_coreg.geo.reasons`).
 """
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from ..errors import TooFewGCPsError
+from .fitting import block_cells, block_size, check_lattice, fit_kind, n_params
 from .gcps import GCPSet
+from .reasons import Reason
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .quality import QualityConfig
-
-__all__ = ["significance", "do_no_harm_evidence"]
-
-_NPARAMS = {"identity": 0, "shift": 2, "affine": 6, "poly2": 12, "poly3": 20}
+__all__ = ["significance", "do_no_harm_evidence", "already_aligned_reason"]
 
 
-def _fit(kind, ref, mov, w, tps_opts=None):
-    from .transforms import ShiftTransform, fit_transform
+class Thresholds(Protocol):
+    """The do-no-harm thresholds (fields of :class:`ufm_coreg.geo.quality.QualityConfig`)."""
 
-    if kind == "identity":
-        return ShiftTransform(np.zeros(2))
-    if kind == "tps":
-        return fit_transform("tps", ref, mov, w, **(tps_opts or {}))
-    return fit_transform(kind, ref, mov, w)
-
-
-def _cells(ref_xy: np.ndarray, cell_px: float) -> np.ndarray:
-    c = np.floor(ref_xy / cell_px).astype(np.int64)
-    _, label = np.unique(c[:, 0] * (1 << 32) + c[:, 1], return_inverse=True)
-    return label.reshape(-1)
-
-
-def _block_size(ref_xy: np.ndarray, n_blocks: int = 16, lo: float = 16.0, hi: float = 128.0) -> float:
-    ext = np.ptp(ref_xy, axis=0).max() if len(ref_xy) else 1.0
-    return float(np.clip(ext / math.sqrt(n_blocks), lo, hi))
-
-
-def _n_params(T) -> float:
-    if T.kind == "tps":
-        dof = getattr(T, "effective_dof", float("nan"))
-        return 2.0 * dof if math.isfinite(dof) and dof > 0 else float(T.n_params)
-    return float(_NPARAMS.get(T.kind, getattr(T, "n_params", 2)))
-
-
-def _lattice(valid: np.ndarray, factor: float, n: int = 21) -> np.ndarray:
-    """Points of an n×n lattice over the valid overlap (work px)."""
-    h, w = valid.shape
-    xs = (np.linspace(0, w - 1, n) + 0.5) * factor - 0.5
-    ys = (np.linspace(0, h - 1, n) + 0.5) * factor - 0.5
-    gx, gy = np.meshgrid(xs, ys)
-    ci = np.clip(np.floor((gx + 0.5) / factor).astype(int), 0, w - 1)
-    ri = np.clip(np.floor((gy + 0.5) / factor).astype(int), 0, h - 1)
-    keep = valid[ri, ci]
-    pts = np.stack([gx[keep], gy[keep]], 1)
-    return pts if len(pts) else np.stack([gx.ravel(), gy.ravel()], 1)
+    significance_z: float
+    significance_alpha: float
 
 
 def _sandwich_se(T, gcps: GCPSet, q: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -112,14 +74,14 @@ def _tps_opts(T) -> dict | None:
 def _block_bootstrap(T, gcps: GCPSet, q: np.ndarray, bootstrap: int, seed: int = 0,
                      block_px: float | None = None) -> tuple[np.ndarray, float] | None:
     """Spatial block bootstrap of the correction field of ``T``'s kind at ``q``: cells of
-    ``block_px`` (default :func:`_block_size`) drawn with replacement (points when all GCPs share
+    ``block_px`` (default :func:`~ufm_coreg.geo.fitting.block_size`) drawn with replacement (points when all GCPs share
     one cell), the kind refitted on each resample. Returns ``(fields (B, M, 2), block_px)`` or None
     with fewer than 5 usable replicates (TPS: replicates capped at 6, 4 needed)."""
     n = len(gcps)
     if n < 3 or not len(q) or bootstrap <= 0:
         return None
-    block_px = float(block_px or _block_size(gcps.ref_xy))
-    cells = _cells(gcps.ref_xy, block_px)
+    block_px = float(block_px or block_size(gcps.ref_xy))
+    cells = block_cells(gcps.ref_xy, block_px)
     n_cells = int(cells.max()) + 1
     members = [np.flatnonzero(cells == c) for c in range(n_cells)]
     rng = np.random.default_rng(seed)
@@ -131,7 +93,7 @@ def _block_bootstrap(T, gcps: GCPSet, q: np.ndarray, bootstrap: int, seed: int =
         pick = rng.integers(0, n_cells, n_cells) if n_cells > 1 else None
         idx = np.concatenate([members[c] for c in pick]) if pick is not None else rng.integers(0, n, n)
         try:
-            t = _fit(T.kind, gcps.ref_xy[idx], gcps.mov_xy[idx], w[idx], _tps_opts(T))
+            t = fit_kind(T.kind, gcps.ref_xy[idx], gcps.mov_xy[idx], w[idx], _tps_opts(T))
         except (TooFewGCPsError, np.linalg.LinAlgError, ValueError):
             continue
         fields.append(t(q) - q)
@@ -179,7 +141,7 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
     from scipy import stats
 
     n = len(gcps)
-    q = _lattice(valid, factor)
+    q = check_lattice(valid, factor)
     corr = T(q) - q
     mag = np.hypot(corr[:, 0], corr[:, 1])
     supported = np.ones(len(q), bool)
@@ -211,7 +173,7 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
     r = T(gcps.ref_xy) - gcps.mov_xy
     rss0 = float((w * (d ** 2).sum(1)).sum())
     rss1 = float((w * (r ** 2).sum(1)).sum())
-    p = _n_params(T)
+    p = n_params(T)
     dof2 = 2.0 * n - p
     out["sigma_point_px"] = float(1.4826 * np.median(np.abs(r))) if n else None
     if dof2 >= 1 and p > 0:
@@ -240,7 +202,7 @@ def significance(T, gcps: GCPSet, valid: np.ndarray, factor: float, bootstrap: i
     return out
 
 
-def do_no_harm_evidence(sig: dict, cfg: QualityConfig, floor: float) -> dict:
+def do_no_harm_evidence(sig: dict, cfg: Thresholds, floor: float) -> dict:
     """The numbers of the "already aligned" decision (:func:`ufm_coreg.geo.quality.assess`): the fitted
     correction is applied only when all three hold:
 
@@ -267,3 +229,35 @@ def do_no_harm_evidence(sig: dict, cfg: QualityConfig, floor: float) -> dict:
             "significance_z": z, "uncertainty_px": None if se is None else float(z * se), "measured": measured,
             "p_value": p, "f_test_passed": f_ok, "min_correction_px": float(floor), "below_minimum": bool(below),
             "decided_by": decided}
+
+
+def already_aligned_reason(sig: dict, harm: dict, cfg: Thresholds, floor: float) -> Reason | None:
+    """The reason of an "already aligned" verdict (code ``already_aligned``), from :func:`significance`
+    and :func:`do_no_harm_evidence`, or None when the correction passes. Its data: ``decided_by`` and
+    ``because``, the parts that kept the identity (``correction_not_significant``,
+    ``correction_not_measured``, ``correction_below_minimum``, each with its numbers)."""
+    why = []
+    rms = sig.get("correction_rms_px")
+    if harm["f_test_passed"] is False:
+        why.append(Reason("correction_not_significant",
+                          f"the fitted correction is not significant (F test p = {sig['p_value']:.3g} ≥ "
+                          f"{cfg.significance_alpha:g})", p_value=sig["p_value"], alpha=float(cfg.significance_alpha)))
+    if harm["measured"] is False:
+        mean = float(np.hypot(*sig["correction_mean_px"]))
+        why.append(Reason("correction_not_measured",
+                          f"the fitted correction, {rms:.3f} px RMS at {sig['n_check']} check points (mean "
+                          f"{mean:.3f} px), is within {cfg.significance_z:g} standard "
+                          f"errors of zero (SE {sig['se_rms_px']:.3f} px RMS, z = {sig['z_rms']:.2f}; mean: SE "
+                          f"{sig['se_mean_px']:.3f} px, z = {sig['z_mean']:.2f}): the GCPs do not measure it",
+                          correction_rms_px=rms, correction_mean_px=mean, n_check=sig["n_check"],
+                          se_rms_px=sig["se_rms_px"], z_rms=sig["z_rms"], se_mean_px=sig["se_mean_px"],
+                          z_mean=sig["z_mean"], significance_z=float(cfg.significance_z)))
+    if harm["below_minimum"]:
+        why.append(Reason("correction_below_minimum",
+                          f"the fitted correction, {rms:.3f} px RMS where GCPs support it, is below "
+                          f"the {floor:g} px minimum correction of this modality pair (the systematic floor, "
+                          "min_correction_px)", correction_rms_px=rms, minimum_px=float(floor)))
+    if not why:
+        return None
+    return Reason("already_aligned", "already aligned: " + "; ".join(why) + "; the identity is applied",
+                  decided_by=harm["decided_by"], because=[r.to_dict() for r in why])
