@@ -8,14 +8,32 @@ import numpy as np
 import pytest
 from ufm_coreg.errors import ConfigError
 from ufm_coreg.geo.gcps import GCPSet
-from ufm_coreg.geo.quality import (QualityConfig, assess, content_check, coverage_evidence, cross_validate,
-                                   gcp_sigma, image_similarity, independent_gcps, significance,
-                                   similarity_change, systematic_floor, tile_map, write_tile_map)
+from ufm_coreg.geo import quality
+from ufm_coreg.geo.quality import (QualityConfig, content_check, coverage_evidence, cross_validate, gcp_sigma,
+                                   image_similarity, independent_gcps, significance, similarity_change,
+                                   systematic_floor, tile_map, write_tile_map)
+from ufm_coreg.geo.reasons import CODES
 from ufm_coreg.geo.similarity import warp_peak
 from ufm_coreg.geo.transforms import ShiftTransform, fit_transform
 
 VALID = np.ones((64, 64), bool)  # a 512² overlap on a coarse grid of 8 px cells
 FACTOR = 8.0
+
+
+def codes(messages) -> list[str]:
+    return [m.code for m in messages]
+
+
+def assess(gcps, T, config=None, **kw):
+    """:func:`ufm_coreg.geo.quality.assess`, checking that every reason, warning and suggestion it
+    gives carries a code of its own from CODES (``prior_warnings`` are the caller's)."""
+    v = quality.assess(gcps, T, config, **kw)
+    own = v.warnings[len(kw.get("prior_warnings", ())):]
+    for m in list(v.reasons) + own + quality.suggest(v, {}):
+        assert getattr(m, "code", "other") in CODES and m.code != "other", m
+    if v.status == "refused":
+        assert v.to_dict()["reason_codes"][0]["code"] == v.reasons[0].code
+    return v
 
 
 def lattice_gcps(shift=(0.0, 0.0), noise=0.05, n_side=12, seed=0, size=512, sigma2=None):
@@ -41,7 +59,28 @@ def test_duplicates_from_overlapping_tiles_count_once():
     assert kept.tolist() == [5]  # the highest-weight copy
     # the 120-px BigEarthNet case: one feature three times is one GCP, and that refuses
     v = assess(*_single(dup), valid=np.ones((15, 15), bool), factor=8.0)
-    assert v.status == "refused" and "independent GCPs" in v.reasons[0]
+    assert v.status == "refused" and v.reasons[0].code == "few_independent_gcps"
+    assert v.reasons[0].data == {"n": 1, "merged": 0, "minimum": 6}
+
+
+def test_a_code_carries_the_message_users_see():
+    """The code is for scripts and front ends; the message (the string itself) is what the CLI, the
+    report's ``reasons`` and the log print; both reach the report, and pickling keeps both."""
+    import pickle
+
+    g = lattice_gcps(n_side=2)
+    v = assess(g, ShiftTransform(np.zeros(2)), QualityConfig(), valid=VALID, factor=FACTOR, dedup={"n_in": 7})
+    r = v.reasons[0]
+    assert r == "only 4 independent GCPs (after merging 3 duplicates), fewer than the 6 required"
+    assert (r.code, r.data) == ("few_independent_gcps", {"n": 4, "merged": 3, "minimum": 6})
+    d = json.loads(json.dumps(v.to_dict(), default=float))
+    assert d["reasons"][0] == str(r) and d["reason_codes"][0] == {"code": "few_independent_gcps", "n": 4,
+                                                                  "merged": 3, "minimum": 6}
+    assert d["warning_codes"] == [] == v.warnings
+    back = pickle.loads(pickle.dumps(r))
+    assert (back, back.code, back.data) == (r, r.code, r.data)
+    plain = quality.Verdict("refused", ["a message from elsewhere"]).to_dict()
+    assert plain["reason_codes"] == [{"code": "other"}]
 
 
 def _single(dup):
@@ -133,7 +172,10 @@ def test_a_poly3_that_follows_regional_apparent_motion_is_not_applied():
     assert s["z_rms"] < 1.5 and s["z_mean"] < 1.5
     assert v.status == "aligned" and v.already_aligned and v.applied == "identity"
     assert h["decided_by"] == "uncertainty" and h["measured"] is False and h["min_correction_px"] == 0.0
-    assert "standard errors of zero" in v.reasons[0]
+    assert v.reasons[0].code == "already_aligned" and v.reasons[0].data["decided_by"] == "uncertainty"
+    because = {b["code"]: b for b in v.reasons[0].data["because"]}
+    assert because["correction_not_measured"]["z_rms"] == pytest.approx(s["z_rms"])
+    assert because["correction_not_measured"]["significance_z"] == 3.0 and "correction_below_minimum" not in because
     moved = haze_strips(shift=(2.0, -1.0))
     Tm = fit_transform("poly3", moved.ref_xy, moved.mov_xy, moved.weights())
     vm = assess(moved, Tm, cfg, valid=VALID, factor=FACTOR)
@@ -155,13 +197,15 @@ def test_verdict_aligned_already_aligned_and_refusals():
     Tz = fit_transform("affine", z.ref_xy, z.mov_xy, z.weights())
     vz = assess(z, Tz, cfg, valid=VALID, factor=FACTOR, n_raw=len(z))
     assert vz.status == "aligned" and vz.already_aligned and vz.applied == "identity"
-    assert vz.reasons and vz.reasons[0].startswith("already aligned")
+    assert codes(vz.reasons) == ["already_aligned"]
     # a significant but tiny correction stays below the systematic floor of optical bands (0.35 px)
     t = lattice_gcps(shift=(0.2, 0.1), noise=0.02, seed=5)
     Tt = fit_transform("shift", t.ref_xy, t.mov_xy, t.weights())
     vt = assess(t, Tt, cfg, valid=VALID, factor=FACTOR, modalities=("optical", "nir"))
     assert vt.evidence["significance"]["p_value"] < 1e-6 and vt.already_aligned
-    assert "systematic floor" in vt.reasons[0]
+    assert codes(vt.reasons) == ["already_aligned"] and vt.reasons[0].data["decided_by"] == "min_correction"
+    assert vt.reasons[0].data["because"] == [{"code": "correction_below_minimum", "minimum_px": 0.35,
+                                              "correction_rms_px": vt.evidence["significance"]["correction_rms_px"]}]
     assert vt.evidence["do_no_harm"]["measured"] and vt.evidence["do_no_harm"]["decided_by"] == "min_correction"
     vt0 = assess(t, Tt, QualityConfig(min_correction_px=0.0), valid=VALID, factor=FACTOR)
     assert not vt0.already_aligned and vt0.applied == "fitted"
@@ -171,10 +215,13 @@ def test_verdict_aligned_already_aligned_and_refusals():
     u.mov_xy += rng.uniform(-3, 3, u.mov_xy.shape)
     Tu = fit_transform("affine", u.ref_xy, u.mov_xy, u.weights())
     vu = assess(u, Tu, cfg, valid=VALID, factor=FACTOR, n_raw=len(u))
-    assert vu.status == "refused" and any("held-out" in r for r in vu.reasons) and vu.applied == "none"
+    assert vu.status == "refused" and "held_out_misfit" in codes(vu.reasons) and vu.applied == "none"
+    misfit = vu.reasons[codes(vu.reasons).index("held_out_misfit")].data
+    assert misfit["kind"] == "affine" and misfit["rmse_px"] > misfit["maximum_px"] == 2.0
     # a poor inlier ratio
     vi = assess(g, T, cfg, valid=VALID, factor=FACTOR, n_raw=100 * len(g))
-    assert vi.status == "refused" and "survived filtering" in vi.reasons[0]
+    assert vi.status == "refused" and vi.reasons[0].code == "low_inlier_ratio"
+    assert vi.reasons[0].data == {"ratio": 0.01, "n_raw": 100 * len(g), "minimum": 0.05}
 
 
 def test_warnings_and_strict():
@@ -183,9 +230,12 @@ def test_warnings_and_strict():
     T = fit_transform("shift", corner.ref_xy, corner.mov_xy, corner.weights())
     v = assess(corner, T, QualityConfig(), valid=VALID, factor=FACTOR, prior_warnings=["3 of 4 tiles failed"])
     assert v.status == "aligned-with-warnings"
-    assert v.warnings[0] == "3 of 4 tiles failed" and any("span only" in w for w in v.warnings)
+    assert v.warnings[0] == "3 of 4 tiles failed" and codes(v.warnings[1:]) == ["partial_coverage"]
+    assert v.to_dict()["warning_codes"][0] == {"code": "other"}  # the caller's plain message
     strict = assess(corner, T, QualityConfig(min_quality="aligned"), valid=VALID, factor=FACTOR)
-    assert strict.status == "refused" and strict.reasons[0].startswith("warnings are not accepted")
+    assert strict.status == "refused" and codes(strict.reasons) == ["warnings_not_accepted"]
+    assert strict.reasons[0].data == {"warnings": ["partial_coverage"]}
+    assert codes(quality.suggest(strict, {}))[:2] == ["accept_warnings", "widen_coverage"]
 
 
 def test_a_warp_that_lowers_the_similarity_is_refused():
@@ -193,7 +243,8 @@ def test_a_warp_that_lowers_the_similarity_is_refused():
     T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
     worse = [{"kind": "ncc", "before": 0.9, "after": 0.6, "gain": -0.3, "n_px": 1000, "mean_correction_px": 1.5}]
     v = assess(g, T, QualityConfig(), valid=VALID, factor=FACTOR, similarity=worse)
-    assert v.status == "refused" and "lowers the image similarity" in v.reasons[0]
+    assert v.status == "refused" and codes(v.reasons) == ["similarity_lowered"]
+    assert v.reasons[0].data == {"kind": "ncc", "before": 0.9, "after": 0.6, "mean_correction_px": 1.5}
     better = [{"kind": "ncc", "before": 0.6, "after": 0.9, "gain": 0.3, "n_px": 1000, "mean_correction_px": 1.5}]
     assert assess(g, T, QualityConfig(), valid=VALID, factor=FACTOR, similarity=better).status == "aligned"
 
@@ -279,7 +330,9 @@ def test_content_check_refuses_a_warp_that_is_wrong_in_part_of_the_tile():
     T = fit_transform("shift", g.ref_xy, g.mov_xy, g.weights())
     v = assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=[bad])
     assert v.status == "refused" and v.applied == "none"
-    assert "content contradicts the warp in 2 of 4" in v.reasons[0] and v.evidence["content"]["n_contradicted"] == 2
+    assert codes(v.reasons) == ["content_contradicts_warp"] and v.evidence["content"]["n_contradicted"] == 2
+    data = v.reasons[0].data
+    assert (data["n_contradicted"], data["n_windows"], data["offset_px"]) == (2, 4, [0.0, -8.0])
     assert assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=[good]).status == "aligned"
 
 
@@ -304,7 +357,8 @@ def test_content_check_counts_only_distinct_located_peaks_away_from_the_warp():
     sim = [{"kind": "orientation", "before": 0.3, "after": 0.6, "gain": 0.3, "n_px": 1000, "mean_correction_px": 3.6,
             "windows": wins}]
     v = assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=sim)  # one window of six: a warning
-    assert v.status == "aligned-with-warnings" and any("content contradicts" in w for w in v.warnings)
+    assert v.status == "aligned-with-warnings" and codes(v.warnings) == ["some_windows_contradict_warp"]
+    assert v.warnings[0].data["n_contradicted"] == 1 and v.warnings[0].data["offset_px"] == [-5.0, 7.0]
     sim[0]["windows"] = wins + [_window((-5, 7))]  # two of seven (29 %): refused
     assert assess(g, T, cfg, valid=VALID, factor=FACTOR, similarity=sim).status == "refused"
     with pytest.raises(ConfigError, match="contradiction_z"):
@@ -369,11 +423,13 @@ def test_tile_agreement_rests_on_every_filtered_gcp_when_the_fit_used_a_capped_s
     unlucky.mov_xy[few] += np.array([-1.2, 0.5])  # the tile's kept points miss by 1.3 px
     kept = unlucky.subset(capped)
     v = assess(kept, T, QualityConfig(), valid=VALID, factor=FACTOR)
-    assert any("tile 0 disagrees with the fit" in w for w in v.warnings)
+    assert "tile_disagreement" in codes(v.warnings)
     v_all = assess(kept, T, QualityConfig(), valid=VALID, factor=FACTOR, tile_gcps=unlucky)
-    assert not any("disagrees with the fit" in w for w in v_all.warnings)
+    assert "tile_disagreement" not in codes(v_all.warnings)
     assert v_all.evidence["tiles"]["max_px"] < 0.2
     off = GCPSet(g.ref_xy, g.mov_xy.copy(), g.confidence, g.sigma2, g.tile_id)
     off.mov_xy[tile0] += np.array([-1.2, 0.5])  # the whole tile is off
     v_off = assess(off.subset(capped), T, QualityConfig(), valid=VALID, factor=FACTOR, tile_gcps=off)
-    assert any("tile 0 disagrees with the fit by 1.30 px" in w for w in v_off.warnings)
+    tile = [w for w in v_off.warnings if w.code == "tile_disagreement"]
+    assert len(tile) == 1 and tile[0].data["tile"] == 0
+    assert tile[0].data["median_residual_px"] == pytest.approx(1.30, abs=0.005)

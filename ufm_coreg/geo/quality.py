@@ -529,8 +529,8 @@ def _held_out_step(f: _Findings, gcps: GCPSet, T, cfg: QualityConfig) -> None:
     f.ev["cross_validation"] = cv
     rmse = cv["rmse_px"]
     if rmse is None:
-        f.refuse.append(Reason("cross_validation_failed", f"the {T.kind} model could not be cross-validated on {n} GCPs",
-                               kind=T.kind, n=n))
+        f.refuse.append(Reason("cross_validation_failed",
+                               f"the {T.kind} model could not be cross-validated on {n} GCPs", kind=T.kind, n=n))
     elif rmse > cfg.max_cv_rmse_px:
         f.refuse.append(Reason("held_out_misfit", f"held-out GCPs miss the {T.kind} fit by {rmse:.2f} px RMS "
                                f"(maximum {cfg.max_cv_rmse_px:g} px): the GCPs do not agree on one correction",
@@ -553,7 +553,8 @@ def _coverage_step(f: _Findings, gcps: GCPSet, T, cfg: QualityConfig, valid: np.
                                kind=T.kind, hull_fraction=hull, minimum=float(cfg.min_hull_fraction)))
     elif hull < cfg.warn_hull_fraction:
         f.warn.append(Reason("partial_coverage", f"the GCPs span only {hull:.0%} of the overlap: the correction "
-                             "elsewhere is extrapolated", hull_fraction=hull, recommended=float(cfg.warn_hull_fraction)))
+                             "elsewhere is extrapolated", hull_fraction=hull,
+                             recommended=float(cfg.warn_hull_fraction)))
     if T.kind != "shift" and cov["empty_quadrants"]:
         f.warn.append(Reason("empty_quadrants", f"no GCP in the {', '.join(cov['empty_quadrants'])} quadrant(s) of "
                              "the overlap", quadrants=list(cov["empty_quadrants"])))
