@@ -1,12 +1,13 @@
-"""Verdict reasons and warnings as codes with data.
+"""Verdict reasons, warnings and suggestions as codes with data.
 
 A :class:`Reason` is the engine's one-line message (it *is* that string, so reports, logs and the CLI
 print it as they print any text) carrying a stable ``code`` and the numbers behind it (``data``).
 Control flow and tests test codes, never wording; front ends (the QGIS plugin) may render their own
 wording from the code and data and fall back to the message for a code they do not know.
-``report["verdict"]`` lists the messages under ``reasons`` / ``warnings`` and the codes with their data
-under ``reason_codes`` / ``warning_codes`` (same order, one object ``{"code": ..., **data}`` each).
-The catalogue of codes is :data:`CODES`.
+``report["verdict"]`` lists the messages under ``reasons`` / ``warnings`` / ``suggestions`` and the codes
+with their data under ``reason_codes`` / ``warning_codes`` / ``suggestion_codes`` (same order, one object
+``{"code": ..., **data}`` each). The catalogue of codes is :data:`CODES`; docs/trust.md ("Codes for
+scripts") gives each code's data fields.
 """
 from __future__ import annotations
 
