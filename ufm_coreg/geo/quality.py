@@ -47,6 +47,10 @@ variance factor of the fit residuals, exported as ``sigma_px`` (one axis, work p
 
 Failures are made actionable: :func:`tile_map` writes where matching worked (GeoJSON, one polygon
 per tile) and :func:`suggest` names the next step.
+
+Every refusal, warning and suggestion is a :class:`~ufm_coreg.geo.reasons.Reason`: the message users
+read, with a stable code and the numbers behind it (docs/trust.md, "Codes for scripts"). The shared
+fitting helpers (refits by kind, spatial blocks, check-point lattices) are :mod:`ufm_coreg.geo.fitting`.
 """
 from __future__ import annotations
 
