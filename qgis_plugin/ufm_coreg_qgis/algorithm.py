@@ -37,7 +37,7 @@ from qgis.PyQt.QtGui import QIcon
 
 from . import engine
 from .settings import configured_engine
-from .texts import OPTION_LABELS, PARAM_HELP, SHORT_HELP, dialog_words  # noqa: F401 (re-exported)
+from .texts import OPTION_LABELS, PARAM_HELP, SHORT_HELP, dialog_words, verdict_text  # noqa: F401 (re-exported)
 
 PLUGIN_DIR = os.path.dirname(__file__)
 ICON_PATH = os.path.join(PLUGIN_DIR, "icon.svg")
@@ -320,6 +320,10 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         self.addOutput(QgsProcessingOutputString("VERDICT", tr("Quality verdict")))
         self.addOutput(QgsProcessingOutputString("VERDICT_REASONS", tr("Reasons of the verdict")))
         self.addOutput(QgsProcessingOutputString("VERDICT_WARNINGS", tr("Warnings of the verdict")))
+        self.addOutput(QgsProcessingOutputString(
+            "VERDICT_REASON_CODES", tr("Codes of the reasons of the verdict (comma-separated)")))
+        self.addOutput(QgsProcessingOutputString(
+            "VERDICT_WARNING_CODES", tr("Codes of the warnings of the verdict (comma-separated)")))
         self.addOutput(QgsProcessingOutputBoolean(
             "ALREADY_ALIGNED", tr("Already aligned (the identity was applied)")))
         self.addOutput(QgsProcessingOutputString(
@@ -468,15 +472,16 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         return geojson
 
     def _matcher_options(self, parameters, context):
-        """MATCHER_OPTIONS as a list of KEY=VALUE words (spaces, commas or semicolons between them);
-        a word without '=' is refused here, the names are checked by the engine."""
+        """MATCHER_OPTIONS as a list of KEY=VALUE entries, one ``--matcher-option`` each
+        (:func:`.engine.split_matcher_options`: a comma inside a value stays in it); an entry that is
+        not KEY=VALUE is refused here, the names are checked by the engine."""
         text = self.parameterAsString(parameters, self.MATCHER_OPTIONS, context) or ""
-        items = [w for w in re.split(r"[\s,;]+", text.strip()) if w]
-        for w in items:
-            if "=" not in w or not w.split("=", 1)[0]:
-                raise QgsProcessingException(
-                    tr("Matcher options: '{0}' is not KEY=VALUE (e.g. max_side=none guided_step=24)").format(w))
-        return items
+        try:
+            return engine.split_matcher_options(text)
+        except ValueError as exc:
+            raise QgsProcessingException(
+                tr("Matcher options: '{0}' is not KEY=VALUE (e.g. max_side=none guided_step=24 "
+                   "hypothesis_sides=224,192)").format(exc)) from exc
 
     def build_command(self, parameters, context, feedback):
         """The engine's command line (without the program) and the output paths it names.
@@ -570,12 +575,11 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
                 os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
 
         default_report = os.path.splitext(output)[0] + ".report.json"
-        # an explicit tile map is always written (also when refused); else the engine may write one
-        # next to the report when the verdict is not a plain "aligned"
         tile_map_asked = paths["tile_map"]
-        tile_map = tile_map_asked or engine.tile_map_path(report or default_report)
-        guard = engine.OutputGuard([output, gcps, points, report or default_report, tile_map])
-        tile_map_before = _mtime(tile_map)
+        # what the engine may write, for the cleanup after a failure or a cancel (which files it did
+        # write, the run's summary says: its "outputs")
+        guard = engine.OutputGuard([output, gcps, points, report or default_report,
+                                    tile_map_asked or engine.tile_map_path(report or default_report)])
         adapter = _Adapter(feedback)
         try:
             run = engine.run_engine(command + args, adapter)
@@ -585,28 +589,30 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             if removed:
                 feedback.pushInfo(tr("Removed partial outputs: {0}").format(", ".join(removed)))
             raise QgsProcessingException(tr("Cancelled by the user; no output was written.")) from exc
+        except engine.EngineProtocolError as exc:
+            guard.cleanup()  # a summary this plugin cannot read: nothing the engine wrote is used
+            raise QgsProcessingException(str(exc)) from exc
         except engine.EngineError as exc:
             verdict = engine.refused_verdict(exc)
             if verdict is None:
                 guard.cleanup()
                 raise QgsProcessingException(str(exc)) from exc
             self._log_summary(exc.summary, feedback, adapter.shown)
+            written = _written(engine.declared_outputs(exc.summary), paths, default_report)
             if _forced(exc.summary):
                 # --force: the engine wrote the result although it refused it, and exits 1; the run
                 # fails as the command line does, and every file it wrote stays (that was the ask)
-                written = [p for p in (output, gcps, points, report or default_report, tile_map)
-                           if p and os.path.isfile(p)]
-                guard.cleanup(keep=written)
-                for path in written:
+                kept = [p for p in written.values() if os.path.isfile(p)]
+                guard.cleanup(keep=kept)
+                for path in kept:
                     feedback.pushInfo(tr("Written because Force is set: {0}").format(path))
                 reasons = verdict.get("reasons") or []
                 raise QgsProcessingException(tr("refused: {0} (Force: the result was written anyway to "
                                                 "{1}; check it before use)").format(
                     reasons[0] if reasons else "see the log", output)) from exc
-            # refused: the verdict went to the log; an explicitly requested report and tile map are
-            # the evidence of why, so they stay (a partial raster or GCP file does not)
-            evidence = [p for p in (report, tile_map if (report or tile_map_asked) else None)
-                        if p and os.path.isfile(p)]
+            # refused: the verdict went to the log; the report and tile map the engine wrote are the
+            # evidence of why, so they stay (a partial raster or GCP file does not)
+            evidence = [p for kind, p in written.items() if kind in ("report", "tile_map") and os.path.isfile(p)]
             guard.cleanup(keep=evidence)
             for path in evidence:
                 feedback.pushInfo(tr("Kept for inspection: {0}").format(path))
@@ -616,23 +622,26 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             raise QgsProcessingException(tr("Cancelled by the user; no output was written."))
 
         summary = run.summary
-        results = {self.OUTPUT: output}
-        if gcps:
+        written = _written(engine.declared_outputs(summary), paths, default_report)
+        results = {self.OUTPUT: written.get("raster")}
+        if gcps and "gcps" in written:
             results[self.GCPS] = gcps
             if context.willLoadLayerOnCompletion(gcps):  # dialog/model "open output file"
                 from .styling import GcpLayerStyler
 
                 context.layerToLoadOnCompletionDetails(gcps).setPostProcessor(GcpLayerStyler.create())
-        if points:
+        if points and "points" in written:
             results[self.POINTS] = points
-        results[self.REPORT] = report or summary.get("report") or (
-            default_report if os.path.exists(default_report) else None)
+        results[self.REPORT] = written.get("report")
         results.update(self._summary_outputs(summary))
-        if _mtime(tile_map) not in (None, tile_map_before):  # written by this run
-            results[self.TILE_MAP] = tile_map
-            feedback.pushInfo(tr("ufm-coreg: per-tile map (where matching worked): {0}").format(tile_map))
+        if "tile_map" in written:  # written by this run: the summary lists it
+            results[self.TILE_MAP] = written["tile_map"]
+            feedback.pushInfo(tr("ufm-coreg: per-tile map (where matching worked): {0}").format(
+                written["tile_map"]))
         self._log_summary(summary, feedback, adapter.shown)
-        missing = [p for p in (output, gcps, points, tile_map_asked) if p and not os.path.exists(p)]
+        asked = (("raster", output), ("gcps", gcps), ("points", points), ("report", report),
+                 ("tile_map", tile_map_asked))
+        missing = [p for kind, p in asked if p and not (written.get(kind) == p and os.path.exists(p))]
         if missing:
             raise QgsProcessingException(tr("The engine reported success but did not write {0}; "
                                             "check the engine version (ufm-coreg --version).")
@@ -653,8 +662,12 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     @staticmethod
     def _verdict(summary):
         """The summary's verdict as a dict with ``status`` (None if unknown), ``reasons``,
-        ``warnings``, ``suggestions`` (lists of str), ``already_aligned`` (bool) and ``applied``
-        (str or None); an engine that gives the verdict as one word gives only ``status``."""
+        ``warnings``, ``suggestions`` (lists of the engine's messages), ``reason_texts``,
+        ``warning_texts`` (the plugin's wording of each reason and warning from its code,
+        :func:`.texts.verdict_text`, or None where the engine's message is shown),
+        ``reason_codes``, ``warning_codes`` (the code of each, ``other`` where none is given),
+        ``already_aligned`` (bool) and ``applied`` (str or None); an engine that gives the verdict as
+        one word gives only ``status``."""
         verdict = summary.get("verdict")
         if not isinstance(verdict, dict):
             verdict = {"status": verdict}
@@ -663,7 +676,19 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         for key in ("reasons", "warnings", "suggestions"):
             items = verdict.get(key) or []
             out[key] = [str(items)] if isinstance(items, str) else [str(i) for i in items]
+        for key, single in (("reasons", "reason"), ("warnings", "warning")):
+            codes = verdict.get(single + "_codes")
+            codes = list(codes) if isinstance(codes, (list, tuple)) else []
+            codes = [c if isinstance(c, dict) else {} for c in codes[:len(out[key])]]
+            codes += [{}] * (len(out[key]) - len(codes))  # a message without a code object
+            out[single + "_codes"] = [str(c.get("code") or "other") for c in codes]
+            out[single + "_texts"] = [verdict_text(c, tr) for c in codes]
         return out
+
+    @staticmethod
+    def _shown_as(messages, texts):
+        """Each verdict message as shown: the plugin's wording where it has one, else the engine's."""
+        return [text or message for message, text in zip(messages, texts)]
 
     @classmethod
     def _summary_outputs(cls, summary):
@@ -677,8 +702,10 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         return {
             "STATUS": summary.get("status"),
             "VERDICT": verdict["status"],
-            "VERDICT_REASONS": "; ".join(verdict["reasons"]),
-            "VERDICT_WARNINGS": "; ".join(verdict["warnings"]),
+            "VERDICT_REASONS": "; ".join(cls._shown_as(verdict["reasons"], verdict["reason_texts"])),
+            "VERDICT_WARNINGS": "; ".join(cls._shown_as(verdict["warnings"], verdict["warning_texts"])),
+            "VERDICT_REASON_CODES": ",".join(verdict["reason_codes"]),
+            "VERDICT_WARNING_CODES": ",".join(verdict["warning_codes"]),
             "ALREADY_ALIGNED": verdict["already_aligned"],
             "APPLIED": verdict["applied"],
             "TRANSFORM": summary.get("transform"),
@@ -692,8 +719,9 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
     def _log_summary(cls, summary, feedback, shown=()):
         """The summary and its verdict in the log: one line with the verdict and the fit, whether
         the correction was applied, each reason (info), each warning (warning) and each suggested
-        next step (info, ``suggestion: ...``). Messages the engine already sent during the run
-        (``shown``) are not repeated."""
+        next step (info, ``suggestion: ...``). A reason or warning is in the plugin's words where its
+        code has them (texts.VERDICT_TEXTS), else the engine's message with the dialog's parameter
+        names. Messages the engine already sent during the run (``shown``) are not repeated."""
         if not summary:
             feedback.pushWarning(tr("The engine printed no summary (--json); see the report."))
             return
@@ -724,12 +752,12 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
         elif applied is not None:
             feedback.pushInfo(tr("ufm-coreg: correction applied: the fitted {0}")
                               .format(summary.get("transform") or "transform"))
-        for reason in verdict["reasons"]:
+        for reason, text in zip(verdict["reasons"], verdict["reason_texts"]):
             if reason not in shown:
-                feedback.pushInfo("ufm-coreg: reason: " + dialog_words(reason))
-        for warning in verdict["warnings"]:
+                feedback.pushInfo("ufm-coreg: reason: " + (text or dialog_words(reason)))
+        for warning, text in zip(verdict["warnings"], verdict["warning_texts"]):
             if warning not in shown:
-                feedback.pushWarning("ufm-coreg: " + dialog_words(warning))
+                feedback.pushWarning("ufm-coreg: " + (text or dialog_words(warning)))
         for suggestion in verdict["suggestions"]:
             feedback.pushInfo("ufm-coreg: suggestion: " + dialog_words(suggestion))
 
@@ -809,9 +837,15 @@ def _forced(summary):
     return bool((verdict.get("evidence") or {}).get("forced")) or verdict.get("applied") == "fitted"
 
 
-def _mtime(path):
-    """Modification time of ``path`` in ns, or None when it is not a file."""
-    try:
-        return os.stat(path).st_mtime_ns if path and os.path.isfile(path) else None
-    except OSError:
-        return None
+#: the kinds of file a run writes (the summary's "outputs"), in the order the log lists them
+OUTPUT_KINDS = ("raster", "gcps", "points", "report", "tile_map", "gcp_csv", "vrt")
+
+
+def _written(declared, paths, default_report):
+    """The summary's outputs (kind -> path) in :data:`OUTPUT_KINDS` order, each named by the path this
+    algorithm asked for when it is the same file (QGIS loads layers by that name), else by the
+    engine's path (a report or tile map the engine placed itself)."""
+    asked = {"raster": paths.get("output"), "gcps": paths.get("gcps"), "points": paths.get("points"),
+             "report": paths.get("report") or default_report, "tile_map": paths.get("tile_map")}
+    kinds = [k for k in OUTPUT_KINDS if k in declared] + sorted(k for k in declared if k not in OUTPUT_KINDS)
+    return {k: asked[k] if engine.same_file(asked.get(k), declared[k]) else declared[k] for k in kinds}

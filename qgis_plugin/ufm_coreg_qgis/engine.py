@@ -7,12 +7,18 @@ GDAL QGIS is linked against), so the plugin talks to the engine through its comm
 * ``--progress json`` writes one JSON object per line on stderr:
   ``{"event": "progress", "progress": <0-100>, "message": ...}``, ``{"event": "info"|"warning",
   "message": ...}`` and, on failure, ``{"event": "error", "message": ..., "exit_code": ...}``;
-* ``--json`` prints one summary object on stdout (``status``, ``output``, ``report``, ``transform``,
-  ``n_gcps``, ``rmse_px``, ``shift_px``, ``verdict``), also when the run fails (``status`` is then
-  ``failed``; a refused run keeps its ``verdict``, whose ``status`` is ``refused``);
+* ``--json`` prints one summary object on stdout (``protocol``, ``outputs``, ``status``, ``output``,
+  ``report``, ``transform``, ``n_gcps``, ``rmse_px``, ``shift_px``, ``verdict``), also when the run
+  fails (``status`` is then ``failed``; a refused run keeps its ``verdict``, whose ``status`` is
+  ``refused``). ``protocol`` is the version of this layout (:data:`SUMMARY_PROTOCOL` is the one
+  this plugin reads, see :func:`protocol_problem`); ``outputs`` maps the kind of every file the run
+  wrote (``raster``, ``report``, ``tile_map``, ``points``, ``gcps``, ``gcp_csv``, ``vrt``) to its
+  path, and is the only place the plugin learns which files exist (:func:`declared_outputs`);
 * the verdict is ``{"status": "aligned"|"aligned-with-warnings"|"refused", "reasons": [...],
-  "warnings": [...], "already_aligned": bool, "applied": "fitted"|"identity"|"none",
-  "suggestions": [...], "evidence": {...}}``;
+  "warnings": [...], "reason_codes": [...], "warning_codes": [...], "already_aligned": bool,
+  "applied": "fitted"|"identity"|"none", "suggestions": [...], "evidence": {...}}``; the codes
+  list, in the order of the messages, one ``{"code": ..., **data}`` per message (texts.py renders
+  them in the plugin's words);
 * exit status 0 aligned (with or without warnings), 1 co-registration failed or refused, 2 bad
   usage or input, 130 interrupted; an error is one stderr line ``ufm-coreg: error: <message>``.
   A refused run writes no raster and no GCP export, but an explicitly requested report (``--report
@@ -41,8 +47,10 @@ __all__ = [
     "ENV_VAR",
     "ERROR_PREFIX",
     "INSTALL_HINT",
+    "SUMMARY_PROTOCOL",
     "EngineError",
     "EngineCancelled",
+    "EngineProtocolError",
     "EngineRun",
     "Feedback",
     "resolve_engine",
@@ -51,6 +59,11 @@ __all__ = [
     "strip_error_prefix",
     "refused_verdict",
     "tile_map_path",
+    "declared_outputs",
+    "same_file",
+    "protocol_problem",
+    "engine_version",
+    "split_matcher_options",
     "OutputGuard",
 ]
 
@@ -67,6 +80,10 @@ INSTALL_HINT = (
     "that environment's ufm-coreg program (~/ufm-venv/bin/ufm-coreg, or /path/to/ufm-coreg/.venv/bin/"
     f"ufm-coreg), or set the environment variable {ENV_VAR} to it before starting QGIS."
 )
+
+#: the version of the engine's ``--json`` summary layout this plugin reads (the engine's
+#: ``ufm_coreg.api.SUMMARY_PROTOCOL``)
+SUMMARY_PROTOCOL = 1
 
 #: environment variables that QGIS sets for its own Python/GDAL/PROJ and that would break the
 #: engine's Python environment (a different Python home, an older GDAL_DATA or proj.db)
@@ -115,6 +132,11 @@ class EngineError(RuntimeError):
 
 class EngineCancelled(EngineError):
     """The user cancelled; the engine process was stopped and no output is left behind."""
+
+
+class EngineProtocolError(EngineError):
+    """The engine's ``--json`` summary is not the protocol this plugin reads (see
+    :func:`protocol_problem`); nothing it printed about its outputs is trusted."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -318,6 +340,12 @@ def run_engine(command: Sequence[str], feedback: Feedback, *, poll_s: float = 0.
     SIGTERM, then SIGKILL, ``grace_s`` apart). Raises :class:`EngineCancelled` after a cancel and
     :class:`EngineError` (with the engine's message, ``ufm-coreg: error:`` stripped) on a non-zero
     exit; returns an :class:`EngineRun` on success.
+
+    The summary of a successful run must be protocol :data:`SUMMARY_PROTOCOL`, else
+    :class:`EngineProtocolError` (whose message says which engine, which protocol and the fix); so
+    must a failed run's summary that names a protocol. A failed run's summary without one is read for
+    its verdict, and the error is the engine's own message; a run that printed no summary at all and
+    failed (a crash) is "the ufm-coreg engine failed (exit status N): <last stderr line>".
     """
     command = [str(c) for c in command]
     started = time.monotonic()
@@ -405,19 +433,31 @@ def run_engine(command: Sequence[str], feedback: Feedback, *, poll_s: float = 0.
 
     if run.cancelled or run.returncode == 130:
         raise EngineCancelled("cancelled by the user; no output was written", run.returncode, run.summary)
-    if run.returncode != 0:
-        message = None
-        if error_event and error_event.get("message"):
-            message = strip_error_prefix(str(error_event["message"]))
-        elif error_line:
-            message = error_line
-        elif run.stderr_tail:  # not the protocol (a crash): say so, with the last line
-            message = (f"the ufm-coreg engine failed (exit status {run.returncode}): "
-                       f"{strip_error_prefix(run.stderr_tail[-1])}")
-        if not message:
-            message = f"the ufm-coreg engine stopped with exit status {run.returncode} and no message"
-        raise EngineError(message, run.returncode, run.summary)
-    return run
+    if run.returncode == 0:
+        problem = protocol_problem(run.summary, command)
+        if problem:
+            raise EngineProtocolError(problem, 0, run.summary)
+        return run
+    message = _failure_message(run, error_event, error_line)
+    if "protocol" in run.summary:  # a failure summary of another protocol: not read either
+        problem = protocol_problem(run.summary, command)
+        if problem:
+            feedback.error(f"ufm-coreg: {message}")
+            raise EngineProtocolError(problem, run.returncode, run.summary)
+    raise EngineError(message, run.returncode, run.summary)
+
+
+def _failure_message(run: EngineRun, error_event: dict | None, error_line: str | None) -> str:
+    """The one-line message of a failed run: the engine's error event, else its ``ufm-coreg: error:``
+    line, else (a crash, outside the protocol) the exit status and the last stderr line."""
+    if error_event and error_event.get("message"):
+        return strip_error_prefix(str(error_event["message"]))
+    if error_line:
+        return error_line
+    if run.stderr_tail:
+        return (f"the ufm-coreg engine failed (exit status {run.returncode}): "
+                f"{strip_error_prefix(run.stderr_tail[-1])}")
+    return f"the ufm-coreg engine stopped with exit status {run.returncode} and no message"
 
 
 def refused_verdict(error: EngineError) -> dict | None:
@@ -442,6 +482,141 @@ def tile_map_path(report_path: str | None) -> str | None:
     else:
         stem = os.path.splitext(name)[0]
     return os.path.join(folder, stem + ".tiles.geojson")
+
+
+def same_file(a: str | None, b: str | None) -> bool:
+    """Whether two paths name the same file (the engine reports paths with links resolved)."""
+    if not a or not b:
+        return False
+    return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
+
+
+def declared_outputs(summary: Mapping) -> dict[str, str]:
+    """kind -> path of every file the run wrote, as the engine's summary lists them (``outputs``).
+
+    A failed run's summary that lists no outputs names the report it wrote (``report``), and the
+    report lists the files of the run (its own ``outputs``); they are read from there. Nothing else
+    counts as written: a file at an output path that neither lists is not this run's."""
+    outputs = summary.get("outputs") if isinstance(summary, Mapping) else None
+    if outputs is None and isinstance(summary, Mapping) and isinstance(summary.get("report"), str):
+        try:
+            with open(summary["report"], encoding="utf-8") as f:
+                outputs = (json.load(f) or {}).get("outputs")
+        except (OSError, ValueError, AttributeError):
+            outputs = None
+        if isinstance(outputs, dict):
+            outputs = {**outputs, "report": summary["report"]}
+    if not isinstance(outputs, Mapping):
+        return {}
+    return {str(k): v for k, v in outputs.items() if isinstance(v, str) and v}
+
+
+def _program(command: Sequence[str]) -> list[str]:
+    """The engine part of a command line (``[ufm-coreg]`` or ``[python, -m, ufm_coreg]``)."""
+    command = [str(c) for c in command]
+    return command[:3] if command[1:3] == ["-m", "ufm_coreg"] else command[:1]
+
+
+def engine_version(command: Sequence[str], timeout_s: float = 60.0) -> str | None:
+    """``ufm-coreg --version``'s version number (``"0.1.0"``), None when it cannot be read."""
+    try:
+        proc = subprocess.run(_program(command) + ["--version"], capture_output=True, text=True,
+                              timeout=timeout_s, env=engine_environment(), cwd=tempfile.gettempdir(),
+                              stdin=subprocess.DEVNULL, **_popen_platform_kwargs())
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    found = re.search(r"version\s+(\S+)", proc.stdout or "")
+    return found.group(1) if proc.returncode == 0 and found else None
+
+
+def protocol_problem(summary: Mapping, command: Sequence[str] = ()) -> str | None:
+    """None when ``summary`` is protocol :data:`SUMMARY_PROTOCOL`, else the one-line message: which
+    engine (its path and ``--version``), what it printed, the protocol expected and the fix (a newer
+    ufm-coreg package, or a newer plugin when the engine's protocol is the newer one)."""
+    found = summary.get("protocol") if isinstance(summary, Mapping) else None
+    if summary and found == SUMMARY_PROTOCOL and not isinstance(found, bool):
+        return None
+    program = _program(command) if command else []
+    who = "The ufm-coreg engine"
+    if program:
+        version = engine_version(program)
+        who += f" {subprocess.list2cmdline(program)}" + (f" (version {version})" if version else "")
+    if not summary:
+        what = "printed no --json summary"
+    elif found is None:
+        what = "printed a --json summary without a protocol version"
+    else:
+        what = f"printed a --json summary of protocol {found}"
+    newer = isinstance(found, (int, float)) and not isinstance(found, bool) and found > SUMMARY_PROTOCOL
+    if newer:
+        fix = (f"update the UFM co-registration plugin to a version that reads protocol {found} "
+               "(Plugins > Manage and Install Plugins), or point the provider setting at an older engine")
+    else:
+        fix = ("update the ufm-coreg package in that environment ('python -m pip install --upgrade "
+               "/path/to/ufm-coreg' with that environment's python, from the engine's source folder), "
+               "or install the plugin version made for that engine")
+    return (f"{who} {what}; this plugin reads summary protocol {SUMMARY_PROTOCOL}, so the run's result "
+            f"is not used: {fix}.")
+
+
+#: the start of an entry of the matcher options: ``name=`` (a separator before it ends the entry)
+_OPTION_START = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*\s*=")
+_OPTION_ENTRY = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]*=")
+_CLOSING = {"(": ")", "[": "]", "{": "}"}
+
+
+def split_matcher_options(text: str | None) -> list[str]:
+    """The matcher options typed in the dialog -> one ``name=value`` entry per engine option.
+
+    Entries are separated by spaces, semicolons, or a comma followed by the next ``name=``; a comma
+    inside a value stays in it (``hypothesis_sides=224,192``, ``a=1, b=[2,3]`` -> ``a=1`` and
+    ``b=[2,3]``), and so does anything inside brackets or quotes (``b=[2, 3]``). Spaces around ``=``
+    are dropped. Raises ``ValueError(entry)`` for an entry that is not ``name=value``."""
+    text = (text or "").strip()
+    entries: list[str] = []
+    cur: list[str] = []
+    stack: list[str] = []
+    quote = None
+
+    def flush():
+        if cur:
+            entries.append("".join(cur))
+            cur.clear()
+
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if quote:
+            quote = None if c == quote else quote
+        elif c in "\"'":
+            quote = c
+        elif c in _CLOSING:
+            stack.append(_CLOSING[c])
+        elif stack and c == stack[-1]:
+            stack.pop()
+        elif not stack and (c.isspace() or c == ";" or c == ","):
+            j = i + 1
+            while j < n and text[j].isspace():
+                j += 1
+            word = "".join(cur)
+            if c.isspace() and ((j < n and text[j] == "=" and word and "=" not in word)
+                                or word.endswith("=")):
+                i = j  # spaces around "=": "max_side = 256"
+                continue
+            if c == "," and word and not (j >= n or text[j] in ",;" or _OPTION_START.match(text, j)):
+                cur.append(text[i:j])  # a comma inside a value, with the spaces after it
+                i = j
+                continue
+            flush()
+            i = j
+            continue
+        cur.append(c)
+        i += 1
+    flush()
+    for entry in entries:
+        if not _OPTION_ENTRY.match(entry):
+            raise ValueError(entry)
+    return entries
 
 
 def _parse_event(line: str) -> dict | None:
@@ -514,10 +689,10 @@ class OutputGuard:
         """Delete what the run created, except the files in ``keep`` (e.g. the report and tile map
         of a refused run, which are the evidence of why); returns the paths removed. Temporary
         files are always removed."""
-        keep_set = {os.path.abspath(k) for k in keep if k}
+        keep_set = {os.path.normcase(os.path.realpath(k)) for k in keep if k}
         removed = []
         for p in self.paths:
-            if p in keep_set:
+            if os.path.normcase(os.path.realpath(p)) in keep_set:
                 continue
             if p not in self.existed and os.path.isfile(p):
                 try:

@@ -1,11 +1,13 @@
-"""The dialog's words for ``ufm:coregister``: the help panel, each parameter's tooltip, and the
-engine's advice rewritten with the dialog's parameter names (``--moving-band`` -> "Moving band").
+"""The dialog's words for ``ufm:coregister``: the help panel, each parameter's tooltip, the
+engine's advice rewritten with the dialog's parameter names (``--moving-band`` -> "Moving band"),
+and the plugin's wording of the verdict's reason and warning codes (:data:`VERDICT_TEXTS`).
 
 Plain text only (no QGIS import), so that it can be read and tested anywhere.
 """
 from __future__ import annotations
 
 import re
+import string
 
 #: the engine's options that this algorithm has a parameter for -> the parameter's name in the dialog
 OPTION_LABELS = {
@@ -70,11 +72,12 @@ PARAM_HELP = {
                        "the rotation that matches best. Off by default; it costs a few seconds per "
                        "scene (the report's rotation_search says what it found and how long it took; "
                        "--rotation-search).",
-    "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces, e.g. for UFM "
-                       "max_side=none (its network at full tile size; the default is 384 px), "
-                       "guided_step=32 (sparser, faster guided re-matching; default 16) or guided=false. Empty: the "
-                       "engine's defaults; an option the matcher does not take is an error naming "
-                       "the ones it does (--matcher-option).",
+    "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces (or by a comma before "
+                       "the next KEY=), e.g. for UFM max_side=none (its network at full tile size; the "
+                       "default is 384 px), guided_step=32 (sparser, faster guided re-matching; default "
+                       "16) or guided=false. A value may hold commas (hypothesis_sides=224,192); each "
+                       "option is passed on its own. Empty: the engine's defaults; an option the matcher "
+                       "does not take is an error naming the ones it does (--matcher-option).",
     "WORK_RESOLUTION": "The pixel size of the grid the matching runs on, in the reference CRS's "
                        "units. Empty: the coarser of the two rasters. A coarser grid is faster and "
                        "tolerates larger shifts (--work-resolution).",
@@ -138,7 +141,8 @@ pixels) and the pixel size of the matching grid (reference CRS units); empty kee
 defaults.</dd>
 <dt>Device (advanced)</dt><dd>cpu, cuda (NVIDIA GPU) or auto.</dd>
 <dt>Matcher options (advanced)</dt><dd>KEY=VALUE options of the matcher, separated by spaces
-(e.g. <code>max_side=none guided_step=24</code> for UFM); empty keeps the engine's defaults.</dd>
+(e.g. <code>max_side=none guided_step=24</code> for UFM); a value may hold commas
+(<code>hypothesis_sides=224,192</code>); empty keeps the engine's defaults.</dd>
 <dt>Mask rasters (advanced)</dt><dd>a raster per image, in any CRS: 0 = left out of the matching,
 nonzero = used.</dd>
 <dt>Quality bands (advanced)</dt><dd>the QA band of each product (Landsat BQA or QA_PIXEL,
@@ -181,3 +185,106 @@ RMSE_PX, SHIFT_X_PX, SHIFT_Y_PX, and TILE_MAP when a tile map was written). In s
 parameters also accept the command-line words, e.g.
 <code>{'MATCHER': 'classical', 'TRANSFORM': 'shift'}</code>.</p>
 """
+
+
+#: the plugin's own wording of the engine's main verdict codes (``reason_codes`` / ``warning_codes``
+#: of the summary's verdict; the catalogue, with the data each code carries, is the engine's
+#: ``ufm_coreg.geo.reasons.CODES``). Each code has one or more templates, tried in order: the first
+#: whose ``{fields}`` the code's data all give, and can be formatted with, is used. A code that is not
+#: here (``other`` included, and codes whose message quotes other messages, such as
+#: ``warnings_not_accepted`` and ``already_aligned``), or whose data fit no template, is shown in the
+#: engine's own words (:func:`verdict_text` returns None).
+VERDICT_TEXTS = {
+    # refusals
+    "few_independent_gcps": (
+        "only {n} independent tie points (after merging {merged} duplicates), fewer than the {minimum} "
+        "required",
+        "only {n} independent tie points, fewer than the {minimum} required",
+    ),
+    "low_inlier_ratio": (
+        "only {ratio:.1%} of the {n_raw} matches survived the outlier filters (at least {minimum:.0%} "
+        "needed): most matches are wrong",
+    ),
+    "cross_validation_failed": (
+        "the {kind} transform could not be cross-validated on {n} tie points",
+    ),
+    "held_out_misfit": (
+        "tie points left out of the fit miss the {kind} transform by {rmse_px:.2f} px RMS (at most "
+        "{maximum_px:g} px): they do not agree on one correction",
+    ),
+    "small_coverage": (
+        "the tie points span {hull_fraction:.1%} of the overlap, too little to fit the {kind} transform "
+        "(at least {minimum:.0%})",
+    ),
+    "mirrored_model": (
+        "the fitted {kind} transform mirrors the image: the tie points follow a flipped or unrelated image",
+    ),
+    "implausible_rotation": (
+        "the fitted {kind} transform rotates the image by up to {rotation_deg:.1f}° (at most "
+        "{maximum_deg:g}°): implausible between georeferenced rasters",
+    ),
+    "implausible_scale": (
+        "the fitted {kind} transform scales the image by {min_scale:.2f}-{max_scale:.2f} (at most "
+        "{maximum_change:.0%} change): implausible between georeferenced rasters",
+    ),
+    "similarity_lowered": (
+        "the warp lowers the similarity of the images ({kind} {before:.3f} -> {after:.3f}): it would "
+        "misalign them",
+    ),
+    # warnings
+    "limited_independent_gcps": (
+        "only {n} independent tie points ({recommended} or more recommended): the fit rests on little "
+        "evidence",
+        "only {n} independent tie points: the fit rests on little evidence",
+    ),
+    "weak_inlier_ratio": (
+        "only {ratio:.1%} of the {n_raw} matches survived the outlier filters",
+    ),
+    "held_out_miss": (
+        "tie points left out of the fit miss it by {rmse_px:.2f} px RMS",
+    ),
+    "partial_coverage": (
+        "the tie points span only {hull_fraction:.0%} of the overlap: the correction elsewhere is "
+        "extrapolated",
+    ),
+    "empty_quadrants": (
+        "no tie point in the {quadrants} quadrant(s) of the overlap",
+    ),
+    "tile_disagreement": (
+        "tile {tile} disagrees with the fit by {median_residual_px:.2f} px (median residual)",
+    ),
+    "extrapolated_model": (
+        "the {kind} transform is extrapolated over {unsupported_fraction:.0%} of the overlap (no tie "
+        "point within {support_px:.0f} px), where it reaches {extrapolated_max_px:.2f} px against "
+        "{correction_max_px:.2f} px near the tie points",
+    ),
+    "low_similarity": (
+        "the images are barely similar after the warp ({kind} {after:.3f})",
+    ),
+}
+
+
+def _field_names(template):
+    return {name.split(".")[0].split("[")[0] for _, name, _, _ in string.Formatter().parse(template) if name}
+
+
+def verdict_text(item, translate=None):
+    """One verdict reason or warning in the plugin's words: ``item`` is its code object
+    (``{"code": ..., **data}``); ``translate`` (the algorithm's ``tr``) translates the template before
+    the data fill it. None when the code has no wording here or its data fit no template: show the
+    engine's message then."""
+    if not isinstance(item, dict):
+        return None
+    templates = VERDICT_TEXTS.get(str(item.get("code")))
+    if not templates:
+        return None
+    data = {k: (", ".join(str(x) for x in v) if isinstance(v, (list, tuple)) else v)
+            for k, v in item.items() if k != "code"}
+    for template in templates:
+        if not _field_names(template) <= set(data):
+            continue
+        try:
+            return (translate or str)(template).format(**data)
+        except (ValueError, TypeError, KeyError, IndexError):
+            continue
+    return None

@@ -292,12 +292,17 @@ def test_refused_run_keeps_the_report_and_logs_why(plugin, use_engine, real_engi
     # the log got the verdict, each reason and each suggestion
     assert any(i.startswith("ufm-coreg: verdict refused") for i in fb.infos), fb.infos
     assert any("no correction applied" in i for i in fb.infos), fb.infos
-    from ufm_coreg_qgis.algorithm import dialog_words
+    from ufm_coreg_qgis.algorithm import dialog_words, verdict_text
 
-    for reason in verdict["reasons"]:
-        assert "ufm-coreg: reason: " + dialog_words(reason) in fb.infos, (reason, fb.infos)
-    for warning in verdict["warnings"]:
-        assert any(w.endswith(dialog_words(warning)) for w in fb.warnings), (warning, fb.warnings)
+    # each in the plugin's words where its code has them, else in the engine's (with the dialog's names)
+    assert len(verdict["reason_codes"]) == len(verdict["reasons"]), verdict
+    assert len(verdict["warning_codes"]) == len(verdict["warnings"]), verdict
+    for reason, code in zip(verdict["reasons"], verdict["reason_codes"]):
+        shown = verdict_text(code) or dialog_words(reason)
+        assert "ufm-coreg: reason: " + shown in fb.infos, (reason, code, fb.infos)
+    for warning, code in zip(verdict["warnings"], verdict["warning_codes"]):
+        shown = verdict_text(code) or dialog_words(warning)
+        assert any(w.endswith(shown) for w in fb.warnings), (warning, code, fb.warnings)
     assert verdict["suggestions"], verdict
     for suggestion in verdict["suggestions"]:
         assert "ufm-coreg: suggestion: " + dialog_words(suggestion) in fb.infos, (suggestion, fb.infos)
