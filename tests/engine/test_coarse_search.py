@@ -117,7 +117,7 @@ def test_the_moving_tile_is_read_displaced_with_its_mask(far_pair, tmp_path):
 
 
 def test_task_masks_displace_the_moving_window_only(tmp_path, far_pair):
-    from ufm_coreg import trust
+    from ufm_coreg.engine.masks import task_masks
     from ufm_coreg.geo.tiling import Tile
 
     grid = _grid(far_pair.reference)
@@ -136,7 +136,7 @@ def test_task_masks_displace_the_moving_window_only(tmp_path, far_pair):
         def path(self, role):
             return paths[role]
 
-    m, r = trust.task_masks(Masks(), Tile(0, 64, 32, 128, 128), (10, -7))
+    m, r = task_masks(Masks(), Tile(0, 64, 32, 128, 128), (10, -7))
     assert (m.col, m.row, m.width, m.height) == (74, 25, 128, 128)
     assert (r.col, r.row) == (64, 32)
 

@@ -69,7 +69,7 @@ def test_make_executor():
 
 
 def test_fit_cap_keeps_the_best_points_spread_evenly():
-    from ufm_coreg.api import _cap_gcps
+    from ufm_coreg.engine.gcps import cap_gcps
     from ufm_coreg.geo.gcps import GCPSet
 
     rng = np.random.default_rng(0)
@@ -77,10 +77,10 @@ def test_fit_cap_keeps_the_best_points_spread_evenly():
     conf = rng.uniform(0.2, 1.0, 5000)
     g = GCPSet(ref, ref + 1.0, conf, np.full(5000, 0.25), np.zeros(5000, np.int64))
     grid = GridSpec("", (1.0, 0, 0, 0, -1.0, 0), 1000, 1000)
-    capped, info = _cap_gcps(g, 400, grid)
+    capped, info = cap_gcps(g, 400, grid)
     assert 200 < len(capped) <= 400 and info["n_in"] == 5000 and info["n_out"] == len(capped)
     assert capped.confidence.mean() > conf.mean()  # the best of each cell
     h, _, _ = np.histogram2d(capped.ref_xy[:, 0], capped.ref_xy[:, 1], bins=4, range=[[0, 1000], [0, 1000]])
     assert h.min() > 0.5 * h.mean()  # spread over the whole area
-    same, none = _cap_gcps(g, 10000, grid)
+    same, none = cap_gcps(g, 10000, grid)
     assert same is g and none is None

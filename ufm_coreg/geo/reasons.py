@@ -18,6 +18,14 @@ __all__ = ["Reason", "CODES", "codes_of", "reason"]
 #: every code a verdict reason or warning can carry, with what it means
 CODES: dict[str, str] = {
     "other": "a message without a code of its own",
+    # refusals and warnings of the engine's own stages (ufm_coreg.engine)
+    "no_matches": "the matcher found no match in any tile (n_tiles)",
+    "too_few_gcps": "fewer good GCPs survived filtering than min_gcps (n_gcps, min_gcps)",
+    "too_few_gcps_for_transform": "too few GCPs for the transform kind asked for (transform)",
+    "tiles_failed": "the matcher failed on some tiles (n_failed, n_tiles)",
+    "high_residual_rmse": "the fit's residual RMSE is above 1 px (rmse_px)",
+    "fallback_shift": "too few GCPs for the fit: --fallback shift fitted a shift (n_gcps)",
+    "forced": "--force: the output is written although the verdict is refused",
     # refusals of the quality verdict (ufm_coreg.geo.quality.assess)
     "few_independent_gcps": "fewer independent GCPs than min_independent_gcps (n, merged, minimum)",
     "low_inlier_ratio": "too few matches survived the outlier filters (ratio, n_raw, minimum)",
