@@ -180,8 +180,9 @@ them there.</dd>
 per tile; also written when the run is refused.</dd>
 </dl>
 <p>The verdict, transform, number of GCPs and residual RMSE are printed in the log and returned as
-outputs (VERDICT, VERDICT_REASONS, VERDICT_WARNINGS, ALREADY_ALIGNED, APPLIED, TRANSFORM, N_GCPS,
-RMSE_PX, SHIFT_X_PX, SHIFT_Y_PX, and TILE_MAP when a tile map was written). In scripts the choice
+outputs (VERDICT, VERDICT_REASONS, VERDICT_WARNINGS, VERDICT_REASON_CODES, VERDICT_WARNING_CODES,
+ALREADY_ALIGNED, APPLIED, TRANSFORM, N_GCPS, RMSE_PX, SHIFT_X_PX, SHIFT_Y_PX, and TILE_MAP when a tile
+map was written). In scripts the choice
 parameters also accept the command-line words, e.g.
 <code>{'MATCHER': 'classical', 'TRANSFORM': 'shift'}</code>.</p>
 """
