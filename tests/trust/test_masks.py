@@ -284,30 +284,47 @@ def test_masks_reach_workers_that_cannot_read_the_mask_rasters(tmp_path, monkeyp
 
 
 def test_default_screen_runs_only_on_a_pair_whose_bands_share_bright_clouds(tmp_path, raster):
-    """``cloud_screen="auto"``: a white blob bright in both bands (a cloud) switches the
-    screen on and masks it; NIR-bright fields that are dark in red (vegetation) do not; a SAR side
-    never gets it."""
+    """``cloud_screen="auto"``: a white blob bright in both bands that moves against the ground
+    between them (a cloud) switches the screen on and masks it; the same blob in place in both bands
+    (bright ground, the same content twice) does not, nor do NIR-bright fields that are dark in red
+    (vegetation); a SAR side never gets it."""
+    import cv2
     from rasterio.windows import Window
 
+    from ufm_coreg.geo.masks import AUTO_CLOUD_MOTION_PX
+
     grid = _grid()
-    for sub in "abc":
+    for sub in "abcd":
         (tmp_path / sub).mkdir()
     rng = np.random.default_rng(0)
-    red = rng.normal(500, 50, (grid.height, grid.width)).astype(np.float32)
-    nir = rng.normal(1500, 150, (grid.height, grid.width)).astype(np.float32)
-    red[40:100, 50:130] += 3000  # a cloud: bright in both bands, 15 % of the scene
-    nir[40:100, 50:130] += 3000
-    cloudy = {"moving": (raster("nir.tif", nir), (1,), "nir"), "reference": (raster("red.tif", red), (1,), "optical")}
+    ground = cv2.GaussianBlur(rng.normal(0, 1, (grid.height, grid.width)).astype(np.float32), (0, 0), 2.0)
+    ground /= ground.std()
+    red = 500 + 50 * ground
+    nir = 1500 - 150 * ground + rng.normal(0, 5, ground.shape).astype(np.float32)
+    cloud = np.zeros(ground.shape, np.float32)
+    cloud[40:100, 50:130] = 3000  # bright in both bands, 15 % of the scene
+    cloud = cv2.GaussianBlur(cloud, (0, 0), 3.0) + 400 * np.clip(ground, 0, None) * (cloud > 100)
+    moved = np.roll(cloud, (1, -1), axis=(0, 1))  # seen from another angle by the NIR band
+    cloudy = {"moving": (raster("nir.tif", nir + moved), (1,), "nir"),
+              "reference": (raster("red.tif", red + cloud), (1,), "optical")}
     out = build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, cloudy, tmp_path / "a")
+    assert out.report["cloud_screen"]["clouds"] is True, out.report["cloud_screen"]
+    assert out.report["cloud_screen"]["motion_px"] > 1.0
     valid = read_mask_window(out.path("reference"), Window(0, 0, grid.width, grid.height))
     assert not valid[50:90, 60:120].any() and valid[130:, :].mean() > 0.7
     assert out.report["reference"]["sources"][0]["default"] is True
+    # the same blob in place in both bands: bright, but moving with the ground: no screen
+    still = {"moving": (raster("nir1.tif", nir + cloud), (1,), "nir"),
+             "reference": (raster("red1.tif", red + cloud), (1,), "optical")}
+    out = build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, still, tmp_path / "d")
+    assert not out.any() and out.report["cloud_screen"]["clouds"] is False
+    assert out.report["cloud_screen"]["motion_px"] < AUTO_CLOUD_MOTION_PX, out.report["cloud_screen"]
     # vegetation: bright in NIR only (the same blob, dark in red): no cloud population, no screen
-    red2 = rng.normal(500, 50, (grid.height, grid.width)).astype(np.float32)
+    red2 = red.copy()
     red2[40:100, 50:130] -= 300
-    clear = {"moving": (raster("nir2.tif", nir), (1,), "nir"), "reference": (raster("red2.tif", red2), (1,), "optical")}
+    clear = {"moving": (raster("nir2.tif", nir + moved), (1,), "nir"), "reference": (raster("red2.tif", red2), (1,), "optical")}
     assert not build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, clear, tmp_path / "b").any()
-    sar = {"moving": (raster("vv.tif", nir), (1,), "sar"), "reference": (raster("red3.tif", red), (1,), "optical")}
+    sar = {"moving": (raster("vv.tif", nir + moved), (1,), "sar"), "reference": (raster("red3.tif", red + cloud), (1,), "optical")}
     assert not build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, sar, tmp_path / "c").any()
 
 

@@ -38,7 +38,8 @@ from .gcps import GCPSet
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FilterConfig", "filter_gcps", "reject_by_model", "region_holdout", "REGION_KINDS"]
+__all__ = ["FilterConfig", "filter_gcps", "reject_by_model", "region_holdout", "REGION_KINDS", "MotionConfig",
+           "split_motions", "exclude_second_motion"]
 
 _MAD = 1.4826  # MAD → sigma for a normal distribution
 
@@ -392,3 +393,197 @@ def region_holdout(kinds, ref_xy: np.ndarray, mov_xy: np.ndarray, weights: np.nd
                 break
         out[kind] = float(np.sqrt((np.vstack(err) ** 2).sum(1).mean())) if ok and err else None
     return out
+
+
+# --------------------------------------------------------------------------------------------------
+# a second motion (clouds against the ground, parallax of tall objects)
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Parameters of :func:`split_motions`.
+
+    min_share: the second group holds at least this share of the GCPs' weight (and of their count).
+    min_points: ... and at least this many GCPs.
+    min_offset_px: its offset from the ground's field is at least this (px) ...
+    offset_sigmas: ... and at least this many times the two groups' residual scale.
+    max_gain: two motions explain the GCPs only when their residual scale (RMS per axis over the
+        GCPs the two models explain) is at most this share of one cubic polynomial field's over the
+        same GCPs (a gradual distortion is one field, which the cubic fits).
+    """
+
+    min_share: float = 0.10
+    min_points: int = 8
+    min_offset_px: float = 0.3
+    offset_sigmas: float = 4.0
+    max_gain: float = 0.6
+
+    def __post_init__(self):
+        for name in ("min_share", "min_offset_px", "offset_sigmas", "max_gain"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ConfigError(f"motion option {name} must be a number ≥ 0, got {v!r}")
+        if not isinstance(self.min_points, (int, np.integer)) or self.min_points < 1:
+            raise ConfigError(f"motion option min_points must be an integer ≥ 1, got {self.min_points!r}")
+
+
+def _poly_design(xy: np.ndarray, order: int, centre: np.ndarray, scale: float) -> np.ndarray:
+    u = (xy - centre) / scale
+    cols = [np.ones(len(u))]
+    for n in range(1, order + 1):
+        for i in range(n + 1):
+            cols.append(u[:, 0] ** (n - i) * u[:, 1] ** i)
+    return np.column_stack(cols)
+
+
+def _robust_field(xy: np.ndarray, d: np.ndarray, w: np.ndarray, order: int, use: np.ndarray | None = None):
+    """A weighted polynomial displacement field of ``order`` fitted to ``use`` (trimmed at 3 robust
+    sigmas, three passes): a function of positions (M, 2) -> (M, 2)."""
+    c, s = xy.mean(0), max(float(np.abs(xy - xy.mean(0)).max()), 1.0)
+    a = _poly_design(xy, order, c, s)
+    keep = np.ones(len(xy), bool) if use is None else use.copy()
+    sw = np.sqrt(np.maximum(w, 0.0))[:, None]
+    coef = np.zeros((a.shape[1], 2))
+    for _ in range(3):
+        if keep.sum() < a.shape[1]:
+            break
+        coef, *_ = np.linalg.lstsq(a[keep] * sw[keep], d[keep] * sw[keep], rcond=None)
+        r = np.abs(d - a @ coef).ravel()
+        scale = _robust_scale(r.reshape(-1, 2)[keep].ravel())
+        new = (np.abs(d - a @ coef).max(1) <= max(3.0 * scale, 1e-6))
+        new = new if use is None else (new & use)
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return lambda q: _poly_design(np.asarray(q, np.float64).reshape(-1, 2), order, c, s) @ coef
+
+
+def _hull_area(xy: np.ndarray) -> float:
+    if len(xy) < 3:
+        return 0.0
+    import cv2
+
+    return float(cv2.contourArea(cv2.convexHull(xy.astype(np.float32))))
+
+
+def _wmedian(x: np.ndarray, w: np.ndarray) -> float:
+    o = np.argsort(x)
+    cw = np.cumsum(w[o])
+    return float(x[o][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def _motion_starts(xy, d, w, cfg) -> list:
+    """Starting groups of :func:`_alternate`: the outliers of a robust affine field, their complement
+    (when the second motion holds most GCPs the affine follows it), and a two-means split of the
+    affine residuals."""
+    r = d - _robust_field(xy, d, w, 1)(xy)
+    sA = _robust_scale(r.ravel())
+    out = np.abs(r).max(1) > max(3.0 * sA, 0.5 * cfg.min_offset_px)
+    starts = [out, ~out]
+    c = np.array([np.median(r[~out], 0), np.median(r[out], 0)]) if out.any() and (~out).any() else None
+    if c is not None:
+        for _ in range(10):
+            lab = np.hypot(*(r - c[1]).T) < np.hypot(*(r - c[0]).T)
+            if lab.all() or not lab.any():
+                break
+            c = np.array([r[~lab].mean(0), r[lab].mean(0)])
+        starts.append(lab)
+    return starts
+
+
+def _alternate(xy, d, w, second, cfg):
+    """Alternating assignment from the group ``second``: ``(second, r, offset, cost)`` or None when a
+    group runs out of GCPs; ``r`` = residual to the ground's quadratic field, ``cost`` = the mean
+    residual (capped at 3 px) of each GCP under its own model."""
+    for _ in range(10):
+        if second.sum() < cfg.min_points or (~second).sum() < cfg.min_points:
+            return None
+        r = d - _robust_field(xy, d, w, 2, use=~second)(xy)
+        off = np.array([_wmedian(r[second, 0], w[second]), _wmedian(r[second, 1], w[second])])
+        new = np.hypot(*(r - off).T) < np.hypot(*r.T)
+        if np.array_equal(new, second):
+            break
+        second = new
+    res = np.hypot(*np.where(second[:, None], r - off, r).T)
+    return second, r, off, float(np.minimum(res, 3.0).mean())
+
+
+def split_motions(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
+                  config: MotionConfig | None = None) -> tuple[np.ndarray, dict]:
+    """Whether GCPs split into two groups that move differently, and which group is the ground.
+
+    ref_xy, disp: (N, 2) reference positions and displacements (moving − reference, px); weights (N,).
+    Model: the ground moves by a smooth field (a quadratic polynomial in the position: a shift,
+    affine or gradual distortion of the pair), the second group by the same field plus a constant
+    offset (a cloud layer seen from another angle, the parallax of tall objects). The groups are
+    found by alternating assignment (each GCP to the model that predicts it better) from the
+    outliers of one robust affine field. They count as two motions only when the second holds
+    ``min_share`` of the weight and ``min_points`` GCPs, its offset exceeds ``min_offset_px`` and
+    ``offset_sigmas`` residual scales, and the two models leave at most ``max_gain`` of the residual
+    scale of one cubic field (a gradual distortion is one field: the cubic fits it, and splitting
+    it gains nothing). The ground is the group with the larger product of weight and spread (the
+    area of its convex hull): clouds and tall objects are local, the terrain is everywhere.
+
+    Returns ``(keep, entry)``: keep (N,) bool, True for the ground (all True when no second motion
+    is found); entry = ``{"name": "second motion", "found", "in", "out", ...}`` with, when found,
+    ``n_excluded``, ``share`` (of the weight), ``offset_px`` ([dx, dy] of the excluded group against
+    the ground's field), ``offset_norm_px``, ``area_fraction`` (its hull against all GCPs' hull),
+    ``bbox`` ([x0, y0, x1, y1] reference px) and ``sigma_px`` (residual scale of the two groups
+    against one field's).
+    """
+    cfg = config if config is not None else MotionConfig()
+    xy = np.asarray(ref_xy, np.float64).reshape(-1, 2)
+    d = np.asarray(disp, np.float64).reshape(-1, 2)
+    w = np.asarray(weights, np.float64).ravel()
+    n = len(xy)
+    keep = np.ones(n, bool)
+    entry = {"name": "second motion", "found": False, "in": n, "out": n}
+    if n < 2 * max(cfg.min_points, 10):
+        return keep, {**entry, "note": "too few GCPs to look for a second motion"}
+    one = _robust_field(xy, d, w, 3)
+    best = None
+    for start in _motion_starts(xy, d, w, cfg):
+        fit = _alternate(xy, d, w, start, cfg)
+        if fit is not None and (best is None or fit[3] < best[3]):
+            best = fit
+    if best is None:
+        return keep, {**entry, "note": "no second group of GCPs"}
+    second, r, off, _ = best
+    res = np.hypot(*np.where(second[:, None], r - off, r).T)
+    # both models judged on the GCPs the two explain (gross outliers of either left out)
+    explained = res <= max(3.0 * _MAD * float(np.median(res)), 0.1)
+    sigma2 = float(np.sqrt((res[explained] ** 2).mean() / 2.0))
+    sigma1 = float(np.sqrt((((d - one(xy))[explained]) ** 2).mean() / 2.0))
+    share = float(w[second].sum() / max(w.sum(), 1e-12))
+    norm = float(np.hypot(*off))
+    found = (min(share, 1 - share) >= cfg.min_share and min(second.sum(), (~second).sum()) >= cfg.min_points
+             and norm >= max(cfg.min_offset_px, cfg.offset_sigmas * sigma2) and sigma2 <= cfg.max_gain * sigma1)
+    stats = {"sigma_two_motions_px": round(sigma2, 4), "sigma_one_field_px": round(sigma1, 4),
+             "candidate_offset_px": round(norm, 4)}
+    if not found:
+        return keep, {**entry, **stats}
+    total = max(_hull_area(xy), 1e-9)
+    score = {g: float(w[m].sum()) * _hull_area(xy[m]) for g, m in (("a", ~second), ("b", second))}
+    excluded = second if score["a"] >= score["b"] else ~second
+    sign = 1.0 if excluded is second else -1.0
+    keep = ~excluded
+    ex = xy[excluded]
+    entry.update(found=True, out=int(keep.sum()), n_excluded=int(excluded.sum()),
+                 share=round(float(w[excluded].sum() / max(w.sum(), 1e-12)), 4),
+                 offset_px=[round(sign * float(v), 4) for v in off], offset_norm_px=round(norm, 4),
+                 area_fraction=round(_hull_area(ex) / total, 4),
+                 bbox=[float(ex[:, 0].min()), float(ex[:, 1].min()), float(ex[:, 0].max()), float(ex[:, 1].max())],
+                 **stats)
+    log.info("a second motion was found and excluded: %d GCPs (%.0f %% of the weight) moving (%.2f, %.2f) px "
+             "against the ground", entry["n_excluded"], 100 * entry["share"], *entry["offset_px"])
+    return keep, entry
+
+
+def exclude_second_motion(gcps: GCPSet, config: MotionConfig | None = None) -> tuple[GCPSet, dict]:
+    """:func:`split_motions` on a :class:`GCPSet` (its weights, :meth:`GCPSet.weights`): the ground
+    GCPs and the report entry."""
+    if not len(gcps):
+        return gcps, {"name": "second motion", "found": False, "in": 0, "out": 0}
+    keep, entry = split_motions(gcps.ref_xy, gcps.displacement(), gcps.weights(), config)
+    return (gcps.subset(keep) if entry["found"] else gcps), entry

@@ -20,15 +20,17 @@ source says so):
   the brightest ~15 % of a cloud-free scene too (fewer GCPs, no harm), ignores cloud shadows, and
   cannot tell snow, sand or roofs from clouds. Use a QA band when the product has one.
   With ``cloud_screen="auto"`` it runs on a pair of reflective bands (optical, NIR, SWIR,
-  pan) when neither side has a QA band or mask file and the pair shows a cloud population: at
-  least :data:`AUTO_CLOUD_FRACTION` of the overlap bright in both bands (clouds are white; a clear
-  scene's bright areas differ between bands). Never against a SAR or thermal side (on the 120-px
-  BigEarthNet patches it masked about a third of the Sentinel-2 side, bright fields grown by the
-  buffer, and the pair-level search's dense templates lost their valid windows); not on the
-  cloud-free Sentinel-2 NIR → red chip (3.5 % bright in both), where its scattered mask left the
-  classical matcher few windows and a known affine warp came back "already aligned" (docs/trust.md).
-  It is not the default: two images of the same content (a clear time series, the synthetic demo
-  pairs) are bright in both bands too, and there its mask cost the engine tests their accuracy.
+  pan) when neither side has a QA band or mask file and the pair shows clouds
+  (:func:`cloud_evidence`): at least :data:`AUTO_CLOUD_FRACTION` of the overlap bright in both
+  bands (clouds are white; a clear scene's bright areas differ between bands), **and** those bright
+  areas moving against the ground between the bands by at least :data:`AUTO_CLOUD_MOTION_PX`
+  (a band sees a cloud a moment later and from another angle; bright ground, and two images of the
+  same content, move with the rest of the scene). The motion is measured on the ≤ 1024-px
+  decimated read and must also exceed :data:`_EVIDENCE_MIN_DECIMATED_PX` of its pixels (the
+  measurement's noise): on a scene ``f`` times larger than 1024 px a parallax under ``0.2·f`` work
+  pixels goes unseen and the screen stays off. Never against a SAR or thermal side (on the
+  120-px BigEarthNet patches it masked about a third of the Sentinel-2 side, bright fields grown
+  by the buffer, and the pair-level search's dense templates lost their valid windows).
 
 Every invalid area is grown by ``mask_buffer_px`` work pixels (cloud edges carry the strongest
 gradients, and their parallax is what biases a fit).
@@ -66,6 +68,9 @@ __all__ = [
     "landsat_bqa_collection",
     "cloud_screen",
     "screen_stats",
+    "cloud_pair_fraction",
+    "cloud_motion",
+    "cloud_evidence",
     "WorkMasks",
     "MaskWindow",
     "build_work_masks",
@@ -111,6 +116,19 @@ _AUTO_SCREEN_MODALITIES = modalities_with("reflective")
 #: the clear Sentinel-2 red/NIR chip 3.5 % (there the screen's scattered mask left the classical
 #: matcher few windows: docs/trust.md)
 AUTO_CLOUD_FRACTION = 0.10
+#: ... and its bright areas move against the ground by at least this (work px; :func:`cloud_motion`).
+#: Measured on the benchmark's cases, unperturbed and with its shift, affine and poly2 warps: the
+#: cloudy Landsat-8 red/SWIR1 pair 0.42-0.53 px, red/pan 0.95-1.06 px, red/NIR 0.03-0.06 px (its
+#: clouds move less than the matching noise); the clear Sentinel-2 B05/B8A subset 0.06-0.17 px, the
+#: same Sentinel-2 band twice 0.00-0.01 px
+AUTO_CLOUD_MOTION_PX = 0.3
+#: the lattice of :func:`cloud_motion`: window side, step and search radius (decimated px), the
+#: lowest correlation peak of a window that counts, and the windows each group needs
+_EVIDENCE_WIN, _EVIDENCE_STEP, _EVIDENCE_SEARCH = 32, 24, 6
+_EVIDENCE_MIN_PEAK = 0.5
+_EVIDENCE_MIN_WINDOWS = 8
+#: the motion must also exceed this in decimated pixels (the noise of its measurement)
+_EVIDENCE_MIN_DECIMATED_PX = 0.2
 _SCREEN_MODALITIES = modalities_with("bright_clouds")
 
 
@@ -441,29 +459,290 @@ def _screen_sample(vrt, bands, grid) -> np.ndarray:
     return val[ok]
 
 
+def _decimated_shape(grid) -> tuple[int, int, float]:
+    """(height, width, factor) of the ≤ 1024-px decimated read of the work grid."""
+    f = max(1.0, max(grid.width, grid.height) / 1024.0)
+    return max(1, int(grid.height / f)), max(1, int(grid.width / f)), f
+
+
+def _pair_sample(sides: Mapping[str, tuple], grid) -> tuple[list, np.ndarray, float]:
+    """([band of each side], both-valid (h, w) bool, decimation factor): the bands of the pair read
+    onto the work grid decimated to ≤ 1024 px a side (composites averaged)."""
+    import rasterio
+
+    from .raster import warped_vrt
+
+    h, w, f = _decimated_shape(grid)
+    data, valid = [], np.ones((h, w), bool)
+    for path, bands, _ in sides.values():
+        with rasterio.open(path) as src, warped_vrt(src, grid, "bilinear") as vrt:
+            d = vrt.read(list(bands), out_shape=(len(bands), h, w)).astype(np.float64).mean(axis=0)
+            valid &= np.all(vrt.read_masks(list(bands), out_shape=(len(bands), h, w)) > 0, axis=0) & np.isfinite(d)
+        data.append(d)
+    return data, valid, f
+
+
+def _bright_in_both(data: list, valid: np.ndarray, cloud_k: float) -> np.ndarray:
+    """Pixels brighter than median + ``cloud_k`` robust σ (the screen's cloud rule) in every band."""
+    out = valid.copy()
+    for d in data:
+        st = screen_stats(d[valid])
+        out &= d > st["median"] + cloud_k * st["sigma"]
+    return out
+
+
 def cloud_pair_fraction(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> float | None:
     """Share of the overlap that is bright (the screen's cloud rule, median + ``cloud_k`` robust σ of
     each band) in **both** bands of the pair, on a ≤ 1024-px decimated read; None without two sides.
     Clouds are bright in every reflective band; a clear scene's bright areas differ between bands
     (vegetation is bright in NIR and dark in red)."""
+    if len(sides) != 2:
+        return None
+    data, valid, _ = _pair_sample(sides, grid)
+    return float(_bright_in_both(data, valid, cloud_k).sum() / max(int(valid.sum()), 1))
+
+
+def _gradient(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    import cv2
+
+    fill = np.where(valid, x, np.median(x[valid]) if valid.any() else 0.0).astype(np.float32)
+    fill = cv2.GaussianBlur(fill, (0, 0), 1.0)
+    return np.hypot(cv2.Sobel(fill, cv2.CV_32F, 1, 0), cv2.Sobel(fill, cv2.CV_32F, 0, 1))
+
+
+def _peak(c: np.ndarray) -> tuple[float, float, float]:
+    """(x, y, value) of the maximum of a correlation surface, refined by a parabola on each axis."""
+    iy, ix = np.unravel_index(int(np.argmax(c)), c.shape)
+
+    def par(lo, mid, hi):
+        d = lo - 2.0 * mid + hi
+        return 0.0 if d >= 0 else float(np.clip(0.5 * (lo - hi) / d, -0.5, 0.5))
+
+    dx = par(c[iy, ix - 1], c[iy, ix], c[iy, ix + 1]) if 0 < ix < c.shape[1] - 1 else 0.0
+    dy = par(c[iy - 1, ix], c[iy, ix], c[iy + 1, ix]) if 0 < iy < c.shape[0] - 1 else 0.0
+    return ix + dx, iy + dy, float(c[iy, ix])
+
+
+def _window_motions(ga: np.ndarray, gb: np.ndarray, valid: np.ndarray, offset) -> np.ndarray:
+    """(N, 5) ``x, y, dx, dy, peak``: where each lattice window of gradient image ``ga`` lies in
+    ``gb`` (normalised cross-correlation, ±:data:`_EVIDENCE_SEARCH` px around the integer ``offset``)."""
+    import cv2
+
+    win, step, s = _EVIDENCE_WIN, _EVIDENCE_STEP, _EVIDENCE_SEARCH
+    ox, oy = int(offset[0]), int(offset[1])
+    h, w = ga.shape
+    rows = []
+    for y in range(max(s, s - oy), h - win - s - max(oy, 0), step):
+        for x in range(max(s, s - ox), w - win - s - max(ox, 0), step):
+            t = ga[y:y + win, x:x + win]
+            ys, xs = y + oy - s, x + ox - s
+            if t.std() <= 0 or not valid[y:y + win, x:x + win].all() \
+                    or not valid[ys:ys + win + 2 * s, xs:xs + win + 2 * s].all():
+                continue
+            px, py, v = _peak(cv2.matchTemplate(gb[ys:ys + win + 2 * s, xs:xs + win + 2 * s], t, cv2.TM_CCOEFF_NORMED))
+            rows.append((x + win / 2, y + win / 2, px - s + ox, py - s + oy, v))
+    return np.asarray(rows, np.float64).reshape(-1, 5)
+
+
+def _poly2_design(xy: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
+    u = (xy - centre) / scale
+    return np.column_stack([np.ones(len(u)), u, u[:, :1] ** 2, u[:, :1] * u[:, 1:], u[:, 1:] ** 2])
+
+
+def _ground_prediction(ground: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Displacement of the ground at ``at`` (M, 2): a second-order polynomial field fitted to the
+    ground windows (``ground``: rows of :func:`_window_motions`; three trimmed passes), so a smooth
+    misregistration of the pair (shift, affine, polynomial) is not taken for a motion."""
+    xy, d = ground[:, :2], ground[:, 2:4]
+    c, sc = xy.mean(0), max(float(np.abs(xy - xy.mean(0)).max()), 1.0)
+    a = _poly2_design(xy, c, sc)
+    keep = np.ones(len(xy), bool)
+    for _ in range(3):
+        coef, *_ = np.linalg.lstsq(a[keep], d[keep], rcond=None)
+        r = np.hypot(*(d - a @ coef).T)
+        keep = r <= max(3.0 * 1.4826 * float(np.median(r[keep])), 0.1)
+    return _poly2_design(at, c, sc) @ coef
+
+
+def cloud_motion(data: list, valid: np.ndarray, bright: np.ndarray) -> dict:
+    """How the bright-in-both areas move against the rest of the scene between the two bands.
+
+    Lattice windows (:data:`_EVIDENCE_WIN` px) of the first band's gradient magnitude are located in
+    the second's; windows mostly bright in both bands (more than 30 % of their pixels) are the
+    candidate clouds, windows with under 5 % the ground. The ground's displacement at each cloud
+    window (a second-order polynomial field fitted to the ground windows: a smooth misregistration
+    of the pair) is removed, and ``motion_px`` is the length
+    of the cloud windows' median remaining displacement (decimated pixels). Clouds are seen from
+    another angle and a moment later by another band, so they move against the ground; bright ground
+    (fields, sand, the same content twice) moves with it. ``motion_px`` is None with fewer than
+    :data:`_EVIDENCE_MIN_WINDOWS` well-matched windows in either group."""
+    import cv2
+
+    ga, gb = _gradient(data[0], valid), _gradient(data[1], valid)
+    han = cv2.createHanningWindow(ga.shape[::-1], cv2.CV_32F)
+    (sx, sy), _ = cv2.phaseCorrelate(ga.astype(np.float32), gb.astype(np.float32), han)
+    share = cv2.blur(bright.astype(np.float32), (_EVIDENCE_WIN, _EVIDENCE_WIN))
+    out = {"n_cloud_windows": 0, "n_ground_windows": 0, "motion_px": None}
+    offset, field = (round(sx), round(sy)), None
+    for _ in range(2):  # the second pass measures against the ground's field resampled away
+        gbw = gb if field is None else cv2.remap(gb, *field, cv2.INTER_CUBIC)
+        rows = _window_motions(ga, gbw, valid, offset)
+        rows = rows[rows[:, 4] >= _EVIDENCE_MIN_PEAK]
+        at = share[rows[:, 1].astype(int), rows[:, 0].astype(int)] if len(rows) else np.zeros(0)
+        cloud, ground = rows[at > 0.3], rows[at < 0.05]
+        out.update(n_cloud_windows=int(len(cloud)), n_ground_windows=int(len(ground)))
+        if min(len(cloud), len(ground)) < _EVIDENCE_MIN_WINDOWS:
+            return {**out, "motion_px": None}
+        if field is not None:
+            break
+        h, w = ga.shape
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        d = _ground_prediction(ground, np.column_stack([gx.ravel(), gy.ravel()])).reshape(h, w, 2)
+        field = ((gx + d[..., 0]).astype(np.float32), (gy + d[..., 1]).astype(np.float32))
+        offset = (0, 0)
+    rest = cloud[:, 2:4] - _ground_prediction(ground, cloud[:, :2])
+    med = np.median(rest, axis=0)
+    out.update(motion_px=float(np.hypot(*med)), motion_xy=[float(v) for v in med])
+    return out
+
+
+def cloud_evidence(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> dict:
+    """Whether a pair of reflective bands shows clouds, for ``cloud_screen="auto"``.
+
+    Clouds are evidenced when both hold: at least :data:`AUTO_CLOUD_FRACTION` of the overlap is
+    bright in both bands (:func:`cloud_pair_fraction`), and those bright areas move against the
+    ground by at least :data:`AUTO_CLOUD_MOTION_PX` work pixels (:func:`cloud_motion`, on the
+    ≤ 1024-px decimated read, where it must also exceed :data:`_EVIDENCE_MIN_DECIMATED_PX`).
+    Returns ``{"fraction", "motion_px" (work px), "n_cloud_windows", "n_ground_windows", "clouds":
+    bool, "reason": str}``."""
+    data, valid, f = _pair_sample(sides, grid)
+    bright = _bright_in_both(data, valid, cloud_k)
+    frac = float(bright.sum() / max(int(valid.sum()), 1))
+    out = {"fraction": round(frac, 4), "motion_px": None, "n_cloud_windows": 0, "n_ground_windows": 0}
+    if frac < AUTO_CLOUD_FRACTION:
+        return {**out, "clouds": False, "reason": f"bright in both bands on {100 * frac:.1f} % of the overlap "
+                                                  f"(below {100 * AUTO_CLOUD_FRACTION:.0f} %)"}
+    mo = cloud_motion(data, valid, bright)
+    motion = None if mo["motion_px"] is None else round(mo["motion_px"] * f, 3)
+    out.update(mo, motion_px=motion)
+    if "motion_xy" in mo:
+        out["motion_xy"] = [round(v * f, 3) for v in mo["motion_xy"]]
+    head = f"bright in both bands on {100 * frac:.1f} % of the overlap"
+    if motion is None:
+        return {**out, "clouds": False, "reason": f"{head}, too few matched windows to tell clouds from bright ground"}
+    clouds = motion >= AUTO_CLOUD_MOTION_PX and mo["motion_px"] >= _EVIDENCE_MIN_DECIMATED_PX
+    return {**out, "clouds": bool(clouds),
+            "reason": f"{head}, moving {motion:.2f} px against the ground "
+                      f"({'at least' if clouds else 'below'} {AUTO_CLOUD_MOTION_PX:g} px"
+                      f"{'' if f <= 1 else f' and {_EVIDENCE_MIN_DECIMATED_PX:g} decimated px'}: "
+                      f"{'clouds' if clouds else 'bright ground'})"}
+
+
+def _auto_screen(config: MaskConfig, grid, sides: Mapping[str, tuple]) -> dict | None:
+    """The decision of the default screen (``cloud_screen="auto"``), or None when it is not asked."""
+    if config.cloud_screen != "auto":
+        return None
+    if not all(m in _AUTO_SCREEN_MODALITIES for _, _, m in sides.values()):
+        return {"clouds": False, "reason": "the default screen is for pairs of reflective bands"}
+    if len(sides) != 2:
+        return {"clouds": False, "reason": "the default screen needs both sides of the pair"}
+    return cloud_evidence(sides, grid, config.cloud_screen_k)
+
+
+def _open_sources(config: MaskConfig, role: str, s: dict, grid, image: tuple, auto: dict | None,
+                  opened: list, rep: dict) -> dict:
+    """Open the mask sources of one side on ``grid`` (appended to ``opened``; described in ``rep``):
+    ``{"mask": vrt|None, "qa": vrt|None, "qa_type", "image": vrt|None, "stats", "modality", "bands"}``."""
     import rasterio
 
     from .raster import warped_vrt
 
-    if len(sides) != 2:
-        return None
-    f = max(1.0, max(grid.width, grid.height) / 1024.0)
-    h, w = max(1, int(grid.height / f)), max(1, int(grid.width / f))
-    bright, valid = [], []
-    for path, bands, _ in sides.values():
-        with rasterio.open(path) as src, warped_vrt(src, grid, "bilinear") as vrt:
-            data = vrt.read(list(bands), out_shape=(len(bands), h, w)).astype(np.float64).mean(axis=0)
-            ok = np.all(vrt.read_masks(list(bands), out_shape=(len(bands), h, w)) > 0, axis=0) & np.isfinite(data)
-        st = screen_stats(data[ok])
-        bright.append(ok & (data > st["median"] + cloud_k * st["sigma"]))
-        valid.append(ok)
-    both = valid[0] & valid[1]
-    return float((bright[0] & bright[1] & both).sum() / max(int(both.sum()), 1))
+    img_path, bands, modality = image
+    out = {"mask": None, "qa": None, "qa_type": None, "image": None, "stats": None, "modality": modality,
+           "bands": bands}
+    if s["mask"]:
+        src, out["mask"] = _open_on_grid(s["mask"], grid, f"{role} mask file")
+        opened += [out["mask"], src]
+        rep["sources"].append({"kind": "mask file", "path": str(s["mask"]), "meaning": "0 = masked, nonzero = valid"})
+    if s["qa"]:
+        qa_type = s["qa_type"] or guess_qa_type(s["qa"])
+        src, out["qa"] = _open_on_grid(s["qa"], grid, f"{role} QA band")
+        opened += [out["qa"], src]
+        if qa_type == "landsat-bqa":
+            sample = src.read(1, out_shape=(1, min(src.height, 512), min(src.width, 512)))
+            coll, how = landsat_bqa_collection(s["qa"], sample)
+            qa_type = {"pre": "landsat-bqa-pre", "c1": "landsat-bqa-c1", "c2": "landsat-qa-pixel"}[coll]
+            rep["qa_layout_reason"] = how
+        out["qa_type"] = qa_type
+        rep["sources"].append({"kind": "QA band", "path": str(s["qa"]), "layout": qa_type,
+                               "classes": ["fill", *config.qa_classes], "confidence": config.qa_confidence})
+    if s["screen"] == "auto" and not auto["clouds"]:
+        rep["sources"].append({"kind": "cloud screen", "default": True, "skipped": auto["reason"]})
+    elif s["screen"] and modality not in _SCREEN_MODALITIES:
+        log.info("cloud screen skipped on the %s side: modality %s is not optical", role, modality)
+        rep["sources"].append({"kind": "cloud screen", "skipped": f"modality {modality} is not optical"})
+    elif s["screen"]:
+        src = rasterio.open(img_path)
+        out["image"] = warped_vrt(src, grid, "bilinear")
+        opened += [out["image"], src]
+        out["stats"] = screen_stats(_screen_sample(out["image"], bands, grid))
+        rep["sources"].append({"kind": "cloud screen", "modality": modality, "stats": out["stats"],
+                               "cloud_k": config.cloud_screen_k, "water_k": config.water_screen_k,
+                               "default": s["screen"] == "auto",
+                               **({"reason": auto["reason"]} if s["screen"] == "auto" else {})})
+    return out
+
+
+def _masked_block(config: MaskConfig, v: dict, big, kernel) -> tuple[np.ndarray, dict]:
+    """(bad, {source: bool array}) of one haloed window ``big``: the sources' masks, ORed and grown."""
+    from .raster import BandSelection, read_on_grid
+
+    parts = {}
+    if v["mask"] is not None:
+        data, inside = _read_vrt(v["mask"], big)
+        parts["mask file"] = inside & (data == 0)
+    if v["qa"] is not None:
+        data, inside = _read_vrt(v["qa"], big)
+        flags = decode_qa(data, v["qa_type"], config.qa_confidence)
+        m = flags["fill"].copy()
+        for c in config.qa_classes:
+            m |= flags[c]
+        parts["qa"] = m & inside
+    if v["image"] is not None:
+        img, ok = read_on_grid(v["image"], BandSelection(tuple(v["bands"])), big)
+        cl, wa = cloud_screen(img, ok, v["stats"], v["modality"], config.cloud_screen_k, config.water_screen_k)
+        parts["cloud screen"] = cl | wa
+    bad = np.zeros((int(big.height), int(big.width)), bool)
+    for m in parts.values():
+        bad |= m
+    if kernel is not None and bad.any():
+        import cv2
+
+        bad = cv2.dilate(bad.astype(np.uint8), kernel) > 0
+    return bad, parts
+
+
+def _write_side_mask(config: MaskConfig, v: dict, grid, path: Path, block: int) -> dict:
+    """Write one side's work-grid mask (1 valid, 0 masked) window by window; the masked pixel counts."""
+    import rasterio
+
+    b = int(config.mask_buffer_px)
+    kernel = np.ones((2 * b + 1, 2 * b + 1), np.uint8) if b else None
+    prof = dict(driver="GTiff", width=grid.width, height=grid.height, count=1, dtype="uint8",
+                crs=rasterio.crs.CRS.from_wkt(grid.crs_wkt), transform=grid.affine, tiled=True,
+                blockxsize=256, blockysize=256, compress="deflate")
+    counts = {"mask file": 0, "qa": 0, "cloud screen": 0, "total": 0}
+    with rasterio.open(path, "w", **prof) as dst:
+        for win in _windows(grid.width, grid.height, block):
+            big, (dr, dc) = _halo(win, b, grid.width, grid.height)
+            bad, parts = _masked_block(config, v, big, kernel)
+            inner = (slice(dr, dr + int(win.height)), slice(dc, dc + int(win.width)))
+            for k, m in parts.items():
+                counts[k] += int(m[inner].sum())
+            bad = bad[inner]
+            counts["total"] += int(bad.sum())
+            dst.write((~bad).astype(np.uint8), 1, window=win)
+    return counts
 
 
 def build_work_masks(config: MaskConfig, grid, sides: Mapping[str, tuple], folder, block: int = 1024,
@@ -472,111 +751,29 @@ def build_work_masks(config: MaskConfig, grid, sides: Mapping[str, tuple], folde
 
     sides: role (``moving``/``reference``) -> ``(raster path, bands tuple, modality)`` of the image
     (used by the built-in screen). folder: where the mask GeoTIFFs go (a temporary folder the caller
-    removes). Each mask is written window by window (``block`` px, with a halo of the buffer).
+    removes). Each mask is written window by window (``block`` px, with a halo of the buffer). With
+    ``cloud_screen="auto"`` the report's ``"cloud_screen"`` entry holds :func:`cloud_evidence`.
     """
-    import cv2
-    import rasterio
-
-    from .raster import warped_vrt
-
     out = WorkMasks()
-    folder = Path(folder)
-    auto = None  # the default screen: (runs, why)
-    if config.cloud_screen == "auto":
-        if not all(m in _AUTO_SCREEN_MODALITIES for _, _, m in sides.values()):
-            auto = (False, "the default screen is for pairs of reflective bands")
-        else:
-            frac = cloud_pair_fraction(sides, grid, config.cloud_screen_k)
-            auto = (frac is not None and frac >= AUTO_CLOUD_FRACTION,
-                    f"bright in both bands on {100 * (frac or 0):.1f} % of the overlap "
-                    f"({'at least' if (frac or 0) >= AUTO_CLOUD_FRACTION else 'below'} {100 * AUTO_CLOUD_FRACTION:.0f} %)")
-    b = int(config.mask_buffer_px)
-    kernel = np.ones((2 * b + 1, 2 * b + 1), np.uint8) if b else None
-    for role, (img_path, bands, modality) in sides.items():
+    auto = _auto_screen(config, grid, sides)
+    if auto is not None:
+        out.report["cloud_screen"] = auto
+    for role, image in sides.items():
         s = config.side(role)
         if not (s["mask"] or s["qa"] or s["screen"]):
             continue
-        opened = []
+        opened: list = []
         rep = {"sources": [], "masked_fraction": 0.0, "by_source": {}}
         try:
-            mask_vrt = qa_vrt = img_vrt = None
-            qa_type = None
-            if s["mask"]:
-                src, mask_vrt = _open_on_grid(s["mask"], grid, f"{role} mask file")
-                opened += [mask_vrt, src]
-                rep["sources"].append({"kind": "mask file", "path": str(s["mask"]),
-                                       "meaning": "0 = masked, nonzero = valid"})
-            if s["qa"]:
-                qa_type = s["qa_type"] or guess_qa_type(s["qa"])
-                src, qa_vrt = _open_on_grid(s["qa"], grid, f"{role} QA band")
-                opened += [qa_vrt, src]
-                layout = qa_type
-                if qa_type == "landsat-bqa":
-                    sample = src.read(1, out_shape=(1, min(src.height, 512), min(src.width, 512)))
-                    coll, how = landsat_bqa_collection(s["qa"], sample)
-                    layout = {"pre": "landsat-bqa-pre", "c1": "landsat-bqa-c1", "c2": "landsat-qa-pixel"}[coll]
-                    rep["qa_layout_reason"] = how
-                qa_type = layout
-                rep["sources"].append({"kind": "QA band", "path": str(s["qa"]), "layout": layout,
-                                       "classes": ["fill", *config.qa_classes], "confidence": config.qa_confidence})
-            stats = None
-            if s["screen"] == "auto" and not auto[0]:
-                rep["sources"].append({"kind": "cloud screen", "default": True, "skipped": auto[1]})
-            elif s["screen"]:
-                if modality not in _SCREEN_MODALITIES:
-                    log.info("cloud screen skipped on the %s side: modality %s is not optical", role, modality)
-                    rep["sources"].append({"kind": "cloud screen", "skipped": f"modality {modality} is not optical"})
-                else:
-                    src = rasterio.open(img_path)
-                    img_vrt = warped_vrt(src, grid, "bilinear")
-                    opened += [img_vrt, src]
-                    stats = screen_stats(_screen_sample(img_vrt, bands, grid))
-                    rep["sources"].append({"kind": "cloud screen", "modality": modality, "stats": stats,
-                                           "cloud_k": config.cloud_screen_k, "water_k": config.water_screen_k,
-                                           "default": s["screen"] == "auto",
-                                           **({"reason": auto[1]} if s["screen"] == "auto" else {})})
-            if mask_vrt is None and qa_vrt is None and img_vrt is None:
+            v = _open_sources(config, role, s, grid, image, auto, opened, rep)
+            if v["mask"] is None and v["qa"] is None and v["image"] is None:
                 continue
-            path = folder / f"{role}_mask.tif"
-            prof = dict(driver="GTiff", width=grid.width, height=grid.height, count=1, dtype="uint8",
-                        crs=rasterio.crs.CRS.from_wkt(grid.crs_wkt), transform=grid.affine, tiled=True,
-                        blockxsize=256, blockysize=256, compress="deflate")
-            counts = {"mask file": 0, "qa": 0, "cloud screen": 0, "total": 0}
-            with rasterio.open(path, "w", **prof) as dst:
-                for win in _windows(grid.width, grid.height, block):
-                    big, (dr, dc) = _halo(win, b, grid.width, grid.height)
-                    bad = np.zeros((int(big.height), int(big.width)), bool)
-                    if mask_vrt is not None:
-                        v, inside = _read_vrt(mask_vrt, big)
-                        m = inside & (v == 0)
-                        counts["mask file"] += int(m[dr: dr + int(win.height), dc: dc + int(win.width)].sum())
-                        bad |= m
-                    if qa_vrt is not None:
-                        v, inside = _read_vrt(qa_vrt, big)
-                        flags = decode_qa(v, qa_type, config.qa_confidence)
-                        m = flags["fill"].copy()
-                        for c in config.qa_classes:
-                            m |= flags[c]
-                        m &= inside
-                        counts["qa"] += int(m[dr: dr + int(win.height), dc: dc + int(win.width)].sum())
-                        bad |= m
-                    if img_vrt is not None:
-                        from .raster import BandSelection, read_on_grid
-
-                        img, ok = read_on_grid(img_vrt, BandSelection(tuple(bands)), big)
-                        cl, wa = cloud_screen(img, ok, stats, modality, config.cloud_screen_k, config.water_screen_k)
-                        m = cl | wa
-                        counts["cloud screen"] += int(m[dr: dr + int(win.height), dc: dc + int(win.width)].sum())
-                        bad |= m
-                    if kernel is not None and bad.any():
-                        bad = cv2.dilate(bad.astype(np.uint8), kernel) > 0
-                    bad = bad[dr: dr + int(win.height), dc: dc + int(win.width)]
-                    counts["total"] += int(bad.sum())
-                    dst.write((~bad).astype(np.uint8), 1, window=win)
+            path = Path(folder) / f"{role}_mask.tif"
+            counts = _write_side_mask(config, v, grid, path, block)
             n = float(grid.width * grid.height)
             rep["masked_fraction"] = round(counts["total"] / n, 6)
-            rep["by_source"] = {k: round(v / n, 6) for k, v in counts.items() if k != "total"}
-            rep["buffer_px"] = b
+            rep["by_source"] = {k: round(c / n, 6) for k, c in counts.items() if k != "total"}
+            rep["buffer_px"] = int(config.mask_buffer_px)
             out.paths[role] = str(path)
             out.report[role] = rep
             log.info("%s mask: %.1f %% of the work grid masked", role, 100 * rep["masked_fraction"])
