@@ -60,6 +60,8 @@ def _check_do_no_harm(res, moving, output, label, same_grid=True):
     print(f"{label}: {v['status']}, already aligned {v['already_aligned']}, fitted {res.transform.kind} "
           f"{sig['correction_rms_px']:.3f} px RMS, introduced {err:.3f} px, {len(res.gcps)} GCPs")
     assert v["status"] == "aligned" and v["already_aligned"] and v["applied"] == "identity", (label, v)
+    assert v["reason_codes"][0]["code"] == "already_aligned"
+    assert v["reason_codes"][0]["decided_by"] == v["evidence"]["do_no_harm"]["decided_by"]
     assert err == 0.0
     with rasterio.open(output) as o, rasterio.open(moving) as m:
         if same_grid:
@@ -102,6 +104,9 @@ def test_landsat_blue_to_green_is_kept_by_the_floor(landsat, tmp_path):
     assert v["already_aligned"] and v["applied"] == "identity"
     assert sig["correction_rms_px"] < harm["min_correction_px"] == 0.35
     assert harm["decided_by"] == "min_correction" and harm["measured"] is True
+    assert v["reason_codes"] == [{"code": "already_aligned", "decided_by": "min_correction",
+                                  "because": [{"code": "correction_below_minimum", "minimum_px": 0.35,
+                                               "correction_rms_px": sig["correction_rms_px"]}]}]
     # the same run with the floor off: the measured correction is applied, and it is small
     off = coregister(m, r, matcher="classical", moving_qa=qa, reference_qa=qa, min_correction_px=0.0)
     v_off = off.report["verdict"]
@@ -233,7 +238,9 @@ def test_landsat_thermal_to_red_on_the_cloud_field_is_refused(landsat, tmp_path,
     print(f"L8 B10->B4 + {shift}, no mask: {v['status']}, {res.transform.kind} fitted {off:.2f} px off, "
           f"content {c['n_contradicted']}/{c['n_windows']}, e.g. {c['contradicted'][0]}")
     assert v["status"] == "refused" and v["applied"] == "none"
-    assert "content contradicts the warp" in v["reasons"][0]
+    first = v["reason_codes"][0]
+    assert first["code"] == "content_contradicts_warp" and first["n_contradicted"] == c["n_contradicted"]
+    assert first["offset_px"] == c["contradicted"][0]["offset_px"] and first["maximum_share"] == 0.15
     assert c["n_contradicted"] >= 2 and c["share"] >= 0.15
     assert not out.exists()
 
