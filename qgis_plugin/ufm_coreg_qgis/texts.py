@@ -197,6 +197,14 @@ parameters also accept the command-line words, e.g.
 #: engine's own words (:func:`verdict_text` returns None).
 VERDICT_TEXTS = {
     # refusals
+    "no_matches": (
+        "no match in any of the {n_tiles} tiles: the images may not share content (wrong files, clouds, "
+        "very different sensors); try another \"Matcher\" or set the modalities",
+    ),
+    "too_few_gcps": (
+        "only {n_gcps} good tie points survived filtering, fewer than the {min_gcps} required: try more "
+        "tiles (\"Maximum number of tiles\") or another \"Matcher\"",
+    ),
     "few_independent_gcps": (
         "only {n} independent tie points (after merging {merged} duplicates), fewer than the {minimum} "
         "required",
@@ -233,6 +241,13 @@ VERDICT_TEXTS = {
         "misalign them",
     ),
     # warnings
+    "tiles_failed": (
+        "{n_failed} of {n_tiles} tiles failed in the matcher",
+    ),
+    "high_residual_rmse": (
+        "the residual RMSE is {rmse_px:.2f} px: the fit may be poor; check the tie points (\"Tie points\" "
+        "output)",
+    ),
     "limited_independent_gcps": (
         "only {n} independent tie points ({recommended} or more recommended): the fit rests on little "
         "evidence",
