@@ -12,7 +12,7 @@ from ufm_coreg.geo import quality
 from ufm_coreg.geo.quality import (QualityConfig, content_check, coverage_evidence, cross_validate, gcp_sigma,
                                    image_similarity, independent_gcps, significance, similarity_change,
                                    systematic_floor, tile_map, write_tile_map)
-from ufm_coreg.geo.reasons import CODES
+from ufm_coreg.geo.reasons import CODES, data_fields
 from ufm_coreg.geo.similarity import warp_peak
 from ufm_coreg.geo.transforms import ShiftTransform, fit_transform
 
@@ -26,11 +26,15 @@ def codes(messages) -> list[str]:
 
 def assess(gcps, T, config=None, **kw):
     """:func:`ufm_coreg.geo.quality.assess`, checking that every reason, warning and suggestion it
-    gives carries a code of its own from CODES (``prior_warnings`` are the caller's)."""
+    gives carries a code of its own from CODES with the data fields its entry lists
+    (``prior_warnings`` are the caller's)."""
     v = quality.assess(gcps, T, config, **kw)
     own = v.warnings[len(kw.get("prior_warnings", ())):]
     for m in list(v.reasons) + own + quality.suggest(v, {}):
         assert getattr(m, "code", "other") in CODES and m.code != "other", m
+        assert set(m.data) == set(data_fields(m.code)), (m.code, m.data)
+        for part in m.data.get("because", []):
+            assert set(part) - {"code"} == set(data_fields(part["code"])), part
     if v.status == "refused":
         assert v.to_dict()["reason_codes"][0]["code"] == v.reasons[0].code
     return v

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["Reason", "CODES", "codes_of", "reason"]
+__all__ = ["Reason", "CODES", "codes_of", "data_fields", "reason"]
 
 #: every code a verdict reason or warning can carry, with what it means
 CODES: dict[str, str] = {
@@ -42,7 +42,7 @@ CODES: dict[str, str] = {
     "content_contradicts_warp": ("enough image windows are aligned elsewhere than the warp"
                                  " (n_contradicted, n_windows, share, maximum_share,"
                                  " window, offset_px, at_warp, best)"),
-    "warnings_not_accepted": "--strict: the verdict had warnings (warnings: their codes)",
+    "warnings_not_accepted": "--strict: the verdict had warnings, listed by their codes (warnings)",
     # the reason of an "already aligned" verdict, and its parts (under "because")
     "already_aligned": "the correction is not applied, the identity is (decided_by, because)",
     "correction_not_significant": "the F test against the identity does not reject it (p_value, alpha)",
@@ -66,7 +66,7 @@ CODES: dict[str, str] = {
     "some_windows_contradict_warp": ("image windows aligned elsewhere than the warp, too few to refuse"
                                      " (n_contradicted, n_windows, share, window, offset_px, at_warp, best)"),
     # suggestions: the next step of a refused or weak run (ufm_coreg.geo.quality.suggest)
-    "accept_warnings": "--strict refused warnings: review them, or accept them (--min-quality) or --force",
+    "accept_warnings": "--strict refused warnings: review them, accept them with --min-quality or --force",
     "widen_coverage": "the GCPs cover little: mask less, use more tiles or a simpler model (hull_fraction)",
     "try_another_band": "matching failed in most tiles: try other bands (n_failed, n_tiles)",
     "coarse_search_moved": "the coarse search moved the tiles: --coarse-search off if that is too far (offset)",
@@ -75,7 +75,7 @@ CODES: dict[str, str] = {
     "raise_max_shift": "a tile's search reached its limit: a larger --max-shift (found_px, max_shift_px)",
     "give_max_shift": "large shifts were found: give --max-shift and check the georeferencing (found_px)",
     "set_modalities": "the modalities were guessed: set them (modalities)",
-    "coarser_work_resolution": "a cross-modal pair: a coarser --work-resolution (work_resolution, None if unknown)",
+    "coarser_work_resolution": "a cross-modal pair: a coarser --work-resolution (work_resolution)",
     "mask_clouds": "clouds or water may hold wrong GCPs: mask them",
     "check_overlap": "no specific advice: check that the rasters show the same area and overlap",
 }
@@ -113,3 +113,12 @@ def reason(code: str, message: str, **data: Any) -> Reason:
 def codes_of(messages) -> list[dict]:
     """``[{"code": ..., **data}]`` for a list of messages; a plain string gets the code ``other``."""
     return [m.to_dict() if isinstance(m, Reason) else {"code": "other"} for m in messages]
+
+
+def data_fields(code: str) -> tuple[str, ...]:
+    """The data fields a code carries: the names its :data:`CODES` entry lists in its closing
+    parentheses (none when it ends without them)."""
+    text = CODES[code].rstrip()
+    if not text.endswith(")"):
+        return ()
+    return tuple(n.strip() for n in text[text.rindex("(") + 1:-1].split(","))
