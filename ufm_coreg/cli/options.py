@@ -320,11 +320,15 @@ def _restore_signal(previous) -> None:
 def _failure_summary(status: str, message: str, exit_code: int, result=None) -> dict:
     """The ``--json`` object of a failed run (``status`` = ``failed``/``cancelled``); a refused run's
     result (``exc.result``) adds its verdict (``verdict.status`` = ``refused``), evidence and counts;
-    nothing was written, so ``output`` stays None."""
-    out = {"status": status, "output": None, "report": None, "transform": None, "n_gcps": 0, "rmse_px": None,
-           "shift_px": None, "verdict": None, "error": message, "exit_code": exit_code}
+    no raster was written, so ``output`` stays None; ``outputs`` lists what a refused run did write (its
+    report and tile map)."""
+    from ..api import SUMMARY_PROTOCOL
+
+    out = {"protocol": SUMMARY_PROTOCOL, "outputs": {}, "status": status, "output": None, "report": None,
+           "transform": None, "n_gcps": 0, "rmse_px": None, "shift_px": None, "verdict": None, "error": message,
+           "exit_code": exit_code}
     if result is not None and callable(getattr(result, "summary", None)):
-        keep = ("report", "transform", "n_gcps", "rmse_px", "shift_px", "verdict")
+        keep = ("outputs", "report", "transform", "n_gcps", "rmse_px", "shift_px", "verdict")
         out.update({k: v for k, v in result.summary().items() if k in keep})
     return out
 
