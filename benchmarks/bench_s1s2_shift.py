@@ -69,15 +69,17 @@ def main(argv=None) -> int:
     ap.add_argument("--shift", type=float, default=24.0, help="further translation of the reference (px)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--matcher-option", action="append", default=[], metavar="KEY=VAL",
-                    help="UFM matcher option (repeatable), e.g. structural_hypothesis=none")
+                    help="UFM matcher option or field of its pair preset (repeatable), e.g. "
+                         "structural_hypothesis=none")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
     from ufm_coreg.cli.options import parse_matcher_options
     from ufm_coreg.eval import metrics as M
     from ufm_coreg.eval.matchers import build_matcher
+    from ufm_coreg.matching.presets import split_options
 
     opts = parse_matcher_options(args.matcher_option, "--matcher-option")
-    errors, sec = run(build_matcher("ufm", ufm_options=opts), args.shift, args.seeds)
+    errors, sec = run(build_matcher("ufm", ufm_options=split_options(opts)), args.shift, args.seeds)
     auc = M.homography_auc(errors, (3, 5, 10))
     e = np.asarray(errors)
     print(f"S1<->S2 moved {args.shift:g} px further, options {opts or 'default'}, seeds {args.seeds}: "

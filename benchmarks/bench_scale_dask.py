@@ -20,7 +20,7 @@ What it does, all in one run (printed numbers, not a timed test):
 
     python benchmarks/bench_scale_dask.py [--size 10980] [--sweep 2500 5000 10000] [--keep DIR] [--json OUT]
     python benchmarks/bench_scale_dask.py --sar-matcher ufm --weights runs/stage2.pt
-    python benchmarks/bench_scale_dask.py --no-optical --no-dask --sweep --keep DIR --matcher-options '{"guided": false}'
+    python benchmarks/bench_scale_dask.py --no-optical --no-dask --sweep --keep DIR --matcher-options '{"max_side": 256}'
 
 The SAR -> optical pair uses ``--sar-matcher`` (default ``auto``: UFM once default weights are
 shipped, else the structural matcher) with ``--weights``; the optical -> optical pair and the sweep use
@@ -226,7 +226,7 @@ def main(argv=None):
     ap.add_argument("--sar-matcher", default="auto", help="matcher of the SAR -> optical pair (default auto)")
     ap.add_argument("--weights", default=None, help="UFM weights (name or file) for --sar-matcher ufm")
     ap.add_argument("--matcher-options", default=None,
-                    help='JSON options of the SAR pair\'s matcher, e.g. \'{"guided": false}\' (default none)')
+                    help='JSON options of the SAR pair\'s matcher, e.g. \'{"max_side": 256}\' (default none)')
     ap.add_argument("--no-dask", action="store_true", help="the in-process run only (no Dask cluster runs)")
     args = ap.parse_args(argv)
 

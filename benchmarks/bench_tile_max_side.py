@@ -27,11 +27,14 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
-from ufm_coreg.matching.ufm import SCENE_TILE_OPTIONS  # noqa: E402
+from ufm_coreg.matching.presets import PRESET_FIELDS, PRESETS, split_options  # noqa: E402
 
-#: (label, Matcher options); guided_step 64 is what the engine uses on a 64-tile scene, and every row
-#: has the engine's tile options (SCENE_TILE_OPTIONS: no pair-level verification, no structural
-#: hypothesis); "network 512" is the full tile (max_side None)
+#: the scene preset's fields that differ from the pair preset's (no pair-level verification, no
+#: hypotheses, no recheck, no fine pass, no crop), as flat options
+SCENE_TILE_OPTIONS = {k: getattr(PRESETS["scene"], k) for k in PRESET_FIELDS
+                      if getattr(PRESETS["scene"], k) != getattr(PRESETS["pair"], k)}
+#: (label, Matcher options and preset fields, flat); guided_step 64 is what the engine uses on a 64-tile
+#: scene, and every row has the engine's scene preset; "network 512" is the full tile (max_side None)
 SETTINGS = [
     ("network 512, no guided", {"max_side": None, "guided": False, **SCENE_TILE_OPTIONS}),
     ("network 512, guided step 64", {"max_side": None, "guided_step": 64, **SCENE_TILE_OPTIONS}),
@@ -65,7 +68,7 @@ def main(argv=None) -> int:
             tiles.append((a.read(1, window=w), b.read(1, window=w).astype(np.float32)))
     rows = []
     for label, opts in SETTINGS:
-        m = Matcher.from_pretrained(**opts)
+        m = Matcher.from_pretrained(**split_options(opts))
         m.match(*tiles[0], ("sar", "optical"))  # warm-up
         for k, (mv, rf) in enumerate(tiles):
             t = time.perf_counter()

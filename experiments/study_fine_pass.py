@@ -18,6 +18,7 @@ min for the SRIF product regime over one on this project's 2-core machine.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -74,8 +75,9 @@ def main(argv=None) -> int:
     args = study_parser(__doc__, "write the corner errors and seconds per variant and category here").parse_args(argv)
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.pairs import make_pair_set
+    from ufm_coreg.matching.ufm import PRESETS
 
-    matcher = build_matcher("ufm", ufm_options={"fine_template": None})
+    matcher = build_matcher("ufm", ufm_options={"preset": dataclasses.replace(PRESETS["pair"], fine_template=None)})
     scores: dict = {name: defaultdict(list) for name in VARIANTS}
     secs: dict = {name: [] for name in VARIANTS}
     n = 0

@@ -12,6 +12,7 @@ the same steps, so the ungated one is run on SAR pairs only and takes the gated 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -19,6 +20,7 @@ import numpy as np
 from ufm_coreg.eval.matchers import build_matcher
 from ufm_coreg.eval.pairs import make_pair_set
 from ufm_coreg.eval.runner import aggregate, match_pair, score_pair
+from ufm_coreg.matching.ufm import PRESETS
 
 
 def main() -> None:
@@ -31,7 +33,8 @@ def main() -> None:
     a = ap.parse_args()
     cats = [c.strip() for c in a.categories.split(",")] if a.categories else None
     specs = make_pair_set(a.set, limit=a.limit, seed=a.seed, categories=cats)
-    matchers = {"sift": build_matcher("sift"), "ufm-ungated": build_matcher("ufm", ufm_options={"hypothesis_gate": None}),
+    ungated = dataclasses.replace(PRESETS["pair"], hypothesis_gate=None)
+    matchers = {"sift": build_matcher("sift"), "ufm-ungated": build_matcher("ufm", ufm_options={"preset": ungated}),
                 "ufm": build_matcher("ufm")}
     rows = []
     for i, spec in enumerate(specs):

@@ -17,6 +17,7 @@ a summary per setting (median corner error, success < 10 px). Reads the data fol
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -49,12 +50,13 @@ def settings(pads) -> list[tuple[str, tuple[int, int, int, int]]]:
 def run(seed: int, pads, categories=None, limit=None) -> list[dict]:
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.runner import match_pair, score_pair
+    from ufm_coreg.matching.ufm import PRESETS
 
     matchers = {}
     for name in ("ufm-net", "ufm"):
         for crop in (True, False):
             matchers[f"{name}, crop {'on' if crop else 'off'}"] = build_matcher(
-                name, ufm_options={"crop_to_valid": crop})
+                name, ufm_options={"preset": dataclasses.replace(PRESETS["pair"], crop_to_valid=crop)})
     rows = []
     for spec in make_pair_set("same-grid", limit=limit, seed=seed, categories=categories):
         base = spec.load()

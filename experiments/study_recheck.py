@@ -145,7 +145,7 @@ def main(argv=None) -> int:
         out = check(self, images, mods, prepared, res)
         if out is not None:
             seen["check"] = dict(out, kind="phase")
-        elif self.guided:  # a cross-modal pair: the study's orientation gate in place of the recheck's
+        elif self.preset.guided:  # a cross-modal pair: the study's orientation gate in place of the recheck's
             seen["check"] = orientation_check(_orientation_peaks(images, mods, prepared, res))
         else:
             return None

@@ -23,6 +23,7 @@ regime over two, on this project's 2-core machine.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections import defaultdict
@@ -140,9 +141,10 @@ def main(argv=None) -> int:
     args = study_parser(__doc__, "write the corner errors per rule and category here").parse_args(argv)
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.pairs import make_pair_set
+    from ufm_coreg.matching.ufm import PRESETS
 
-    matcher = build_matcher("ufm", ufm_options={"verify_px": None, "structural_hypothesis": None,
-                                                   "fine_template": None})
+    preset = dataclasses.replace(PRESETS["pair"], verify_px=None, structural_hypothesis=None, fine_template=None)
+    matcher = build_matcher("ufm", ufm_options={"preset": preset})
     pairs = []
     for seed in args.seeds:
         for spec in make_pair_set(args.set, limit=args.limit, seed=seed):

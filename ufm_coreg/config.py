@@ -18,6 +18,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
 from .errors import ConfigError
+from .matching.registry import MATCHER_NAMES
 
 __all__ = [
     "InputConfig",
@@ -32,7 +33,8 @@ __all__ = [
     "OUTPUT_FORMATS",
 ]
 
-MATCHERS = ("auto", "ufm", "classical", "sift", "orb", "akaze", "structural")  # the QGIS enum keeps this order
+#: the ``matcher`` names: ``auto`` and the matcher registry's (:data:`ufm_coreg.matching.registry.MATCHER_TABLE`)
+MATCHERS = MATCHER_NAMES
 TRANSFORMS = ("auto", "shift", "affine", "poly2", "poly3", "tps")
 #: GDAL's warp kernels as gdalwarp's -r spells them (``nearest`` = ``near``); the list
 #: ``ufm_coreg.geo.warp.warp_kernels`` derives from rasterio.enums.Resampling, kept here without

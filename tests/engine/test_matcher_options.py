@@ -1,5 +1,7 @@
 """Matcher options take effect: each public option, given to the engine as
-``CoregConfig.matching.matcher_options``, changes what the engine produces.
+``CoregConfig.matching.matcher_options``, changes what the engine produces; so does each field of
+the UFM matcher's scene preset that acts in scene tiles, given as ``preset`` (from Python: a
+:class:`~ufm_coreg.matching.presets.MatcherPreset`; the engine still sets its ``guided_step``).
 
 Every case runs ``coregister`` on a small synthetic pair (``ufm_coreg.demo``: 256 px, a 4.2 px
 misregistration) with one option changed from the matcher's default and compares the run with the
@@ -10,18 +12,21 @@ gives more matches, a search smaller than the true shift finds nothing in the ti
 asserts it; otherwise it asserts that the result differs. An engine that built its matcher without
 the options would give the default run every time and fail every case.
 
-``test_every_public_option_has_a_case`` keeps the table complete: each keyword of a matcher's
-constructor (what ``check_matcher_options`` accepts) has a case here or a stated reason in ``NO_CASE``.
+``test_every_public_option_has_a_case`` keeps the table complete: each option of a matcher's registry
+entry (what ``check_matcher_options`` accepts) and each field of the UFM preset has a case here or a
+stated reason in ``NO_CASE``. A field of the preset given as an option is a one-line error.
 """
 from __future__ import annotations
 
+import dataclasses
 import inspect
 
 import numpy as np
 import pytest
 
 from ufm_coreg.api import coregister
-from ufm_coreg.errors import CoregistrationError
+from ufm_coreg.errors import ConfigError, CoregistrationError
+from ufm_coreg.matching.presets import PRESET_FIELDS, PRESETS, MatcherPreset, resolve_preset
 
 SIZE = 256
 slow = pytest.mark.slow
@@ -103,6 +108,11 @@ def tiles_found_too_little(base, run):
     return not base["pair_search"] and (bool(run["pair_search"]) or run["status"] in ("failed", "refused"))
 
 
+def scene(**fields) -> MatcherPreset:
+    """The scene preset (what the engine's tiles run) with ``fields`` changed."""
+    return dataclasses.replace(PRESETS["scene"], **fields)
+
+
 #: (matcher, options, moving raster variant, expectation[, baseline options]); the baseline is the run of
 #: that matcher on the same variant with the baseline options (default: none, the matcher's defaults).
 CASES = [
@@ -151,11 +161,14 @@ CASES = [
     ("ufm", {"max_side": 128}, "plain", differs),
     ("ufm", {"threshold": 0.9}, "plain", differs),
     ("ufm", {"max_matches": 20}, "plain", differs),
-    ("ufm", {"refine": None}, "plain", differs),
+    # the full pair-level cascade on every tile
+    ("ufm", {"preset": "pair"}, "plain", differs),
+    # fields of the scene preset that act in scene tiles, through the preset
+    ("ufm", {"preset": scene(refine=None)}, "plain", differs),
     # (guided re-matching replaces the network's matches only where more of it agrees with one homography:
     # on this pair at the network's full size it does not, at 128 px it does)
-    ("ufm", {"max_side": 128, "guided": False}, "plain", differs, {"max_side": 128}),
-    ("ufm", {"fine_template": 32}, "plain", differs),
+    ("ufm", {"max_side": 128, "preset": scene(guided=False)}, "plain", differs, {"max_side": 128}),
+    ("ufm", {"preset": scene(fine_template=32)}, "plain", differs),
 ]
 #: the fast lane keeps one case per matcher family; the rest run in the full suite
 FAST = {("classical", "patch_size"), ("classical", "max_shift"), ("structural", "step"), ("sift", "max_keypoints")}
@@ -166,9 +179,9 @@ NO_CASE = {
     ("orb", "max_shift"): "ignored by the OpenCV baselines",
     ("akaze", "max_shift"): "ignored by the OpenCV baselines",
 }
-#: UFM options without an engine case: a UFM engine run costs 5-20 s on this machine's CPU, so the table
-#: keeps the options that act in the engine's scene tiles; these are exercised on the matcher itself
-#: (tests/model/test_matcher.py, tests/geo/test_guided.py) or only change speed
+#: UFM options and preset fields without an engine case: a UFM engine run costs 5-20 s on this machine's
+#: CPU, so the table keeps those that act in the engine's scene tiles; these are exercised on the matcher
+#: itself (tests/model/test_matcher.py, tests/geo/test_guided.py) or only change speed
 UFM_NOT_IN_THE_ENGINE_TABLE = {
     "amp": "speed only (CUDA autocast; CPU runs in float32)", "threads": "speed only",
     "batch_size": "speed only (pairs per forward pass)", "max_shift": "the network's own search is not bounded by it",
@@ -184,10 +197,14 @@ UFM_NOT_IN_THE_ENGINE_TABLE = {
 }
 
 
+def _label(k, v) -> str:
+    return f"{k}={v}" if not isinstance(v, MatcherPreset) else f"{k}={str(v).replace(' ', '')}"
+
+
 def _params():
     out = []
     for m, opts, moving, expect, *base in CASES:
-        name = f"{m}-{'+'.join(f'{k}={v}' for k, v in opts.items())}-{moving}"
+        name = f"{m}-{'+'.join(_label(k, v) for k, v in opts.items())}-{moving}"
         fast = any((m, k) in FAST for k in opts)
         out.append(pytest.param(m, opts, moving, expect, base[0] if base else {}, id=name,
                                 marks=() if fast else slow))
@@ -201,7 +218,11 @@ def test_the_option_changes_the_result(inputs, matcher, options, moving, expect,
     assert base["status"] != "failed", base
     if run["status"] != "failed":  # the report names the options the matcher was built with
         for k, v in options.items():
-            assert run["options"][k] == v
+            if k == "preset":  # the preset given, with the guided step the engine set from its tiles
+                got = run["options"][k]
+                assert got == dataclasses.replace(resolve_preset(v), guided_step=got.guided_step), got
+            else:
+                assert run["options"][k] == v
     assert expect(base, run), {k: v for k, v in run.items() if k != "fingerprint"} | {
         "base": {k: v for k, v in base.items() if k != "fingerprint"}}
 
@@ -213,14 +234,60 @@ def _constructor_options(matcher):
     return params - {"self", "model", "device", "args", "kwargs"}
 
 
+def test_the_registry_lists_each_matchers_constructor_options():
+    """The registry's table is the matchers' public options: each entry's options are its class's
+    keywords (UFM's: the network's settings and the preset, about ten)."""
+    from ufm_coreg.matching.registry import MATCHER_TABLE
+
+    for name, entry in MATCHER_TABLE.items():
+        assert set(entry.options) == _constructor_options(name), name
+    assert not set(MATCHER_TABLE["ufm"].options) & set(PRESET_FIELDS)
+    from ufm_coreg.matching.ufm import Matcher
+
+    assert len(inspect.signature(Matcher).parameters) == 10  # model and the nine options
+
+
+def _covered():
+    """(matcher, option) pairs with an engine case; for UFM also ("ufm", field) for each preset field
+    a case changes from the scene preset."""
+    out = set()
+    for m, opts, *_ in CASES:
+        for k, v in opts.items():
+            out.add((m, k))
+            if k == "preset" and isinstance(v, MatcherPreset):
+                out |= {(m, f) for f in PRESET_FIELDS if getattr(v, f) != getattr(PRESETS["scene"], f)}
+    return out
+
+
 def test_every_public_option_has_a_case():
-    covered = {(m, k) for m, opts, *_ in CASES for k in opts}
+    from ufm_coreg.matching.registry import MATCHER_TABLE
+
+    covered = _covered()
     missing = []
     for m in ("classical", "structural", "sift", "orb", "akaze"):
-        for k in sorted(_constructor_options(m) | {"max_shift"}):
+        for k in sorted(set(MATCHER_TABLE[m].options) | {"max_shift"}):
             if (m, k) not in covered and (m, k) not in NO_CASE:
                 missing.append(f"{m}.{k}")
-    for k in sorted(_constructor_options("ufm")):
+    for k in sorted(set(MATCHER_TABLE["ufm"].options) | set(PRESET_FIELDS)):
         if ("ufm", k) not in covered and k not in UFM_NOT_IN_THE_ENGINE_TABLE:
             missing.append(f"ufm.{k}")
     assert not missing, f"matcher options without a test that they change the result: {missing}"
+    # every reason names an option or a preset field that exists
+    assert set(UFM_NOT_IN_THE_ENGINE_TABLE) <= set(MATCHER_TABLE["ufm"].options) | set(PRESET_FIELDS)
+
+
+@pytest.mark.parametrize("options,expected", [
+    ({"guided_step": 24}, "matcher option 'guided_step' is a field of the UFM matcher's preset, not an option"),
+    ({"recheck": None}, "matcher option 'recheck' is a field of the UFM matcher's preset"),
+    ({"preset": "tiles"}, "matcher option preset must be one of pair, scene, got 'tiles'"),
+    ({"stepp": 1}, "matcher ufm has no option 'stepp'; its options: amp, batch_size, max_matches"),
+])
+def test_a_preset_field_or_unknown_option_is_a_one_line_error(inputs, options, expected):
+    """Given to the engine, a field of the UFM preset is refused before any tile is matched: one line
+    naming the option, saying it is a preset field and how to set it from Python."""
+    with pytest.raises(ConfigError) as e:
+        coregister(inputs["plain"], inputs["reference"], matcher="ufm", matcher_options=options, cloud_screen=False)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(expected), msg
+    if "is a field" in expected:
+        assert "dataclasses.replace(PRESETS['scene']" in msg and "preset=pair|scene" in msg, msg

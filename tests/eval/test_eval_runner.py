@@ -221,19 +221,25 @@ def test_cli_evaluate_errors(tmp_path, shared_data):
 
 
 def test_build_matcher_passes_ufm_options():
+    import dataclasses
+
     from ufm_coreg.eval.matchers import build_matcher
     from ufm_coreg.eval.runner import describe_matcher
+    from ufm_coreg.matching.ufm import PRESETS
 
-    m = build_matcher("ufm", ufm_max_side=0, ufm_options={"guided_step": 16, "guided_template": 48})
-    assert (m.guided_step, m.guided_template, m.max_side) == (16, 48, None)
+    preset = dataclasses.replace(PRESETS["pair"], guided_step=16, guided_template=48)
+    m = build_matcher("ufm", ufm_max_side=0, ufm_options={"preset": preset, "max_matches": 500})
+    assert (m.preset, m.max_side, m.max_matches) == (preset, None, 500)
     # the effective settings, defaults included, are what a result records
     text = describe_matcher(m)
-    for part in ("max_side=None", "guided_template=48", "guided_step=16", "verify_px=2.0",
-                 "structural_hypothesis=sar"):
+    for part in ("max_side=None", "max_matches=500", "guided_template=48", "guided_step=16", "verify_px=2.0",
+                 "structural_hypothesis='sar'"):
         assert part in text, text
     assert describe_matcher(Oracle("truth", None)) == "Oracle"
-    net = build_matcher("ufm-net", ufm_options={"guided_step": 16})
-    assert net.guided is False and net.guided_step == 16
+    net = build_matcher("ufm-net", ufm_options={"preset": preset})
+    assert net.preset == dataclasses.replace(preset, guided=False)
+    assert build_matcher("ufm-net").preset == dataclasses.replace(PRESETS["pair"], guided=False)
+    assert build_matcher("ufm", ufm_options={"preset": "scene"}).preset is PRESETS["scene"]
 
 
 def test_cli_evaluate_refuses_an_unknown_ufm_option(tmp_path, shared_data):
@@ -242,8 +248,13 @@ def test_cli_evaluate_refuses_an_unknown_ufm_option(tmp_path, shared_data):
     out = tmp_path / "x"
     r = CliRunner().invoke(cli, ["evaluate", "--set", "same-grid", "--matchers", "ufm", "--ufm-option", "stepp=16",
                                  "--data", str(shared_data), "--out", str(out)])
-    assert r.exit_code == 2 and "matcher ufm has no option 'stepp'" in r.output and "guided_step" in r.output
+    assert r.exit_code == 2 and "matcher ufm has no option 'stepp'" in r.output and "max_matches" in r.output
     assert not out.exists()
+    # a field of the preset is named as such, with how to set it from Python
+    r = CliRunner().invoke(cli, ["evaluate", "--set", "same-grid", "--matchers", "ufm", "--ufm-option",
+                                 "guided_step=16", "--data", str(shared_data), "--out", str(out)])
+    assert r.exit_code == 2 and "'guided_step' is a field of the UFM matcher's preset" in r.output, r.output
+    assert "dataclasses.replace(PRESETS" in r.output and not out.exists()
     r = CliRunner().invoke(cli, ["evaluate", "--matchers", "ufm", "--ufm-option", "guided_step",
                                  "--data", str(shared_data), "--out", str(out)])
     assert r.exit_code == 2 and "--ufm-option: 'guided_step' is not KEY=VAL" in r.output and not out.exists()

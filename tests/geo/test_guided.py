@@ -1,5 +1,7 @@
 """Guided re-matching (ufm_coreg.matching.guided): a rough model from coarse matches, then dense CFOG
 templates on the resampled pair; a model the templates do not confirm leaves the input alone."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -196,20 +198,23 @@ def test_verify_matches_drops_what_the_pair_model_does_not_explain():
 
 
 def test_the_ufm_matcher_verifies_pairs_but_not_the_engines_tiles():
-    """verify_px is on by default at pair level (2 px), can be turned off, and a bad value is a
-    one-line ConfigError; the engine passes None (its tiles keep every match)."""
+    """verify_px is on in the pair preset (2 px), off in the scene preset (the engine's tiles keep
+    every match), can be turned off in a preset, and a bad value is a one-line ConfigError; it is a
+    preset field, not a matcher option."""
     from ufm_coreg.errors import ConfigError
     from ufm_coreg.matching.registry import check_matcher_options
-    from ufm_coreg.matching.ufm import Matcher
+    from ufm_coreg.matching.ufm import PRESETS, Matcher
     from ufm_coreg.model import UFM, UFMConfig
 
     model = UFM(UFMConfig.preset("tiny"))
-    assert Matcher(model, device="cpu").verify_px == 2.0
-    assert Matcher(model, device="cpu", verify_px=None).verify_px is None
+    assert Matcher(model, device="cpu").preset.verify_px == 2.0
+    assert Matcher(model, device="cpu", preset="scene").preset.verify_px is None
+    assert Matcher(model, device="cpu", preset=replace(PRESETS["pair"], verify_px=None)).preset.verify_px is None
     for bad in (0, -1, "abc"):
         with pytest.raises(ConfigError, match="verify_px must be a positive number"):
-            Matcher(model, device="cpu", verify_px=bad)
-    check_matcher_options("ufm", {"verify_px": None})
+            replace(PRESETS["pair"], verify_px=bad)
+    with pytest.raises(ConfigError, match="'verify_px' is a field of the UFM matcher's preset"):
+        check_matcher_options("ufm", {"verify_px": None})
 
 
 @pytest.fixture
@@ -274,39 +279,41 @@ def test_fine_rematch_needs_a_model(small_pair):
 
 
 def test_the_ufm_matcher_runs_the_fine_pass_on_pairs_but_not_the_engines_tiles():
-    """fine_template is 32 by default at pair level, None turns it off (so does the engine's tile
-    options), and a bad setting is a one-line ConfigError naming it."""
+    """fine_template is 32 in the pair preset, None in the scene preset (None or "none" turns it off),
+    and a bad setting is a one-line ConfigError naming it."""
     from ufm_coreg.errors import ConfigError
-    from ufm_coreg.matching.ufm import SCENE_TILE_OPTIONS, Matcher
+    from ufm_coreg.matching.ufm import PRESETS, Matcher
     from ufm_coreg.model import UFM, UFMConfig
 
     model = UFM(UFMConfig.preset("tiny"))
     m = Matcher(model, device="cpu")
-    assert (m.fine_template, m.fine_step, m.fine_radius) == (32, 8, 4)
+    assert (m.preset.fine_template, m.preset.fine_step, m.preset.fine_radius) == (32, 8, 4)
     assert "fine_template=32, fine_step=8, fine_radius=4" in repr(m)
-    assert Matcher(model, device="cpu", fine_template=None).fine_template is None
-    assert Matcher(model, device="cpu", fine_template="none").fine_template is None
-    assert SCENE_TILE_OPTIONS["fine_template"] is None
+    assert replace(PRESETS["pair"], fine_template=None).fine_template is None
+    assert replace(PRESETS["pair"], fine_template="none").fine_template is None
+    assert PRESETS["scene"].fine_template is None
     with pytest.raises(ConfigError, match="template_size must be an even number"):
-        Matcher(model, device="cpu", fine_template=31)
+        replace(PRESETS["pair"], fine_template=31)
     with pytest.raises(ConfigError, match="search_radius must be"):
-        Matcher(model, device="cpu", fine_radius=1)
+        replace(PRESETS["pair"], fine_radius=1)
 
 
 def test_the_engines_tiles_are_not_cut_to_their_valid_areas():
-    """Scene tiles share the reference grid: SCENE_TILE_OPTIONS turns crop_to_valid off, and the
-    engine's matcher gets it (a pair-level Matcher keeps the default, on)."""
-    from ufm_coreg.matching.ufm import CROP_MARGIN, SCENE_TILE_OPTIONS, Matcher
+    """Scene tiles share the reference grid: the scene preset turns crop_to_valid off, and the
+    engine's tile options carry it (a pair-level Matcher keeps the default, on)."""
+    from ufm_coreg.errors import ConfigError
+    from ufm_coreg.matching.presets import CROP_MARGIN
+    from ufm_coreg.matching.registry import scene_tile_options
+    from ufm_coreg.matching.ufm import PRESETS, Matcher
     from ufm_coreg.model import UFM, UFMConfig
 
-    assert SCENE_TILE_OPTIONS["crop_to_valid"] is False
+    assert PRESETS["scene"].crop_to_valid is False
+    assert scene_tile_options("ufm", {}, 4, 512, 1000)["preset"].crop_to_valid is False
     model = UFM(UFMConfig.preset("tiny"))
     m = Matcher(model, device="cpu")
-    assert m.crop_to_valid and m.crop_margin == CROP_MARGIN == 24 and m.common_scale
-    assert not Matcher(model, device="cpu", **SCENE_TILE_OPTIONS).crop_to_valid
-    from ufm_coreg.errors import ConfigError
-
+    assert m.preset.crop_to_valid and m.preset.crop_margin == CROP_MARGIN == 24 and m.preset.common_scale
+    assert not Matcher(model, device="cpu", preset="scene").preset.crop_to_valid
     with pytest.raises(ConfigError, match="crop_margin must be a whole number"):
-        Matcher(model, device="cpu", crop_margin=-1)
+        replace(PRESETS["pair"], crop_margin=-1)
     with pytest.raises(ConfigError, match="crop_margin must be a whole number"):
-        Matcher(model, device="cpu", crop_margin="wide")
+        replace(PRESETS["pair"], crop_margin="wide")

@@ -1,6 +1,8 @@
 """The public Matcher: preprocessing, coordinate mapping back to input pixels, masks, batching."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,8 +10,13 @@ torch = pytest.importorskip("torch")
 
 from ufm_coreg import Matcher  # noqa: E402
 from ufm_coreg.matching.base import BaseMatcher, MatchResult  # noqa: E402
-from ufm_coreg.matching.ufm import prepare_image, to_input_pixels  # noqa: E402
+from ufm_coreg.matching.ufm import PRESETS, prepare_image, to_input_pixels  # noqa: E402
 from ufm_coreg.model import UFM, UFMConfig  # noqa: E402
+
+
+def pair(**fields):
+    """The ``"pair"`` preset (the matcher's default) with ``fields`` changed."""
+    return replace(PRESETS["pair"], **fields)
 
 
 def test_to_input_pixels_known_scales():
@@ -67,7 +74,7 @@ class FakeUFM(torch.nn.Module):
 
 def test_matcher_maps_network_pixels_back_with_resize():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, device="cpu", max_side=32, common_scale=False)
+    m = Matcher(fake, preset=pair(refine=None, common_scale=False), device="cpu", max_side=32)
     img0 = np.random.default_rng(1).random((64, 48))  # -> 32 x 24 (scale 0.5)
     img1 = np.random.default_rng(2).random((32, 32))  # unchanged
     r = m.match(img0, img1, ("optical", "sar"))
@@ -83,7 +90,7 @@ def test_matcher_maps_network_pixels_back_with_resize():
 
 def test_matcher_common_scale_shrinks_both_images_by_one_factor():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, guided=False, device="cpu", max_side=32)  # common_scale=True, the default
+    m = Matcher(fake, preset=pair(refine=None, guided=False), device="cpu", max_side=32)  # common_scale=True, the default
     img0 = np.random.default_rng(1).random((64, 48))
     img1 = np.random.default_rng(2).random((32, 32))
     r = m.match(img0, img1, ("optical", "sar"))
@@ -100,7 +107,7 @@ def test_matcher_crops_invalid_margins_and_moves_matches_back():
     img1[13:53, 22:70] = np.random.default_rng(2).random((40, 48))  # nodata margins top and left
     mask0 = np.ones(img0.shape, bool)
     mask0[:, 40:] = False  # a masked right margin
-    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None, crop_margin=0).match(
+    r = Matcher(fake, preset=pair(refine=None, guided=False, crop_margin=0), device="cpu", max_side=None).match(
         img0, img1, ("optical", "sar"), mask0, None)
     assert fake.calls[0][:2] == ((1, 1, 40, 40), (1, 1, 40, 48))  # both cut to their valid boxes
     # (0, 0) + (1, -2) falls outside image1's valid box and is dropped
@@ -110,19 +117,19 @@ def test_matcher_crops_invalid_margins_and_moves_matches_back():
     # the default (CROP_MARGIN, 24 px) keeps margins up to 24 px: image1's 13 px at the top and
     # 22 px on the left stay, image0's 8 masked columns too; wider ones are cut off entirely
     fake.calls.clear()
-    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None).match(
+    r = Matcher(fake, preset=pair(refine=None, guided=False), device="cpu", max_side=None).match(
         img0, img1, ("optical", "sar"), mask0, None)
     assert fake.calls[0][:2] == ((1, 1, 40, 48), (1, 1, 64, 72)) and "crop_offsets" not in r.extras
     wide = np.full((100, 110), np.nan)
     wide[50:90, 62:110] = img1[13:53, 22:70]  # 50 px above and 62 px left: cut; 10 px below: kept
     fake.calls.clear()
-    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None).match(
+    r = Matcher(fake, preset=pair(refine=None, guided=False), device="cpu", max_side=None).match(
         img0, wide, ("optical", "sar"), None, None)
     assert fake.calls[0][1] == (1, 1, 56, 48) and r.extras["crop_offsets"] == [[0, 0], [62, 50]]  # 50 rows, padded
     np.testing.assert_allclose(r.keypoints1[0], [3.5 + 1 + 62, 3.5 - 2 + 50])
     # off: the network sees the images as given and the margins' matches are dropped
     fake.calls.clear()
-    r = Matcher(fake, refine=None, guided=False, device="cpu", max_side=None, crop_to_valid=False).match(
+    r = Matcher(fake, preset=pair(refine=None, guided=False, crop_to_valid=False), device="cpu", max_side=None).match(
         img0, img1, ("optical", "sar"), mask0, None)
     assert fake.calls[0][:2] == ((1, 1, 40, 48), (1, 1, 64, 72))
     assert len(r) == 0 and "crop_offsets" not in r.extras
@@ -134,15 +141,15 @@ def test_matcher_drops_keypoints_on_invalid_pixels_and_large_shifts():
     img[3, 3] = np.nan  # keypoint0 (3.5, 3.5) rounds to pixel (4, 4); make that one invalid instead
     mask0 = np.ones((32, 32), bool)
     mask0[4, 4] = False
-    r = Matcher(fake, refine=None, device="cpu").match(img, np.ones((32, 32)), ("optical", "sar"), mask0=mask0)
+    r = Matcher(fake, preset=pair(refine=None), device="cpu").match(img, np.ones((32, 32)), ("optical", "sar"), mask0=mask0)
     np.testing.assert_allclose(r.keypoints0, [[11.5, 19.5]])
-    r = Matcher(fake, refine=None, device="cpu", max_shift=2.0).match(np.ones((32, 32)), np.ones((32, 32)), ("optical", "sar"))
+    r = Matcher(fake, preset=pair(refine=None), device="cpu", max_shift=2.0).match(np.ones((32, 32)), np.ones((32, 32)), ("optical", "sar"))
     assert len(r) == 0  # every displacement is sqrt(5) > 2
 
 
 def test_match_batch_groups_by_size():
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, device="cpu", batch_size=8)
+    m = Matcher(fake, preset=pair(refine=None), device="cpu", batch_size=8)
     a, b = np.ones((32, 32)), np.ones((40, 40))
     out = m.match_batch([(a, a), (b, b), (a, a)], ("optical", "sar"))
     assert [c[:2] for c in fake.calls] == [((2, 1, 32, 32), (2, 1, 32, 32)), ((1, 1, 40, 40), (1, 1, 40, 40))]
@@ -153,7 +160,7 @@ def test_match_batch_groups_by_size():
 
 def test_real_tiny_model_end_to_end_deterministic():
     torch.manual_seed(0)
-    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0, refine=None)
+    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0, preset=pair(refine=None))
     rng = np.random.default_rng(0)
     img0 = (rng.random((70, 90, 3)) * 255).astype(np.uint8)
     img1 = rng.normal(-12, 3, (64, 64)).astype(np.float32)
@@ -190,7 +197,7 @@ def test_max_matches_keeps_the_most_confident():
 
 def test_inference_under_deterministic_algorithms():
     torch.manual_seed(0)
-    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0, refine=None)
+    m = Matcher(UFM(UFMConfig.preset("tiny", modalities=("optical", "sar"))), device="cpu", threshold=0.0, preset=pair(refine=None))
     img = np.random.default_rng(3).random((40, 48)).astype(np.float32)
     before = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
@@ -250,7 +257,7 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
     if invert:
         mov = 1.0 - mov
     net = RoughUFM(shift)
-    res = Matcher(net, device="cpu", guided=False).match(mov, ref, ("sar", "optical"))
+    res = Matcher(net, device="cpu", preset=pair(guided=False)).match(mov, ref, ("sar", "optical"))
     assert res.extras["refine"] == "structure" and res.extras["support_px"] == 48
     # border matches without a full template dropped; one match per 24-px cell (half the template)
     assert res.extras["n_refined"] == len(res) >= 9
@@ -259,11 +266,11 @@ def test_structure_refinement_gives_sub_pixel_positions(invert):
     err = res.keypoints0 - res.keypoints1 - np.array(shift)
     assert np.abs(err).max() < 0.1, np.abs(err).max()
     assert np.all(res.sigma2 > 0) and np.all(res.sigma2 < 1.0)
-    raw = Matcher(net, device="cpu", refine=None, guided=False).match(mov, ref, ("sar", "optical"))
+    raw = Matcher(net, device="cpu", preset=pair(refine=None, guided=False)).match(mov, ref, ("sar", "optical"))
     raw_err = raw.keypoints0 - raw.keypoints1 - np.array(shift)
     assert np.abs(raw_err).max() > 1.5 and "refine" not in raw.extras
     with pytest.raises(Exception, match="refine must be"):
-        Matcher(net, device="cpu", refine="phase")
+        Matcher(net, device="cpu", preset=pair(refine="phase"))
 
 
 def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
@@ -278,8 +285,8 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     mov = cv2.warpAffine(ref, np.float32([[1, 0, shift[0]], [0, 1, shift[1]]]), (256, 256),
                          flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
     net = RoughUFM(shift, amplitude=4.0)
-    plain = Matcher(net, device="cpu", refine=None, guided=False).match(mov, ref, ("optical", "optical"))
-    res = Matcher(net, device="cpu", refine=None, recheck=None).match(mov, ref, ("optical", "optical"))
+    plain = Matcher(net, device="cpu", preset=pair(refine=None, guided=False)).match(mov, ref, ("optical", "optical"))
+    res = Matcher(net, device="cpu", preset=pair(refine=None, recheck=None)).match(mov, ref, ("optical", "optical"))
     assert res.extras["guided"] is True and res.extras["support_px"] == 64
     assert res.extras["guided_agree"] > res.extras["guided_agree_input"]
     assert len(res) > len(plain)
@@ -289,14 +296,14 @@ def test_guided_rematching_replaces_rough_matches_by_denser_sub_pixel_ones():
     # extras["support"]: the set's matches on one homography before the fine pass densified it
     from ufm_coreg.matching.ufm import _support
 
-    nofine = Matcher(net, device="cpu", refine=None, recheck=None, fine_template=None).match(mov, ref, ("optical", "optical"))
+    nofine = Matcher(net, device="cpu", preset=pair(refine=None, recheck=None, fine_template=None)).match(mov, ref, ("optical", "optical"))
     assert "support" not in nofine.extras and "fine" not in nofine.extras
     assert res.extras["support"] == _support(nofine) > 0 and res.extras["fine_added"] > 0
     assert len(res) > res.extras["support"]
-    off = Matcher(net, device="cpu", refine=None, guided=False)
-    assert off.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras
+    off = Matcher(net, device="cpu", preset=pair(refine=None, guided=False))
+    assert off.preset.guided is False and "guided" not in off.match(mov, ref, ("optical", "optical")).extras
     # ± 2 px network matches already agree with one homography at 3 px: left as they are
-    calm = Matcher(RoughUFM(shift), device="cpu", refine=None, recheck=None).match(mov, ref, ("optical", "optical"))
+    calm = Matcher(RoughUFM(shift), device="cpu", preset=pair(refine=None, recheck=None)).match(mov, ref, ("optical", "optical"))
     assert calm.extras["guided"] is False and "already agree" in calm.extras["guided_reason"]
 
 
@@ -332,31 +339,31 @@ def test_structural_hypothesis_rescues_a_wrong_network_on_sar_pairs_only():
 
     img0, img1 = _texture_pair()
     shift = np.array([6.3, -4.2])
-    r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(img0, img1, ("sar", "optical"))
+    r = Matcher(WrongShiftUFM(), preset=pair(refine=None), device="cpu").match(img0, img1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "structural", r.extras
     sup = r.extras["hypothesis_support"]
     assert sup["structural"] > sup["network"] >= 50
     assert len(r) >= 50 and np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
     for opts, mods in (({"structural_hypothesis": None, "scale_hypothesis": None}, ("sar", "optical")),
                        ({"recheck": None}, ("optical", "optical"))):
-        r = Matcher(WrongShiftUFM(), refine=None, device="cpu", **opts).match(img0, img1, mods)
+        r = Matcher(WrongShiftUFM(), preset=pair(refine=None, **opts), device="cpu").match(img0, img1, mods)
         assert "hypothesis" not in r.extras
         np.testing.assert_allclose(np.median(r.keypoints1 - r.keypoints0, axis=0), [30.0, 20.0], atol=0.5)
-    r = Matcher(WrongShiftUFM(), refine=None, device="cpu", structural_hypothesis="always", recheck=None).match(
+    r = Matcher(WrongShiftUFM(), preset=pair(refine=None, structural_hypothesis="always", recheck=None), device="cpu").match(
         img0, img1, ("optical", "optical"))
     assert r.extras["hypothesis"] == "structural"
-    assert Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="none").structural_hypothesis is None
+    assert Matcher(WrongShiftUFM(), device="cpu", preset=pair(structural_hypothesis="none")).preset.structural_hypothesis is None
     with pytest.raises(ConfigError, match="structural_hypothesis must be 'sar', 'always' or None"):
-        Matcher(WrongShiftUFM(), device="cpu", structural_hypothesis="yes")
+        Matcher(WrongShiftUFM(), device="cpu", preset=pair(structural_hypothesis="yes"))
     with pytest.raises(ConfigError, match="hypothesis_max_shift must be >= 0 px"):
-        Matcher(WrongShiftUFM(), device="cpu", hypothesis_max_shift="far")
+        Matcher(WrongShiftUFM(), device="cpu", preset=pair(hypothesis_max_shift="far"))
     # a 24-px shift: found within the default ± 32 px global search, not within ± 4 px (plus the
     # templates' ± 8 px), where the wrong network's matches stay
     far0, far1 = _texture_pair(shift=(20.0, -14.0))
-    r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(far0, far1, ("sar", "optical"))
+    r = Matcher(WrongShiftUFM(), preset=pair(refine=None), device="cpu").match(far0, far1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "structural"
     assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - [20.0, -14.0], axis=1)) < 0.3
-    r = Matcher(WrongShiftUFM(), refine=None, device="cpu", hypothesis_max_shift=4).match(far0, far1, ("sar", "optical"))
+    r = Matcher(WrongShiftUFM(), preset=pair(refine=None, hypothesis_max_shift=4), device="cpu").match(far0, far1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "network"
 
 
@@ -391,9 +398,9 @@ def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_onl
 
     shift = np.array([6.3, -4.2])
     img0, img1 = _texture_pair(shift=tuple(shift))
-    opts = dict(refine=None, device="cpu", structural_hypothesis=None)
+    opts = dict(refine=None, structural_hypothesis=None)
     net = ScaleDependentUFM(tuple(shift))
-    r = Matcher(net, **opts).match(img0, img1, ("sar", "optical"))
+    r = Matcher(net, device="cpu", preset=pair(**opts)).match(img0, img1, ("sar", "optical"))
     assert net.calls == [256, 224, 192, 160, 128]
     sup = r.extras["hypothesis_support"]
     assert list(sup) == ["network", "network@224", "network@192", "network@160", "network@128"], sup
@@ -405,32 +412,32 @@ def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_onl
     # off, or an optical pair: one pass, the wrong set stays
     for kw, mods in (({"scale_hypothesis": None}, ("sar", "optical")), ({"recheck": None}, ("optical", "optical"))):
         net = ScaleDependentUFM(tuple(shift))
-        r = Matcher(net, **opts, **kw).match(img0, img1, mods)
+        r = Matcher(net, device="cpu", preset=pair(**opts, **kw)).match(img0, img1, mods)
         assert net.calls == [256] and "hypothesis" not in r.extras
         assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) > 10
-    r = Matcher(ScaleDependentUFM(tuple(shift)), scale_hypothesis="always", recheck=None, **opts).match(
+    r = Matcher(ScaleDependentUFM(tuple(shift)), device="cpu", preset=pair(scale_hypothesis="always", recheck=None, **opts)).match(
         img0, img1, ("optical", "optical"))
     assert r.extras["hypothesis"] == "network@224"
     # sides no smaller than the input: the same network input, not run again
     net = ScaleDependentUFM(tuple(shift), full=192)
-    r = Matcher(net, **opts).match(img0[:192, :192], img1[:192, :192], ("sar", "optical"))
+    r = Matcher(net, device="cpu", preset=pair(**opts)).match(img0[:192, :192], img1[:192, :192], ("sar", "optical"))
     assert net.calls == [192, 160, 128] and r.extras["hypothesis"] == "network@160"
     # a side above max_side: the network sees more of the image than its first pass did
     net = ScaleDependentUFM(tuple(shift), full=512)
-    r = Matcher(net, max_side=128, hypothesis_sides=(256, 128), **opts).match(img0, img1, ("sar", "optical"))
+    r = Matcher(net, device="cpu", max_side=128, preset=pair(hypothesis_sides=(256, 128), **opts)).match(img0, img1, ("sar", "optical"))
     assert net.calls == [128, 256] and list(r.extras["hypothesis_support"]) == ["network", "network@256"]
     # one side, as text (the CLI's --matcher-option hypothesis_sides=128): the name says it
     net = ScaleDependentUFM(tuple(shift))
-    r = Matcher(net, hypothesis_sides="128", **opts).match(img0, img1, ("sar", "optical"))
+    r = Matcher(net, device="cpu", preset=pair(hypothesis_sides="128", **opts)).match(img0, img1, ("sar", "optical"))
     assert net.calls == [256, 128] and r.extras["hypothesis"] == "network@128"
-    assert Matcher(net, device="cpu", hypothesis_sides="200, 100").hypothesis_sides == (200, 100)
-    assert Matcher(net, device="cpu", hypothesis_sides=None).hypothesis_sides == ()
-    assert Matcher(net, device="cpu", scale_hypothesis="none").scale_hypothesis is None
+    assert Matcher(net, device="cpu", preset=pair(hypothesis_sides="200, 100")).preset.hypothesis_sides == (200, 100)
+    assert Matcher(net, device="cpu", preset=pair(hypothesis_sides=None)).preset.hypothesis_sides == ()
+    assert Matcher(net, device="cpu", preset=pair(scale_hypothesis="none")).preset.scale_hypothesis is None
     with pytest.raises(ConfigError, match="scale_hypothesis must be 'sar', 'always' or None"):
-        Matcher(net, device="cpu", scale_hypothesis="yes")
+        Matcher(net, device="cpu", preset=pair(scale_hypothesis="yes"))
     for bad in (8, "192,x", [100.5]):
         with pytest.raises(ConfigError, match="hypothesis_sides must be whole numbers of pixels >= 16"):
-            Matcher(net, device="cpu", hypothesis_sides=bad)
+            Matcher(net, device="cpu", preset=pair(hypothesis_sides=bad))
 
 
 def test_recheck_searches_when_the_images_do_not_confirm_a_same_modality_pair():
@@ -443,17 +450,17 @@ def test_recheck_searches_when_the_images_do_not_confirm_a_same_modality_pair():
 
     shift = np.array([6.3, -4.2])
     img0, img1 = _texture_pair(shift=tuple(shift), size=512)
-    opts = dict(refine=None, device="cpu", fine_template=None)
+    opts = dict(refine=None, fine_template=None)
     # right at the first pass's 384 px: confirmed, one network call, no hypothesis
     net = ScaleDependentUFM(tuple(shift), full=512)
-    r = Matcher(net, **opts).match(img0, img1, ("optical", "optical"))
+    r = Matcher(net, device="cpu", preset=pair(**opts)).match(img0, img1, ("optical", "optical"))
     chk = r.extras["recheck"]
     assert chk["confirmed"] is True and chk["windows"] >= 8 and chk["residual_px"] < 0.5, chk
     assert net.calls == [384] and "hypothesis" not in r.extras
     # wrong at 384 px, right below it: not confirmed, every recheck side runs (512 too: the whole
     # 512-px image, wrong again) and the structural matcher; a right set wins
     net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
-    r = Matcher(net, **opts).match(img0, img1, ("optical", "optical"))
+    r = Matcher(net, device="cpu", preset=pair(**opts)).match(img0, img1, ("optical", "optical"))
     assert r.extras["recheck"]["confirmed"] is False
     assert net.calls == [384, 224, 192, 160, 128, 512], net.calls
     sup = r.extras["hypothesis_support"]
@@ -464,18 +471,18 @@ def test_recheck_searches_when_the_images_do_not_confirm_a_same_modality_pair():
     # off, or a cross-modal pair (no scale hypothesis: only SAR pairs have them): the wrong set stays
     for kw, mods in (({"recheck": None}, ("optical", "optical")), ({"scale_hypothesis": None}, ("optical", "nir"))):
         net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
-        r = Matcher(net, **opts, **kw).match(img0, img1, mods)
+        r = Matcher(net, device="cpu", preset=pair(**opts, **kw)).match(img0, img1, mods)
         assert net.calls == [384] and "recheck" not in r.extras and "hypothesis" not in r.extras
         assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) > 10
     # the sides are the user's: one side, as the CLI's --matcher-option recheck_sides=160 gives it
     net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
-    r = Matcher(net, recheck_sides="160", structural_hypothesis=None, **opts).match(img0, img1, ("optical", "optical"))
+    r = Matcher(net, device="cpu", preset=pair(recheck_sides="160", structural_hypothesis=None, **opts)).match(img0, img1, ("optical", "optical"))
     assert net.calls == [384, 160] and r.extras["hypothesis"] in ("network@160", "structural")
-    assert Matcher(net, device="cpu", recheck="none").recheck is None
+    assert Matcher(net, device="cpu", preset=pair(recheck="none")).preset.recheck is None
     with pytest.raises(ConfigError, match="recheck must be 'same-modality' or None"):
-        Matcher(net, device="cpu", recheck="always")
+        Matcher(net, device="cpu", preset=pair(recheck="always"))
     with pytest.raises(ConfigError, match="recheck_sides must be whole numbers of pixels >= 16"):
-        Matcher(net, device="cpu", recheck_sides="x")
+        Matcher(net, device="cpu", preset=pair(recheck_sides="x"))
 
 
 def test_hypothesis_gate_skips_the_hypotheses_on_a_strongly_supported_first_set():
@@ -500,22 +507,22 @@ def test_hypothesis_gate_skips_the_hypotheses_on_a_strongly_supported_first_set(
     shift = np.array([6.3, -4.2])
     img0, img1 = _texture_pair(shift=tuple(shift))
     net = RightWithOutliers(tuple(shift), wrong_from=10_000)
-    r = Matcher(net, refine=None, device="cpu").match(img0, img1, ("sar", "optical"))
+    r = Matcher(net, preset=pair(refine=None), device="cpu").match(img0, img1, ("sar", "optical"))
     assert r.extras["guided_agree"] >= 0.25 * 256, r.extras
     assert net.calls == [256] and "hypothesis" not in r.extras, r.extras
     gate = r.extras["hypothesis_gate"]
     assert gate["skipped"] is True and gate["support_fraction"] >= 0.25, gate
     assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
     net = RightWithOutliers(tuple(shift), wrong_from=10_000)
-    r = Matcher(net, refine=None, device="cpu", hypothesis_gate=None).match(img0, img1, ("sar", "optical"))
+    r = Matcher(net, preset=pair(refine=None, hypothesis_gate=None), device="cpu").match(img0, img1, ("sar", "optical"))
     assert net.calls == [256, 224, 192, 160, 128] and "structural" in r.extras["hypothesis_support"]
     assert "hypothesis_gate" not in r.extras
-    r = Matcher(WrongShiftUFM(), refine=None, device="cpu").match(img0, img1, ("sar", "optical"))
+    r = Matcher(WrongShiftUFM(), preset=pair(refine=None), device="cpu").match(img0, img1, ("sar", "optical"))
     assert r.extras["hypothesis"] == "structural"  # the hypotheses ran, and the structural one won
-    assert Matcher(net, device="cpu", hypothesis_gate="none").hypothesis_gate is None
+    assert Matcher(net, device="cpu", preset=pair(hypothesis_gate="none")).preset.hypothesis_gate is None
     for bad in (0, 1.5, "most"):
         with pytest.raises(ConfigError, match="hypothesis_gate must be a fraction"):
-            Matcher(net, device="cpu", hypothesis_gate=bad)
+            Matcher(net, device="cpu", preset=pair(hypothesis_gate=bad))
 
 
 def test_modality_traits_drive_the_engine_constants():
@@ -533,3 +540,54 @@ def test_modality_traits_drive_the_engine_constants():
     assert all(MODALITIES[m].optical_family for m in modalities_with("reflective"))
     with pytest.raises(ValueError, match="unknown modality trait"):
         modalities_with("colourful")
+
+
+def test_the_cascade_is_a_named_preset():
+    """The constructor takes the network's settings and a preset: ``"pair"`` (the default, the full
+    cascade) or ``"scene"`` (the pair preset with the six steps the engine's tiles do without), by
+    name or as a MatcherPreset; a cascade setting is no constructor option, a bad name a one-line
+    ConfigError."""
+    import dataclasses
+    import inspect
+
+    from ufm_coreg.errors import ConfigError
+    from ufm_coreg.matching.presets import MatcherPreset
+
+    assert list(inspect.signature(Matcher).parameters) == [
+        "model", "device", "max_side", "threshold", "max_matches", "max_shift", "batch_size", "amp", "threads",
+        "preset"]
+    assert PRESETS["pair"] == MatcherPreset()
+    changed = {f.name: getattr(PRESETS["scene"], f.name) for f in dataclasses.fields(MatcherPreset)
+               if getattr(PRESETS["scene"], f.name) != getattr(PRESETS["pair"], f.name)}
+    assert changed == {"verify_px": None, "structural_hypothesis": None, "scale_hypothesis": None, "recheck": None,
+                       "fine_template": None, "crop_to_valid": False}
+    fake = FakeUFM()
+    assert Matcher(fake, device="cpu").preset is PRESETS["pair"]
+    assert Matcher(fake, device="cpu", preset="scene").preset is PRESETS["scene"]
+    mine = pair(recheck=None, guided_step=24)
+    assert Matcher(fake, device="cpu", preset=mine).preset is mine and str(mine) == "pair (guided_step=24, recheck=None)"
+    assert hash(mine) == hash(pair(recheck="none", guided_step=24.0))  # normalised: one key for the engine's cache
+    with pytest.raises(ConfigError, match="unknown matcher preset 'tiles'; use one of pair, scene"):
+        Matcher(fake, device="cpu", preset="tiles")
+    with pytest.raises(TypeError):
+        Matcher(fake, device="cpu", recheck=None)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PRESETS["pair"].recheck = None
+
+
+def test_the_engines_scene_tiles_run_the_scene_preset_at_the_plans_step():
+    """``scene_tile_options``: the scene preset (or the one the options name) with the guided step
+    the tile plan gives; the public options as given; other matchers' options unchanged."""
+    from ufm_coreg.matching.guided import scene_guided_step
+    from ufm_coreg.matching.registry import scene_tile_options
+
+    opts = scene_tile_options("ufm", {"max_side": 256}, 64, 512, 1000)
+    assert opts == {"max_side": 256, "preset": replace(PRESETS["scene"], guided_step=64)}
+    assert scene_guided_step(64, 512, 1000) == 64 and scene_guided_step(1, 512, 1000) == 24
+    assert scene_tile_options("ufm", {}, 1, 512, 1000)["preset"] == replace(PRESETS["scene"], guided_step=24)
+    named = scene_tile_options("ufm", {"preset": "pair"}, 64, 512, 1000)["preset"]
+    assert named == replace(PRESETS["pair"], guided_step=64)
+    # the step follows the preset's template side
+    mine = scene_tile_options("ufm", {"preset": replace(PRESETS["scene"], guided_template=32)}, 64, 512, 1000)
+    assert mine["preset"].guided_step == scene_guided_step(64, 512, 1000, 32)
+    assert scene_tile_options("classical", {"step": 16}, 64, 512, 1000) == {"step": 16}

@@ -123,13 +123,13 @@ def parse_creation_options(values) -> dict:
 
 
 def parse_matcher_options(values, option: str = "--matcher-option") -> dict:
-    """``("guided=false", "max_side=256")`` -> ``{"guided": False, "max_side": 256}``: values are
+    """``("amp=false", "max_side=256")`` -> ``{"amp": False, "max_side": 256}``: values are
     read as true/false, none, an integer, a number, or else kept as text (checked against the
     matcher's own options by the engine). ``option``: the CLI option named in the error."""
     out = {}
     for v in values or ():
         if "=" not in v or not v.split("=", 1)[0].strip():
-            raise click.BadParameter(f"{v!r} is not KEY=VAL (e.g. {option} guided=false)", param_hint=option)
+            raise click.BadParameter(f"{v!r} is not KEY=VAL (e.g. {option} max_side=256)", param_hint=option)
         k, val = (x.strip() for x in v.split("=", 1))
         low = val.lower()
         if low in ("true", "false"):
@@ -151,8 +151,8 @@ def parse_matcher_options(values, option: str = "--matcher-option") -> dict:
 def matcher_option(f):
     return click.option(
         "--matcher-option", "matcher_options", multiple=True, metavar="KEY=VAL",
-        help="Option of the tile matcher (repeatable), e.g. --matcher-option guided=false or "
-             "--matcher-option max_side=256 for UFM (docs/MODEL.md lists them).",
+        help="Option of the tile matcher (repeatable), e.g. --matcher-option max_side=256 or "
+             "--matcher-option preset=pair for UFM (docs/MODEL.md lists them).",
     )(f)
 
 

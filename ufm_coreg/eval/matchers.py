@@ -29,7 +29,8 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
                   ufm_max_side: int | None = None, ufm_options: dict | None = None):
     """Return a matcher instance for ``name`` (``ufm_max_side``: the UFM network's input side, None =
     the matcher's default, 0 = full size; ``ufm_options``: further keyword options of the UFM matcher,
-    e.g. ``{"guided_step": 16}``).
+    e.g. ``{"max_matches": 500}`` or ``{"preset": dataclasses.replace(PRESETS["pair"], guided_step=24)}``;
+    ``ufm-net`` is that preset without guided re-matching).
 
     Raises :class:`~ufm_coreg.errors.ConfigError` for an unknown name and lets the UFM loader's
     :class:`~ufm_coreg.errors.WeightsError` through (the CLI turns it into a skip with a reason).
@@ -61,7 +62,12 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
     if key == "ufm":
         return _build_ufm(weights, device, **opts)
     if key == "ufm-net":
-        return _build_ufm(weights, device, **{**opts, "guided": False})
+        import dataclasses
+
+        from ..matching.presets import resolve_preset
+
+        preset = dataclasses.replace(resolve_preset(opts.get("preset", "pair")), guided=False)
+        return _build_ufm(weights, device, **{**opts, "preset": preset})
     raise ConfigError(f"unknown matcher {name!r}; use one of {', '.join(MATCHER_NAMES + EXTRA_MATCHER_NAMES)}")
 
 

@@ -31,11 +31,11 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    scaled 16-px count: 3 of 12). The rule is a first guard only: the engine's filters and trust
    checks judge every matcher's result as well.
 
-After it, the UFM matcher verifies each pair (:func:`verify_matches`, ``Matcher(verify_px=2.0)``):
+After it, the UFM matcher verifies each pair (:func:`verify_matches`, the preset's ``verify_px=2.0``):
 only the matches within 2 px of the pair's own MAGSAC++ homography at 3 px are returned, because the
 2–3 px ones that a 3-px fit still counts tilt an eight-parameter model whose templates cover only an
 image's centre (docs/MODEL.md, "Studied and not adopted"); the engine's tiles keep every match. Its last step on
-a pair is the **fine pass** (:func:`fine_rematch`, ``Matcher(fine_template=32)``): the moving image
+a pair is the **fine pass** (:func:`fine_rematch`, the preset's ``fine_template=32``): the moving image
 resampled by the pair's verified homography and matched again by 32-px templates every 8 px,
 searched ± 4 px, twice, joined to the pair's matches and verified: they reach to 16 px of the
 borders instead of 32 and each sees less distortion (docs/MODEL.md, "Studied and not adopted"). The fine pass
@@ -52,8 +52,8 @@ template peaks scattered over a ± 24 px search do not reach, and the engine's o
 confidence threshold, the global-model and neighbour filters, the trust report) apply to the
 result as to any matcher's.
 
-The UFM matcher runs it with 64-px templates every 16 px (``Matcher(guided_template=64,
-guided_step=16)``); the structural matcher's own 96/32 measured level overall on 10 validation pairs
+The UFM matcher runs it with 64-px templates every 16 px (the preset's ``guided_template=64``,
+``guided_step=16``); the structural matcher's own 96/32 measured level overall on 10 validation pairs
 a category but lost the Sentinel-1 ↔ Sentinel-2 pairs (the model already removes what the larger
 template's distinctiveness is for). On the validation split, pooled over five seeds of the
 synthetic warps, a 16-px step gave Sentinel-1 ↔ Sentinel-2 AUC@5 31.1 against 23.4 at 24 px (the

@@ -1,16 +1,17 @@
 """The engine's pair-level search: a scene of about one tile, or a tile that found too little.
 
-The engine's tile matcher runs with the pair-level cascade switched off (``matching.ufm.SCENE_TILE_OPTIONS``):
-a tile's matches go to the engine's own filters and fit. On a scene no larger than one tile (a
-120-px BigEarthNet patch, a 512-px chip) that leaves a handful of matches: a 120-px Sentinel-1 ↔
+The engine's tile matcher runs the ``"scene"`` preset, the pair-level cascade switched off
+(:data:`ufm_coreg.matching.presets.PRESETS`): a tile's matches go to the engine's own filters and
+fit. On a scene no larger than one tile (a 120-px BigEarthNet patch, a 512-px chip) that leaves a handful of matches: a 120-px Sentinel-1 ↔
 Sentinel-2 patch gives the network 5–9 verified correspondences even with its full cascade, too
 few for the engine's verdict. The information is there all the same: oriented-gradient (CFOG)
 templates placed densely over the whole pair agree on one displacement.
 
 :func:`pair_search` matches one pair in three steps:
 
-1. **the matcher's own pair-level search**: the matcher built with its pair options (for UFM: the
-   hypotheses, guided re-matching, verification and the fine pass; the other matchers as they are);
+1. **the matcher's own pair-level search**: the matcher built with the caller's options (for UFM the
+   ``"pair"`` preset unless the options name another: the hypotheses, guided re-matching,
+   verification and the fine pass; the other matchers as they are);
 2. **candidate models**: no displacement (the georeferencing as it is), the matcher's (a MAGSAC++
    homography of its matches when at least ``MIN_MODEL_MATCHES`` agree at 3 px, else their median
    displacement) and the structural matcher's template vote (± ``VOTE_SHIFT`` px, at most a quarter

@@ -1,6 +1,13 @@
-"""Matchers by name: ``ufm``, ``classical``, ``structural``, ``sift``, ``orb``, ``akaze`` and ``auto``.
+"""Matchers by name: one table (:data:`MATCHER_TABLE`) of the ``ufm``, ``classical``, ``sift``, ``orb``,
+``akaze`` and ``structural`` matchers, and ``auto``.
 
-Every implementation is imported only when asked for, so this module is light (no torch, no cv2).
+Each entry names the module and class of a matcher, the options a user may give it
+(``--matcher-option``, ``matching.matcher_options``, the QGIS dialog), the third-party packages it
+needs and its description; the config's and the CLI's ``--matcher`` choices, the QGIS enum and
+:func:`check_matcher_options` derive from the table, so adding a matcher is one entry here and its
+module. Every implementation is imported only when asked for, so this module is light (no torch, no
+cv2).
+
 ``auto`` picks by the modality pair: the classical matcher for same-modality and reflective band
 pairs; for the other cross-modal pairs UFM when trained default weights are shipped (with its guided
 re-matching it is measured ahead of the structural matcher on every such category, thermal and
@@ -10,17 +17,65 @@ it.
 """
 from __future__ import annotations
 
+import importlib
 import logging
+from dataclasses import dataclass
 
-from ..config import MATCHERS
 from ..errors import ConfigError
 from ..modalities import modalities_with
 
-__all__ = ["MATCHER_NAMES", "get_matcher", "resolve_auto_matcher", "scene_tile_options"]
+__all__ = ["MatcherEntry", "MATCHER_TABLE", "MATCHER_NAMES", "MATCHER_CHOICES", "get_matcher", "check_matcher_options",
+           "resolve_auto_matcher", "scene_tile_options"]
 
 log = logging.getLogger(__name__)
 
-MATCHER_NAMES = MATCHERS  # one list for the config, the CLI, the QGIS enum and this registry
+
+@dataclass(frozen=True)
+class MatcherEntry:
+    """One registered matcher: ``module`` (under :mod:`ufm_coreg.matching`) and ``cls`` its class;
+    ``options`` the keywords a user may give it (``max_shift`` is accepted by every matcher);
+    ``needs`` the third-party packages it imports; ``label`` the QGIS dialog's text;
+    ``description`` one line for the documentation."""
+
+    name: str
+    module: str
+    cls: str
+    options: tuple
+    needs: tuple
+    label: str
+    description: str
+
+
+_OPENCV_OPTIONS = ("max_keypoints", "ratio", "mutual", "erode")
+#: the registered matchers, in the order of the ``--matcher`` choices and the QGIS enum (after ``auto``)
+MATCHER_TABLE = {e.name: e for e in (
+    MatcherEntry("ufm", "ufm", "Matcher",
+                 ("max_side", "threshold", "max_matches", "max_shift", "batch_size", "amp", "threads", "preset"),
+                 ("torch", "cv2"), "ufm (learned)",
+                 "the learned UFM network, template-refined, with its pair-level cascade as a preset "
+                 "(ufm_coreg.matching.presets)"),
+    MatcherEntry("classical", "classical", "ClassicalMatcher",
+                 ("patch_size", "step", "max_shift", "search_radius", "representation", "sigma", "whiten",
+                  "resample_iterations", "min_confidence", "min_valid", "sigma2_scale", "allow_inversion",
+                  "global_whiten", "whiten_floor", "weighting", "masked_iterations"),
+                 ("cv2", "scipy"), "classical (phase correlation)",
+                 "sub-pixel phase correlation of gradient images on a lattice of patches"),
+    MatcherEntry("sift", "opencv", "SiftMatcher", _OPENCV_OPTIONS, ("cv2",), "sift (OpenCV keypoints)",
+                 "OpenCV SIFT keypoints, ratio-tested mutual nearest neighbours (a baseline)"),
+    MatcherEntry("orb", "opencv", "OrbMatcher", _OPENCV_OPTIONS, ("cv2",), "orb (OpenCV keypoints)",
+                 "OpenCV ORB keypoints (a baseline)"),
+    MatcherEntry("akaze", "opencv", "AkazeMatcher", _OPENCV_OPTIONS, ("cv2",), "akaze (OpenCV keypoints)",
+                 "OpenCV AKAZE keypoints (a baseline)"),
+    MatcherEntry("structural", "structural", "StructuralMatcher",
+                 ("template_size", "step", "max_shift", "search_radius", "orientations", "sigma", "cell_sigma",
+                  "min_confidence", "min_valid"),
+                 ("cv2",), "structural (oriented-gradient channels, SAR)",
+                 "oriented-gradient (CFOG) template matching, for cross-modal pairs without UFM weights"),
+)}
+#: every ``--matcher`` name: ``auto`` and the registered matchers (the config, the CLI and the QGIS enum)
+MATCHER_NAMES = ("auto",) + tuple(MATCHER_TABLE)
+#: (name, label) of every ``--matcher`` choice, the QGIS enum's items in order
+MATCHER_CHOICES = (("auto", "auto"),) + tuple((e.name, e.label) for e in MATCHER_TABLE.values())
 #: modalities whose pairs the classical matcher aligns better than UFM (bands of reflected sunlight)
 REFLECTIVE_BANDS = modalities_with("reflective")
 
@@ -69,58 +124,56 @@ def resolve_auto_matcher(modalities: tuple[str, str] | None = None) -> tuple[str
 def scene_tile_options(name: str, options: dict, n_tiles: int, tile_size: int, max_points: int) -> dict:
     """The options a matcher runs with in the engine's scene tiles, from the caller's ``options``.
 
-    UFM's scene tiles keep every match: the engine fits the scene's warp and filters the GCPs itself
-    (a tile's matches need not follow one homography: relief, polynomial sensor geometry), and runs its
-    own fallbacks (no second, structural hypothesis and no fine pass per tile: the guided lattice,
-    thinned to what the fit can use, is the tile's density). Other matchers run as given."""
+    UFM's scene tiles run the ``"scene"`` preset (unless ``options`` name another preset): every
+    match is kept (the engine fits the scene's warp and filters the GCPs itself; a tile's matches need
+    not follow one homography: relief, polynomial sensor geometry), and the engine runs its own
+    fallbacks (no hypothesis and no fine pass per tile: the guided lattice, thinned to what the fit
+    can use, is the tile's density). The preset's ``guided_step`` is set from the tile plan
+    (:func:`ufm_coreg.matching.guided.scene_guided_step`). Other matchers run as given."""
     options = dict(options)
     if name != "ufm":
         return options
-    from .ufm import SCENE_TILE_OPTIONS
+    import dataclasses
 
-    for k, v in SCENE_TILE_OPTIONS.items():
-        options.setdefault(k, v)
-    if "guided_step" not in options:
-        # guided re-matching at the density the fit can use (ufm_coreg.matching.guided.scene_guided_step)
-        from .guided import TEMPLATE, scene_guided_step
+    from .guided import scene_guided_step
+    from .presets import resolve_preset
 
-        options["guided_step"] = scene_guided_step(n_tiles, tile_size, max_points,
-                                                   int(options.get("guided_template", TEMPLATE)))
+    preset = resolve_preset(options.get("preset", "scene"))
+    step = scene_guided_step(n_tiles, tile_size, max_points, preset.guided_template)
+    options["preset"] = dataclasses.replace(preset, guided_step=step)
     return options
 
 
 def _matcher_class(key: str):
     """The class of a registered matcher name (resolved, not ``auto``); None for an unknown name."""
-    if key == "ufm":
-        from .ufm import Matcher
-
-        return Matcher
-    if key == "classical":
-        from .classical import ClassicalMatcher
-
-        return ClassicalMatcher
-    if key == "structural":
-        from .structural import StructuralMatcher
-
-        return StructuralMatcher
-    if key in ("sift", "orb", "akaze"):
-        from . import opencv
-
-        return {"sift": opencv.SiftMatcher, "orb": opencv.OrbMatcher, "akaze": opencv.AkazeMatcher}[key]
-    return None
+    entry = MATCHER_TABLE.get(key)
+    if entry is None:
+        return None
+    return getattr(importlib.import_module(f"{__package__}.{entry.module}"), entry.cls)
 
 
 def check_matcher_options(name: str, options) -> None:
-    """Raise :class:`ConfigError` when ``options`` name a keyword the matcher ``name`` (resolved,
-    not ``auto``) does not take; ``max_shift`` is accepted by all (the OpenCV ones ignore it)."""
-    import inspect
-
-    cls = _matcher_class(str(name).strip().lower())
-    if cls is None or not options:
+    """Raise :class:`ConfigError` when ``options`` name a keyword the matcher ``name`` (resolved, not
+    ``auto``) does not take (its entry's ``options``; ``max_shift`` is accepted by all, the OpenCV
+    ones ignore it). For ``ufm`` a field of its preset is named as such, and ``preset`` must be a
+    preset's name (or, from Python, a :class:`~ufm_coreg.matching.presets.MatcherPreset`)."""
+    entry = MATCHER_TABLE.get(str(name).strip().lower())
+    if entry is None or not options:
         return
-    params = set(inspect.signature(cls.__init__).parameters) - {"self", "model", "device", "args", "kwargs"}
-    params.add("max_shift")
+    params = set(entry.options) | {"max_shift"}
     unknown = sorted(set(options) - params)
+    if entry.name == "ufm":
+        from .presets import PRESET_FIELDS, PRESETS, MatcherPreset
+
+        fields = [u for u in unknown if u in PRESET_FIELDS]
+        if fields:
+            raise ConfigError(
+                f"matcher option {fields[0]!r} is a field of the UFM matcher's preset, not an option: choose a "
+                f"preset by name (preset={'|'.join(PRESETS)}) or, from Python, pass "
+                f"Matcher(..., preset=dataclasses.replace(PRESETS['scene'], {fields[0]}=...))")
+        preset = options.get("preset")
+        if "preset" in options and not (isinstance(preset, MatcherPreset) or preset in PRESETS):
+            raise ConfigError(f"matcher option preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     if unknown:
         raise ConfigError(
             f"matcher {name} has no option {', '.join(repr(u) for u in unknown)}; its options: "
@@ -141,7 +194,7 @@ def get_matcher(name: str, weights: str | None = None, device: str = "auto", **k
         raise ConfigError(f"unknown matcher {name!r}; use one of: {', '.join(MATCHER_NAMES)}")
     if key == "ufm":
         return cls.from_pretrained(weights or "default", device=device, **kw)
-    if key in ("sift", "orb", "akaze") and "max_shift" in kw:
+    if "max_shift" in kw and "max_shift" not in MATCHER_TABLE[key].options:
         log.debug("%s ignores max_shift", key)
         kw = {k: v for k, v in kw.items() if k != "max_shift"}
     return cls(**kw)

@@ -5,7 +5,11 @@
     from ufm_coreg import Matcher
     matcher = Matcher.from_pretrained()                  # "default", a registered name or a file
     matcher = Matcher(model)                             # from a UFM instance (training, tests)
+    matcher = Matcher(model, preset="scene")             # the engine's scene-tile cascade
     result = matcher.match(image0, image1, modalities=("optical", "sar"), mask0=None, mask1=None)
+
+The constructor takes the network's settings (device, input side, threshold, batch size, threads);
+the pair-level cascade around the network is a named preset (:mod:`ufm_coreg.matching.presets`).
 
 Pre-processing per image: validity = finite pixels (all bands) & the caller's mask; per-modality
 normalisation to [0, 1] (:func:`ufm_coreg.modalities.normalize`); optional down-scaling so that the
@@ -27,10 +31,10 @@ import numpy as np
 from ..errors import ConfigError
 from ..modalities import get_modality, modalities_with, normalize
 from .base import MatchResult, drop_invalid
-from .guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
+from .presets import PRESETS, MatcherPreset, resolve_preset
 
-__all__ = ["Matcher", "Prepared", "prepare_image", "to_input_pixels", "pick_device", "auto_batch_size",
-           "cuda_free_bytes", "SCENE_TILE_OPTIONS", "HYPOTHESIS_MAX_SHIFT", "HYPOTHESIS_SIDES", "HYPOTHESIS_GATE"]
+__all__ = ["Matcher", "MatcherPreset", "PRESETS", "Prepared", "prepare_image", "to_input_pixels", "pick_device",
+           "auto_batch_size", "cuda_free_bytes"]
 
 #: pairs per network call with ``batch_size="auto"`` on a CPU
 CPU_BATCH_SIZE = 4
@@ -44,26 +48,6 @@ MAX_AUTO_BATCH = 64
 #: 25.1 / 24.7, published 8.4 / 7.1 / 7.3), and on 512-px engine tiles of speckled SAR its matches
 #: are denser and closer (docs/MODEL.md, "Studied and not adopted")
 DEFAULT_MAX_SIDE = 384
-#: the longer sides of the scale hypotheses' network inputs (``Matcher(hypothesis_sides=...)``): around
-#: the training crops' size (112-192 px). On the S1↔S2 validation crops one side alone rescued a pair
-#: or not by chance (192 rescued three, 128, 160 and 224 none); the four together did as well there and
-#: best on the crops moved 24 px further (docs/MODEL.md, "Studied and not adopted")
-HYPOTHESIS_SIDES = (224, 192, 160, 128)
-#: ``Matcher(crop_to_valid=True)`` cuts off invalid margins wider than this many px and keeps
-#: narrower ones: the training pairs' relative shift (``rel_shift_px`` of the stage configs)
-CROP_MARGIN = 24
-#: the sides of the recheck's network inputs (``Matcher(recheck_sides=...)``): the scale hypotheses'
-#: and 512, above :data:`DEFAULT_MAX_SIDE`, which lets the network see more of a large image (on the
-#: SRIF Optical-Optical validation pairs of seed 0 it found the warehouse pair 141, 192 found pair 150;
-#: docs/MODEL.md, "Studied and not adopted")
-RECHECK_SIDES = (512,) + HYPOTHESIS_SIDES
-
-#: ``Matcher(hypothesis_gate=...)``: the scale and structural hypotheses run on a pair unless the
-#: guided templates around its first set's model (one every ``guided_step`` px over the reference's
-#: valid pixels) agree with one homography at 3 px on at least this fraction of the lattice: a model
-#: the templates confirm that widely is what the hypotheses would find again (docs/MODEL.md, "The matcher around the network")
-HYPOTHESIS_GATE = 0.25
-
 log = logging.getLogger(__name__)
 #: modalities on whose pairs the pair-level search tries its structural and scale hypotheses (scope "sar")
 RADAR = modalities_with("radar")
@@ -75,7 +59,7 @@ class Prepared:
     [Hp/8, Wp/8] bool valid coarse cells, ``valid`` [H, W] bool validity in input pixels, ``scale``
     (sx, sy) = network pixels per input pixel along x and y, ``size`` (H, W) of the input,
     ``valid_net`` [h, w] bool validity at the network's scale (unpadded); ``origin`` (x0, y0): where
-    the input starts in the caller's image (``Matcher(crop_to_valid=True)`` cuts off invalid margins)."""
+    the input starts in the caller's image (the preset's ``crop_to_valid`` cuts off invalid margins)."""
 
     image: np.ndarray
     cells: np.ndarray
@@ -182,20 +166,6 @@ def _env_threads() -> int | None:
     return n if n > 0 else None
 
 
-#: the UFM matcher's options on the engine's scene tiles, unless the user gives them: every match is
-#: kept (no pair-level verification against one homography), no structural or scale hypothesis
-#: and no fine pass runs, and the tiles are not cut to their valid areas (both lie on the
-#: reference grid: cutting one tile's nodata margin would move its content against the other's)
-SCENE_TILE_OPTIONS = {"verify_px": None, "structural_hypothesis": None, "scale_hypothesis": None,
-                      "recheck": None, "fine_template": None, "crop_to_valid": False}
-
-#: the structural hypothesis's global shift search (px): the product regime's 30 px (docs/MODEL.md,
-#: "Studied and not adopted": on the S1↔S2 validation crops moved 24 px further, 32 px gave success 56 % against
-#: 44 % with the structural matcher's own 16 px, 52 % with 48 px and 32 % without the hypothesis;
-#: level on the crops as they are)
-HYPOTHESIS_MAX_SHIFT = 32.0
-
-
 def _support(res: MatchResult) -> int:
     """How many of a set's matches lie on one MAGSAC++ homography at 3 px (0 below 4 matches)."""
     from ..eval.metrics import estimate_homography
@@ -237,36 +207,6 @@ def _valid_crop(image, mask, margin: int = 0) -> tuple[np.ndarray, np.ndarray | 
     return img[y0:y1, x0:x1], (None if mask is None else np.asarray(mask)[y0:y1, x0:x1]), (x0, y0)
 
 
-def _scope(value, name: str, allowed=("sar", "always")) -> str | None:
-    """A scope option (a hypothesis's: ``"sar"`` or ``"always"``; the recheck's: ``"same-modality"``)
-    or None (also ``"none"``, ``"never"``)."""
-    value = None if value in ("none", "never") else value
-    if value is not None and value not in allowed:
-        raise ConfigError(f"{name} must be {', '.join(repr(a) for a in allowed)} or None, got {value!r}")
-    return value
-
-
-def _sides(value, name: str = "hypothesis_sides") -> tuple[int, ...]:
-    """``hypothesis_sides`` (or ``recheck_sides``): one side, several (a sequence or text such as
-    ``"224,192"``), or none (None, ``"none"``, empty) -> a tuple of whole pixel counts >= 16."""
-    if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none")):
-        return ()
-    items = value.split(",") if isinstance(value, str) else (value if isinstance(value, (list, tuple)) else [value])
-    message = f"{name} must be whole numbers of pixels >= 16 (e.g. 224,192), got {value!r}"
-    return tuple(int(_pixels(v, lambda f: f >= 16 and f.is_integer(), message)) for v in items)
-
-
-def _pixels(value, ok, message: str) -> float:
-    """``value`` as a float number of pixels for which ``ok`` holds, else a ConfigError(``message``)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(message) from None
-    if not ok(v):
-        raise ConfigError(message)
-    return v
-
-
 def _available_cores() -> int:
     try:
         return max(1, len(os.sched_getaffinity(0)))
@@ -277,151 +217,76 @@ def _available_cores() -> int:
 class Matcher:
     """The learned UFM matcher (``name = "ufm"``); implements :class:`~ufm_coreg.matching.base.BaseMatcher`.
 
-    model: a :class:`ufm_coreg.model.UFM`; device: "auto" | "cpu" | "cuda"; max_side: down-scale
-    images whose longer side exceeds it for the network (default :data:`DEFAULT_MAX_SIDE`, 384;
-    None = never; the template refinement runs at the network's scale, guided re-matching on the
-    full-size images); threshold: coarse confidence threshold
-    (None = the model's); max_matches: most confident coarse matches refined per pair (bounds the
-    fine-stage cost; None = all); max_shift: drop matches displaced by more than this many input
-    pixels (both images on one grid, as the engine's tiles are); batch_size: pairs per network call
-    in :meth:`match_batch`, or ``"auto"``: 4 on a CPU; on CUDA the first call of each image size runs
-    one pair and measures its peak memory, later calls take as many pairs as fit in 60 % of the free
-    GPU memory (:func:`auto_batch_size`); a batch that runs out of GPU memory is halved and retried;
-    amp: mixed precision on CUDA (the model computes its similarity and fine softmax in float32);
-    refine: ``"structure"`` re-localises every match by CFOG template NCC (the structural matcher's
-    oriented-gradient features and peak, a ``refine_template`` px template of the reference searched
-    ± ``refine_radius`` px around the network's match; :func:`~ufm_coreg.matching.structural.refine_correspondences`):
-    the network finds the correspondence, the template gives it sub-pixel precision and its sigma²;
-    matches that cannot be refined (near the border, peak on the search window's edge) are dropped, and
-    of the refined ones the best-correlated per cell of half the template side is kept (closer
-    templates share most pixels: their errors are not independent);
-    ``None`` keeps the network's fine-stage positions;
-    guided: re-match each pair around the homography of the network's matches
-    (:func:`~ufm_coreg.matching.guided.guided_rematch`: the moving image resampled onto the reference
-    by that model, the structural matcher's CFOG templates (``guided_template`` px every
-    ``guided_step`` px) on the resampled pair, at most twice); the guided
-    set replaces the network's when more of it agrees with one homography at 3 px, else the
-    network's matches stay (``extras["guided"]`` says which);
-    structural_hypothesis: ``"sar"`` (default): on same-size pairs (the structural matcher's one
-    grid) with a SAR side, the structural matcher's result (its global shift estimate, searched
-    ± ``hypothesis_max_shift`` px, default :data:`HYPOTHESIS_MAX_SHIFT`, 32; and 96-px templates) is
-    re-matched guided as well, and of the two guided sets the one with more matches on one
-    homography at 3 px (after ``verify_px``) is returned (ties: the network's; ``extras["hypothesis"]``
-    says which): the network is weakest on SAR at this training size; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
-    "Studied and not adopted"). The engine turns it off on scene tiles;
-    scale_hypothesis: ``"sar"`` (default): on pairs with a SAR side the network also matches the pair
-    with its longer side at most each of ``hypothesis_sides`` px (default
-    :data:`HYPOTHESIS_SIDES`, 224, 192, 160 and 128: around the training crops' size; a side above
-    ``max_side`` lets the network see more of a large image) that changes its input, and each such
-    set, guided and verified like the first, is a candidate too (``extras["hypothesis"]`` is e.g.
-    ``"network@192"`` when it wins); of all candidates (the
-    network's, these, the structural one) the one with the most matches on one homography at 3 px is
-    kept, ties to the earlier; ``"always"``: on every pair; None: never (measured: docs/MODEL.md,
-    "Studied and not adopted"). The engine turns it off on scene tiles;
-    recheck: ``"same-modality"`` (default): on a pair of one modality (optical-optical, SAR-SAR, ...)
-    the images themselves check the first set: its homography (MAGSAC++ at 3 px) is confirmed when
-    local phase correlation of the two images, the moving one warped back by it, measures at most
-    3 px in at least 8 windows of 128 px (:mod:`ufm_coreg.matching.content`); when it is not, every
-    hypothesis runs on the pair, the scale ones at ``recheck_sides`` (default :data:`RECHECK_SIDES`,
-    512, 224, 192, 160 and 128 px) and the structural one, and the best-supported candidate is kept
-    as above (``extras["recheck"]``: the first set's windows, residual and whether it was confirmed).
-    Cross-modal pairs are not rechecked: phase correlation compares intensities. None: never
-    (measured: docs/MODEL.md, "Studied and not adopted"). The engine turns it off on scene tiles;
-    verify_px: every pair's set is verified: matches farther than this from the pair's own MAGSAC++
-    homography (3 px) are dropped (:func:`~ufm_coreg.matching.guided.verify_matches`; default
-    :data:`~ufm_coreg.matching.guided.VERIFY_PX`, 2 px; None keeps every match). The engine turns
-    it off on scene tiles, whose warps it fits itself and need not be one homography a tile;
-    fine_template, fine_step, fine_radius: the last step on every pair
-    (:func:`~ufm_coreg.matching.guided.fine_rematch`): the moving image resampled by the pair's
-    verified homography and matched again with ``fine_template``-px CFOG templates (default 32)
-    every ``fine_step`` px (8), searched ± ``fine_radius`` px (4), twice; the new matches join the
-    pair's and are verified (``verify_px``). Small dense templates reach nearer the borders than the
-    guided pass's 64-px ones and see less distortion each (measured: docs/MODEL.md, "Studied and not adopted");
-    ``fine_template=None`` turns it off, as the engine does on scene tiles; it runs only with
-    ``guided`` (both re-match around a model). Its ± ``fine_radius`` search finds matches around
-    any model, a wrong one too, so it says nothing for the model: ``extras["support"]`` keeps the
-    set's matches on one homography before it (what the evaluation's rotation search ranks
-    rotations by, :func:`ufm_coreg.eval.runner.match_pair`);
-    crop_to_valid, crop_margin: each image first loses every invalid margin (the rows or columns
-    on one side outside its valid pixels' bounding box; valid: finite, inside its mask) wider than
-    ``crop_margin`` px (default :data:`CROP_MARGIN`, 24: the relative shift of the training pairs),
-    and the matches are moved back: such a margin moves the content farther than the network was
-    trained on (a rotated image's black borders), a narrower one is left as the training pairs
-    had it (measured: docs/MODEL.md "Studied and not adopted"); the structural hypothesis still runs on the
-    pair as given;
-    common_scale: with ``max_side`` and the scale hypotheses' sides, both images are shrunk by one
-    factor, the one that brings the larger image's longer side to that side, as images of one
-    pixel size need (default); False: each image by its own factor, so two images of different
-    sizes get two scales (measured both ways: docs/MODEL.md "Studied and not adopted"; on SRIF's published
-    Optical-Optical pairs, scales 0.5-2, the two factors happen to undo part of the scale);
-    hypothesis_gate: the scale and structural hypotheses (their scopes above) run on a pair only
-    when its first set is not strongly supported: when fewer templates of the guided lattice around
-    its model (one every ``guided_step`` px over the reference's valid pixels) agree with one
-    homography at 3 px than this fraction of the lattice (default :data:`HYPOTHESIS_GATE`, 0.25), or
-    the guided pass did not run; a model the templates confirm that widely is what the hypotheses
-    would find again (``extras["hypothesis_gate"]``: the fraction and whether
-    they ran; None: they run wherever their scopes say). The recheck of one-modality pairs is not
-    gated (it asks the images, not the support);
-    threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask workers, else all cores
-    available to this process).
+    model: a :class:`ufm_coreg.model.UFM` (:meth:`from_pretrained` loads registered or file weights);
+    device: "auto" | "cpu" | "cuda"; max_side: down-scale images whose longer side exceeds it for the
+    network (default :data:`DEFAULT_MAX_SIDE`, 384; None = never; the template refinement runs at the
+    network's scale, guided re-matching on the full-size images); threshold: coarse confidence
+    threshold (None = the model's); max_matches: most confident coarse matches refined per pair
+    (bounds the fine-stage cost; None = all); max_shift: drop matches displaced by more than this
+    many input pixels (both images on one grid, as the engine's tiles are); batch_size: pairs per
+    network call in :meth:`match_batch`, or ``"auto"``: 4 on a CPU; on CUDA the first call of each
+    image size runs one pair and measures its peak memory, later calls take as many pairs as fit in
+    60 % of the free GPU memory (:func:`auto_batch_size`); a batch that runs out of GPU memory is
+    halved and retried; amp: mixed precision on CUDA (the model computes its similarity and fine
+    softmax in float32); threads: CPU threads (default: ``OMP_NUM_THREADS`` when set, as on Dask
+    workers, else all cores available to this process); preset: the pair-level cascade, a name in
+    :data:`~ufm_coreg.matching.presets.PRESETS` (``"pair"``, the default, or ``"scene"``) or a
+    :class:`~ufm_coreg.matching.presets.MatcherPreset`.
+
+    The cascade on each pair, in order (each step's settings are fields of the preset):
+
+    1. **crop** (``crop_to_valid``): each image loses every invalid margin wider than ``crop_margin``
+       px (the rows or columns on one side outside its valid pixels' bounding box) and the matches
+       are moved back: such a margin moves the content farther than the network was trained on (a
+       rotated image's black borders);
+    2. **network** at ``max_side`` (with ``common_scale`` both images shrunk by one factor, the one
+       that brings the larger image's longer side to that side), then **refinement** (``refine``):
+       every match re-localised by CFOG template NCC, a ``refine_template`` px template searched
+       ± ``refine_radius`` px (:func:`~ufm_coreg.matching.structural.refine_correspondences`); of
+       the refined ones the best-correlated per cell of half the template side is kept (closer
+       templates share most pixels: their errors are not independent);
+    3. **guided re-matching** (``guided``, :func:`~ufm_coreg.matching.guided.guided_rematch`): the
+       moving image resampled onto the reference by the homography of the network's matches and
+       matched by ``guided_template`` px CFOG templates every ``guided_step`` px, at most twice; the
+       guided set replaces the network's when more of it agrees with one homography at 3 px
+       (``extras["guided"]`` says which). Without it none of the later steps but verification runs;
+    4. **verification** (``verify_px``, :func:`~ufm_coreg.matching.guided.verify_matches`): matches
+       farther than ``verify_px`` from the pair's own MAGSAC++ homography (3 px) are dropped;
+    5. **recheck** (``recheck="same-modality"``): on a pair of one modality local phase correlation
+       of the two images, the moving one warped back by the first set's homography, must measure at
+       most 3 px in at least 8 windows of 128 px (:mod:`ufm_coreg.matching.content`); when it does not,
+       every hypothesis runs on the pair, the scale ones at ``recheck_sides``
+       (``extras["recheck"]``). Cross-modal pairs are not rechecked: phase correlation compares
+       intensities;
+    6. **hypotheses**, unless the gate skips them (``hypothesis_gate``: the guided lattice around the
+       first set's model agrees with one homography at 3 px on at least that fraction of its
+       templates; ``extras["hypothesis_gate"]``): the network again with its longer side at most each
+       of ``hypothesis_sides`` that changes its input (``scale_hypothesis``), and the structural
+       matcher's result, its global shift searched ± ``hypothesis_max_shift`` px, on same-size pairs
+       (``structural_hypothesis``), each guided and verified like the first set; of all candidates
+       the one with the most matches on one homography at 3 px is kept, ties to the earlier
+       (``extras["hypothesis"]``, e.g. ``"network@192"``). The scopes: ``"sar"``, a pair with a SAR
+       side (the network is weakest on SAR at this training size), ``"always"`` or None;
+    7. **fine pass** (``fine_template``, :func:`~ufm_coreg.matching.guided.fine_rematch`): the
+       moving image resampled by the pair's verified homography and matched again with
+       ``fine_template`` px templates every ``fine_step`` px, searched ± ``fine_radius`` px, twice;
+       the new matches join the pair's and are verified. Its search finds matches around any model,
+       a wrong one too, so it says nothing for the model: ``extras["support"]`` keeps the set's
+       matches on one homography before it (what the evaluation's rotation search ranks rotations
+       by, :func:`ufm_coreg.eval.runner.match_pair`).
+
+    ``"scene"`` (the engine's tiles) runs steps 2-3 only and keeps every match.
     """
 
     name = "ufm"
 
     def __init__(self, model, device: str = "auto", max_side: int | None = DEFAULT_MAX_SIDE,
-                 threshold: float | None = None,
-                 max_matches: int | None = 1000, max_shift: float | None = None, batch_size: int | str = "auto",
-                 amp: bool = True, threads: int | None = None, refine: str | None = "structure",
-                 refine_template: int = 48, refine_radius: int = 4, guided: bool = True,
-                 guided_template: int = GUIDED_TEMPLATE, guided_step: int = GUIDED_STEP,
-                 verify_px: float | None = VERIFY_PX, structural_hypothesis: str | None = "sar",
-                 hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT, fine_template: int | None = FINE_TEMPLATE,
-                 fine_step: int = FINE_STEP, fine_radius: int = FINE_RADIUS, scale_hypothesis: str | None = "sar",
-                 hypothesis_sides=HYPOTHESIS_SIDES, recheck: str | None = "same-modality",
-                 recheck_sides=RECHECK_SIDES, crop_to_valid: bool = True, crop_margin: int = CROP_MARGIN,
-                 common_scale: bool = True, hypothesis_gate: float | None = HYPOTHESIS_GATE):
+                 threshold: float | None = None, max_matches: int | None = 1000, max_shift: float | None = None,
+                 batch_size: int | str = "auto", amp: bool = True, threads: int | None = None,
+                 preset: str | MatcherPreset = "pair"):
         import torch
 
-        if refine not in (None, "none", "structure"):
-            raise ConfigError(f"refine must be 'structure' or None, got {refine!r}")
-        self.refine = None if refine in (None, "none") else refine
-        self.crop_to_valid, self.common_scale = bool(crop_to_valid), bool(common_scale)
-        self.crop_margin = int(_pixels(crop_margin, lambda v: v >= 0 and float(v).is_integer(),
-                                       f"crop_margin must be a whole number of pixels >= 0, got {crop_margin!r}"))
-        self.guided = bool(guided)
-        if self.guided:
-            from .structural import StructuralMatcher
-
-            StructuralMatcher(template_size=guided_template, step=guided_step)  # checks the two settings
-        self.guided_template, self.guided_step = int(guided_template), int(guided_step)
-        self.verify_px = None if verify_px is None else _pixels(
-            verify_px, lambda v: v > 0, f"verify_px must be a positive number of pixels or None, got {verify_px!r}")
-        self.structural_hypothesis = _scope(structural_hypothesis, "structural_hypothesis")
-        self.scale_hypothesis = _scope(scale_hypothesis, "scale_hypothesis")
-        self.hypothesis_sides = _sides(hypothesis_sides)
-        self.recheck = _scope(recheck, "recheck", ("same-modality",))
-        self.recheck_sides = _sides(recheck_sides, "recheck_sides")
-        if hypothesis_gate in ("none", "never"):
-            hypothesis_gate = None
-        self.hypothesis_gate = None if hypothesis_gate is None else _pixels(
-            hypothesis_gate, lambda v: 0 < v <= 1,
-            f"hypothesis_gate must be a fraction in (0, 1] or None, got {hypothesis_gate!r}")
-        self.hypothesis_max_shift = _pixels(hypothesis_max_shift, lambda v: v >= 0,
-                                            f"hypothesis_max_shift must be >= 0 px, got {hypothesis_max_shift!r}")
-        if fine_template in ("none", "never"):
-            fine_template = None
-        if fine_template is not None:
-            from .structural import StructuralMatcher
-
-            # the structural matcher's checks of the three settings (one-line ConfigErrors)
-            StructuralMatcher(template_size=fine_template, step=fine_step, search_radius=fine_radius)
-            fine_template = int(fine_template)
-        self.fine_template, self.fine_step, self.fine_radius = fine_template, int(fine_step), int(fine_radius)
-        self.refine_template = int(refine_template)
-        self.refine_radius = int(refine_radius)
-        if self.refine_template < 8 or self.refine_radius < 1:
-            raise ConfigError("refine_template must be >= 8 px and refine_radius >= 1 px")
-
+        self.preset = resolve_preset(preset)
         self.device = pick_device(device)
         self.model = model.to(self.device).eval()
         self.max_side = None if max_side is None else int(max_side)
@@ -444,7 +309,7 @@ class Matcher:
     def from_pretrained(cls, name_or_path: str = "default", device: str = "auto", sha256: str | None = None,
                         **kw) -> "Matcher":
         """Load registered or file weights (the hash is checked; ``default`` without shipped weights
-        raises :class:`~ufm_coreg.errors.WeightsError`)."""
+        raises :class:`~ufm_coreg.errors.WeightsError`); ``kw``: the constructor's other options."""
         from ..model.weights import load_weights
 
         dev = pick_device(device)
@@ -452,14 +317,8 @@ class Matcher:
 
     def __repr__(self) -> str:
         return (f"Matcher(ufm, device={self.device}, modalities={self.model.modalities}, max_side={self.max_side}, "
-                f"refine={self.refine}, guided={self.guided}, guided_template={self.guided_template}, "
-                f"guided_step={self.guided_step}, verify_px={self.verify_px}, "
-                f"structural_hypothesis={self.structural_hypothesis}, hypothesis_max_shift={self.hypothesis_max_shift}, "
-                f"scale_hypothesis={self.scale_hypothesis}, hypothesis_sides={self.hypothesis_sides}, "
-                f"recheck={self.recheck}, recheck_sides={self.recheck_sides}, crop_to_valid={self.crop_to_valid}, "
-                f"crop_margin={self.crop_margin}, "
-                f"common_scale={self.common_scale}, hypothesis_gate={self.hypothesis_gate}, "
-                f"fine_template={self.fine_template}, fine_step={self.fine_step}, fine_radius={self.fine_radius})")
+                f"threshold={self.threshold}, max_matches={self.max_matches}, max_shift={self.max_shift}, "
+                f"preset={self.preset!r})")
 
     # ------------------------------------------------------------------ matching
     def match(self, image0, image1, modalities: Sequence[str] = ("optical", "optical"),
@@ -484,8 +343,8 @@ class Matcher:
         mods = [(get_modality(a).name, get_modality(b).name) for a, b in mods]
         offsets = [((0, 0), (0, 0))] * len(pairs)
         originals = list(zip(pairs, masks))  # the structural hypothesis's one grid (see _structural)
-        if self.crop_to_valid:
-            cut = [(_valid_crop(i0, m0, self.crop_margin), _valid_crop(i1, m1, self.crop_margin))
+        if self.preset.crop_to_valid:
+            cut = [(_valid_crop(i0, m0, self.preset.crop_margin), _valid_crop(i1, m1, self.preset.crop_margin))
                    for (i0, i1), (m0, m1) in zip(pairs, masks)]
             pairs = [(a[0], b[0]) for a, b in cut]
             masks = [(a[1], b[1]) for a, b in cut]
@@ -501,7 +360,7 @@ class Matcher:
     def _prepare(self, pair, mods, masks, side, origins) -> tuple[Prepared, Prepared]:
         """Both images of a pair for the network with the longer side at most ``side``: with
         ``common_scale`` the longer side of the larger image sets one scale for both."""
-        ref = max(max(np.shape(pair[0])[:2]), max(np.shape(pair[1])[:2])) if self.common_scale else None
+        ref = max(max(np.shape(pair[0])[:2]), max(np.shape(pair[1])[:2])) if self.preset.common_scale else None
         out = tuple(prepare_image(pair[i], mods[i], masks[i], side, ref_side=ref) for i in (0, 1))
         for p, o in zip(out, origins):
             p.origin = tuple(o)
@@ -511,7 +370,7 @@ class Matcher:
         """:meth:`match_batch` on pairs already cropped to their valid areas (``crop_to_valid``)."""
         prepared = [self._prepare(pairs[k], mods[k], masks[k], self.max_side, offsets[k]) for k in range(len(pairs))]
         results = self._network(prepared, mods)
-        if self.guided:
+        if self.preset.guided:
             for k, res in enumerate(results):
                 if len(res):
                     results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
@@ -520,19 +379,20 @@ class Matcher:
         recheck = [c is not None and not c["confirmed"] for c in checks]
         gated = [self._gate(results[k], prepared[k], mods[k]) for k in range(len(pairs))]
         candidates = [{"network": r} for r in results]
-        for side in dict.fromkeys(self.hypothesis_sides + self.recheck_sides):  # in order, once each
+        pre = self.preset
+        for side in dict.fromkeys(pre.hypothesis_sides + pre.recheck_sides):  # in order, once each
             todo = [k for k in range(len(pairs))
-                    if (recheck[k] and side in self.recheck_sides)
-                    or (side in self.hypothesis_sides and self._runs(self.scale_hypothesis, mods[k]) and not gated[k])]
+                    if (recheck[k] and side in pre.recheck_sides)
+                    or (side in pre.hypothesis_sides and self._runs(pre.scale_hypothesis, mods[k]) and not gated[k])]
             for k, r in self._scaled(pairs, mods, masks, prepared, side, todo).items():
                 candidates[k]["network@%d" % side] = r
         for k, (p0, p1) in enumerate(prepared):
             g0, g1 = originals[k][0]
-            if ((recheck[k] or (self._runs(self.structural_hypothesis, mods[k]) and not gated[k])) and p0.cells.any()
+            if ((recheck[k] or (self._runs(pre.structural_hypothesis, mods[k]) and not gated[k])) and p0.cells.any()
                     and p1.cells.any() and np.shape(g0)[:2] == np.shape(g1)[:2]):
                 candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
-        if self.guided and self.fine_template is not None:
+        if self.preset.guided and self.preset.fine_template is not None:
             for res in results:  # the evidence for the model, before the fine pass densifies the set
                 ex = res.extras
                 ex["support"] = ex["hypothesis_support"][ex["hypothesis"]] if "hypothesis" in ex else _support(res)
@@ -594,12 +454,12 @@ class Matcher:
     def _verify(self, res: MatchResult) -> MatchResult:
         from .guided import verify_matches
 
-        return verify_matches(res, self.verify_px)  # verify_px None: unchanged
+        return verify_matches(res, self.preset.verify_px)  # verify_px None: unchanged
 
     def _check(self, images, mods, prepared, res: MatchResult) -> dict | None:
         """The recheck's test of a pair's first set (see ``recheck``): ``{"windows", "residual_px",
         "confirmed"}``, or None when the pair is not rechecked (cross-modal, off, not guided)."""
-        if not self.guided or self.recheck is None or mods[0] != mods[1]:
+        if not self.preset.guided or self.preset.recheck is None or mods[0] != mods[1]:
             return None
         from ..eval.metrics import estimate_homography
         from .content import confirmed, warp_residual
@@ -613,22 +473,22 @@ class Matcher:
     def _gate(self, res: MatchResult, prepared, mods) -> bool:
         """Whether the hypotheses are skipped on a pair because its first set is strongly supported
         (see ``hypothesis_gate``); the fraction goes to ``extras["hypothesis_gate"]``."""
-        if self.hypothesis_gate is None or not (self._runs(self.scale_hypothesis, mods)
-                                                or self._runs(self.structural_hypothesis, mods)):
+        if self.preset.hypothesis_gate is None or not (self._runs(self.preset.scale_hypothesis, mods)
+                                                or self._runs(self.preset.structural_hypothesis, mods)):
             return False
         # the evidence is the guided lattice's agreement with the first set's model (whether or not
         # it replaced the network's set): a network that is confidently wrong can put many matches on
         # one homography by itself, the templates around its model then find nothing
         agree = res.extras.get("guided_agree")
-        lattice = max(1.0, float(prepared[1].valid.sum()) / float(self.guided_step) ** 2)
+        lattice = max(1.0, float(prepared[1].valid.sum()) / float(self.preset.guided_step) ** 2)
         fraction = 0.0 if agree is None else float(agree) / lattice
-        skip = fraction >= self.hypothesis_gate
+        skip = fraction >= self.preset.hypothesis_gate
         res.extras["hypothesis_gate"] = {"support_fraction": round(fraction, 4), "skipped": bool(skip)}
         return skip
 
     def _runs(self, scope: str | None, mods) -> bool:
         """Whether a hypothesis of this scope (``"sar"``, ``"always"``, None) runs on a pair of ``mods``."""
-        return self.guided and scope is not None and (scope == "always" or any(m in RADAR for m in mods))
+        return self.preset.guided and scope is not None and (scope == "always" or any(m in RADAR for m in mods))
 
     def _structural(self, images, mods, prepared, original) -> MatchResult:
         """The structural matcher's result on the pair, re-matched guided and verified like the
@@ -638,7 +498,7 @@ class Matcher:
         from .structural import StructuralMatcher
 
         (g0, g1), (m0, m1) = original
-        res = StructuralMatcher(max_shift=self.hypothesis_max_shift).match(
+        res = StructuralMatcher(max_shift=self.preset.hypothesis_max_shift).match(
             np.asarray(g0), np.asarray(g1), mods, _validity(np.asarray(g0), m0), _validity(np.asarray(g1), m1))
         (p0, p1) = prepared
         if len(res) and (p0.origin != (0, 0) or p1.origin != (0, 0)):
@@ -664,8 +524,8 @@ class Matcher:
         from .guided import guided_rematch
 
         (p0, p1), (i0, i1) = prepared, images
-        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=self.guided_template,
-                                   step=self.guided_step)
+        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=self.preset.guided_template,
+                                   step=self.preset.guided_step)
         if info["guided"]:
             out = self._keep_valid(out, p0, p1)
         out.extras.update(info)
@@ -676,8 +536,9 @@ class Matcher:
         from .guided import fine_rematch
 
         (p0, p1), (i0, i1) = prepared, images
-        out, info = fine_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=self.fine_template,
-                                 step=self.fine_step, search_radius=self.fine_radius, verify_px=self.verify_px)
+        pre = self.preset
+        out, info = fine_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=pre.fine_template,
+                                 step=pre.fine_step, search_radius=pre.fine_radius, verify_px=pre.verify_px)
         return self._keep_valid(out, p0, p1) if info["fine"] else out
 
     def _keep_valid(self, res: MatchResult, p0: Prepared, p1: Prepared) -> MatchResult:
@@ -737,9 +598,9 @@ class Matcher:
             n0, n1 = out["kpts0"][sel], out["kpts1"][sel]
             conf, s2 = np.clip(out["conf"][sel], 0.0, 1.0), out["sigma2"][sel]
             extras = {"n_coarse": int(sel.sum()), "scale0": list(p0.scale), "scale1": list(p1.scale)}
-            if self.refine is not None:
+            if self.preset.refine is not None:
                 n0, n1, conf, s2 = self._refine(p0, p1, n0, n1, conf)
-                extras.update(refine=self.refine, n_refined=int(len(n0)), support_px=self.refine_template)
+                extras.update(refine=self.preset.refine, n_refined=int(len(n0)), support_px=self.preset.refine_template)
             k0 = to_input_pixels(n0, p0.scale)
             k1 = to_input_pixels(n1, p1.scale)
             s2 = s2 / (p1.scale[0] * p1.scale[1])
@@ -757,11 +618,11 @@ class Matcher:
             h, w = p.valid_net.shape
             feats.append(cfog_features(p.image[:h, :w], p.valid_net))
         idx, r0, r1, ncc, sig2 = refine_correspondences(
-            feats[0], feats[1], n0, n1, self.refine_template, self.refine_radius
+            feats[0], feats[1], n0, n1, self.preset.refine_template, self.preset.refine_radius
         )
         # the network's correspondence moved to the template centre in the reference (integer pixel);
         # templates closer than half their side share most pixels, so their errors are correlated:
         # one match (the best-correlated) per cell of half the template side
-        keep = best_per_cell(r1, ncc, max(1, self.refine_template // 2))
+        keep = best_per_cell(r1, ncc, max(1, self.preset.refine_template // 2))
         return r0[keep], r1[keep], conf[idx][keep], sig2[keep]
 
