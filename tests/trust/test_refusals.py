@@ -15,6 +15,7 @@ from _unmatchable import CASES
 
 from ufm_coreg.api import coregister
 from ufm_coreg.errors import CoregistrationError
+from ufm_coreg.geo.reasons import CODES, data_fields
 
 pytestmark = pytest.mark.data
 
@@ -49,6 +50,18 @@ def test_unmatchable_pair_is_refused_and_nothing_is_written(pairs, tmp_path, nam
     verdict = result.report["verdict"]
     assert verdict["status"] == "refused" and verdict["reasons"] and verdict["applied"] == "none"
     assert result.report["solution"] is None and verdict["suggestions"]
+    assert_coded(verdict)
+
+
+def assert_coded(verdict):
+    """Every reason, warning and suggestion of the verdict carries a code of its own from CODES with
+    the data fields its entry lists, one code per message, in the messages' order."""
+    for key in ("reason", "warning", "suggestion"):
+        messages, coded = verdict[key + "s"], verdict[key + "_codes"]
+        assert len(coded) == len(messages), (key, messages, coded)
+        for message, c in zip(messages, coded):
+            assert c["code"] in CODES and c["code"] != "other", (key, message, c)
+            assert set(c) - {"code"} == set(data_fields(c["code"])), (key, message, c)
 
 
 def test_a_refused_run_keeps_an_explicit_report_and_its_tile_map(pairs, tmp_path):
@@ -63,6 +76,7 @@ def test_a_refused_run_keeps_an_explicit_report_and_its_tile_map(pairs, tmp_path
     assert r.exit_code == 1, r.output
     summary = json.loads(r.stdout)
     assert summary["status"] == "failed" and summary["verdict"]["status"] == "refused"
+    assert_coded(summary["verdict"])
     assert summary["error"].startswith("refused:") and summary["output"] is None
     assert sorted(os.listdir(tmp_path)) == ["evidence.report.json", "evidence.tiles.geojson"]
     report = json.loads(rep.read_text())
