@@ -170,7 +170,7 @@ def check_matcher_options(name: str, options) -> None:
             raise ConfigError(
                 f"matcher option {fields[0]!r} is a field of the UFM matcher's preset, not an option: choose a "
                 f"preset by name (preset={'|'.join(PRESETS)}) or, from Python, pass "
-                f"Matcher(..., preset=dataclasses.replace(PRESETS['scene'], {fields[0]}=...))")
+                f"preset=dataclasses.replace(PRESETS['scene'], {fields[0]}=...) (ufm_coreg.matching.ufm.PRESETS)")
         preset = options.get("preset")
         if "preset" in options and not (isinstance(preset, MatcherPreset) or preset in PRESETS):
             raise ConfigError(f"matcher option preset must be one of {', '.join(PRESETS)}, got {preset!r}")
