@@ -437,3 +437,16 @@ def test_tile_agreement_rests_on_every_filtered_gcp_when_the_fit_used_a_capped_s
     tile = [w for w in v_off.warnings if w.code == "tile_disagreement"]
     assert len(tile) == 1 and tile[0].data["tile"] == 0
     assert tile[0].data["median_residual_px"] == pytest.approx(1.30, abs=0.005)
+
+
+def test_every_code_is_documented_for_scripts():
+    """docs/trust.md ("Codes for scripts") lists every code of the catalogue with its data fields."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "trust.md").read_text(encoding="utf-8")
+    section = doc[doc.index("## Codes for scripts"):doc.index("## The evidence and its thresholds")]
+    rows = {line.split("|")[1].strip().strip("`"): line.split("|")[3] for line in section.splitlines()
+            if line.startswith("| `")}
+    assert set(CODES) - {"other"} == set(rows)
+    for code, data in rows.items():
+        assert all(f"`{name}`" in data for name in data_fields(code)), (code, data)
