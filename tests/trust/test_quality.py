@@ -131,7 +131,7 @@ def test_significance_tells_noise_from_a_real_shift():
 
 def test_null_corrections_stay_within_three_standard_errors():
     """Pure noise (independent, 0.3 px): the fitted correction of every kind is estimation noise,
-    z_rms ≈ 1 (the z_max of the old rule was often ≥ 3 for the polynomials)."""
+    z_rms ≈ 1 (the largest pointwise ratio, z_max, is often ≥ 3 for the polynomials)."""
     rng = np.random.default_rng(11)
     for kind in ("shift", "affine", "poly2", "poly3"):
         zs = []
@@ -165,14 +165,14 @@ def haze_strips(seed=0, shift=(0.0, 0.0)):
 def test_a_poly3_that_follows_regional_apparent_motion_is_not_applied():
     """The fixed floor off (min_correction_px = 0): only the measured uncertainty decides. The poly3
     follows the haze strip (0.35 px RMS, F test p < 1e-20, 3 pointwise standard errors somewhere:
-    the old rule applied it); against its block-bootstrap standard error it is noise -> already
+    a pointwise rule would apply it); against its block-bootstrap standard error it is noise -> already
     aligned. A real (2, -1) px shift on top is measured (its mean) and applied."""
     cfg = QualityConfig(min_correction_px=0.0)
     g = haze_strips()
     T = fit_transform("poly3", g.ref_xy, g.mov_xy, g.weights())
     v = assess(g, T, cfg, valid=VALID, factor=FACTOR)
     s, h = v.evidence["significance"], v.evidence["do_no_harm"]
-    assert s["correction_rms_px"] > 0.3 and s["p_value"] < 1e-20 and s["z_max"] >= 3.0  # the old rule: apply
+    assert s["correction_rms_px"] > 0.3 and s["p_value"] < 1e-20 and s["z_max"] >= 3.0  # a pointwise rule: apply
     assert s["z_rms"] < 1.5 and s["z_mean"] < 1.5
     assert v.status == "aligned" and v.already_aligned and v.applied == "identity"
     assert h["decided_by"] == "uncertainty" and h["measured"] is False and h["min_correction_px"] == 0.0

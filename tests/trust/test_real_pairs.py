@@ -220,8 +220,8 @@ def _applied_error(res, shift, shape, fitted=False) -> float:
 def test_landsat_thermal_to_red_on_the_cloud_field_is_refused(landsat, tmp_path, shift):
     """Thermal B10 (100 m, delivered at 30 m) -> red B4 without a cloud mask: the matcher follows the
     cumulus field, whose texture appears about (-5, +11) px away from the ground between the two
-    bands, and fits a model 12 px off the truth. Before the content check the verdict said "aligned"
-    (no warning) and wrote it; the GCP statistics cannot see it (the GCPs agree with each other),
+    bands, and fits a model 12 px off the truth. Without the content check the verdict would say
+    "aligned" (no warning) and write it; the GCP statistics cannot see it (the GCPs agree with each other),
     nor can the similarity gain against an input that is itself misaligned. The windows of the
     sampled tiles find the ground aligned elsewhere: refused, nothing written."""
     from ufm_coreg.errors import CoregistrationError
