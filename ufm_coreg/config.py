@@ -133,8 +133,11 @@ class MatchingConfig:
     """Which matcher runs on every tile (``auto`` asks the matcher registry) and its options.
 
     ``matcher`` is a registry name or, from Python, a matcher object (picklable for process pools).
-    ``max_shift`` (work px) is passed to matchers that search a bounded displacement, and bounds the
-    coarse search. ``coarse_search``: ``"auto"`` (default) estimates one displacement for the whole
+    ``matcher_options``: keyword options of the matcher, those its registry entry lists
+    (:data:`ufm_coreg.matching.registry.MATCHER_TABLE`; for UFM the network's settings and
+    ``preset``, a name or, from Python, a :class:`~ufm_coreg.matching.presets.MatcherPreset`),
+    checked when the run starts. ``max_shift`` (work px) is passed to matchers that search a bounded
+    displacement, and bounds the coarse search. ``coarse_search``: ``"auto"`` (default) estimates one displacement for the whole
     overlap on a coarse grid before the tiles are matched and reads the moving tiles displaced by
     it when it is confident and at least 16 px (:mod:`ufm_coreg.coarse`); ``"off"`` skips it.
     ``rotation_search`` (off by default): before the coarse search, match the moving image rotated
