@@ -137,9 +137,10 @@ class MatchingConfig:
     (:data:`ufm_coreg.matching.registry.MATCHER_TABLE`; for UFM the network's settings and
     ``preset``, a name or, from Python, a :class:`~ufm_coreg.matching.presets.MatcherPreset`),
     checked when the run starts. ``max_shift`` (work px) is passed to matchers that search a bounded
-    displacement, and bounds the coarse search. ``coarse_search``: ``"auto"`` (default) estimates one displacement for the whole
-    overlap on a coarse grid before the tiles are matched and reads the moving tiles displaced by
-    it when it is confident and at least 16 px (:mod:`ufm_coreg.coarse`); ``"off"`` skips it.
+    displacement, and bounds the coarse search. ``coarse_search``: ``"auto"`` (default) estimates
+    one displacement for the whole overlap on a coarse grid before the tiles are matched and reads
+    the moving tiles displaced by it when it is confident and at least 16 px
+    (:mod:`ufm_coreg.coarse`); ``"off"`` skips it.
     ``rotation_search`` (off by default): before the coarse search, match the moving image rotated
     in steps of ``rotation_step`` degrees on the coarse grid and, when another rotation than 0° wins,
     read every moving tile through the rotation found (:mod:`ufm_coreg.rotation`).
