@@ -10,8 +10,9 @@ shift, as it does for real input.
     python benchmarks/bench_s1s2_shift.py --shift 24 --seeds 0 1 2 3 4
     python benchmarks/bench_s1s2_shift.py --shift 24 --matcher-option structural_hypothesis=none
 
-Prints one line per configuration (``--matcher-option KEY=VAL`` as for ``ufm-coreg evaluate``'s
-``--ufm-option``); ``--json`` writes the corner errors. Reads the data folder only
+Prints one line per configuration (``--matcher-option KEY=VAL``: an option of the UFM matcher or a
+field of its pair preset, ``ufm_coreg.matching.presets.MatcherPreset``); ``--json`` writes the
+corner errors. Reads the data folder only
 (``UFM_COREG_DATA`` or ``../shared/data``).
 """
 from __future__ import annotations
