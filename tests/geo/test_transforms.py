@@ -206,6 +206,31 @@ def test_select_transform_skips_kinds_without_enough_points():
         select_transform(p, p, candidates=("shift", "spline"))
 
 
+def test_select_transform_reports_why_a_kind_is_not_scored():
+    p = _pts(60)
+    line = np.c_[p[:, 0], 0.5 * p[:, 0]]  # on one line: the affine is degenerate, the shift is not
+    _, rep = select_transform(line, line + [2.0, 1.0], candidates=("shift", "affine"))
+    assert rep["chosen"] == "shift" and rep["cv_rmse_px"]["affine"] is None
+    assert rep["skipped"] == {"affine": "the points are degenerate for this kind (e.g. on one line)"}
+    assert rep["cv"]["n_scored"] == {"shift": 60} and rep["folds"] == 60
+    # neighbourhoods larger than the scene: no point is predicted from outside its own, so no kind
+    # is scored and the simplest candidate is fitted without cross-validation
+    T, rep = select_transform(p, _affine_truth(p), candidates=("shift", "affine"), buffer_px=5000.0)
+    assert rep["skipped"]["shift"] == "only 0 of 60 points could be predicted from outside their 5000-px neighbourhoods"
+    assert rep["cv_rmse_px"] == {"shift": None, "affine": None} and rep["cv"]["n_scored"] == {"shift": 0, "affine": 0}
+    assert rep["chosen"] == "shift" == T.kind
+    assert rep["reason"] == "only 60 GCPs, too few to cross-validate; using the simplest candidate shift"
+    _, rep = select_transform(p, _affine_truth(p), candidates=("shift", "affine"), buffer_px=400.0)
+    assert rep["chosen"] == "affine" and rep["skipped"] == {} and rep["cv"]["buffer_px"] == 400.0
+    assert rep["reason"].startswith("affine lowers the cross-validated RMSE from 3.197 px (shift) to 0.000 px")
+
+
+def test_an_unknown_candidate_is_a_config_error_and_a_value_error():
+    with pytest.raises(ValueError, match="at least one candidate") as err:
+        select_transform(_pts(20), _pts(20), candidates=())
+    assert isinstance(err.value, ConfigError) and err.value.exit_code == 2
+
+
 def test_residuals_rmse_ce90():
     g = GCPSet(np.zeros((4, 2)), np.array([[3.0, 4.0], [0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]))
     T = ShiftTransform([0.0, 0.0])

@@ -24,6 +24,7 @@ weighting.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
@@ -567,13 +568,13 @@ def select_transform(
     **Spatial CV** (h-block leave-one-out): every GCP is predicted by a fit from which all GCPs
     within ``buffer_px`` of it (default :func:`cv_buffer_px`: 1.5 mean GCP spacings, or
     ``min_buffer_px``, the matcher's support, when larger) are left out,
-    so no training point is a near neighbour of the predicted one. Random K-fold CV let neighbouring
-    GCPs, whose errors are correlated (overlapping correlation patches, the same content seen by
-    overlapping tiles), predict each other, and a near-interpolating TPS won by fitting that
-    correlated noise. Every fit here is a (penalised) linear least-squares smoother, so all held-out
-    residuals come in closed form from one fit per kind (the leave-out lemma for blocks, exact). The
-    TPS's λ is the one that minimises the same CV error on up to 256 evenly picked points (one
-    parameter: its optimism is far below the selection margin), its centres at most
+    so no training point is a near neighbour of the predicted one. Random K-fold CV would let
+    neighbouring GCPs, whose errors are correlated (overlapping correlation patches, the same content
+    seen by overlapping tiles), predict each other, and a near-interpolating TPS would win by fitting
+    that correlated noise. Every fit here is a (penalised) linear least-squares smoother, so all
+    held-out residuals come in closed form from one fit per kind (the leave-out lemma for blocks,
+    exact). The TPS's λ is the one that minimises the same CV error on up to 256 evenly picked points
+    (one parameter: its optimism is far below the selection margin), its centres at most
     ``TPS_MAX_CENTRES`` weighted cell means; its CV RMSE is then taken over all points.
 
     Candidates need ``POINTS_PER_PARAM`` = 3 points per parameter (TPS: ``MIN_TPS_POINTS`` = 30) and
@@ -581,7 +582,8 @@ def select_transform(
     cannot be predicted). They are visited from simple to complex (the order of ``KINDS``); a more
     complex one replaces the current choice only if its CV RMSE (radial, unweighted, over the scored
     points) is at least ``REL_GAIN`` (10 %) lower **and** lower by more than ``ABS_GAIN_PX``
-    (0.02 px) than that of *every* simpler candidate. Deterministic; ``folds`` and ``seed`` are accepted for compatibility and unused.
+    (0.02 px) than that of *every* simpler candidate. Deterministic; ``folds`` and ``seed`` are
+    accepted and unused.
 
     Returns ``(T, report)`` with report = ``{"chosen", "reason", "cv_rmse_px": {kind: value or None},
     "skipped": {kind: why}, "n_points", "folds" (number of held-out sets), "cv": {"method",
@@ -589,80 +591,127 @@ def select_transform(
     "effective_dof", "n_centres"} (when scored)}``.
     Raises :class:`~ufm_coreg.errors.TooFewGCPsError` when no candidate has enough points.
     """
-    import time
-
     ref, mov, w = _prepare(ref_xy, mov_xy, weights)
     n = len(ref)
+    order = _candidate_order(candidates)
+    scores = _cross_validate(ref, mov, w, order, buffer_px, min_buffer_px)
+    scored = [k for k in order if scores.cv.get(k) is not None]
+    if not scored:
+        return _fallback_without_cv(order[0], ref, mov, w, scores)
+    chosen, reason = _choose_kind(scored, scores.cv)
+    t = scores.fitted.get(chosen) or fit_transform(chosen, ref, mov, w)
+    log.info("transform auto: %s", reason)
+    rep = _selection_report(chosen, reason, n, scores)
+    if scores.tps_info:
+        rep["tps"] = scores.tps_info
+    return t, rep
+
+
+def _candidate_order(candidates: Sequence[str]) -> list[str]:
+    """The candidate kinds in the order of ``KINDS`` (simple to complex); ConfigError for an unknown
+    kind or none at all."""
     order = [k for k in KINDS if k in candidates]
     unknown = [k for k in candidates if k not in KINDS]
     if unknown:
         raise ConfigError(f"unknown transform candidates {unknown}; use {', '.join(KINDS)}")
     if not order:
         raise ConfigError("select_transform needs at least one candidate kind")
-    cv: dict[str, float | None] = {}
-    skipped: dict[str, str] = {}
-    scored_n: dict[str, int] = {}
-    seconds: dict[str, float] = {}
-    fitted: dict[str, Transform] = {}
-    tps_info: dict = {}
-    blocks = None
+    return order
+
+
+@dataclass
+class _CVScores:
+    """What :func:`_cross_validate` found, kind by kind."""
+
+    #: kind -> CV RMSE (px), None when the kind was not scored
+    cv: dict = field(default_factory=dict)
+    #: kind -> why it was not scored
+    skipped: dict = field(default_factory=dict)
+    #: kind -> number of points with a held-out prediction
+    scored_n: dict = field(default_factory=dict)
+    #: kind -> its fit on all points, when scoring produced one (the TPS)
+    fitted: dict = field(default_factory=dict)
+    #: the TPS's smoothing, effective degrees of freedom and centre count, when it was scored
+    tps_info: dict = field(default_factory=dict)
+    #: the held-out neighbourhoods, None with fewer than two points
+    blocks: "Neighbourhoods | None" = None
+
+    def cv_summary(self) -> dict:
+        b = self.blocks
+        return {"method": "h-block leave-one-out", "buffer_px": b.buffer if b else None,
+                "n_blocks": len(b) if b else 0, "n_scored": self.scored_n}
+
+
+def _cross_validate(ref, mov, w, order, buffer_px, min_buffer_px) -> _CVScores:
+    """The h-block leave-one-out CV RMSE of every kind in ``order`` (or why it has none)."""
+    import time
+
+    n = len(ref)
+    out = _CVScores()
     if n >= 2:
         buffer = float(buffer_px) if buffer_px else cv_buffer_px(ref, min_buffer_px)
-        blocks = Neighbourhoods(ref, buffer)
+        out.blocks = Neighbourhoods(ref, buffer)
         centre, scale = _normalisation(ref)
         uv = (ref - centre) / scale
         disp = mov - ref
+    seconds: dict[str, float] = {}
     for kind in order:
-        if blocks is None or not _eligible(kind, n):
+        if out.blocks is None or not _eligible(kind, n):
             need = MIN_TPS_POINTS if kind == "tps" else max(MIN_POINTS[kind], POINTS_PER_PARAM * N_PARAMS[kind])
-            skipped[kind] = f"needs at least {need} points for cross-validation, has {n}"
-            cv[kind] = None
+            out.skipped[kind] = f"needs at least {need} points for cross-validation, has {n}"
+            out.cv[kind] = None
             continue
         t0 = time.perf_counter()
-        if kind == "tps":
-            try:
-                T, sm, lam, _ = _fit_tps(ref, uv, disp, w, centre, scale, blocks=blocks)
-            except TooFewGCPsError as exc:
-                skipped[kind], cv[kind] = f"could not be fitted ({exc})", None
-                continue
-            res = held_out(sm, blocks, lam)
-            fitted[kind] = T
-            tps_info = {"smoothing": lam, "effective_dof": T.effective_dof, "n_centres": len(T.centres)}
-        else:
-            x = np.ones((n, 1)) if kind == "shift" else _design(uv, _DEGREE[kind])
-            sm = Smoother(x, w, disp)
-            if not sm.full_rank:
-                skipped[kind], cv[kind] = "the points are degenerate for this kind (e.g. on one line)", None
-                continue
-            res = held_out(sm, blocks, 0.0)
+        res = _held_out_residuals(kind, out, ref, uv, disp, w, centre, scale)
+        if res is None:
+            out.cv[kind] = None
+            continue
         value, k = cv_rmse(res)
         seconds[kind] = round(time.perf_counter() - t0, 4)
-        scored_n[kind] = k
+        out.scored_n[kind] = k
         if k < 0.8 * n:
-            skipped[kind] = (f"only {k} of {n} points could be predicted from outside their "
-                             f"{blocks.buffer:.0f}-px neighbourhoods")
-            cv[kind] = None
+            out.skipped[kind] = (f"only {k} of {n} points could be predicted from outside their "
+                                 f"{out.blocks.buffer:.0f}-px neighbourhoods")
+            out.cv[kind] = None
             continue
-        cv[kind] = value
-    scored = [k for k in order if cv.get(k) is not None]
-    report_cv = {"method": "h-block leave-one-out", "buffer_px": blocks.buffer if blocks else None,
-                 "n_blocks": len(blocks) if blocks else 0, "n_scored": scored_n}
+        out.cv[kind] = value
     log.debug("transform auto: CV seconds per kind %s", seconds)
-    if not scored:
-        simplest = order[0]
-        if n >= MIN_POINTS[simplest]:
-            # too few points to cross-validate: fall back to the simplest kind that can be fitted
-            t = fit_transform(simplest, ref, mov, w)
-            return t, {
-                "chosen": simplest,
-                "reason": f"only {n} GCPs, too few to cross-validate; using the simplest candidate {simplest}",
-                "cv_rmse_px": cv,
-                "skipped": skipped,
-                "n_points": n,
-                "folds": report_cv["n_blocks"],
-                "cv": report_cv,
-            }
+    return out
+
+
+def _held_out_residuals(kind, out: _CVScores, ref, uv, disp, w, centre, scale):
+    """The held-out residuals of one kind's fit, or None (with the reason in ``out.skipped``) when
+    it cannot be fitted; the TPS's fit and its smoothing go into ``out`` as well."""
+    if kind == "tps":
+        try:
+            T, sm, lam, _ = _fit_tps(ref, uv, disp, w, centre, scale, blocks=out.blocks)
+        except TooFewGCPsError as exc:
+            out.skipped[kind] = f"could not be fitted ({exc})"
+            return None
+        out.fitted[kind] = T
+        out.tps_info = {"smoothing": lam, "effective_dof": T.effective_dof, "n_centres": len(T.centres)}
+        return held_out(sm, out.blocks, lam)
+    x = np.ones((len(ref), 1)) if kind == "shift" else _design(uv, _DEGREE[kind])
+    sm = Smoother(x, w, disp)
+    if not sm.full_rank:
+        out.skipped[kind] = "the points are degenerate for this kind (e.g. on one line)"
+        return None
+    return held_out(sm, out.blocks, 0.0)
+
+
+def _fallback_without_cv(simplest: str, ref, mov, w, scores: _CVScores) -> tuple[Transform, dict]:
+    """No kind could be cross-validated: the simplest candidate when it can be fitted at all."""
+    n = len(ref)
+    if n < MIN_POINTS[simplest]:
         raise _too_few(simplest, n)
+    t = fit_transform(simplest, ref, mov, w)
+    reason = f"only {n} GCPs, too few to cross-validate; using the simplest candidate {simplest}"
+    return t, _selection_report(simplest, reason, n, scores)
+
+
+def _choose_kind(scored: list[str], cv: dict) -> tuple[str, str]:
+    """``(kind, reason)``: the simplest scored kind unless a more complex one beats every simpler one
+    by ``REL_GAIN`` and ``ABS_GAIN_PX``."""
     chosen = scored[0]
     reason = f"{chosen} is the simplest candidate with enough points (CV RMSE {cv[chosen]:.3f} px)"
     for i, kind in enumerate(scored[1:], 1):
@@ -680,17 +729,17 @@ def select_transform(
             f"{chosen} (CV RMSE {cv[chosen]:.3f} px): no more complex candidate lowered the best simpler "
             f"one by {REL_GAIN:.0%} and {ABS_GAIN_PX} px"
         )
-    t = fitted.get(chosen) or fit_transform(chosen, ref, mov, w)
-    log.info("transform auto: %s", reason)
-    rep = {
+    return chosen, reason
+
+
+def _selection_report(chosen: str, reason: str, n: int, scores: _CVScores) -> dict:
+    report_cv = scores.cv_summary()
+    return {
         "chosen": chosen,
         "reason": reason,
-        "cv_rmse_px": cv,
-        "skipped": skipped,
+        "cv_rmse_px": scores.cv,
+        "skipped": scores.skipped,
         "n_points": n,
         "folds": report_cv["n_blocks"],
         "cv": report_cv,
     }
-    if tps_info:
-        rep["tps"] = tps_info
-    return t, rep
