@@ -454,7 +454,8 @@ def _grid_pairs(src: _GridSource, seed: int, published: bool = False) -> list[Pa
             rng = pair_rng(seed, set_name, pid)
             img0, m0 = a[:, x0:x0 + cw].copy(), va[:, x0:x0 + cw].copy()
             if published:
-                from .metrics import apply_homography, image_corners
+                from ..geo.homography import apply_homography
+                from .metrics import image_corners
 
                 S = published_similarity(rng, ((cw - 1) / 2, (h - 1) / 2))
                 corners = apply_homography(S, image_corners((h, cw)))

@@ -4,7 +4,7 @@
 resume checkpoint when one exists), applies the stage's freeze schedule (:mod:`freeze`), AdamW
 (β = 0.9/0.98, the paper's lr 1e-4 by default) with linear warm-up + cosine decay, the data
 (:mod:`data`: a batch is a function of (seed, step)) and the validator. ``fit()`` runs until
-``run.max_steps`` or ``run.max_minutes`` (wall time summed over resumed sessions), checkpoints every K
+``run.max_steps`` or ``run.max_minutes`` (wall time summed over resumed runs), checkpoints every K
 steps or minutes to ONE file (atomic overwrite), validates every ``validation.every_steps``, writes a
 JSONL log and, at the end, exports the weights with :func:`ufm_coreg.model.save_weights`.
 
