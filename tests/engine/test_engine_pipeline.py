@@ -145,13 +145,16 @@ def test_other_crs_and_pixel_size(tmp_path):
 
 
 def test_too_few_gcps_fails_without_output_unless_fallback(demo_pair, tmp_path):
-    with pytest.raises(TooFewGCPsError, match="fewer than the 100000 required"):
+    with pytest.raises(TooFewGCPsError, match="fewer than the 100000 required") as info:
         coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "o.tif", min_gcps=100000, **FAST)
     assert _listing(tmp_path) == []
+    (code,) = info.value.result.report["verdict"]["reason_codes"]
+    assert code["code"] == "too_few_gcps" and code["min_gcps"] == 100000 and 0 < code["n_gcps"] < 100000
     res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "o.tif", min_gcps=100000,
                      fallback="shift", **FAST)
     assert res.transform.kind == "shift" and res.report["fit"]["fallback_used"]
-    assert any("fallback" in w for w in res.report["verdict"]["warnings"])
+    codes = [c["code"] for c in res.report["verdict"]["warning_codes"]]
+    assert codes.count("fallback_shift") == 1, codes
     np.testing.assert_allclose(res.transform.shift, [-3.3, 2.6], atol=0.3)
 
 
@@ -159,9 +162,12 @@ def test_unrelated_images_fail_with_too_few_gcps(tmp_path, array_raster):
     rng = np.random.default_rng(1)
     a = array_raster("a.tif", (rng.random((256, 256)) * 1000).astype("uint16"))
     b = array_raster("b.tif", (rng.random((256, 256)) * 1000).astype("uint16"))
-    with pytest.raises(TooFewGCPsError):
+    with pytest.raises(TooFewGCPsError) as info:
         coregister(a, b, output=tmp_path / "o.tif", **FAST)
     assert not (tmp_path / "o.tif").exists() and not (tmp_path / "o.report.json").exists()
+    verdict = info.value.result.report["verdict"]
+    assert verdict["status"] == "refused" and verdict["applied"] == "none"
+    assert verdict["reason_codes"][0]["code"] in ("no_matches", "too_few_gcps", "few_independent_gcps"), verdict
 
 
 def test_nan_inf_areas_are_ignored_and_all_nodata_overlap_is_an_error(demo_pair, tmp_path, array_raster):

@@ -40,7 +40,7 @@ def test_do_no_harm_on_aligned_input(aligned_pair, tmp_path):
     res = coregister(mov, ref, output=tmp_path / "out.tif", **FAST)
     v = res.report["verdict"]
     assert res.status == "aligned" and v["already_aligned"] and v["applied"] == "identity"
-    assert v["reasons"][0].startswith("already aligned")
+    assert v["reason_codes"][0]["code"] == "already_aligned"
     assert res.applied_transform.kind == "shift" and np.all(res.applied_transform.shift == 0)
     assert np.hypot(*res.transform(np.array([[128.0, 128.0]]))[0] - 128.0) < 0.1  # the fit itself is ~0
     assert res.report["solution"]["transform"] == {"kind": "shift", "shift": [0.0, 0.0]} or \
@@ -136,24 +136,27 @@ def test_force_strict_and_the_cli(aligned_pair, tmp_path):
     r = run(cli, base + ["-o", str(tmp_path / "d.tif"), "--strict"])
     assert r.exit_code == 1 and not (tmp_path / "d.tif").exists()
     s = json.loads(r.stdout)
-    assert s["verdict"]["status"] == "refused" and s["verdict"]["reasons"][0].startswith("warnings are not accepted")
+    assert s["verdict"]["status"] == "refused" and s["verdict"]["reason_codes"][0]["code"] == "warnings_not_accepted"
     # --force: written anyway, the exit code and the summary still say refused
     r = run(cli, base + ["-o", str(tmp_path / "e.tif"), "--strict", "--force"])
     assert r.exit_code == 1 and (tmp_path / "e.tif").exists()
     s = json.loads(r.stdout)
     assert s["status"] == "refused" and s["verdict"]["evidence"]["forced"] and s["output"] == str(tmp_path / "e.tif")
+    assert s["verdict"]["warning_codes"][-1] == {"code": "forced"}
     r = run(cli, base[:-1] + ["-o", str(tmp_path / "f.tif"), "--strict", "--force"])
     assert r.exit_code == 1 and r.stdout.startswith("refused (forced):")
     # the API: RefusedError carries the result
-    with pytest.raises(RefusedError, match="warnings are not accepted") as info:
+    with pytest.raises(RefusedError) as info:
         coregister(mov, ref, output=tmp_path / "g.tif", min_quality="aligned", moving_mask=mask, transform="shift",
                    **FAST)
     assert info.value.result.status == "refused" and not (tmp_path / "g.tif").exists()
+    assert info.value.result.report["verdict"]["reason_codes"][0]["code"] == "warnings_not_accepted"
     # noise against an image is refused before any fit: there is nothing to force
     noise = write_array(tmp_path / "noise.tif", np.random.default_rng(3).uniform(0, 9, (256, 256)).astype("float32"))
     with pytest.raises(CoregistrationError) as info:
         coregister(noise, ref, output=tmp_path / "h.tif", force=True, **FAST)
     assert info.value.result.status == "refused" and not (tmp_path / "h.tif").exists()
+    assert info.value.result.transform is None and not info.value.result.report["forced"]
 
 
 def test_cli_mask_options_reach_the_report(tmp_path):
