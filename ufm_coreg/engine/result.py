@@ -28,7 +28,8 @@ class CoregResult:
     (the identity when the verdict says "already aligned"; None when nothing was applied);
     gcps: the GCPs kept after every filter (work-grid pixels); report: the report dict (also written
     as JSON when a report path applies; ``report["verdict"]`` = ``{"status", "reasons", "warnings",
-    "reason_codes", "warning_codes", "already_aligned", "applied", "suggestions", "evidence"}``);
+    "reason_codes", "warning_codes", "already_aligned", "applied", "suggestions", "suggestion_codes",
+    "evidence"}``: the codes in :mod:`ufm_coreg.geo.reasons`);
     outputs: kind -> path of every file written (``raster``, ``report``, ``points``, ``gcps``,
     ``gcp_csv``, ``vrt``, ``tile_map``).
     """

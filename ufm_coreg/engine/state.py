@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from ..geo.transforms import Transform
     from ..progress import Reporter
 
-__all__ = ["RunState", "Timer", "REPORTED", "make_config"]
+__all__ = ["RunState", "Side", "Timer", "REPORTED", "make_config"]
 
 log = logging.getLogger(__name__)
 
