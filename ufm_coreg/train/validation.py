@@ -98,12 +98,15 @@ class Validator:
 
         t0 = time.time()
         was_training = model.training
-        from ..matching.ufm import Matcher
+        import dataclasses
 
-        # the network's own positions at full size (no template refinement, no downscaling):
-        # comparable with every earlier log
-        matcher = Matcher(model, device=device, threshold=self.threshold, threads=torch.get_num_threads(), refine=None,
-                          guided=False, max_side=None)
+        from ..matching.ufm import PRESETS, Matcher
+
+        # the network's own positions at full size (no template refinement, no guided re-matching, no
+        # downscaling), so that every training log measures the same thing
+        preset = dataclasses.replace(PRESETS["pair"], refine=None, guided=False)
+        matcher = Matcher(model, device=device, threshold=self.threshold, threads=torch.get_num_threads(),
+                          max_side=None, preset=preset)
         rows = []
         for p in self.pairs:
             res = matcher.match(p.image0, p.image1, p.modalities, p.mask0, p.mask1)
