@@ -50,7 +50,9 @@ def run(case, warp, root, work, options):
     applied = res.applied_transform if res.applied_transform is not None else res.transform
     row = {"case": case.name, "warp": warp, "verdict": verdict.get("status"), "applied": verdict.get("applied"),
            "engine_kind": res.transform.kind, "engine_rmse_px": score(applied), "fit_rmse_px": score(res.transform),
-           "n_gcps": len(res.gcps), "seconds": round(secs, 1)}
+           "n_gcps": len(res.gcps), "seconds": round(secs, 1),
+           "cv_rmse_px": res.report.get("fit", {}).get("cv_rmse_px"),
+           "region_check": res.report.get("fit", {}).get("region_check")}
     kept, entry = exclude_second_motion(res.gcps)
     row["split"] = {k: v for k, v in entry.items() if k != "bbox"}
     if entry["found"]:

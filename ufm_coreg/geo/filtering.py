@@ -526,7 +526,8 @@ def split_motions(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     area of its convex hull): clouds and tall objects are local, the terrain is everywhere.
 
     Returns ``(keep, entry)``: keep (N,) bool, True for the ground (all True when no second motion
-    is found); entry = ``{"name": "second motion", "found", "in", "out", ...}`` with, when found,
+    is found); entry = ``{"name": "second motion", "found", "in", "out", "n_in", "n_out", ...}`` (a
+    stage of the report's GCP stages) with, when found,
     ``n_excluded``, ``share`` (of the weight), ``offset_px`` ([dx, dy] of the excluded group against
     the ground's field), ``offset_norm_px``, ``area_fraction`` (its hull against all GCPs' hull),
     ``bbox`` ([x0, y0, x1, y1] reference px) and ``sigma_px`` (residual scale of the two groups
@@ -538,7 +539,7 @@ def split_motions(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     w = np.asarray(weights, np.float64).ravel()
     n = len(xy)
     keep = np.ones(n, bool)
-    entry = {"name": "second motion", "found": False, "in": n, "out": n}
+    entry = {"name": "second motion", "found": False, "in": n, "out": n, "n_in": n, "n_out": n}
     if n < 2 * max(cfg.min_points, 10):
         return keep, {**entry, "note": "too few GCPs to look for a second motion"}
     one = _robust_field(xy, d, w, 3)
@@ -569,7 +570,7 @@ def split_motions(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     sign = 1.0 if excluded is second else -1.0
     keep = ~excluded
     ex = xy[excluded]
-    entry.update(found=True, out=int(keep.sum()), n_excluded=int(excluded.sum()),
+    entry.update(found=True, out=int(keep.sum()), n_out=int(keep.sum()), n_excluded=int(excluded.sum()),
                  share=round(float(w[excluded].sum() / max(w.sum(), 1e-12)), 4),
                  offset_px=[round(sign * float(v), 4) for v in off], offset_norm_px=round(norm, 4),
                  area_fraction=round(_hull_area(ex) / total, 4),
@@ -584,6 +585,6 @@ def exclude_second_motion(gcps: GCPSet, config: MotionConfig | None = None) -> t
     """:func:`split_motions` on a :class:`GCPSet` (its weights, :meth:`GCPSet.weights`): the ground
     GCPs and the report entry."""
     if not len(gcps):
-        return gcps, {"name": "second motion", "found": False, "in": 0, "out": 0}
+        return gcps, {"name": "second motion", "found": False, "in": 0, "out": 0, "n_in": 0, "n_out": 0}
     keep, entry = split_motions(gcps.ref_xy, gcps.displacement(), gcps.weights(), config)
     return (gcps.subset(keep) if entry["found"] else gcps), entry

@@ -640,8 +640,8 @@ def cloud_evidence(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> di
 
 def _auto_screen(config: MaskConfig, grid, sides: Mapping[str, tuple]) -> dict | None:
     """The decision of the default screen (``cloud_screen="auto"``), or None when it is not asked."""
-    if config.cloud_screen != "auto":
-        return None
+    if config.cloud_screen != "auto" or not any(config.side(r)["screen"] == "auto" for r in sides):
+        return None  # not asked, or the user masks a side (mask file, QA band): the masks are theirs
     if not all(m in _AUTO_SCREEN_MODALITIES for _, _, m in sides.values()):
         return {"clouds": False, "reason": "the default screen is for pairs of reflective bands"}
     if len(sides) != 2:
