@@ -480,8 +480,8 @@ class CoregisterAlgorithm(QgsProcessingAlgorithm):
             return engine.split_matcher_options(text)
         except ValueError as exc:
             raise QgsProcessingException(
-                tr("Matcher options: '{0}' is not KEY=VALUE (e.g. max_side=none guided_step=24 "
-                   "hypothesis_sides=224,192)").format(exc)) from exc
+                tr("Matcher options: '{0}' is not KEY=VALUE (e.g. max_side=none preset=pair "
+                   "threshold=0.2)").format(exc)) from exc
 
     def build_command(self, parameters, context, feedback):
         """The engine's command line (without the program) and the output paths it names.

@@ -569,7 +569,7 @@ def split_matcher_options(text: str | None) -> list[str]:
     """The matcher options typed in the dialog -> one ``name=value`` entry per engine option.
 
     Entries are separated by spaces, semicolons, or a comma followed by the next ``name=``; a comma
-    inside a value stays in it (``hypothesis_sides=224,192``, ``a=1, b=[2,3]`` -> ``a=1`` and
+    inside a value stays in it (``a=1, b=[2,3]`` -> ``a=1`` and
     ``b=[2,3]``), and so does anything inside brackets or quotes (``b=[2, 3]``). Spaces around ``=``
     are dropped. Raises ``ValueError(entry)`` for an entry that is not ``name=value``."""
     text = (text or "").strip()

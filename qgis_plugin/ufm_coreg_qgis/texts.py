@@ -74,9 +74,9 @@ PARAM_HELP = {
                        "--rotation-search).",
     "MATCHER_OPTIONS": "Options of the matcher, KEY=VALUE separated by spaces (or by a comma before "
                        "the next KEY=), e.g. for UFM max_side=none (its network at full tile size; the "
-                       "default is 384 px), guided_step=32 (sparser, faster guided re-matching; default "
-                       "16) or guided=false. A value may hold commas (hypothesis_sides=224,192); each "
-                       "option is passed on its own. Empty: the engine's defaults; an option the matcher "
+                       "default is 384 px), threshold=0.2 (the match confidence) or preset=pair (the "
+                       "pair-level cascade in every tile). A value may hold commas; each option is "
+                       "passed on its own. Empty: the engine's defaults; an option the matcher "
                        "does not take is an error naming the ones it does (--matcher-option).",
     "WORK_RESOLUTION": "The pixel size of the grid the matching runs on, in the reference CRS's "
                        "units. Empty: the coarser of the two rasters. A coarser grid is faster and "
@@ -141,8 +141,8 @@ pixels) and the pixel size of the matching grid (reference CRS units); empty kee
 defaults.</dd>
 <dt>Device (advanced)</dt><dd>cpu, cuda (NVIDIA GPU) or auto.</dd>
 <dt>Matcher options (advanced)</dt><dd>KEY=VALUE options of the matcher, separated by spaces
-(e.g. <code>max_side=none guided_step=24</code> for UFM); a value may hold commas
-(<code>hypothesis_sides=224,192</code>); empty keeps the engine's defaults.</dd>
+(e.g. <code>max_side=none preset=pair</code> for UFM); a value may hold commas
+(a comma separates options only before the next <code>KEY=</code>); empty keeps the engine's defaults.</dd>
 <dt>Mask rasters (advanced)</dt><dd>a raster per image, in any CRS: 0 = left out of the matching,
 nonzero = used.</dd>
 <dt>Quality bands (advanced)</dt><dd>the QA band of each product (Landsat BQA or QA_PIXEL,

@@ -6,6 +6,8 @@ tests check the logic, not a real card.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -14,7 +16,10 @@ torch = pytest.importorskip("torch")
 from ufm_coreg.execute.groups import (GPU_GROUP_TILES, executor_workers, flatten_results, plan_rounds,  # noqa: E402
                                       run_tile_group, tile_group_size)
 from ufm_coreg.execute.tasks import MatcherSpec, TileTask, close_cached_readers, run_tile_task  # noqa: E402
-from ufm_coreg.matching.ufm import CPU_BATCH_SIZE, Matcher, auto_batch_size, cuda_free_bytes  # noqa: E402
+from ufm_coreg.matching.ufm import (CPU_BATCH_SIZE, PRESETS, Matcher, auto_batch_size,  # noqa: E402
+                                    cuda_free_bytes)
+
+NO_REFINE = dataclasses.replace(PRESETS["pair"], refine=None)
 
 GB = 2**30
 
@@ -79,7 +84,7 @@ def test_cuda_free_bytes_counts_the_allocators_unused_cache(mocked_cuda):
 
 def test_auto_batch_probes_one_pair_then_fills_the_free_memory(mocked_cuda):
     fake = FakeUFM()
-    m = Matcher(fake, refine=None, device="cpu")  # no GPU here: pretend the CUDA auto path is on
+    m = Matcher(fake, preset=NO_REFINE, device="cpu")  # no GPU here: pretend the CUDA auto path is on
     assert m.batch_size == CPU_BATCH_SIZE and not m.auto_batch
     m.auto_batch = True
     img = np.ones((32, 32), np.float32)
@@ -96,13 +101,13 @@ def test_auto_batch_probes_one_pair_then_fills_the_free_memory(mocked_cuda):
 
 def test_out_of_gpu_memory_halves_the_batch_and_retries():
     fake = FakeUFM(oom_above=2)
-    m = Matcher(fake, refine=None, device="cpu", batch_size=8)
+    m = Matcher(fake, preset=NO_REFINE, device="cpu", batch_size=8)
     img = np.ones((32, 32), np.float32)
     out = m.match_batch([(img, img)] * 5, ("optical", "sar"))
     assert fake.batches == [2, 2, 1] and len(out) == 5 and all(len(r) == 2 for r in out)
     single = FakeUFM(oom_above=0)
     with pytest.raises(torch.cuda.OutOfMemoryError):
-        Matcher(single, refine=None, device="cpu", batch_size=4).match(img, img, ("optical", "sar"))
+        Matcher(single, preset=NO_REFINE, device="cpu", batch_size=4).match(img, img, ("optical", "sar"))
 
 
 # --------------------------------------------------------------------------------------------------
