@@ -68,7 +68,7 @@ def matcher_offsets(categories=("Optical-Infrared", "Optical-Depth", "Optical-Ma
     """{category: (median dx, median dy, median |offset|, pairs)} of the default UFM matcher's matches
     from the product-regime truth (see the module doc)."""
     from ufm_coreg.eval.matchers import build_matcher
-    from ufm_coreg.eval.metrics import apply_homography
+    from ufm_coreg.geo.homography import apply_homography
     from ufm_coreg.eval.pairs import make_pair_set
 
     m = build_matcher("ufm")

@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from ufm_coreg.eval.matchers import build_matcher
-    from ufm_coreg.eval.metrics import estimate_homography
+    from ufm_coreg.geo.homography import estimate_homography
     from ufm_coreg.eval.pairs import srif_product_pairs
 
     names = [n.strip() for n in args.score.split(",") if n.strip()]

@@ -69,7 +69,7 @@ def _orientation_peaks(images, mods, prepared, res) -> list:
     """``window_peaks`` of a first set's homography (image0 = moving, image1 = reference)."""
     import numpy as np
 
-    from ufm_coreg.eval.metrics import apply_homography, estimate_homography
+    from ufm_coreg.geo.homography import apply_homography, estimate_homography
     from ufm_coreg.geo.similarity import window_peaks
     from ufm_coreg.modalities import normalize
 

@@ -254,9 +254,7 @@ NARRATION = {
 DOCS = ["README.md", "DESIGN.md", "docs/*.md"]
 
 #: (file or file:qualified name, label) of today's narration; this set must only shrink
-KNOWN_NARRATION = {
-    ("ufm_coreg/cli/options.py:trust_options", "issue number"),
-}
+KNOWN_NARRATION: set = set()
 
 
 def narration_in(text: str) -> set[str]:

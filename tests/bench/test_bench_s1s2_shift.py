@@ -6,7 +6,7 @@ import numpy as np
 from _bench import load_benchmark
 
 from ufm_coreg.demo import texture
-from ufm_coreg.eval.metrics import apply_homography
+from ufm_coreg.geo.homography import apply_homography
 from ufm_coreg.eval.pairs import EvalPair
 
 

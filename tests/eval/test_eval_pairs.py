@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from ufm_coreg.eval.metrics import apply_homography
+from ufm_coreg.geo.homography import apply_homography
 from ufm_coreg.eval.pairs import (
     EvalPair,
     border_mask,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from ufm_coreg.eval.metrics import apply_homography
+from ufm_coreg.geo.homography import apply_homography
 from ufm_coreg.eval.pairs import EvalPair, translation, warp_with_homography
 from ufm_coreg.eval.report import markdown_table, write_results
 from ufm_coreg.eval.runner import evaluate, match_pair, rotate_image

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ufm_coreg.eval.metrics import corner_error, estimate_homography, mma
+from ufm_coreg.eval.metrics import corner_error, mma
+from ufm_coreg.geo.homography import estimate_homography
 from ufm_coreg.eval.pairs import make_pair_set, warp_with_homography
 from ufm_coreg.matching.base import BaseMatcher
 from ufm_coreg.matching.opencv import AkazeMatcher, OrbMatcher, SiftMatcher, to_uint8

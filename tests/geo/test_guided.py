@@ -166,7 +166,8 @@ def test_verify_matches_drops_what_the_pair_model_does_not_explain():
     """The UFM matcher's last step: of matches on one similarity (σ 0.3 px), 20 % moved 2.2–2.9 px
     (inside MAGSAC's 3 px, outside 2 px) and 20 % gross outliers, on the centre of the image only:
     exactly those two kinds are dropped, and the corner error of the evaluation's fit at least halves."""
-    from ufm_coreg.eval.metrics import corner_error, estimate_homography
+    from ufm_coreg.eval.metrics import corner_error
+    from ufm_coreg.geo.homography import estimate_homography
     from ufm_coreg.matching.guided import VERIFY_PX, verify_matches
 
     rng = np.random.default_rng(3)
@@ -243,7 +244,8 @@ def test_fine_rematch_reaches_the_borders_and_cuts_the_corner_error(small_pair):
     """The fine pass: 32-px templates every 8 px around the pair's own homography. Its matches reach
     to within 20 px of the borders (the input: 32 px), are sub-pixel, and the evaluation's corner
     error falls from the input's (noisy centre-only matches) to below a third of it and 0.6 px."""
-    from ufm_coreg.eval.metrics import corner_error, estimate_homography
+    from ufm_coreg.eval.metrics import corner_error
+    from ufm_coreg.geo.homography import estimate_homography
     from ufm_coreg.matching.guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, fine_rematch
 
     img0, img1, v0, v1, H = small_pair

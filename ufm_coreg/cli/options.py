@@ -334,7 +334,7 @@ def _failure_summary(status: str, message: str, exit_code: int, result=None) -> 
 
 
 def trust_options(f):
-    """Masks and the quality verdict (issue 10): ``--moving-mask``/``--reference-mask``, QA bands,
+    """Masks and the quality verdict: ``--moving-mask``/``--reference-mask``, QA bands,
     ``--cloud-screen``, ``--min-quality``/``--strict``, ``--force``, ``--min-correction``, ``--tile-map``."""
     from ..geo.masks import QA_TYPES
     from .gdal_habits import output_path

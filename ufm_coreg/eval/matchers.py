@@ -72,8 +72,6 @@ def build_matcher(name: str, weights: str | None = None, device: str = "auto", c
 
 
 def _build_ufm(weights: str | None, device: str, **options):
-    try:
-        from ..matching.ufm import Matcher
-    except ImportError as exc:
-        raise UfmError(f"the UFM matcher is not available ({exc}); evaluate the other matchers") from exc
+    from ..matching.ufm import Matcher
+
     return Matcher.from_pretrained(weights or "default", device=device, **options)

@@ -23,6 +23,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..geo.homography import apply_homography, estimate_homography
 from ..matching.base import MatchResult
 from ..progress import NullReporter, check_cancelled
 from . import metrics as M
@@ -74,7 +75,7 @@ def rotate_image(image: np.ndarray, angle_deg: float, mask: np.ndarray | None = 
     # counter-clockwise on screen with y pointing down: x' = c x + s y, y' = -s x + c y
     Rl = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
     corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
-    rc = M.apply_homography(Rl, corners)
+    rc = apply_homography(Rl, corners)
     lo, hi = rc.min(axis=0), rc.max(axis=0)
     R = translation(-lo[0], -lo[1]) @ Rl
     out_w, out_h = int(math.ceil(hi[0] - lo[0])) + 1, int(math.ceil(hi[1] - lo[1])) + 1
@@ -84,7 +85,7 @@ def rotate_image(image: np.ndarray, angle_deg: float, mask: np.ndarray | None = 
 
 
 def _fit(result: MatchResult, threshold: float):
-    return M.estimate_homography(result.keypoints0, result.keypoints1, "magsac", threshold)
+    return estimate_homography(result.keypoints0, result.keypoints1, "magsac", threshold)
 
 
 def match_pair(
@@ -117,7 +118,7 @@ def match_pair(
             img1, m1 = _pad_to(img1, m1, shape)
         res = matcher.match(img0, img1, tuple(pair.modalities), m0, m1)
         if ang % 360 != 0 and len(res):
-            res = MatchResult(res.keypoints0, M.apply_homography(np.linalg.inv(R), res.keypoints1),
+            res = MatchResult(res.keypoints0, apply_homography(np.linalg.inv(R), res.keypoints1),
                               res.confidence, res.sigma2, res.extras)
         if len(angles) > 1:
             _, inl = _fit(res, ransac_threshold)
@@ -142,7 +143,7 @@ def score_pair(pair, result: MatchResult, seconds: float, ransac_threshold: floa
     if fit_model == "auto":
         H, inl, chosen = M.select_model(k0, k1, ransac_threshold)
     else:
-        H, inl = M.estimate_homography(k0, k1, "magsac", ransac_threshold, model=fit_model)
+        H, inl = estimate_homography(k0, k1, "magsac", ransac_threshold, model=fit_model)
         chosen = fit_model if H is not None else None
     ce = M.corner_error(H, pair.H_gt, pair.image0.shape[:2])
     h_r, v_r, hv_r = M.hv_rmse(k0, k1, pair.H_gt)

@@ -98,7 +98,7 @@ FINE_MAX_TEMPLATES = 16384
 def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
     """MAGSAC++ homography k0 -> k1 (``threshold`` px in image 1); ``(H, inliers)``, H None when
     fewer than four matches, the fit fails or H is singular (it is inverted to resample)."""
-    from ..eval.metrics import estimate_homography
+    from ..geo.homography import estimate_homography
 
     H, inl = estimate_homography(k0, k1, "magsac", threshold, confidence=0.999, max_iters=5000)
     if H is not None and abs(np.linalg.det(H)) < 1e-12:
@@ -111,7 +111,7 @@ def verify_mask(result: MatchResult, max_residual: float = VERIFY_PX, threshold:
     """The matches of ``result`` within ``max_residual`` px of its own MAGSAC++ homography at
     ``threshold`` px, as a boolean mask; None when there is nothing to verify against (no model, or
     fewer than ``min_keep`` matches in all or within the bound). See :func:`verify_matches`."""
-    from ..eval.metrics import apply_homography, estimate_homography
+    from ..geo.homography import apply_homography, estimate_homography
 
     if max_residual is None or len(result) < max(4, int(min_keep)):
         return None
@@ -128,7 +128,7 @@ def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, thresho
     """Keep the matches of ``result`` within ``max_residual`` px of its own homography.
 
     The homography is MAGSAC++'s at ``threshold`` px (the evaluation's fit,
-    :func:`~ufm_coreg.eval.metrics.estimate_homography`); its inliers include matches 2–3 px off,
+    :func:`~ufm_coreg.geo.homography.estimate_homography`); its inliers include matches 2–3 px off,
     which on a small image, or on templates that cover only its centre, tilt an eight-parameter
     homography by several pixels at the corners. Dropping them keeps the matches that the pair's one
     model explains to ``max_residual`` px. The result is returned unchanged when there is no model or
@@ -175,7 +175,7 @@ def guided_rematch(
     ``(step / accept_step)²`` before it is compared with the input's (see the module doc). Returns
     ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
     ``info`` says which and the agreement counts."""
-    from ..eval.metrics import apply_homography
+    from ..geo.homography import apply_homography
     from ..modalities import normalize
     from .structural import StructuralMatcher
 
@@ -240,7 +240,7 @@ def _match_resampled(sm, img0: np.ndarray, valid0: np.ndarray, H: np.ndarray, f1
     resampled pixels) and that result's moving keypoints mapped back to ``img0``'s pixels."""
     import cv2
 
-    from ..eval.metrics import apply_homography
+    from ..geo.homography import apply_homography
 
     h1, w1 = valid1.shape[:2]
     w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)

@@ -168,7 +168,7 @@ def _env_threads() -> int | None:
 
 def _support(res: MatchResult) -> int:
     """How many of a set's matches lie on one MAGSAC++ homography at 3 px (0 below 4 matches)."""
-    from ..eval.metrics import estimate_homography
+    from ..geo.homography import estimate_homography
 
     return int(estimate_homography(res.keypoints0, res.keypoints1, "magsac", 3.0)[1].sum()) if len(res) >= 4 else 0
 
@@ -461,7 +461,7 @@ class Matcher:
         "confirmed"}``, or None when the pair is not rechecked (cross-modal, off, not guided)."""
         if not self.preset.guided or self.preset.recheck is None or mods[0] != mods[1]:
             return None
-        from ..eval.metrics import estimate_homography
+        from ..geo.homography import estimate_homography
         from .content import confirmed, warp_residual
 
         (p0, p1), (i0, i1) = prepared, images
