@@ -321,23 +321,23 @@ def test_moving_in_geographic_coordinates(demo_pair, tmp_path):
 
 
 def test_ufm_in_the_engine_uses_the_scene_lattice(demo_pair, tmp_path):
-    """The engine re-matches UFM tiles every 24 px at most (guided.SCENE_STEP), not at the pair-level
-    default of 16 px, keeps every tile match (verify_px None), runs no second hypothesis and no fine
-    pass a tile, no scale hypothesis, and records all five; the demo pair is still aligned."""
-    from ufm_coreg.matching.guided import SCENE_STEP, STEP
+    """The engine's UFM tiles run the scene preset: re-matched every 24 px at most (guided.SCENE_STEP,
+    set from the tile plan by guided.scene_guided_step), not at the pair-level default of 16 px, every
+    tile match kept (verify_px None), no second hypothesis, no fine pass and no scale hypothesis a
+    tile; the report records the preset; the demo pair is still aligned."""
+    from ufm_coreg.matching.guided import SCENE_STEP, STEP, scene_guided_step
     from ufm_coreg.model.weights import default_weights_available
 
     if not default_weights_available():
         pytest.skip("no default UFM weights installed")
     assert STEP == 16 < SCENE_STEP == 24
     res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "u.tif", matcher="ufm")
-    assert res.report["matcher"]["options"]["guided_step"] == SCENE_STEP
-    # the pair-level verification against one homography is off on scene tiles
-    assert res.report["matcher"]["options"]["verify_px"] is None
-    assert res.report["matcher"]["options"]["structural_hypothesis"] is None
-    assert res.report["matcher"]["options"]["scale_hypothesis"] is None
-    assert res.report["matcher"]["options"]["fine_template"] is None
+    preset = res.report["matcher"]["options"]["preset"]
+    tiles, fit = res.report["tiles"], res.report["config"]["fit"]
+    assert preset.guided_step == SCENE_STEP == scene_guided_step(tiles["n_selected"], tiles["tile_size"],
+                                                                 fit["max_points"], preset.guided_template)
+    # the pair-level verification against one homography is off on scene tiles, and so are the hypotheses
+    assert preset.verify_px is None and preset.structural_hypothesis is None
+    assert preset.scale_hypothesis is None and preset.fine_template is None and preset.recheck is None
+    assert not preset.crop_to_valid
     assert res.status == "aligned" and check_point_errors(demo_pair, res.transform)["rmse_px"] < 0.3
-    res = coregister(demo_pair.moving, demo_pair.reference, output=tmp_path / "v.tif", matcher="ufm",
-                     matcher_options={"guided_step": 32})
-    assert res.report["matcher"]["options"]["guided_step"] == 32

@@ -104,7 +104,7 @@ def search_pairs(s: RunState) -> None:
     from ..matching.pair_search import MAX_RESEARCHED_TILES, needs_pair_search, research_tile
 
     results = s.results
-    # only for UFM, whose scene tiles run without its pair-level cascade (scene_tile_options); the other
+    # only for UFM, whose scene tiles run without its pair-level cascade (the scene preset); the other
     # matchers match a tile as they match a pair (dense templates added to a classical run turned an
     # unmatchable S1 VH / clouded S2 NIR pair into "aligned": tests/trust/test_refusals.py)
     redo = sorted((t for t in s.tasks if s.matcher_name == "ufm" and s.spec.instance is None

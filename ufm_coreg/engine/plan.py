@@ -7,7 +7,8 @@
   at ``max_tiles``).
 - :func:`choose_matcher`: the modality of each side (given, or guessed from a probe tile at the
   centre, :func:`resolve_modality`) and the matcher (:func:`resolve_matcher`) with the options of its
-  scene tiles (``matching.registry.scene_tile_options``) and of the pair-level search.
+  scene tiles (``matching.registry.scene_tile_options``: UFM's ``scene`` preset, its guided step from
+  the tile plan) and of the pair-level search (the options as given: the matcher's own cascade).
 """
 from __future__ import annotations
 
