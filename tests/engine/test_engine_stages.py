@@ -32,6 +32,7 @@ def _state(pair, out, **overrides):
     return RunState(cfg, NullReporter(), Timer(), pair.moving, pair.reference, out, None, None)
 
 
+@pytest.mark.slow  # 3.9 s measured
 def test_each_stage_fills_in_its_part_of_the_run_state(small_pair, tmp_path):
     from ufm_coreg.engine import fit, gcps, masks, match, plan, verdict, write
     from ufm_coreg.geo.gcps import GCPSet
