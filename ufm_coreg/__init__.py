@@ -10,7 +10,8 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-__all__ = ["coregister", "apply_solution", "Matcher", "CoregResult", "CoregConfig", "__version__"]
+__all__ = ["coregister", "apply_solution", "Matcher", "MatcherPreset", "PRESETS", "CoregResult", "CoregConfig",
+           "__version__"]
 
 _LAZY = {
     "coregister": ("ufm_coreg.api", "coregister"),
@@ -18,6 +19,8 @@ _LAZY = {
     "CoregResult": ("ufm_coreg.api", "CoregResult"),
     "CoregConfig": ("ufm_coreg.config", "CoregConfig"),
     "Matcher": ("ufm_coreg.matching.ufm", "Matcher"),
+    "MatcherPreset": ("ufm_coreg.matching.presets", "MatcherPreset"),
+    "PRESETS": ("ufm_coreg.matching.presets", "PRESETS"),
 }
 
 

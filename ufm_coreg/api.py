@@ -7,7 +7,6 @@ and call one function here. The run itself is the pipeline of :mod:`ufm_coreg.en
 """
 from __future__ import annotations
 
-from .engine.fit import confirm_by_regions as _confirm_by_regions  # noqa: F401  (tests/geo/test_pair_search.py)
 from .engine.plan import resolve_matcher, resolve_modality
 from .engine.report import result_tags
 from .engine.result import SUMMARY_PROTOCOL, CoregResult

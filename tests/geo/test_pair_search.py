@@ -108,9 +108,9 @@ def test_region_holdout_rejects_a_model_that_only_interpolates_neighbours():
 
 @pytest.mark.parametrize("kind", ["tps"])
 def test_auto_choice_drops_an_unconfirmed_tps(kind):
-    """api._confirm_by_regions: a TPS chosen by the neighbourhood CV on correlated noise is replaced by
+    """engine.fit.confirm_by_regions: a TPS chosen by the neighbourhood CV on correlated noise is replaced by
     a simpler kind, and the report says why."""
-    from ufm_coreg.api import _confirm_by_regions
+    from ufm_coreg.engine.fit import confirm_by_regions as _confirm_by_regions
     from ufm_coreg.geo.gcps import GCPSet
     from ufm_coreg.geo.transforms import fit_transform
 
