@@ -107,7 +107,7 @@ def test_qa_type_from_name_and_config_checks():
     with pytest.raises(ConfigError, match="qa_classes"):
         MaskConfig(qa_classes=("cloud", "dust"))
     assert MaskConfig(cloud_screen=True).cloud_screen == "both" and not MaskConfig(cloud_screen=False).any()
-    assert MaskConfig().cloud_screen == "none" and not MaskConfig().any()
+    assert MaskConfig().cloud_screen == "auto" and MaskConfig().any()
     # "auto": the screen runs when neither side has a QA band or mask file (reflective pairs with a
     # cloud population only, decided where the images are known)
     assert MaskConfig(cloud_screen="auto").side("moving")["screen"] == "auto"
@@ -330,14 +330,14 @@ def test_default_screen_runs_only_on_a_pair_whose_bands_share_bright_clouds(tmp_
 
 def test_cloud_screen_flags_reach_the_config():
     """--cloud-screen forces the screen on both sides, --no-cloud-screen switches it off, neither keeps
-    the default ("none")."""
+    the default ("auto")."""
     from ufm_coreg.cli.options import trust_overrides
     from ufm_coreg.config import CoregConfig
 
     assert trust_overrides(cloud_screen=True)["cloud_screen"] == "both"
     assert trust_overrides(cloud_screen=False)["cloud_screen"] == "none"
     over = {k: v for k, v in trust_overrides().items() if v is not None}
-    assert CoregConfig().replace(over).masks.cloud_screen == "none"
+    assert CoregConfig().replace(over).masks.cloud_screen == "auto"
     assert CoregConfig().replace(trust_overrides(cloud_screen=True)).masks.cloud_screen == "both"
     assert CoregConfig().replace(trust_overrides(cloud_screen=False)).masks.cloud_screen == "none"
 

@@ -19,7 +19,7 @@ source says so):
   bands only ~60 %, because vegetation and bare soil are as bright as thin clouds there. It flags
   the brightest ~15 % of a cloud-free scene too (fewer GCPs, no harm), ignores cloud shadows, and
   cannot tell snow, sand or roofs from clouds. Use a QA band when the product has one.
-  With ``cloud_screen="auto"`` it runs on a pair of reflective bands (optical, NIR, SWIR,
+  By default (``cloud_screen="auto"``) it runs on a pair of reflective bands (optical, NIR, SWIR,
   pan) when neither side has a QA band or mask file and the pair shows clouds
   (:func:`cloud_evidence`): at least :data:`AUTO_CLOUD_FRACTION` of the overlap bright in both
   bands (clouds are white; a clear scene's bright areas differ between bands), **and** those bright
@@ -142,12 +142,12 @@ class MaskConfig:
     qa_classes: QA classes masked (``fill`` always is); default clouds, shadows, cirrus, snow.
     qa_confidence: for two-bit confidences, mask from ``medium`` (Landsat "maybe"/medium and up, S2
         SCL classes 8 and 9) or only ``high``.
-    cloud_screen: the built-in screen: ``none`` (default); ``auto`` on a pair of reflective bands (both sides
-        optical, NIR or SWIR; a pan band is optical) with a cloud population (bright in both bands
-        on at least :data:`AUTO_CLOUD_FRACTION` of the overlap), when neither side has a QA band or
-        a mask file; or on the
-        ``moving``, ``reference`` or ``both`` sides whatever their QA bands (optical, NIR, SWIR,
-        infrared and night modalities); True = both, False = none.
+    cloud_screen: the built-in screen: ``auto`` (default) on a pair of reflective bands (both
+        sides optical, NIR or SWIR; a pan band is optical) that shows clouds (:func:`cloud_evidence`:
+        bright in both bands on at least :data:`AUTO_CLOUD_FRACTION` of the overlap, and moving
+        against the ground by at least :data:`AUTO_CLOUD_MOTION_PX`), when neither side has a QA
+        band or a mask file; ``none``; or on the ``moving``, ``reference`` or ``both`` sides whatever
+        their QA bands (optical, NIR, SWIR, infrared and night modalities); True = both, False = none.
     cloud_screen_k / water_screen_k: thresholds of the screen in robust sigmas.
     mask_buffer_px: masked areas grow by this many work pixels.
     """
@@ -160,7 +160,7 @@ class MaskConfig:
     reference_qa_type: str | None = None
     qa_classes: tuple = ("cloud", "cloud_shadow", "cirrus", "snow")
     qa_confidence: str = "medium"
-    cloud_screen: str = "none"
+    cloud_screen: str = "auto"
     cloud_screen_k: float = 1.0
     water_screen_k: float = 2.0
     mask_buffer_px: int = 2
