@@ -391,7 +391,7 @@ def test_mask_and_advanced_options_reach_the_real_engine(plugin, use_engine, rea
     assert config["quality"]["min_correction_px"] == 0.1
     assert config["quality"]["min_quality"] == "aligned-with-warnings" and config["quality"]["force"] is False
     assert config["masks"]["qa_classes"] == ["cloud", "cloud_shadow", "cirrus", "snow"]
-    assert config["masks"]["cloud_screen"] == "none"
+    assert config["masks"]["cloud_screen"] == "auto"
 
     # no tie point on the masked half (x of the reference position < the grid's middle column)
     layer = QgsVectorLayer(paths["GCPS"], "gcps", "ogr")

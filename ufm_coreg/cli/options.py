@@ -356,8 +356,10 @@ def trust_options(f):
                      help="QA classes to mask, comma-separated (cloud,cloud_shadow,cirrus,snow,water; "
                      "default cloud,cloud_shadow,cirrus,snow)."),
         click.option("--cloud-screen/--no-cloud-screen", default=None,
-                     help="Built-in cloud/water screen for optical data without a QA band, on both sides "
-                     "(docs/trust.md); --no-cloud-screen: off (the default)."),
+                     help="Built-in cloud/water screen for optical data without a QA band. Default: on for a "
+                     "pair of reflective bands without a QA band or mask file when the pair shows clouds "
+                     "(bright in both bands and moving against the ground, docs/trust.md); --cloud-screen: "
+                     "on both sides whatever they carry; --no-cloud-screen: off."),
         click.option("--min-quality", type=click.Choice(["aligned", "aligned-with-warnings"]), default=None,
                      help="Lowest verdict whose result is written (default aligned-with-warnings)."),
         click.option("--strict", is_flag=True, default=False, help="Same as --min-quality aligned: any warning refuses."),

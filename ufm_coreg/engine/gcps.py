@@ -52,7 +52,7 @@ def collect_gcps(s: RunState) -> None:
 def filter_gcps(s: RunState) -> None:
     """Stage 9: ``kept`` (the fit's GCPs), ``uncapped``, ``dedup`` and the GCP ``stages``; raises
     :class:`~ufm_coreg.errors.TooFewGCPsError` when the matcher found nothing."""
-    from ..geo.filtering import filter_gcps as staged_filters
+    from ..geo.filtering import exclude_second_motion, filter_gcps as staged_filters
     from ..geo.quality import independent_gcps
 
     if s.n_raw == 0:
@@ -66,6 +66,13 @@ def filter_gcps(s: RunState) -> None:
     s.stages = ([mstage] if mstage else []) + (list(filt.get("stages", [])) if isinstance(filt, dict) else [])
     s.kept, s.dedup = independent_gcps(s.kept, s.cfg.quality.duplicate_radius_px)
     s.stages.append(s.dedup)
+    s.kept, motion = exclude_second_motion(s.kept)
+    if motion["found"]:  # clouds or parallax moving against the ground: the fit follows the ground
+        s.stages.append(motion)
+        dx, dy = motion["offset_px"]
+        s.reporter.info(f"a second motion was found and excluded: {motion['n_excluded']} GCPs "
+                        f"({100 * motion['share']:.0f} % of the weight) moving ({dx:+.2f}, {dy:+.2f}) px against "
+                        f"the ground, over {100 * motion['area_fraction']:.0f} % of the GCPs' extent")
     s.uncapped = s.kept
     s.kept, cap = cap_gcps(s.kept, s.fit_cfg.max_points, s.grid)
     if cap:
