@@ -48,7 +48,11 @@ def test_each_stage_fills_in_its_part_of_the_run_state(small_pair, tmp_path):
     plan.choose_matcher(s)
     assert s.matcher_name == "classical" and s.modalities == ("optical", "optical") and s.spec.name == "classical"
     masks.prepare_masks(s)
-    assert s.masks is None and s.min_valid_of == {s.tiles[0].id: s.cfg.tiling.min_valid}
+    # the default cloud screen looked at this same-content pair and masked nothing (its bright areas
+    # move with the scene): the decision is recorded, no side has a mask
+    assert s.masks.paths == {"moving": None, "reference": None}, s.masks
+    assert s.masks.report["cloud_screen"]["motion_px"] < 0.3, s.masks.report
+    assert s.min_valid_of == {s.tiles[0].id: s.cfg.tiling.min_valid}
     match.search_offset(s)
     assert s.offset == (0, 0) and s.warp is None and s.coarse["mode"] == "auto"
     match.match_tiles(s)

@@ -188,8 +188,8 @@ def test_evaluation_builds_ufm_with_and_without_guided_rematching():
     from ufm_coreg.eval.matchers import build_matcher
 
     full, net = build_matcher("ufm", device="cpu"), build_matcher("ufm-net", device="cpu")
-    assert full.guided is True and net.guided is False
-    assert full.refine == net.refine == "structure"
+    assert full.preset.guided is True and net.preset.guided is False
+    assert full.preset.refine == net.preset.refine == "structure"
     with pytest.raises(ConfigError, match="ufm-net"):
         build_matcher("ufm-fast")
 
@@ -229,5 +229,5 @@ def test_shipped_default_weights_are_registered_small_and_load_offline():
     from ufm_coreg import Matcher
 
     m = Matcher.from_pretrained(device="cpu")
-    assert m.model.cfg.input_features == "structure" and m.refine == "structure"
+    assert m.model.cfg.input_features == "structure" and m.preset.refine == "structure"
     assert {"optical", "sar", "nir", "swir", "thermal"} <= set(m.model.modalities)
