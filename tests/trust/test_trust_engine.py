@@ -72,8 +72,9 @@ def test_a_real_shift_is_corrected_and_sigma_is_exported(aligned_pair, tmp_path)
 
 def test_cloud_parallax_is_removed_by_the_qa_mask(tmp_path):
     """Ground aligned; a 'cloud' field over the upper 40 % whose texture is displaced by (2, 1) px
-    in the moving image (parallax). Unmasked, the fit follows the clouds; with the QA band (pre-
-    collection BQA values: clear 20480, cloud 53248) the ground says: already aligned."""
+    in the moving image (parallax). Unmasked, the fit is pulled towards the clouds (the second-motion
+    check excludes part of the cloud GCPs) and no significant correction remains; with the QA band
+    (pre-collection BQA values: clear 20480, cloud 53248) the ground says: already aligned."""
     size = 384
     ground = texture_image(size, seed=6, noise=0.003).astype(np.float32)
     cloud_ref = _rough(size + 8, 3)
@@ -90,8 +91,13 @@ def test_cloud_parallax_is_removed_by_the_qa_mask(tmp_path):
     q = write_array(tmp_path / "x_BQA.tif", qa)
     free = coregister(m, r, transform="shift", cloud_screen="none", **FAST)  # no mask at all
     masked = coregister(m, r, transform="shift", moving_qa=q, reference_qa=q, **FAST)
-    assert np.hypot(*free.transform.shift) > 0.5  # biased by the clouds
-    assert free.verdict["applied"] == "fitted"
+    # the second-motion check finds the cloud GCPs moving against the ground and excludes part of them
+    # (its smooth ground field absorbs part of the step, so the fit stays pulled towards the clouds),
+    # and what remains is not a significant correction: the output is left as it is
+    assert np.hypot(*free.transform.shift) > 0.3
+    motion = [st for st in free.report["gcps"]["stages"] if st["name"] == "second motion"]
+    assert motion and motion[0]["n_excluded"] > 0.2 * motion[0]["n_in"], free.report["gcps"]["stages"]
+    assert free.verdict["applied"] == "identity"
     assert np.hypot(*masked.transform.shift) < 0.05 and masked.verdict["already_aligned"]
     assert masked.gcps.ref_xy[:, 1].min() > 0.4 * size  # no GCP under the cloud mask
     mrep = masked.report["masks"]
