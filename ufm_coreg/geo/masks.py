@@ -448,21 +448,25 @@ def _halo(win, halo: int, width: int, height: int):
     return Window(c0, r0, c1 - c0, r1 - r0), (int(win.row_off) - r0, int(win.col_off) - c0)
 
 
-def _screen_sample(vrt, bands, grid) -> np.ndarray:
-    """Valid values of ``bands`` over the whole work grid, decimated to ≤ 1024 px a side."""
-    f = max(1.0, max(grid.width, grid.height) / 1024.0)
-    h, w = max(1, int(grid.height / f)), max(1, int(grid.width / f))
-    data = vrt.read(list(bands), out_shape=(len(bands), h, w))
-    masks = vrt.read_masks(list(bands), out_shape=(len(bands), h, w))
-    val = data.astype(np.float64).mean(axis=0)
-    ok = np.all(masks > 0, axis=0) & np.isfinite(val)
-    return val[ok]
-
-
 def _decimated_shape(grid) -> tuple[int, int, float]:
     """(height, width, factor) of the ≤ 1024-px decimated read of the work grid."""
     f = max(1.0, max(grid.width, grid.height) / 1024.0)
     return max(1, int(grid.height / f)), max(1, int(grid.width / f)), f
+
+
+def _decimated_read(vrt, bands, grid) -> tuple[np.ndarray, np.ndarray]:
+    """(mean of ``bands``, where it is valid): the whole work grid decimated to ≤ 1024 px a side."""
+    h, w, _ = _decimated_shape(grid)
+    data = vrt.read(list(bands), out_shape=(len(bands), h, w))
+    masks = vrt.read_masks(list(bands), out_shape=(len(bands), h, w))
+    val = data.astype(np.float64).mean(axis=0)
+    return val, np.all(masks > 0, axis=0) & np.isfinite(val)
+
+
+def _screen_sample(vrt, bands, grid) -> np.ndarray:
+    """Valid values of ``bands`` over the whole work grid, decimated to ≤ 1024 px a side."""
+    val, ok = _decimated_read(vrt, bands, grid)
+    return val[ok]
 
 
 def _pair_sample(sides: Mapping[str, tuple], grid) -> tuple[list, np.ndarray, float]:
@@ -476,8 +480,8 @@ def _pair_sample(sides: Mapping[str, tuple], grid) -> tuple[list, np.ndarray, fl
     data, valid = [], np.ones((h, w), bool)
     for path, bands, _ in sides.values():
         with rasterio.open(path) as src, warped_vrt(src, grid, "bilinear") as vrt:
-            d = vrt.read(list(bands), out_shape=(len(bands), h, w)).astype(np.float64).mean(axis=0)
-            valid &= np.all(vrt.read_masks(list(bands), out_shape=(len(bands), h, w)) > 0, axis=0) & np.isfinite(d)
+            d, ok = _decimated_read(vrt, bands, grid)
+        valid &= ok
         data.append(d)
     return data, valid, f
 
@@ -503,11 +507,11 @@ def cloud_pair_fraction(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) 
 
 
 def _gradient(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    import cv2
+    """Gradient magnitude (:func:`geo.similarity.gradients`), invalid pixels filled with the median."""
+    from .similarity import gradients
 
     fill = np.where(valid, x, np.median(x[valid]) if valid.any() else 0.0).astype(np.float32)
-    fill = cv2.GaussianBlur(fill, (0, 0), 1.0)
-    return np.hypot(cv2.Sobel(fill, cv2.CV_32F, 1, 0), cv2.Sobel(fill, cv2.CV_32F, 0, 1))
+    return np.hypot(*gradients(fill))
 
 
 def _peak(c: np.ndarray) -> tuple[float, float, float]:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["Reason", "CODES", "codes_of", "data_fields", "reason"]
+__all__ = ["Reason", "CODES", "codes_of", "data_fields"]
 
 #: every code a verdict reason or warning can carry, with what it means
 CODES: dict[str, str] = {
@@ -102,11 +102,6 @@ class Reason(str):
 
 
 def _rebuild(code: str, message: str, data: dict) -> Reason:
-    return Reason(code, message, **data)
-
-
-def reason(code: str, message: str, **data: Any) -> Reason:
-    """Shorthand for ``Reason(code, message, **data)``."""
     return Reason(code, message, **data)
 
 

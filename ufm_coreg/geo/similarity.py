@@ -24,13 +24,14 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["image_similarity", "similarity_kind", "similarity_change", "warp_peak", "window_peaks"]
+__all__ = ["image_similarity", "similarity_kind", "similarity_change", "warp_peak", "window_peaks", "gradients"]
 
 
 # --------------------------------------------------------------------------------------------------
 
 
-def _gradients(img: np.ndarray):
+def gradients(img: np.ndarray):
+    """(gx, gy): Sobel gradients of ``img`` after a σ = 1 px Gaussian."""
     import cv2
 
     sm = cv2.GaussianBlur(img, (0, 0), 1.0)
@@ -49,7 +50,7 @@ def _inner(valid: np.ndarray) -> np.ndarray:
 def _filled_gradients(img: np.ndarray, valid: np.ndarray):
     """Gradients of ``img`` with its invalid pixels filled by the valid mean (0 when none is valid)."""
     fill = float(img[valid].mean()) if valid.any() else 0.0
-    return _gradients(np.where(valid, img, fill).astype(np.float32))
+    return gradients(np.where(valid, img, fill).astype(np.float32))
 
 
 def image_similarity(a: np.ndarray, b: np.ndarray, valid: np.ndarray, kind: str) -> float | None:
