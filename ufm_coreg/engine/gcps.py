@@ -5,6 +5,8 @@
 - :func:`filter_gcps`: no GCP on a masked pixel (:func:`~ufm_coreg.engine.masks.drop_masked`), the
   staged filters (:func:`ufm_coreg.geo.filtering.filter_gcps`; a small scene thinned finer,
   :func:`small_scene_filter`), near-duplicates merged (:func:`ufm_coreg.geo.quality.independent_gcps`),
+  a second motion and band-to-band parallax excluded
+  (:func:`ufm_coreg.geo.filtering.exclude_second_motion`, :func:`ufm_coreg.geo.parallax.exclude_parallax`),
   at most ``max_points`` spread over the overlap for the fit (:func:`cap_gcps`).
 """
 from __future__ import annotations
@@ -53,6 +55,7 @@ def filter_gcps(s: RunState) -> None:
     """Stage 9: ``kept`` (the fit's GCPs), ``uncapped``, ``dedup`` and the GCP ``stages``; raises
     :class:`~ufm_coreg.errors.TooFewGCPsError` when the matcher found nothing."""
     from ..geo.filtering import exclude_second_motion, filter_gcps as staged_filters
+    from ..geo.parallax import exclude_parallax
     from ..geo.quality import independent_gcps
 
     if s.n_raw == 0:
@@ -73,6 +76,14 @@ def filter_gcps(s: RunState) -> None:
         s.reporter.info(f"a second motion was found and excluded: {motion['n_excluded']} GCPs "
                         f"({100 * motion['share']:.0f} % of the weight) moving ({dx:+.2f}, {dy:+.2f}) px against "
                         f"the ground, over {100 * motion['area_fraction']:.0f} % of the GCPs' extent")
+    s.kept, parallax = exclude_parallax(s.kept)
+    if parallax["found"]:  # objects above the ground moving along one direction: the fit follows the ground
+        s.stages.append(parallax)
+        hp = parallax["height_px"]
+        s.reporter.info(f"parallax was found and excluded: {parallax['n_excluded']} GCPs "
+                        f"({100 * parallax['share']:.0f} % of the weight) moving along "
+                        f"({parallax['direction'][0]:+.2f}, {parallax['direction'][1]:+.2f}) by {hp['min']:+.2f} to "
+                        f"{hp['max']:+.2f} px against the ground")
     s.uncapped = s.kept
     s.kept, cap = cap_gcps(s.kept, s.fit_cfg.max_points, s.grid)
     if cap:
