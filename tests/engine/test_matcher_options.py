@@ -194,6 +194,9 @@ UFM_NOT_IN_THE_ENGINE_TABLE = {
     "recheck": "off in scene tiles", "recheck_sides": "off in scene tiles",
     "fine_step": "matcher level", "fine_radius": "matcher level", "crop_to_valid": "off in scene tiles",
     "crop_margin": "off in scene tiles", "common_scale": "scene tiles are the same size",
+    "guided_settle": "off in scene tiles (speed only: tests/geo/test_pair_speed.py)",
+    "box_search": "off in scene tiles (the same surfaces to float rounding: tests/geo/test_pair_speed.py)",
+    "fine_settle_px": "the fine pass is off in scene tiles",
 }
 
 

@@ -544,9 +544,9 @@ def test_modality_traits_drive_the_engine_constants():
 
 def test_the_cascade_is_a_named_preset():
     """The constructor takes the network's settings and a preset: ``"pair"`` (the default, the full
-    cascade) or ``"scene"`` (the pair preset with the six steps the engine's tiles do without), by
-    name or as a MatcherPreset; a cascade setting is no constructor option, a bad name a one-line
-    ConfigError."""
+    cascade) or ``"scene"`` (the pair preset with the six steps the engine's tiles do without, and
+    the guided pass as the tiles were measured with it: every pass, the FFT search), by name or as a
+    MatcherPreset; a cascade setting is no constructor option, a bad name a one-line ConfigError."""
     import dataclasses
     import inspect
 
@@ -560,7 +560,7 @@ def test_the_cascade_is_a_named_preset():
     changed = {f.name: getattr(PRESETS["scene"], f.name) for f in dataclasses.fields(MatcherPreset)
                if getattr(PRESETS["scene"], f.name) != getattr(PRESETS["pair"], f.name)}
     assert changed == {"verify_px": None, "structural_hypothesis": None, "scale_hypothesis": None, "recheck": None,
-                       "fine_template": None, "crop_to_valid": False}
+                       "fine_template": None, "crop_to_valid": False, "guided_settle": None, "box_search": False}
     fake = FakeUFM()
     assert Matcher(fake, device="cpu").preset is PRESETS["pair"]
     assert Matcher(fake, device="cpu", preset="scene").preset is PRESETS["scene"]

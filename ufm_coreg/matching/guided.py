@@ -18,7 +18,10 @@ Guided re-matching combines the two (the "guided matching" step of classical pip
    model has aligned the pair, so every template searches ± ``search_radius`` px around zero
    displacement (:class:`~ufm_coreg.matching.structural.StructuralMatcher` with ``max_shift=0``);
 4. steps 1–3 once more from the new correspondences (``iterations``), unless their homography moves
-   no corner of the reference by 0.5 px or more from the one just used (the pass would repeat); the
+   no corner of the reference by 0.5 px or more from the one just used (the pass would repeat), or
+   (``settle_fraction``, the UFM pair preset's ``guided_settle``) the pass's templates already agree
+   with one homography on that fraction of the lattice (a pass around that model would find them
+   again; the fine pass refines it after); the
    reference's features are computed once for all passes (a model pass at twice the template step
    is no faster at pair level, because the dense passes stop early, and gives a worse model on the
    smooth Landsat thermal scene);
@@ -37,11 +40,17 @@ only the matches within 2 px of the pair's own MAGSAC++ homography at 3 px are r
 image's centre (docs/MODEL.md, "Studied and not adopted"); the engine's tiles keep every match. Its last step on
 a pair is the **fine pass** (:func:`fine_rematch`, the preset's ``fine_template=32``): the moving image
 resampled by the pair's verified homography and matched again by 32-px templates every 8 px,
-searched ± 4 px, twice, joined to the pair's matches and verified: they reach to 16 px of the
+searched ± 4 px, twice unless the first pass moves the model by less than 0.5 px at every corner
+(the preset's ``fine_settle_px``), joined to the pair's matches and verified: they reach to 16 px of the
 borders instead of 32 and each sees less distortion (docs/MODEL.md, "Studied and not adopted"). The fine pass
 refines a model, it cannot confirm one: on a pair whose model is wrong its templates still peak
 somewhere within ± 4 px of it, so the count of matches it adds is no evidence (the structural
 hypothesis is chosen before it runs; the engine's tiles do not run it).
+
+Both searches are small and dense (every template around zero displacement, ± 8 or ± 4 px), so on
+pairs they run from integral images of the two feature stacks' channel products, one displacement
+for all templates at a time (``box_search``, the preset's field; the same surfaces as one FFT per
+template, to float rounding); the engine's tiles keep the FFT search.
 
 Input that needs no rescue is left alone: when 90 % of it (and at least 30 matches) already agrees
 with one homography at 3 px, steps 2–5 are skipped (``skip_fraction``, ``skip_min``).
@@ -162,6 +171,8 @@ def guided_rematch(
     skip_fraction: float = 0.9,
     skip_min: int = 30,
     accept_step: int = ACCEPT_STEP,
+    settle_fraction: float | None = None,
+    box_search: bool = False,
 ) -> tuple[MatchResult, dict]:
     """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
 
@@ -172,7 +183,14 @@ def guided_rematch(
     ``skip_min`` matches) already agrees with one homography at ``accept_threshold`` px, the input is
     returned as it is (nothing to rescue: on a large scene's roughly aligned tiles this is the common
     case). ``accept_step``: a lattice denser than this has its agreement count scaled by
-    ``(step / accept_step)²`` before it is compared with the input's (see the module doc). Returns
+    ``(step / accept_step)²`` before it is compared with the input's (see the module doc).
+    ``settle_fraction``: no further pass once this fraction of the lattice (the reference's valid
+    pixels over ``step``², as the UFM matcher's hypothesis gate counts it) agrees with one
+    homography at ``accept_threshold`` px: the model is settled, a pass around the model it gives
+    would find the same templates (None: every pass that moves the model). ``box_search``: the
+    templates' search by :class:`~ufm_coreg.matching.structural.StructuralMatcher`'s integral-image
+    surfaces (``match_features(box_search=True)``: the same to float rounding, faster on this
+    lattice). Returns
     ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
     ``info`` says which and the agreement counts."""
     from ..geo.homography import apply_homography
@@ -197,6 +215,7 @@ def guided_rematch(
     # templates search ± search_radius px around zero displacement
     sm = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
     h1, w1 = valid1.shape[:2]
+    lattice = max(1.0, float(np.count_nonzero(valid1)) / float(step) ** 2)
     corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
     # each image normalised once by its own modality (SAR to dB, percentile stretch), so the
@@ -206,7 +225,7 @@ def guided_rematch(
     f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
     best: tuple[int, MatchResult] | None = None
     for _ in range(max(1, int(iterations))):
-        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1)
+        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, box_search)
         if len(g) < min_matches:
             break
         H_inv = np.linalg.inv(H)
@@ -217,6 +236,9 @@ def guided_rematch(
         if best is None or n > best[0]:
             extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"), n_guided=int(len(g)))
             best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
+        if settle_fraction is not None and n >= settle_fraction * lattice:
+            info["guided_settled"] = True
+            break  # the templates confirm the model widely: another pass would find them again
         if np.abs(apply_homography(np.linalg.inv(H2), corners) - apply_homography(H_inv, corners)).max() < 0.5:
             break  # the resampling model was already right: another pass would only repeat this one
         H = H2
@@ -234,7 +256,7 @@ def guided_rematch(
 
 
 def _match_resampled(sm, img0: np.ndarray, valid0: np.ndarray, H: np.ndarray, f1: np.ndarray,
-                     valid1: np.ndarray) -> tuple[MatchResult, np.ndarray]:
+                     valid1: np.ndarray, box_search: bool = False) -> tuple[MatchResult, np.ndarray]:
     """The structural matcher ``sm`` on ``img0`` (normalised, [0, 1]) resampled onto the reference
     grid by ``H`` (``w0(q) = img0(H^-1 q)``) against the reference's features ``f1``: its result (in
     resampled pixels) and that result's moving keypoints mapped back to ``img0``'s pixels."""
@@ -246,7 +268,7 @@ def _match_resampled(sm, img0: np.ndarray, valid0: np.ndarray, H: np.ndarray, f1
     w0 = cv2.warpPerspective(img0, H, (w1, h1), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     wv = cv2.warpPerspective(valid0.astype(np.float32), H, (w1, h1), flags=cv2.INTER_LINEAR,
                              borderMode=cv2.BORDER_CONSTANT) > 0.999
-    g = sm.match_features(sm.features(w0, "optical", wv), f1, wv, valid1)
+    g = sm.match_features(sm.features(w0, "optical", wv), f1, wv, valid1, box_search=box_search)
     return g, apply_homography(np.linalg.inv(H), g.keypoints0)
 
 
@@ -266,6 +288,8 @@ def fine_rematch(
     min_matches: int = 8,
     keep_input: bool = True,
     max_templates: int = FINE_MAX_TEMPLATES,
+    settle_px: float | None = None,
+    box_search: bool = False,
 ) -> tuple[MatchResult, dict]:
     """A pair's last pass: small, dense CFOG templates around its own (verified) homography.
 
@@ -278,7 +302,10 @@ def fine_rematch(
     searched only ± ``search_radius`` px (what is left is sub-pixel to a few pixels); the new matches
     are mapped back, joined to ``result``'s (``keep_input``; False: they replace them) and verified
     (:func:`verify_matches`, ``verify_px``), and the pass repeats from that set's homography
-    (``iterations``, each time joining the input with the new pass only). On a large image the step
+    (``iterations``, each time joining the input with the new pass only), unless the pass's model
+    moves no corner of the reference by ``settle_px`` or more from the one it resampled by (the next
+    pass would resample by the same model; None: every pass); ``box_search`` as in
+    :func:`guided_rematch`. On a large image the step
     grows (by 1 px) until a pass has at most ``max_templates`` templates. The set is returned
     unchanged when there is no model or a pass yields fewer than ``min_matches``. Returns
     ``(result', info)``; ``info["fine"]`` says whether it ran, ``fine_added`` how many matches the
@@ -303,8 +330,10 @@ def fine_rematch(
     f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
     out = result
     info["fine_step"] = step
-    for _ in range(max(1, int(iterations))):
-        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1)
+    h1, w1 = valid1.shape[:2]
+    corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
+    for it in range(max(1, int(iterations))):
+        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, box_search)
         if len(g) < min_matches:
             break
         new = MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, dict(result.extras))
@@ -312,12 +341,24 @@ def fine_rematch(
             new = _join(result, new)
         new = verify_matches(new, verify_px)
         out = new
-        info.update(fine=True, fine_added=int(len(g)))
+        info.update(fine=True, fine_added=int(len(g)), fine_passes=it + 1)
+        used = H
         H, inl = fit_homography(out.keypoints0, out.keypoints1, threshold)
         if H is None or int(inl.sum()) < min_matches:
             break
+        if settle_px is not None and _corner_move(used, H, corners) < float(settle_px):
+            break  # the model the pass gives is the one it resampled by: another pass would repeat it
     out.extras.update(info)
     return out, info
+
+
+def _corner_move(Ha: np.ndarray, Hb: np.ndarray, corners: np.ndarray) -> float:
+    """The farthest that the reference's ``corners`` map apart under two moving -> reference
+    homographies' inverses (px of the moving image)."""
+    from ..geo.homography import apply_homography
+
+    a, b = apply_homography(np.linalg.inv(Ha), corners), apply_homography(np.linalg.inv(Hb), corners)
+    return float(np.abs(a - b).max())
 
 
 def _join(a: MatchResult, b: MatchResult) -> MatchResult:

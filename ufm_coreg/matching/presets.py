@@ -15,9 +15,10 @@ passes its own::
 ``"pair"`` (the default) is the full cascade, for a pair matched by itself (the evaluation, the
 engine's pair-level search); ``"scene"`` is what the engine's scene tiles run: every match is kept
 (no verification against one homography: the engine fits the scene's warp and filters the GCPs
-itself), no hypothesis, no recheck and no fine pass, and the tiles are not cut to their valid areas
-(both lie on the reference grid). The engine also sets the scene preset's ``guided_step`` from its
-tile plan (:func:`ufm_coreg.matching.registry.scene_tile_options`).
+itself), no hypothesis, no recheck and no fine pass, the tiles are not cut to their valid areas
+(both lie on the reference grid), and the guided pass runs as the scene benchmarks measured it
+(every pass that moves the model, the per-template FFT search). The engine also sets the scene
+preset's ``guided_step`` from its tile plan (:func:`ufm_coreg.matching.registry.scene_tile_options`).
 
 This module is light (no torch, no cv2): the matcher registry and the config checks read it.
 """
@@ -30,7 +31,8 @@ from ..errors import ConfigError
 from .guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
 __all__ = ["MatcherPreset", "PRESETS", "PRESET_FIELDS", "resolve_preset", "describe_preset", "split_options",
-           "HYPOTHESIS_SIDES", "RECHECK_SIDES", "HYPOTHESIS_MAX_SHIFT", "HYPOTHESIS_GATE", "CROP_MARGIN"]
+           "HYPOTHESIS_SIDES", "RECHECK_SIDES", "HYPOTHESIS_MAX_SHIFT", "HYPOTHESIS_GATE", "CROP_MARGIN",
+           "GUIDED_SETTLE", "FINE_SETTLE_PX"]
 
 #: the longer sides of the scale hypotheses' network inputs: around the training crops' size
 #: (112-192 px); on the S1↔S2 validation crops one side alone rescued a pair or not by chance, the
@@ -46,6 +48,13 @@ HYPOTHESIS_MAX_SHIFT = 32.0
 #: least this fraction of its templates: a model the templates confirm that widely is what the
 #: hypotheses would find again
 HYPOTHESIS_GATE = 0.25
+#: the guided pass stops after a pass whose templates agree with one homography at 3 px on at least
+#: this fraction of the lattice (counted as the hypothesis gate counts): the pass around the model it
+#: gives would find the same templates, and the fine pass refines the model after it
+GUIDED_SETTLE = 0.5
+#: the fine pass stops after a pass whose model moves no corner of the reference by this many px
+#: from the one it resampled by (the guided pass's own rule, 0.5 px): the next pass would repeat it
+FINE_SETTLE_PX = 0.5
 #: ``crop_to_valid`` cuts off invalid margins wider than this many px and keeps narrower ones: the
 #: training pairs' relative shift (``rel_shift_px`` of the stage configs)
 CROP_MARGIN = 24
@@ -100,6 +109,8 @@ class MatcherPreset:
     guided: bool = True  # off: no recheck, hypotheses or fine pass either
     guided_template: int = GUIDED_TEMPLATE  # guided template side (px)
     guided_step: int = GUIDED_STEP  # guided lattice step (px); scene tiles: set from the tile plan
+    guided_settle: float | None = GUIDED_SETTLE  # no further pass at this lattice agreement; None: never
+    box_search: bool = True  # guided and fine templates searched by integral images (same to float rounding)
     # --- verification of each candidate set ---
     verify_px: float | None = VERIFY_PX  # keep matches this close to the pair's homography; None: all
     # --- recheck of one-modality pairs by local phase correlation ---
@@ -115,6 +126,7 @@ class MatcherPreset:
     fine_template: int | None = FINE_TEMPLATE  # fine template side (px); None: off
     fine_step: int = FINE_STEP  # fine lattice step (px)
     fine_radius: int = FINE_RADIUS  # fine search radius (px)
+    fine_settle_px: float | None = FINE_SETTLE_PX  # no second pass when the first moves the model less; None: never
 
     def __post_init__(self):
         s = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731 - normalising a frozen instance
@@ -132,6 +144,10 @@ class MatcherPreset:
             StructuralMatcher(template_size=self.guided_template, step=self.guided_step)  # checks the two settings
         s("guided_template", int(self.guided_template))
         s("guided_step", int(self.guided_step))
+        settle = None if self.guided_settle in ("none", "never") else self.guided_settle
+        s("guided_settle", None if settle is None else _pixels(
+            settle, lambda v: 0 < v <= 1, f"guided_settle must be a fraction in (0, 1] or None, got {settle!r}"))
+        s("box_search", bool(self.box_search))
         s("verify_px", None if self.verify_px is None else _pixels(
             self.verify_px, lambda v: v > 0,
             f"verify_px must be a positive number of pixels or None, got {self.verify_px!r}"))
@@ -155,6 +171,9 @@ class MatcherPreset:
         s("fine_template", fine)
         s("fine_step", int(self.fine_step))
         s("fine_radius", int(self.fine_radius))
+        settle = None if self.fine_settle_px in ("none", "never") else self.fine_settle_px
+        s("fine_settle_px", None if settle is None else _pixels(
+            settle, lambda v: v > 0, f"fine_settle_px must be a positive number of pixels or None, got {settle!r}"))
         s("crop_to_valid", bool(self.crop_to_valid))
         s("crop_margin", int(_pixels(self.crop_margin, lambda v: v >= 0 and float(v).is_integer(),
                                      f"crop_margin must be a whole number of pixels >= 0, got {self.crop_margin!r}")))
@@ -168,7 +187,7 @@ class MatcherPreset:
 PRESETS = {
     "pair": MatcherPreset(),
     "scene": MatcherPreset(verify_px=None, structural_hypothesis=None, scale_hypothesis=None, recheck=None,
-                           fine_template=None, crop_to_valid=False),
+                           fine_template=None, crop_to_valid=False, guided_settle=None, box_search=False),
 }
 #: the names of a preset's fields (the cascade's settings; not options of the matcher's constructor)
 PRESET_FIELDS = tuple(f.name for f in fields(MatcherPreset))

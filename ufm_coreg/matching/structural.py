@@ -261,9 +261,13 @@ class StructuralMatcher(PerPairBatch):
                              self.cell_sigma)
 
     def match_features(self, f0: np.ndarray, f1: np.ndarray, v0: np.ndarray, v1: np.ndarray,
-                       t0: float | None = None) -> MatchResult:
+                       t0: float | None = None, box_search: bool = False) -> MatchResult:
         """:meth:`match` from the features of both tiles (:meth:`features`) and their validity
-        (boolean, the tiles' size); ``t0``: the :func:`time.perf_counter` the reported time counts from."""
+        (boolean, the tiles' size); ``t0``: the :func:`time.perf_counter` the reported time counts from.
+        ``box_search``: with ``max_shift=0`` the local search computed one displacement at a time for
+        all templates from integral images (:func:`_box_surfaces`) instead of one FFT per template:
+        the same surfaces to float rounding, faster on a dense lattice searched over a small radius
+        (the UFM matcher's guided and fine passes on pairs)."""
         t0 = time.perf_counter() if t0 is None else t0
         h, w = v1.shape
         t = self._template_side(v0, v1)
@@ -282,7 +286,7 @@ class StructuralMatcher(PerPairBatch):
                 reason="no template with enough valid pixels", global_shift=d_glob.tolist(),
                 seconds=time.perf_counter() - t0,
             )
-        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t, space=space)
+        disp, ncc, dist, curv = self._local(f0, f1, ys, xs, off, t, space=space, box=box_search)
         conf = _confidence(ncc, dist)
         sig2 = _sigma2(ncc, curv)
         centres = np.stack([xs + (t - 1) / 2.0, ys + (t - 1) / 2.0], axis=1).astype(np.float64)
@@ -355,11 +359,12 @@ class StructuralMatcher(PerPairBatch):
             keep &= tot / (t * t) >= self.min_valid
         return ys[keep], xs[keep]
 
-    def _local(self, f0, f1, ys, xs, off, t, r=None, space=None):
+    def _local(self, f0, f1, ys, xs, off, t, r=None, space=None, box=False):
         """Per template: displacement (x, y), NCC at the peak, distinctiveness, peak curvature;
         the search window is ± ``r`` (default ``search_radius``) px around ``off``: one (x, y) offset
         for all templates or one per template ((N, 2) integers). ``space``: the :class:`_SearchSpace`
-        of ``f0`` for templates of side ``t``, padded by at least ``r`` (built here when None)."""
+        of ``f0`` for templates of side ``t``, padded by at least ``r`` (built here when None).
+        ``box``: when every offset is zero, the surfaces from :func:`_box_surfaces`."""
         from scipy import fft as sfft
 
         r = self.search_radius if r is None else int(r)
@@ -378,7 +383,10 @@ class StructuralMatcher(PerPairBatch):
         ncc = np.zeros(len(ys))
         dist = np.zeros(len(ys))
         curv = np.zeros(len(ys))
-        yy, xx = np.mgrid[0:k, 0:k]
+        if box and len(ys) and not off.any():
+            surf = _box_surfaces(space.f0p, space.pad, space.box_c, space.box_q, f1, ys, xs, t, r)
+            _peaks(surf, r, off, (disp, ncc, dist, curv))
+            return disp, ncc, dist, curv
         workers = _fft_workers()
         batch = max(1, min(_BATCH, _BATCH_BYTES // (f0.shape[0] * n * n * 4)))
         for a in range(0, len(ys), batch):
@@ -393,30 +401,7 @@ class StructuralMatcher(PerPairBatch):
             cov = sfft.irfft2((FS * np.conj(FT)).sum(1), s=(n, n), workers=workers)[:, :k, :k].astype(np.float64)
             e_s = win_q[sy, sx] - (win_c[:, sy, sx] ** 2).sum(0) / (t * t)
             surf = cov / np.sqrt(np.maximum(e_s, 1e-12) * np.maximum(e_t, 1e-12)[:, None, None])
-            b = len(surf)
-            flat = surf.reshape(b, -1)
-            idx = flat.argmax(1)
-            iy, ix = np.unravel_index(idx, (k, k))
-            j = np.arange(b)
-            pk = flat[j, idx]
-            far = (np.abs(yy[None] - iy[:, None, None]) > _EXCLUDE_PX) | (np.abs(xx[None] - ix[:, None, None]) > _EXCLUDE_PX)
-            sec = np.where(far, surf, -np.inf).reshape(b, -1).max(1)
-            # parabolic vertex per axis; a peak on the border of the search window has none (no match)
-            inner = (iy > 0) & (iy < k - 1) & (ix > 0) & (ix < k - 1)
-            y, x = np.clip(iy, 1, k - 2), np.clip(ix, 1, k - 2)
-            pl, pr, pu, pd = surf[j, y, x - 1], surf[j, y, x + 1], surf[j, y - 1, x], surf[j, y + 1, x]
-            cx, cy = pl - 2 * pk + pr, pu - 2 * pk + pd
-            ok = inner & (cx < 0) & (cy < 0)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dx = 0.5 * (pl - pr) / cx
-                dy = 0.5 * (pu - pd) / cy
-            g = a + j[ok]
-            disp[g, 0] = ix[ok] - r + off[g, 0] + dx[ok]
-            disp[g, 1] = iy[ok] - r + off[g, 1] + dy[ok]
-            ncc[g] = pk[ok]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                dist[g] = np.where(pk[ok] > 0, 1.0 - np.maximum(sec[ok], 0.0) / pk[ok], 0.0)
-            curv[g] = -0.5 * (cx[ok] + cy[ok])
+            _peaks(surf, r, off[sl], (disp[sl], ncc[sl], dist[sl], curv[sl]))
         return disp, ncc, dist, curv
 
 
@@ -430,6 +415,79 @@ class _SearchSpace:
         self.f0p = np.pad(f0, ((0, 0), (self.pad, self.pad), (self.pad, self.pad)))
         self.box_c = _box_sums(self.f0p, self.t)  # (C, H', W')
         self.box_q = _box_sums((self.f0p * self.f0p).sum(0), self.t)  # (H', W')
+
+
+def _peaks(surf: np.ndarray, r: int, off: np.ndarray, out) -> None:
+    """The peak of each NCC surface (``surf``: (B, k, k), displacements -``r`` … ``r`` around
+    ``off`` (B, 2)) written into ``out`` = (disp, ncc, dist, curv) views of length B: integer peak
+    and a parabolic vertex per axis (none on the window's border: no match), the NCC there,
+    distinctiveness (1 − best NCC outside ± :data:`_EXCLUDE_PX` / peak) and curvature."""
+    disp, ncc, dist, curv = out
+    b, k = surf.shape[0], surf.shape[1]
+    yy, xx = np.mgrid[0:k, 0:k]
+    flat = surf.reshape(b, -1)
+    idx = flat.argmax(1)
+    iy, ix = np.unravel_index(idx, (k, k))
+    j = np.arange(b)
+    pk = flat[j, idx]
+    far = (np.abs(yy[None] - iy[:, None, None]) > _EXCLUDE_PX) | (np.abs(xx[None] - ix[:, None, None]) > _EXCLUDE_PX)
+    sec = np.where(far, surf, -np.inf).reshape(b, -1).max(1)
+    # parabolic vertex per axis; a peak on the border of the search window has none (no match)
+    inner = (iy > 0) & (iy < k - 1) & (ix > 0) & (ix < k - 1)
+    y, x = np.clip(iy, 1, k - 2), np.clip(ix, 1, k - 2)
+    pl, pr, pu, pd = surf[j, y, x - 1], surf[j, y, x + 1], surf[j, y - 1, x], surf[j, y + 1, x]
+    cx, cy = pl - 2 * pk + pr, pu - 2 * pk + pd
+    ok = inner & (cx < 0) & (cy < 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dx = 0.5 * (pl - pr) / cx
+        dy = 0.5 * (pu - pd) / cy
+    g = j[ok]
+    disp[g, 0] = ix[ok] - r + off[g, 0] + dx[ok]
+    disp[g, 1] = iy[ok] - r + off[g, 1] + dy[ok]
+    ncc[g] = pk[ok]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dist[g] = np.where(pk[ok] > 0, 1.0 - np.maximum(sec[ok], 0.0) / pk[ok], 0.0)
+    curv[g] = -0.5 * (cx[ok] + cy[ok])
+
+
+def _box_surfaces(f0p: np.ndarray, pad: int, box_c: np.ndarray, box_q: np.ndarray, f1: np.ndarray,
+                  ys: np.ndarray, xs: np.ndarray, t: int, r: int) -> np.ndarray:
+    """The NCC surfaces (N, k, k) of the templates of side ``t`` at (``ys``, ``xs``) of ``f1``
+    searched ± ``r`` px around zero displacement in the moving features (``f0p``: zero-padded by
+    ``pad`` >= ``r``, ``box_c``/``box_q`` its box sums, :class:`_SearchSpace`), one displacement at
+    a time for all templates: the channel products of the two feature stacks at that displacement,
+    summed over the channels, and their integral image sampled at each template. The same surfaces
+    as the per-template FFT of :meth:`StructuralMatcher._local` (to float rounding); cheaper when the
+    templates overlap densely and the radius is small (the fine pass: 32-px templates every 8 px,
+    ± 4 px: 81 displacements against 3,721 templates on a 512-px image)."""
+    import cv2
+
+    k = 2 * r + 1
+    y0, x0 = int(ys.min()), int(xs.min())
+    y1, x1 = int(ys.max()) + t, int(xs.max()) + t
+    ref = np.ascontiguousarray(f1[:, y0:y1, x0:x1], dtype=np.float32)
+    ty, tx = ys - y0, xs - x0
+
+    def box(c):  # t×t sums at the templates from an integral image (..., h + 1, w + 1)
+        return c[..., ty + t, tx + t] - c[..., ty, tx + t] - c[..., ty + t, tx] + c[..., ty, tx]
+
+    b1 = box(_cumsum2(ref))  # (C, N): the templates' channel sums
+    e_t = box(_cumsum2((ref.astype(np.float64) ** 2).sum(0))) - (b1 ** 2).sum(0) / (t * t)
+    mean_t = b1 / (t * t)
+    cov = np.empty((len(ys), k, k))
+    e_s = np.empty((len(ys), k, k))
+    prod = np.empty(ref.shape[1:], np.float32)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            prod[:] = 0.0
+            moved = f0p[:, pad + y0 + dy : pad + y1 + dy, pad + x0 + dx : pad + x1 + dx]
+            for c in range(ref.shape[0]):
+                cv2.accumulateProduct(ref[c], moved[c], prod)
+            b0 = box_c[:, ys + pad + dy, xs + pad + dx]  # (C, N): the search windows' channel sums
+            # sum over the window of (template - its channel means) x moving features
+            cov[:, dy + r, dx + r] = box(cv2.integral(prod, sdepth=cv2.CV_64F)) - (mean_t * b0).sum(0)
+            e_s[:, dy + r, dx + r] = box_q[ys + pad + dy, xs + pad + dx] - (b0 ** 2).sum(0) / (t * t)
+    return cov / np.sqrt(np.maximum(e_s, 1e-12) * np.maximum(e_t, 1e-12)[:, None, None])
 
 
 def refine_correspondences(

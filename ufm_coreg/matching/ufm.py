@@ -247,8 +247,10 @@ class Matcher:
        templates share most pixels: their errors are not independent);
     3. **guided re-matching** (``guided``, :func:`~ufm_coreg.matching.guided.guided_rematch`): the
        moving image resampled onto the reference by the homography of the network's matches and
-       matched by ``guided_template`` px CFOG templates every ``guided_step`` px, at most twice; the
-       guided set replaces the network's when more of it agrees with one homography at 3 px
+       matched by ``guided_template`` px CFOG templates every ``guided_step`` px, at most twice (once
+       when the first pass's templates agree with one homography on ``guided_settle`` of the
+       lattice; ``box_search``: the templates searched from integral images); the guided set
+       replaces the network's when more of it agrees with one homography at 3 px
        (``extras["guided"]`` says which). Without it none of the later steps but verification runs;
     4. **verification** (``verify_px``, :func:`~ufm_coreg.matching.guided.verify_matches`): matches
        farther than ``verify_px`` from the pair's own MAGSAC++ homography (3 px) are dropped;
@@ -269,7 +271,8 @@ class Matcher:
        side (the network is weakest on SAR at this training size), ``"always"`` or None;
     7. **fine pass** (``fine_template``, :func:`~ufm_coreg.matching.guided.fine_rematch`): the
        moving image resampled by the pair's verified homography and matched again with
-       ``fine_template`` px templates every ``fine_step`` px, searched ± ``fine_radius`` px, twice;
+       ``fine_template`` px templates every ``fine_step`` px, searched ± ``fine_radius`` px, twice
+       (once when the first pass moves the model by less than ``fine_settle_px`` at every corner);
        the new matches join the pair's and are verified. Its search finds matches around any model,
        a wrong one too, so it says nothing for the model: ``extras["support"]`` keeps the set's
        matches on one homography before it (what the evaluation's rotation search ranks rotations
@@ -524,8 +527,10 @@ class Matcher:
         from .guided import guided_rematch
 
         (p0, p1), (i0, i1) = prepared, images
-        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=self.preset.guided_template,
-                                   step=self.preset.guided_step)
+        pre = self.preset
+        out, info = guided_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=pre.guided_template,
+                                   step=pre.guided_step, settle_fraction=pre.guided_settle,
+                                   box_search=pre.box_search)
         if info["guided"]:
             out = self._keep_valid(out, p0, p1)
         out.extras.update(info)
@@ -538,7 +543,8 @@ class Matcher:
         (p0, p1), (i0, i1) = prepared, images
         pre = self.preset
         out, info = fine_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=pre.fine_template,
-                                 step=pre.fine_step, search_radius=pre.fine_radius, verify_px=pre.verify_px)
+                                 step=pre.fine_step, search_radius=pre.fine_radius, verify_px=pre.verify_px,
+                                 settle_px=pre.fine_settle_px, box_search=pre.box_search)
         return self._keep_valid(out, p0, p1) if info["fine"] else out
 
     def _keep_valid(self, res: MatchResult, p0: Prepared, p1: Prepared) -> MatchResult:
