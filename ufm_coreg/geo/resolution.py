@@ -74,9 +74,11 @@ def correlation_width(image: np.ndarray, valid: np.ndarray | None = None) -> flo
         n = int(min(MAX_WIDTH + 2, d.shape[axis] - 1))
         if n < 2:
             continue
-        shape = (2 * d.shape[0], 2 * d.shape[1])  # zero padded: the linear, not the circular, correlation
-        ac = np.fft.irfft2(np.abs(np.fft.rfft2(d, s=shape)) ** 2, s=shape)
-        prof = ac[:n, 0] if axis == 0 else ac[0, :n]
+        # the lag along ``axis`` at lag 0 across it: 1-D correlations of every line, summed (zero
+        # padded by the longest lag: the linear, not the circular, correlation)
+        m = d.shape[axis] + n
+        spec = np.fft.rfft(d, n=m, axis=axis)
+        prof = np.fft.irfft((np.abs(spec) ** 2).sum(axis=1 - axis), n=m)[:n]
         prof = prof / prof[0]
         below = np.flatnonzero(prof < 0.5)
         if not below.size:
