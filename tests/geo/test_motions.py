@@ -148,6 +148,7 @@ def test_parallax_heights_are_found_and_the_ground_recovered(seed, field):
     xy, d, cloud, ground, h = _cloudy(seed, field)
     keep, entry = parallax_heights(xy, d, np.ones(len(xy)))
     assert entry["found"] is True and entry["name"] == "parallax", entry
+    assert entry["ground_extent"] > 0.9
     assert np.degrees(np.arccos(min(abs(float(np.dot(entry["direction"], _ALONG))), 1.0))) < 2.0
     assert entry["direction"][1] > 0  # pointing down the rows
     assert np.mean(keep == ~cloud) > 0.97  # the cloud GCPs and (nearly) nothing else
@@ -177,6 +178,20 @@ def test_a_single_cloud_deck_is_parallax_of_one_height():
     keep, entry = parallax_heights(xy, d, np.ones(400))
     assert entry["found"] and np.array_equal(~keep, cloud), entry
     assert entry["height_px"]["max"] - entry["height_px"]["min"] < 0.4  # one height
+
+
+def test_a_dense_cloud_deck_is_not_taken_for_the_ground():
+    """A deck holding more GCPs than the ground, over a quarter of the scene: the largest consensus
+    along the line is the deck, whose extent says it is not the ground; nothing is excluded (the
+    second-motion check, which weighs the extent, finds it)."""
+    rng = np.random.default_rng(5)
+    xy = np.vstack([_positions(150, rng), rng.uniform(50, 350, (180, 2))])
+    d = _ground(xy) + rng.normal(0, 0.05, (330, 2))
+    d[150:] += (0.4, 1.0)
+    keep, entry = parallax_heights(xy, d, np.ones(330))
+    assert entry["found"] is False and keep.all(), entry
+    assert entry["ground_extent"] < ParallaxConfig().min_ground_extent
+    assert split_motions(xy, d, np.ones(330))[1]["found"] is True
 
 
 @pytest.mark.parametrize("amp", [2.0, 6.0])
