@@ -7,7 +7,7 @@ hypothesis). The cascade's steps and their preset fields: docs/MODEL.md, "The ma
 network".
 
     python experiments/profile_pair_stages.py --set scene-disjoint --limit 1 --json OUT.json
-    python experiments/profile_pair_stages.py --limit 1 --ufm-option fine_template=none --json OUT.json
+    python experiments/profile_pair_stages.py --limit 1 --ufm-option box_search=false --json OUT.json
 """
 from __future__ import annotations
 
@@ -76,7 +76,10 @@ class StageClock:
 
 
 def _option(text: str):
+    """``KEY=VAL`` -> (key, value): ``none``/``never`` None, ``true``/``false`` a bool, numbers numbers."""
     key, _, val = text.partition("=")
+    if val.strip().lower() in ("none", "never", "true", "false"):
+        return key, {"true": True, "false": False}.get(val.strip().lower())
     for cast in (int, float):
         try:
             return key, cast(val)

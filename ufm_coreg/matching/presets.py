@@ -50,7 +50,9 @@ HYPOTHESIS_MAX_SHIFT = 32.0
 HYPOTHESIS_GATE = 0.25
 #: the guided pass stops after a pass whose templates agree with one homography at 3 px on at least
 #: this fraction of the lattice (counted as the hypothesis gate counts): the pass around the model it
-#: gives would find the same templates, and the fine pass refines the model after it
+#: gives would find the same templates, and the fine pass refines the model after it; on the
+#: scene-disjoint subset 0.25 stopped it on 11 of 17 pairs for no gain in the median time and lost
+#: Optical-Infrared AUC@3 (docs/MODEL.md, "Speed")
 GUIDED_SETTLE = 0.5
 #: the fine pass stops after a pass whose model moves no corner of the reference by this many px
 #: from the one it resampled by (the guided pass's own rule, 0.5 px): the next pass would repeat it
@@ -110,7 +112,7 @@ class MatcherPreset:
     guided_template: int = GUIDED_TEMPLATE  # guided template side (px)
     guided_step: int = GUIDED_STEP  # guided lattice step (px); scene tiles: set from the tile plan
     guided_settle: float | None = GUIDED_SETTLE  # no further pass at this lattice agreement; None: never
-    box_search: bool = True  # guided and fine templates searched by integral images (same to float rounding)
+    box_search: bool = True  # guided/fine templates searched by integral images (FFT's to float rounding)
     # --- verification of each candidate set ---
     verify_px: float | None = VERIFY_PX  # keep matches this close to the pair's homography; None: all
     # --- recheck of one-modality pairs by local phase correlation ---
