@@ -194,6 +194,21 @@ def test_a_dense_cloud_deck_is_not_taken_for_the_ground():
     assert split_motions(xy, d, np.ones(330))[1]["found"] is True
 
 
+def test_a_ground_that_bends_only_along_the_direction_is_not_trusted():
+    """Clouds over a ground whose field tilts by 4 px along the parallax direction and not across it:
+    the heights cannot be told from the field (on a real scene such a ground passes through a cloud
+    deck), so nothing is excluded."""
+    xy, d, cloud, ground, h = _cloudy(0, _ground)
+    u = xy[:, 0] / 600.0
+    d = d + (4.0 * u)[:, None] * _ALONG
+    keep, entry = parallax_heights(xy, d, np.ones(len(xy)))
+    assert entry["found"] is False and keep.all(), entry
+    assert entry["along_range_px"] - entry["cross_range_px"] > ParallaxConfig().max_along_excess_px
+    # the same ground bending both ways (a rotation) is a misregistration: parallax found
+    rot = _cloudy(0, _ground)[1] + 3.0 * np.column_stack([-(xy[:, 1] / 600.0), u])
+    assert parallax_heights(xy, rot, np.ones(len(xy)))[1]["found"] is True
+
+
 @pytest.mark.parametrize("amp", [2.0, 6.0])
 def test_a_gradual_cubic_field_is_not_parallax(amp):
     rng = np.random.default_rng(11)

@@ -58,6 +58,10 @@ class ParallaxConfig:
     min_ground_extent: the ground is everywhere, clouds are local: the ground GCPs' convex hull covers
         at least this share of all GCPs' (a dense cloud deck that holds more weight than the ground
         is not taken for it).
+    max_along_excess_px: the affine part of the ground's field changes across the GCPs' extent along
+        the direction by at most this much more than across it (px, :func:`_tilt`): a rotation or a
+        scale moves the image both ways alike, a ground that only tilts along the parallax direction
+        passes through a cloud deck.
     order_gain: the ground's field is searched as a quadratic only when a quadratic explains more than
         this many times the weight an affine one does (:func:`_ground`).
     samples: random minimal samples of the ground field's search.
@@ -72,12 +76,14 @@ class ParallaxConfig:
     min_elongation: float = 4.0
     max_gain: float = 0.6
     min_ground_extent: float = 0.7
+    max_along_excess_px: float = 2.0
     order_gain: float = 1.25
     samples: int = 3000
 
     def __post_init__(self):
         for name in ("height_sigmas", "min_height_px", "min_sigma_px", "min_share", "max_cross_ratio",
-                     "min_elongation", "max_gain", "min_ground_extent", "order_gain"):
+                     "min_elongation", "max_gain", "min_ground_extent", "max_along_excess_px",
+                     "order_gain"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(f"parallax option {name} must be a number ≥ 0, got {v!r}")
@@ -99,6 +105,15 @@ def _hull_area(xy: np.ndarray) -> float:
     import cv2
 
     return float(cv2.contourArea(cv2.convexHull(xy.astype(np.float32))))
+
+
+def _tilt(xy: np.ndarray, v: np.ndarray) -> float:
+    """How much the affine part of a field ``v`` at the GCPs changes across their extent (px): the norm
+    of its gradient times the extent (the same for both components of a rotation or a scale, whatever
+    the scene's shape)."""
+    a = _design(xy, 1)
+    coef = np.linalg.lstsq(a, v, rcond=None)[0]
+    return float(2.0 * np.hypot(coef[1], coef[2]))
 
 
 def _design(xy: np.ndarray, order: int) -> np.ndarray:
@@ -236,8 +251,8 @@ def parallax_heights(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     ``atan2(dx, dy)``), ``ground_search_order`` (1: the ground found as an affine field, 2: as a
     quadratic, :func:`_ground`), ``sigma_px`` (noise), ``threshold_px`` (``t``), ``n_height`` (GCPs
     with a significant height), ``share`` (their weight), ``cross_ratio``, ``elongation``,
-    ``sigma_model_px``, ``sigma_one_field_px`` and ``ground_extent`` (the tests of
-    :class:`ParallaxConfig`); when found
+    ``sigma_model_px``, ``sigma_one_field_px``, ``ground_extent``, ``along_range_px`` and
+    ``cross_range_px`` (the tests of :class:`ParallaxConfig`); when found
     also ``n_excluded``, ``height_px`` ({"min", "p10", "median", "p90", "max"} of the excluded GCPs'
     heights, px along ``direction``),
     ``n_positive`` / ``n_negative`` (heights of either sign: the staggered detector modules) and
@@ -297,16 +312,18 @@ def parallax_heights(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     sigma_model = float(np.sqrt((np.sum(h[g] ** 2) + np.sum(ec[e] ** 2)) / max(g.sum() + e.sum(), 1)))
     sigma_one = float(np.sqrt(np.sum(cubic[e] ** 2) / max(2 * e.sum(), 1)))
     extent = _hull_area(xy[ground]) / max(_hull_area(xy), 1e-9)
+    along_range, cross_range = _tilt(xy, fit_a), _tilt(xy, d @ np.array([-p[1], p[0]]) - ec)
     stats = {"direction": [round(float(v), 4) for v in p],
              "direction_deg": round(float(np.degrees(np.arctan2(p[0], p[1]))), 2),
              "ground_search_order": ground_order, "sigma_px": round(sigma, 4), "threshold_px": round(t, 4),
              "n_height": int(high.sum()),
              "share": round(share, 4), "cross_ratio": round(cross_ratio, 3), "elongation": round(elongation, 3),
              "sigma_model_px": round(sigma_model, 4), "sigma_one_field_px": round(sigma_one, 4),
-             "ground_extent": round(extent, 3)}
+             "ground_extent": round(extent, 3), "along_range_px": round(along_range, 3),
+             "cross_range_px": round(cross_range, 3)}
     found = (high.sum() >= cfg.min_points and share >= cfg.min_share and cross_ratio <= cfg.max_cross_ratio
              and elongation >= cfg.min_elongation and sigma_model <= cfg.max_gain * sigma_one
-             and extent >= cfg.min_ground_extent)
+             and extent >= cfg.min_ground_extent and along_range - cross_range <= cfg.max_along_excess_px)
     if not found:
         return keep, {**entry, **stats}
     keep = ground
