@@ -203,7 +203,7 @@ def test_a_ground_that_bends_only_along_the_direction_is_not_trusted():
     d = d + (4.0 * u)[:, None] * _ALONG
     keep, entry = parallax_heights(xy, d, np.ones(len(xy)))
     assert entry["found"] is False and keep.all(), entry
-    assert entry["along_range_px"] - entry["cross_range_px"] > ParallaxConfig().max_along_excess_px
+    assert entry["along_tilt_px"] - entry["cross_tilt_px"] > ParallaxConfig().max_along_excess_px
     # the same ground bending both ways (a rotation) is a misregistration: parallax found
     rot = _cloudy(0, _ground)[1] + 3.0 * np.column_stack([-(xy[:, 1] / 600.0), u])
     assert parallax_heights(xy, rot, np.ones(len(xy)))[1]["found"] is True

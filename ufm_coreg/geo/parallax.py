@@ -251,8 +251,8 @@ def parallax_heights(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     ``atan2(dx, dy)``), ``ground_search_order`` (1: the ground found as an affine field, 2: as a
     quadratic, :func:`_ground`), ``sigma_px`` (noise), ``threshold_px`` (``t``), ``n_height`` (GCPs
     with a significant height), ``share`` (their weight), ``cross_ratio``, ``elongation``,
-    ``sigma_model_px``, ``sigma_one_field_px``, ``ground_extent``, ``along_range_px`` and
-    ``cross_range_px`` (the tests of :class:`ParallaxConfig`); when found
+    ``sigma_model_px``, ``sigma_one_field_px``, ``ground_extent``, ``along_tilt_px`` and
+    ``cross_tilt_px`` (the tests of :class:`ParallaxConfig`); when found
     also ``n_excluded``, ``height_px`` ({"min", "p10", "median", "p90", "max"} of the excluded GCPs'
     heights, px along ``direction``),
     ``n_positive`` / ``n_negative`` (heights of either sign: the staggered detector modules) and
@@ -312,18 +312,18 @@ def parallax_heights(ref_xy: np.ndarray, disp: np.ndarray, weights: np.ndarray,
     sigma_model = float(np.sqrt((np.sum(h[g] ** 2) + np.sum(ec[e] ** 2)) / max(g.sum() + e.sum(), 1)))
     sigma_one = float(np.sqrt(np.sum(cubic[e] ** 2) / max(2 * e.sum(), 1)))
     extent = _hull_area(xy[ground]) / max(_hull_area(xy), 1e-9)
-    along_range, cross_range = _tilt(xy, fit_a), _tilt(xy, d @ np.array([-p[1], p[0]]) - ec)
+    along_tilt, cross_tilt = _tilt(xy, fit_a), _tilt(xy, d @ np.array([-p[1], p[0]]) - ec)
     stats = {"direction": [round(float(v), 4) for v in p],
              "direction_deg": round(float(np.degrees(np.arctan2(p[0], p[1]))), 2),
              "ground_search_order": ground_order, "sigma_px": round(sigma, 4), "threshold_px": round(t, 4),
              "n_height": int(high.sum()),
              "share": round(share, 4), "cross_ratio": round(cross_ratio, 3), "elongation": round(elongation, 3),
              "sigma_model_px": round(sigma_model, 4), "sigma_one_field_px": round(sigma_one, 4),
-             "ground_extent": round(extent, 3), "along_range_px": round(along_range, 3),
-             "cross_range_px": round(cross_range, 3)}
+             "ground_extent": round(extent, 3), "along_tilt_px": round(along_tilt, 3),
+             "cross_tilt_px": round(cross_tilt, 3)}
     found = (high.sum() >= cfg.min_points and share >= cfg.min_share and cross_ratio <= cfg.max_cross_ratio
              and elongation >= cfg.min_elongation and sigma_model <= cfg.max_gain * sigma_one
-             and extent >= cfg.min_ground_extent and along_range - cross_range <= cfg.max_along_excess_px)
+             and extent >= cfg.min_ground_extent and along_tilt - cross_tilt <= cfg.max_along_excess_px)
     if not found:
         return keep, {**entry, **stats}
     keep = ground
