@@ -18,11 +18,17 @@ points in 30 m px) with the engine's default matcher and:
 - ``res-<m>``: no mask, ``work_resolution`` m (the band's content resolution is ~100 m:
   ``ufm_coreg.geo.resolution.measure_band`` gives 3.4 x its 30 m pixel).
 
-    python experiments/study_thermal_masks.py [--warps shift affine poly2] [--variants ...] [--json OUT]
+A variant ending in ``+fill`` runs with the matchers' invalid pixels filled smoothly (a normalised
+Gaussian convolution of the valid ones, sigma 8 px) before the normalisation's zero fill and before
+the template features, which are then computed everywhere: the holes' outlines are no longer
+structure the matchers can match (:func:`smooth_fill`; a study, not the product's behaviour).
+
+    python experiments/study_thermal_masks.py [--case CASE] [--warps shift affine poly2] [--variants ...] [--json OUT]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import tempfile
@@ -76,6 +82,53 @@ def _write_mask(masked: np.ndarray, prof: dict, path: Path) -> str:
     return str(path)
 
 
+def _filled(img: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """``img`` with its invalid pixels replaced by a normalised Gaussian (8 px) of the valid ones."""
+    import cv2
+
+    w = ok.astype(np.float32)
+    num = cv2.GaussianBlur(np.where(ok, img, 0.0).astype(np.float32) * w, (0, 0), 8)
+    den = cv2.GaussianBlur(w, (0, 0), 8)
+    mean = float(img[ok].mean()) if ok.any() else 0.0
+    return np.where(ok, img, np.where(den > 1e-3, num / np.maximum(den, 1e-6), mean)).astype(np.float32)
+
+
+@contextlib.contextmanager
+def smooth_fill():
+    """The matchers' normalisation and template features with invalid pixels filled smoothly."""
+    import ufm_coreg.matching.classical as classical
+    import ufm_coreg.matching.opencv as opencv
+    import ufm_coreg.matching.structural as structural
+    import ufm_coreg.matching.ufm as ufm
+    import ufm_coreg.modalities as modalities
+
+    normalize, cfog = modalities.normalize, structural.cfog_features
+
+    def filled_normalize(image, modality, valid=None):
+        out = normalize(image, modality, valid)
+        img = np.asarray(image)
+        ok = np.isfinite(img if img.ndim == 2 else img.mean(axis=2))
+        if valid is not None:
+            ok &= np.asarray(valid, bool)
+        return out if ok.all() or not ok.any() else _filled(out, ok)
+
+    def filled_cfog(img, valid=None, orientations=9, sigma=0.5, cell_sigma=0.8):
+        if valid is not None and not np.all(valid):
+            img = _filled(np.asarray(img, np.float32), np.asarray(valid, bool))
+        return cfog(img, None, orientations, sigma, cell_sigma)
+
+    users = (modalities, classical, opencv, structural, ufm)
+    try:
+        for m in users:
+            m.normalize = filled_normalize
+        structural.cfog_features = filled_cfog
+        yield
+    finally:
+        for m in users:
+            m.normalize = normalize
+        structural.cfog_features = cfog
+
+
 def options(variant: str, prep, folder: Path, root: Path) -> dict:
     """Engine options (flat config keys) of one variant for one prepared case."""
     import cv2
@@ -127,8 +180,10 @@ def main(argv=None) -> list[dict]:
                 folder = Path(tmp) / warp / v
                 folder.mkdir(parents=True, exist_ok=True)
                 B.ENGINE_OPTIONS.clear()
-                B.ENGINE_OPTIONS.update(options(v, prep, folder, root))
-                r = B.run_engine(prep, "auto")
+                base, fill = (v[:-5], True) if v.endswith("+fill") else (v, False)
+                B.ENGINE_OPTIONS.update(options(base, prep, folder, root))
+                with smooth_fill() if fill else contextlib.nullcontext():
+                    r = B.run_engine(prep, "auto")
                 F, F_fit = r.pop("F"), r.pop("F_fit", None)
                 err = B.error_stats(prep.errors(F))["rmse_px"] if F is not None else None
                 fit = B.error_stats(prep.errors(F_fit))["rmse_px"] if F_fit is not None else None

@@ -47,3 +47,22 @@ def test_masks_follow_their_rules(study, tmp_path):
     assert study.options("none", prep, tmp_path, tmp_path) == {}
     with pytest.raises(ValueError):
         study.options("bogus", prep, tmp_path, tmp_path)
+
+
+def test_smooth_fill_hides_the_holes_and_is_undone(study):
+    import ufm_coreg.matching.structural as structural
+    import ufm_coreg.modalities as modalities
+
+    rng = np.random.default_rng(1)
+    img = rng.random((64, 64)).astype(np.float32)
+    valid = np.ones(img.shape, bool)
+    valid[20:40, 20:40] = False
+    plain = modalities.normalize(img, "optical", valid)
+    assert np.all(plain[~valid] == 0.0)
+    with study.smooth_fill():
+        filled = modalities.normalize(img, "optical", valid)
+        feats = structural.cfog_features(filled, valid)
+    assert 0.3 < float(filled[30, 30]) < 0.7  # the neighbourhood's level, not 0
+    assert np.abs(feats[:, 30, 30]).sum() > 0  # features computed inside the hole too
+    assert modalities.normalize is not None and structural.cfog_features.__name__ == "cfog_features"
+    np.testing.assert_array_equal(modalities.normalize(img, "optical", valid), plain)
