@@ -16,7 +16,7 @@ points in 30 m px) with the engine's default matcher and:
 - ``bqa-same``: the Landsat BQA cloud bits as the QA band of both sides (the QA grid is not moved
   with the displaced moving band, so the mask lies at the same pixels on both sides);
 - ``res-<m>``: no mask, ``work_resolution`` m (the band's content resolution is ~100 m:
-  ``ufm_coreg.geo.resolution.measure_band`` gives 3.4 x its 30 m pixel).
+  ``experiments/band_resolution.py`` measures 3.4 x its 30 m pixel).
 
 A variant ending in ``+fill`` runs with the matchers' invalid pixels filled smoothly (a normalised
 Gaussian convolution of the valid ones, sigma 8 px) before the normalisation's zero fill and before

@@ -1,11 +1,17 @@
-"""The effective resolution of a band, measured from its pixels (ufm_coreg.geo.resolution)."""
+"""experiments/band_resolution.py: the effective resolution of a band, measured from its pixels."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from ufm_coreg.geo.resolution import (COARSE_FACTOR, correlation_width, effective_factor, measure_band,
-                                      repeat_factor)
+from _experiments import load_experiment
+
+_res = load_experiment("band_resolution")
+COARSE_FACTOR = _res.COARSE_FACTOR
+correlation_width = _res.correlation_width
+effective_factor = _res.effective_factor
+measure_band = _res.measure_band
+repeat_factor = _res.repeat_factor
 
 
 def _scene(n: int = 384, seed: int = 0) -> np.ndarray:

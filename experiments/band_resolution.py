@@ -1,4 +1,5 @@
-"""The effective resolution of a band: the detail it really carries, measured from its pixels.
+"""Study tool: the effective resolution of a band, the detail it really carries, measured from its pixels
+(not used by the engine: docs/trust.md, "A thermal band against a reflective one over clouds").
 
 A band can be delivered on a finer grid than its content: Landsat-8 thermal B10 (100 m) on the 30 m
 grid, Sentinel-2 60 m bands resampled to 10 m, MODIS or ECOSTRESS products on a finer map grid. Two
@@ -133,7 +134,7 @@ def measure_band(path, bands, centre=None, side: int = SAMPLE_SIDE) -> dict:
     import rasterio
     from rasterio.windows import Window
 
-    from .raster import valid_mask
+    from ufm_coreg.geo.raster import valid_mask
 
     with rasterio.open(path) as src:
         cx, cy = (src.width / 2.0, src.height / 2.0) if centre is None else centre
