@@ -20,3 +20,17 @@ def synth_root(tmp_path):
     return tmp_path
 
 
+
+
+@pytest.fixture(scope="session")
+def recipe_data(shared_data):
+    """{recipe name: (config, TrainData)} of the three packaged recipes, built once for the tests that
+    check which files they read."""
+    from ufm_coreg.train.config import load_config
+    from ufm_coreg.train.data import TrainData
+
+    out = {}
+    for name in ("stage1", "stage2", "stage3"):
+        cfg = load_config(name)
+        out[name] = (cfg, TrainData.from_config(cfg, shared_data))
+    return out

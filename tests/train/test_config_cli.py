@@ -37,13 +37,9 @@ def test_packaged_configs_validate(name):
         assert cfg.run.max_minutes is not None
 
 
-def test_packaged_recipes_never_use_validation_data(shared_data):
+def test_packaged_recipes_never_use_validation_data(recipe_data):
     """Every source of the recipes builds, and none reads the validation split."""
-    from ufm_coreg.train.data import TrainData
-
-    for name in ("stage1", "stage2", "stage3"):
-        cfg = load_config(name)
-        data = TrainData.from_config(cfg, shared_data)
+    for _, data in recipe_data.values():
         for s in data.sources:
             for v in s.views:
                 for r in (v.a, v.b):

@@ -104,26 +104,23 @@ def test_holdout_refuses_validation_scenes(shared_data):
         assert holdout_violations([texas], shared_data)
 
 
-def test_recipes_read_no_validation_scene(shared_data):
+def test_recipes_read_no_validation_scene(shared_data, recipe_data):
     """One definition of the split: no file a packaged recipe reads is one of its scenes, and every
     file the scene-disjoint evaluation set reads is (SRIF Optical-SAR is never read at all)."""
     from pathlib import Path
 
     from ufm_coreg.datasets import scene_disjoint_files
     from ufm_coreg.eval.pairs import make_pair_set
-    from ufm_coreg.train.config import load_config
-    from ufm_coreg.train.data import TrainData
 
     for folder in ("more/volkov_s1s2_manual", "more/tno_ir_vis", "s1s2/sen1floods11", "s1s2/bigearthnet",
                    "more/glfcr_sen12mscr"):
         _need(shared_data, folder)
     held = scene_disjoint_files(shared_data)
     trained: set[Path] = set()
-    for name in ("stage1", "stage2", "stage3"):
-        cfg = load_config(name)
+    for cfg, data in recipe_data.values():
         assert cfg.data.holdout == "scene-disjoint"
         assert "scene-disjoint" in cfg.validation.sets
-        for s in TrainData.from_config(cfg, shared_data).sources:
+        for s in data.sources:
             for v in s.views:
                 trained |= {Path(r.path).resolve() for r in (v.a, v.b)}
     assert not trained & held
