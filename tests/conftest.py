@@ -19,6 +19,11 @@ from ufm_coreg.datasets import data_root
 
 STRICT_ENV = "UFM_COREG_STRICT"
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # the test processes share the machine's cores: one torch thread each (the Matcher and the
+    # engine's CLI subprocesses read it)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 
 
 def _have_qgis() -> bool:

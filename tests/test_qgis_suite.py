@@ -70,7 +70,7 @@ def test_qgis_plugin_suite():
     env["UFM_COREG_EXECUTABLE"] = str(engine)
     proc = subprocess.run(
         [QGIS_PYTHON, "-m", "pytest", "tests/qgis", "-q", "-p", "no:cacheprovider",
-         "--confcutdir=tests/qgis", "-rs"],
+         "--confcutdir=tests/qgis", "-rs", "-o", "addopts="],
         cwd=str(REPO), env=env, capture_output=True, text=True, timeout=900)
     output = proc.stdout + proc.stderr
     tail = output[-6000:]
