@@ -26,5 +26,5 @@ def test_one_tile_each_setting(tmp_path):
     engine = next(r for r in rows if "engine default" in r["setting"])
     assert engine["options"] == {"max_side": 384, "guided_step": 64, "verify_px": None, "structural_hypothesis": None,
                                  "scale_hypothesis": None, "recheck": None, "fine_template": None,
-                                 "crop_to_valid": False}
+                                 "crop_to_valid": False, "guided_settle": None, "box_search": False}
     assert engine["median_error_px"] < 1.5, engine
