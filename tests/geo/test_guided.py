@@ -7,6 +7,7 @@ import pytest
 
 from ufm_coreg.matching.base import MatchResult
 from ufm_coreg.matching.guided import fit_homography, guided_rematch
+from _alignment import apply_h, similarity
 
 
 def _scene(seed: int, size: int = 420) -> np.ndarray:
@@ -25,18 +26,6 @@ def _scene(seed: int, size: int = 420) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), 1.0)
 
 
-def _similarity(deg, scale, tx, ty, c):
-    t = np.radians(deg)
-    R = np.array([[scale * np.cos(t), -scale * np.sin(t), 0], [scale * np.sin(t), scale * np.cos(t), 0], [0, 0, 1]])
-    T = lambda x, y: np.array([[1, 0, x], [0, 1, y], [0, 0, 1.0]])  # noqa: E731
-    return T(c + tx, c + ty) @ R @ T(-c, -c)
-
-
-def _apply(H, p):
-    q = np.c_[p, np.ones(len(p))] @ H.T
-    return q[:, :2] / q[:, 2:]
-
-
 @pytest.fixture
 def rotated_pair():
     """image0 = the scene; image1 = image0 rotated 4°, scaled 1.04 and shifted (12, -7) px:
@@ -45,7 +34,7 @@ def rotated_pair():
 
     img0 = _scene(1)
     n = img0.shape[0]
-    H = _similarity(4.0, 1.04, 12.0, -7.0, (n - 1) / 2)
+    H = similarity(4.0, 1.04, 12.0, -7.0, (n - 1) / 2)
     img1 = cv2.warpPerspective(img0, H, (n, n), flags=cv2.INTER_LINEAR)
     valid1 = cv2.warpPerspective(np.ones((n, n), np.float32), H, (n, n)) > 0.999
     return img0, img1, np.ones((n, n), bool), valid1, H
@@ -54,7 +43,7 @@ def rotated_pair():
 def _coarse(H, n, rng, noise=2.5, outliers=0.3, count=60):
     """What a coarse matcher gives: points of image0 mapped by H, with noise and outliers."""
     k0 = rng.uniform(60, n - 60, (count, 2))
-    k1 = _apply(H, k0) + rng.normal(0, noise, (count, 2))
+    k1 = apply_h(H, k0) + rng.normal(0, noise, (count, 2))
     bad = rng.random(count) < outliers
     k1[bad] = rng.uniform(0, n, (int(bad.sum()), 2))
     return MatchResult(k0, k1, np.full(count, 0.5), None, {"matcher": "coarse"})
@@ -63,10 +52,10 @@ def _coarse(H, n, rng, noise=2.5, outliers=0.3, count=60):
 def test_guided_rematch_recovers_rotation_and_scale_to_sub_pixel(rotated_pair):
     img0, img1, v0, v1, H = rotated_pair
     res = _coarse(H, img0.shape[0], np.random.default_rng(0))
-    before = np.median(np.linalg.norm(_apply(H, res.keypoints0) - res.keypoints1, axis=1))
+    before = np.median(np.linalg.norm(apply_h(H, res.keypoints0) - res.keypoints1, axis=1))
     out, info = guided_rematch(img0, img1, ("optical", "optical"), v0, v1, res)
     assert info["guided"] is True and out.extras["guided"] is True
-    err = np.linalg.norm(_apply(H, out.keypoints0) - out.keypoints1, axis=1)
+    err = np.linalg.norm(apply_h(H, out.keypoints0) - out.keypoints1, axis=1)
     assert before > 2.0
     assert np.median(err) < 0.2, np.median(err)
     assert (err < 1.0).mean() > 0.9
@@ -106,13 +95,13 @@ def test_guided_rematch_needs_a_model():
 
 def test_fit_homography_recovers_a_similarity_and_flags_outliers():
     rng = np.random.default_rng(4)
-    H = _similarity(3.0, 0.97, 5.0, 2.0, 100.0)
+    H = similarity(3.0, 0.97, 5.0, 2.0, 100.0)
     k0 = rng.uniform(0, 200, (50, 2))
-    k1 = _apply(H, k0)
+    k1 = apply_h(H, k0)
     k1[:10] += 40.0
     Hf, inl = fit_homography(k0, k1, 1.0)
     assert inl[10:].all() and not inl[:10].any()
-    assert np.abs(_apply(Hf, k0[10:]) - k1[10:]).max() < 1e-2  # float32 points
+    assert np.abs(apply_h(Hf, k0[10:]) - k1[10:]).max() < 1e-2  # float32 points
     assert fit_homography(k0[:3], k1[:3], 1.0)[0] is None
 
 
@@ -157,7 +146,7 @@ def test_guided_rematch_on_a_large_image_is_dense_and_sub_pixel(rotated_pair):
     res = _coarse(Hb, 700, np.random.default_rng(5), noise=3.0, outliers=0.3, count=80)
     out, info = guided_rematch(big0, big1, ("optical", "optical"), np.ones((700, 700), bool), v1, res)
     assert info["guided"] is True
-    err = np.linalg.norm(_apply(Hb, out.keypoints0) - out.keypoints1, axis=1)
+    err = np.linalg.norm(apply_h(Hb, out.keypoints0) - out.keypoints1, axis=1)
     assert np.median(err) < 0.2 and (err < 1.0).mean() > 0.9
     assert len(out) > 600  # the 16-px lattice over the valid part (the 24-px one held about 300)
 
@@ -172,10 +161,10 @@ def test_verify_matches_drops_what_the_pair_model_does_not_explain():
 
     rng = np.random.default_rng(3)
     n, size = 100, 256
-    H = _similarity(3.0, 1.03, 8.0, -5.0, (size - 1) / 2)
+    H = similarity(3.0, 1.03, 8.0, -5.0, (size - 1) / 2)
     # templates cover the image's centre only (as 64-px templates do on a small crop)
     k0 = rng.uniform(64, size - 64, (n, 2))
-    k1 = _apply(H, k0) + rng.normal(0, 0.3, (n, 2))
+    k1 = apply_h(H, k0) + rng.normal(0, 0.3, (n, 2))
     kind = rng.permutation(np.repeat([0, 1, 2], [60, 20, 20]))
     ang = rng.uniform(0, 2 * np.pi, n)
     k1[kind == 1] += (rng.uniform(2.2, 2.9, n)[:, None] * np.c_[np.cos(ang), np.sin(ang)])[kind == 1]
@@ -225,7 +214,7 @@ def small_pair():
     import cv2
 
     img0 = _scene(4, 192)
-    H = _similarity(2.0, 1.02, 4.0, -3.0, 95.5)
+    H = similarity(2.0, 1.02, 4.0, -3.0, 95.5)
     img1 = cv2.warpPerspective(img0, H, (192, 192), flags=cv2.INTER_LINEAR)
     valid1 = cv2.warpPerspective(np.ones((192, 192), np.float32), H, (192, 192)) > 0.999
     return img0, img1, np.ones((192, 192), bool), valid1, H
@@ -236,7 +225,7 @@ def _centre_matches(H, rng, noise=0.8):
     edge, every 16 px), each off by ``noise`` px."""
     g = np.arange(32, 161, 16, dtype=float)
     k0 = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
-    k1 = _apply(H, k0) + rng.normal(0, noise, k0.shape)
+    k1 = apply_h(H, k0) + rng.normal(0, noise, k0.shape)
     return MatchResult(k0, k1, np.full(len(k0), 0.5), None, {"matcher": "test"})
 
 
@@ -257,7 +246,7 @@ def test_fine_rematch_reaches_the_borders_and_cuts_the_corner_error(small_pair):
     assert ce(out) < min(0.6, ce(res) / 3), (ce(out), ce(res))
     k1 = out.keypoints1
     assert k1.min(0).max() < 20 and k1.max(0).min() > 171, (k1.min(0), k1.max(0))
-    err = np.linalg.norm(_apply(H, out.keypoints0) - out.keypoints1, axis=1)
+    err = np.linalg.norm(apply_h(H, out.keypoints0) - out.keypoints1, axis=1)
     fine = err[len(res):] if len(out) > len(res) else err
     assert np.median(fine) < 0.25
     # keep_input=False: the fine matches alone (none of the input's noisy keypoints)

@@ -11,6 +11,7 @@ from ufm_coreg.matching import guided
 from ufm_coreg.matching.base import MatchResult
 from ufm_coreg.matching.presets import PRESETS
 from ufm_coreg.matching.structural import StructuralMatcher
+from _alignment import apply_h, similarity
 
 
 def _scene(seed: int, size: int) -> np.ndarray:
@@ -26,18 +27,6 @@ def _scene(seed: int, size: int) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), 1.0)
 
 
-def _similarity(deg, scale, tx, ty, c):
-    t = np.radians(deg)
-    R = np.array([[scale * np.cos(t), -scale * np.sin(t), 0], [scale * np.sin(t), scale * np.cos(t), 0], [0, 0, 1]])
-    T = lambda x, y: np.array([[1, 0, x], [0, 1, y], [0, 0, 1.0]])  # noqa: E731
-    return T(c + tx, c + ty) @ R @ T(-c, -c)
-
-
-def _apply(H, p):
-    q = np.c_[p, np.ones(len(p))] @ H.T
-    return q[:, :2] / q[:, 2:]
-
-
 @pytest.fixture
 def pair():
     """image1 = image0 under 2°, 1.02 and (4, -3) px; H maps image0 pixels to image1 pixels; the
@@ -46,7 +35,7 @@ def pair():
 
     n = 224
     img0 = _scene(4, n)
-    H = _similarity(2.0, 1.02, 4.0, -3.0, (n - 1) / 2)
+    H = similarity(2.0, 1.02, 4.0, -3.0, (n - 1) / 2)
     img1 = cv2.warpPerspective(img0, H, (n, n), flags=cv2.INTER_LINEAR)
     v1 = cv2.warpPerspective(np.ones((n, n), np.float32), H, (n, n)) > 0.999
     v0 = np.ones((n, n), bool)
@@ -56,7 +45,7 @@ def pair():
 
 def _coarse(H, n, rng, noise=2.0, count=50):
     k0 = rng.uniform(50, n - 50, (count, 2))
-    return MatchResult(k0, _apply(H, k0) + rng.normal(0, noise, (count, 2)), np.full(count, 0.5), None, {})
+    return MatchResult(k0, apply_h(H, k0) + rng.normal(0, noise, (count, 2)), np.full(count, 0.5), None, {})
 
 
 @pytest.mark.parametrize("template,step,radius", [(32, 8, 4), (64, 16, 8), (48, 12, 3)])
@@ -114,7 +103,7 @@ def test_a_settled_guided_pass_is_not_repeated(pair, monkeypatch):
     assert len(calls) == 1 and info["guided"] is True and info["guided_settled"] is True
     lattice = v1.sum() / 16.0 ** 2
     assert info["guided_agree"] >= 0.5 * lattice
-    err = np.linalg.norm(_apply(H, out.keypoints0) - out.keypoints1, axis=1)
+    err = np.linalg.norm(apply_h(H, out.keypoints0) - out.keypoints1, axis=1)
     assert np.median(err) < 0.2
     # a fraction the first pass does not reach: both passes run
     calls.clear()
