@@ -245,6 +245,37 @@ def test_landsat_thermal_to_red_on_the_cloud_field_is_refused(landsat, tmp_path,
     assert not out.exists()
 
 
+@pytest.mark.slow
+def test_landsat_thermal_to_red_on_a_coarser_work_grid_is_not_silent(landsat, tmp_path):
+    """The same unmasked pair on a 90 m work grid (three times the rasters' 30 m): the matcher follows
+    the cloud field again (a shift about 12 bench px, 4 work px, off the truth). A content window of
+    128 work px would cover 11.5 km, the ground and the clouds together, and see nothing; windows of
+    the ground size of the default grid (43 work px) find the ground aligned elsewhere. The verdict
+    names that; its next step is masking the clouds, not a still coarser grid."""
+    from ufm_coreg.errors import CoregistrationError
+
+    m = _crop(landsat / "l8_B10.tif", tmp_path / "m.tif")
+    try:
+        res = coregister(m, str(landsat / "l8_B4.tif"), matcher="classical", moving_modality="thermal",
+                         reference_modality="optical", work_resolution=90)
+    except CoregistrationError as exc:  # refused is as good: the result rides on the error
+        res = exc.result
+    v = res.report["verdict"]
+    c = v["evidence"]["content"]
+    off = _applied_error(res, (0.0, 0.0), (201, 209), fitted=True)
+    print(f"L8 B10->B4 at 90 m, no mask: {v['status']}, {res.transform.kind} fitted {off:.2f} work px off, "
+          f"content {c['n_contradicted']}/{c['n_windows']}")
+    assert off > 3.0  # the fit follows the clouds: what the verdict must not call "aligned"
+    assert v["status"] in ("refused", "aligned-with-warnings")
+    assert c["n_windows"] >= 16 and c["n_contradicted"] >= 1
+    assert all(w["window"][2] <= 43 and w["window"][3] <= 43 for w in c["contradicted"])
+    flagged = [r for r in v["reason_codes"] + v["warning_codes"]
+               if r["code"] in ("content_contradicts_warp", "some_windows_contradict_warp")]
+    assert len(flagged) == 1 and flagged[0]["n_contradicted"] == c["n_contradicted"]
+    got = [s["code"] for s in v["suggestion_codes"]]
+    assert "coarser_work_resolution" not in got and "mask_clouds" in got
+
+
 def test_landsat_thermal_to_red_with_the_bqa_is_recovered(landsat, tmp_path):
     """The same pair with the BQA masks (clouds and cirrus): the GCPs lie on the ground, a known
     georeferencing error is recovered to < 0.1 px and no window contradicts the warp."""

@@ -25,7 +25,7 @@ from .state import REPORTED, RunState
 
 log = logging.getLogger(__name__)
 
-__all__ = ["decide", "refuse_unfitted", "refusal_error", "suggestion_context", "similarity_samples",
+__all__ = ["decide", "content_window", "refuse_unfitted", "refusal_error", "suggestion_context", "similarity_samples",
            "peak_search_px", "judge", "refused", "refusal_message"]
 
 #: the reason code of a refusal for too few independent GCPs (raised as TooFewGCPsError, not RefusedError)
@@ -49,7 +49,8 @@ def decide(s: RunState) -> None:
     """Stage 12: ``verdict``, ``applied``, ``tile_rows`` and ``report``."""
     qcfg, reporter = s.cfg.quality, s.reporter
     reporter.progress(0.78, "checking the evidence")
-    sims = similarity_samples(s.tasks, s.final, s.T, s.grid, s.modalities, qcfg.similarity_tiles, qcfg.similarity)
+    sims = similarity_samples(s.tasks, s.final, s.T, s.grid, s.modalities, qcfg.similarity_tiles, qcfg.similarity,
+                              window_px=content_window(s))
     s.tile_rows = tile_rows(s, s.final)
     prior = list(s.warnings)
     from ..geo.quality import outlier_survival
@@ -118,29 +119,41 @@ def _spread_pick(tasks_with_counts, k: int):
     return [tasks_with_counts[i][0] for i in idx]
 
 
+def content_window(s: RunState) -> int:
+    """The content check's window side in work pixels for this run's grid
+    (:func:`~ufm_coreg.geo.similarity.content_window_px`: the same ground whatever the work grid)."""
+    from ..geo.similarity import content_window_px
+
+    info = s.grid_info or {}
+    native = [float(info[k]) for k in ("moving_res_in_ref", "reference_res") if info.get(k)]
+    return content_window_px(getattr(s.grid, "res", None), max(native) if native else None)
+
+
 def similarity_samples(tasks: Sequence, gcps, T, grid, modalities, n_tiles: int = 4, kind: str = "auto",
-                       search: bool = True) -> list:
+                       search: bool = True, window_px: int | None = None) -> list:
     """Image similarity before/after ``T`` on up to ``n_tiles`` matched tiles (those holding final
     GCPs, spread over the overlap), each read with a margin that covers the correction; with
     ``search``, also the content check's windows (:func:`~ufm_coreg.geo.similarity.window_peaks`:
-    where the similarity peaks around the warp, within :func:`peak_search_px`)."""
+    where the similarity peaks around the warp, within :func:`peak_search_px`, on windows of about
+    ``window_px``² work px; None: :data:`~ufm_coreg.geo.similarity.CONTENT_WINDOW_PX`)."""
     if n_tiles <= 0 or kind == "none" or not len(gcps):
         return []
     counts = {int(t): int(c) for t, c in zip(*np.unique(gcps.tile_id, return_counts=True))}
     cands = [(task, counts[task.tile.id]) for task in tasks if counts.get(task.tile.id)]
     out = []
     for task in _spread_pick(cands, n_tiles):
-        s = _tile_similarity(task, T, grid, modalities, kind, search)
+        s = _tile_similarity(task, T, grid, modalities, kind, search, window_px)
         if s is not None:
             s["tile_id"] = int(task.tile.id)
             out.append(s)
     return out
 
 
-def _tile_similarity(task, T, grid, modalities, kind, search):
+def _tile_similarity(task, T, grid, modalities, kind, search, window_px=None):
     """:func:`~ufm_coreg.geo.quality.similarity_change` of one tile read with a margin, or None."""
     from ..execute.tasks import read_tile_pair
     from ..geo.quality import similarity_change
+    from ..geo.similarity import CONTENT_WINDOW_PX
     from ..geo.tiling import Tile
 
     t = task.tile
@@ -162,7 +175,8 @@ def _tile_similarity(task, T, grid, modalities, kind, search):
     dr, dc = t.row - r0, t.col - c0
     ref_c = ref[dr: dr + t.height, dc: dc + t.width]
     rv_c = rv[dr: dr + t.height, dc: dc + t.width]
-    return similarity_change(mov, mv, (c0, r0), ref_c, rv_c, (t.col, t.row), T, modalities, kind, search_px)
+    return similarity_change(mov, mv, (c0, r0), ref_c, rv_c, (t.col, t.row), T, modalities, kind, search_px,
+                             window_px=window_px or CONTENT_WINDOW_PX)
 
 
 def peak_search_px(correction_px: float, lo: int = 8, hi: int = 48) -> int:

@@ -33,7 +33,8 @@ threshold is a :class:`QualityConfig` field, documented with its measurements in
   NCC of intensities for same-modality pairs, gradient-orientation agreement (sign-invariant
   ``Σ Re(g0² ḡ1²) / Σ |g0|²|g1|²`` of complex gradients ``g = gx + i·gy``) otherwise. A correction of
   ``similarity_min_shift_px`` or more that makes the images less similar is a refusal.
-- **content check** (:func:`content_check`): on windows of about 128² px of the same tiles, the
+- **content check** (:func:`content_check`): on windows of the same tiles (about 128² pixels of the
+  coarser raster, :func:`ufm_coreg.geo.similarity.content_window_px`), the
   gradient-orientation similarity of the warp moved by every integer offset around it
   (:func:`ufm_coreg.geo.similarity.window_peaks`). Windows whose content is aligned at a distinct
   peak ``contradiction_offset_px`` or more away from the warp contradict it: GCPs that agree with
@@ -772,7 +773,10 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
     if any(v == "guessed" for v in (context.get("modality_sources") or {}).values()):
         out.append(Reason("set_modalities", f"the modalities were guessed ({' / '.join(mods)}): set "
                           "--moving-modality and --reference-modality", modalities=list(mods)))
-    if len(mods) == 2 and mods[0] != mods[1]:
+    # windows aligned elsewhere than the warp: the GCPs followed something above or apart from the
+    # ground (clouds, their shadows); a coarser grid merges the two further, a mask separates them
+    content = bool({"content_contradicts_warp", "some_windows_contradict_warp"} & (reasons | _codes(verdict.warnings)))
+    if len(mods) == 2 and mods[0] != mods[1] and not content:
         res = context.get("work_res")
         out.append(Reason("coarser_work_resolution", "cross-modal pairs match better at a coarser grid: try "
                           "--work-resolution " + (f"{2 * res:g}" if res else "twice the pixel size") + (
@@ -780,7 +784,7 @@ def suggest(verdict: Verdict, context: dict) -> list[str]:
                           work_resolution=(2 * res if res else None)))
     if not context.get("masks") and ("optical" in mods or "nir" in mods or "swir" in mods):
         ev = verdict.evidence or {}
-        if ev.get("tiles", {}).get("max_px") or ev.get("coverage", {}).get("empty_quadrants"):
+        if content or ev.get("tiles", {}).get("max_px") or ev.get("coverage", {}).get("empty_quadrants"):
             out.append(Reason("mask_clouds", "clouds or water may hold wrong GCPs: mask them (--moving-qa FILE, "
                               "--cloud-screen, --moving-mask FILE)"))
     if not out:

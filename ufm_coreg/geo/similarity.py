@@ -10,9 +10,11 @@ On a few tiles the reference window is compared with the moving image sampled at
   0 for unrelated images, insensitive to contrast inversion (SAR vs optical, red vs NIR);
 - ``gradient``: NCC of gradient magnitudes.
 
-The content check of the verdict (:func:`window_peaks`, :func:`warp_peak`): on ~128² windows of the
-same tiles, the orientation similarity of the warp moved by every integer offset around it (FFT
-cross-correlations), to find windows whose content is aligned somewhere other than the warp.
+The content check of the verdict (:func:`window_peaks`, :func:`warp_peak`): on windows of the same
+tiles, the orientation similarity of the warp moved by every integer offset around it (FFT
+cross-correlations), to find windows whose content is aligned somewhere other than the warp. The
+windows have a ground size (:func:`content_window_px`): 128² pixels of the coarser raster, so a
+work grid coarser than the rasters does not merge the ground and the clouds above it into one window.
 
 Conventions: arrays are (H, W), pixel (0, 0) of a window is work pixel ``origin`` = (col, row);
 ``T`` maps reference work pixels to moving work pixels.
@@ -24,7 +26,24 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["image_similarity", "similarity_kind", "similarity_change", "warp_peak", "window_peaks", "gradients"]
+__all__ = ["image_similarity", "similarity_kind", "similarity_change", "warp_peak", "window_peaks", "gradients",
+           "content_window_px"]
+
+#: side of the content check's windows, in pixels of the coarser raster (the default work grid)
+CONTENT_WINDOW_PX = 128
+#: the smallest window side in work pixels (a coarse work grid): below it a window holds too few edges
+MIN_CONTENT_WINDOW_PX = 32
+
+
+def content_window_px(work_res: float | None = None, native_res: float | None = None) -> int:
+    """Side of the content check's windows in work pixels: :data:`CONTENT_WINDOW_PX` pixels of the
+    coarser raster (``native_res``, ground units per pixel), so the same ground on any work grid
+    coarser than the rasters (``work_res``), at least :data:`MIN_CONTENT_WINDOW_PX` work pixels; on
+    the default grid, or one finer than the rasters, :data:`CONTENT_WINDOW_PX` work pixels."""
+    if not work_res or not native_res or not (math.isfinite(work_res) and math.isfinite(native_res)):
+        return CONTENT_WINDOW_PX
+    ratio = min(1.0, float(native_res) / float(work_res))
+    return int(max(MIN_CONTENT_WINDOW_PX, round(CONTENT_WINDOW_PX * ratio)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -92,7 +111,8 @@ def similarity_kind(modalities: Sequence[str], requested: str = "auto") -> str:
 
 
 def similarity_change(mov_img, mov_valid, mov_origin, ref_img, ref_valid, ref_origin, T,
-                      modalities=("optical", "optical"), kind: str = "auto", search_px: int = 0) -> dict | None:
+                      modalities=("optical", "optical"), kind: str = "auto", search_px: int = 0,
+                      window_px: int = CONTENT_WINDOW_PX) -> dict | None:
     """Similarity of the reference tile with the moving image before (identity) and after ``T``.
 
     mov_img/mov_valid: a moving window on the work grid whose pixel (0, 0) is work pixel
@@ -101,7 +121,8 @@ def similarity_change(mov_img, mov_valid, mov_origin, ref_img, ref_valid, ref_or
     ``ref_origin``. Both images are normalised with their modality
     (:func:`ufm_coreg.modalities.normalize`). Returns ``{"kind", "before", "after", "gain", "n_px",
     "mean_correction_px"}`` or None when too few pixels are valid both ways; with ``search_px`` > 0
-    also ``"windows"``, :func:`window_peaks` of the warped tile (the content check of the verdict).
+    also ``"windows"``, :func:`window_peaks` of the warped tile on windows of about ``window_px``²
+    (the content check of the verdict; :func:`content_window_px`).
     """
     import cv2
 
@@ -147,12 +168,12 @@ def similarity_change(mov_img, mov_valid, mov_origin, ref_img, ref_valid, ref_or
     out = {"kind": kind, "before": before, "after": after, "gain": after - before, "n_px": int(both.sum()),
            "mean_correction_px": float(corr.mean())}
     if search_px and search_px > 0:
-        out["windows"] = window_peaks(mn, mv, mov_origin, rn, rv, ref_origin, T, int(search_px))
+        out["windows"] = window_peaks(mn, mv, mov_origin, rn, rv, ref_origin, T, int(search_px), size=int(window_px))
     return out
 
 
 def window_peaks(mov_norm, mov_valid, mov_origin, ref_norm, ref_valid, ref_origin, T, search_px: int,
-                 size: int = 128, min_valid: float = 0.5) -> list:
+                 size: int = CONTENT_WINDOW_PX, min_valid: float = 0.5) -> list:
     """:func:`warp_peak` on the windows of a regular grid of about ``size``² px over the reference
     tile (those with at least ``min_valid`` valid reference pixels): in a small window ``T`` is close
     to a translation, so ``T + δ`` spans the local alternatives to the warp, and a warp that is right
