@@ -193,7 +193,6 @@ def guided_rematch(
     lattice). Returns
     ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
     ``info`` says which and the agreement counts."""
-    from ..geo.homography import apply_homography
     from ..modalities import normalize
     from .structural import StructuralMatcher
 
@@ -214,9 +213,8 @@ def guided_rematch(
     # the resampled pair is aligned by the model up to a few px: no global shift to estimate, the
     # templates search ± search_radius px around zero displacement
     sm = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
-    h1, w1 = valid1.shape[:2]
     lattice = max(1.0, float(np.count_nonzero(valid1)) / float(step) ** 2)
-    corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
+    corners = _corners(valid1.shape)
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
     # each image normalised once by its own modality (SAR to dB, percentile stretch), so the
     # resampled pair goes to the structural matcher as two plain [0, 1] images; the reference's
@@ -228,7 +226,6 @@ def guided_rematch(
         g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, box_search)
         if len(g) < min_matches:
             break
-        H_inv = np.linalg.inv(H)
         H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
         if H2 is None:
             break
@@ -239,7 +236,7 @@ def guided_rematch(
         if settle_fraction is not None and n >= settle_fraction * lattice:
             info["guided_settled"] = True
             break  # the templates confirm the model widely: another pass would find them again
-        if np.abs(apply_homography(np.linalg.inv(H2), corners) - apply_homography(H_inv, corners)).max() < 0.5:
+        if _corner_move(H2, H, corners) < 0.5:
             break  # the resampling model was already right: another pass would only repeat this one
         H = H2
     # overlapping templates see the same pixels: on a lattice denser than accept_step their agreement
@@ -330,8 +327,7 @@ def fine_rematch(
     f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
     out = result
     info["fine_step"] = step
-    h1, w1 = valid1.shape[:2]
-    corners = np.array([[0, 0], [w1 - 1, 0], [w1 - 1, h1 - 1], [0, h1 - 1]], np.float64)
+    corners = _corners(valid1.shape)
     for it in range(max(1, int(iterations))):
         g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, box_search)
         if len(g) < min_matches:
@@ -350,6 +346,12 @@ def fine_rematch(
             break  # the model the pass gives is the one it resampled by: another pass would repeat it
     out.extras.update(info)
     return out, info
+
+
+def _corners(shape) -> np.ndarray:
+    """The four corner pixels of an (h, w, ...) image, (x, y)."""
+    h, w = shape[:2]
+    return np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
 
 
 def _corner_move(Ha: np.ndarray, Hb: np.ndarray, corners: np.ndarray) -> float:
