@@ -20,35 +20,42 @@ from ..geo.reasons import Reason
 from .masks import drop_masked
 from .state import RunState
 
-__all__ = ["collect_gcps", "filter_gcps", "cap_gcps", "small_scene_filter"]
+__all__ = ["collect_gcps", "tile_gcps", "filter_gcps", "cap_gcps", "small_scene_filter"]
 
 
 def collect_gcps(s: RunState) -> None:
     """Stage 8: ``raw``, the GCPs of every matched tile."""
+    s.reporter.progress(0.76, "filtering GCPs and fitting the transform")
+    s.raw = tile_gcps(s, s.results.values())
+    s.kept = s.raw
+
+
+def tile_gcps(s: RunState, results):
+    """The GCPs of the tile results ``results`` (:class:`~ufm_coreg.execute.tasks.TileResult`) in
+    work-grid pixels: the moving positions include the run's ``offset``, or go back through its tiles'
+    ``moving_warp``."""
     from ..geo.gcps import GCPSet
 
-    s.reporter.progress(0.76, "filtering GCPs and fitting the transform")
     by_id = {t.id: t for t in s.selected}
     offset = s.offset
     if s.warp is None:
         sets = [GCPSet.from_match(r.match_result(), (by_id[r.tile_id].col, by_id[r.tile_id].row), r.tile_id,
                                   (by_id[r.tile_id].col + offset[0], by_id[r.tile_id].row + offset[1]))
-                for r in s.results.values() if r.n_matches]
+                for r in results if r.n_matches]
     else:  # moving keypoints through the tiles' warp into the work grid's own frame
         from ..execute.tasks import moving_to_work
         from ..matching.base import MatchResult
 
         task_of = {t.tile.id: t for t in s.tasks}
         sets = []
-        for r in s.results.values():
+        for r in results:
             if r.n_matches:
                 m = r.match_result()
                 moved = MatchResult(moving_to_work(task_of[r.tile_id], m.keypoints0), m.keypoints1, m.confidence,
                                     m.sigma2, m.extras)
                 sets.append(GCPSet.from_match(moved, (by_id[r.tile_id].col, by_id[r.tile_id].row), r.tile_id,
                                               (0.0, 0.0)))
-    s.raw = GCPSet.concat(sets)
-    s.kept = s.raw
+    return GCPSet.concat(sets)
 
 
 def filter_gcps(s: RunState) -> None:

@@ -6,9 +6,11 @@
   ``moving_offset`` when confident and large enough.
 - :func:`match_tiles`: one :class:`~ufm_coreg.execute.tasks.TileTask` per selected tile, run by the
   executor in rounds (progress and cancellation between rounds).
-- :func:`search_pairs`: a UFM tile that found too little (on a scene of one tile: the scene) is
-  matched again as one pair with the matcher's full cascade and dense templates
-  (:mod:`ufm_coreg.matching.pair_search`); a matcher that failed on every tile ends the run.
+- :func:`search_pairs`: a UFM tile that found too little (on a scene of one tile: the scene), or
+  whose median displacement disagrees with its neighbouring tiles'
+  (:func:`ufm_coreg.geo.filtering.neighbour_disagreement`), is matched again as one pair with the
+  matcher's full cascade and dense templates (:mod:`ufm_coreg.matching.pair_search`); a matcher that
+  failed on every tile ends the run.
 """
 from __future__ import annotations
 
@@ -17,10 +19,15 @@ from dataclasses import replace
 from ..errors import CoregistrationError
 from ..geo.reasons import Reason
 from ..progress import Stage, check_cancelled
-from .masks import task_masks
+from .masks import drop_masked, task_masks
 from .state import RunState
 
-__all__ = ["search_offset", "match_tiles", "search_pairs"]
+__all__ = ["search_offset", "match_tiles", "search_pairs", "MAX_DISAGREEING_TILES"]
+
+#: at most this many tiles whose matches disagree with their neighbours are searched again at pair
+#: level (the most disagreeing first), besides the tiles that found too little
+#: (:data:`~ufm_coreg.matching.pair_search.MAX_RESEARCHED_TILES`)
+MAX_DISAGREEING_TILES = 4
 
 
 def search_offset(s: RunState) -> None:
@@ -101,24 +108,21 @@ def match_tiles(s: RunState) -> None:
 def search_pairs(s: RunState) -> None:
     """Stage 7: ``pair_searched`` (and better ``results`` for the tiles searched again); the
     warning for tiles the matcher failed on."""
-    from ..matching.pair_search import MAX_RESEARCHED_TILES, needs_pair_search, research_tile
+    from ..matching.pair_search import MAX_RESEARCHED_TILES, needs_pair_search
 
     results = s.results
     # only for UFM, whose scene tiles run without its pair-level cascade (the scene preset); the other
     # matchers match a tile as they match a pair (dense templates added to a classical run turned an
     # unmatchable S1 VH / clouded S2 NIR pair into "aligned": tests/trust/test_refusals.py)
-    redo = sorted((t for t in s.tasks if s.matcher_name == "ufm" and s.spec.instance is None
-                   and needs_pair_search(results.get(t.tile.id), t.min_valid)),
-                  key=lambda t: -results[t.tile.id].valid_fraction)[:MAX_RESEARCHED_TILES]
-    for t in redo:
-        check_cancelled(s.reporter)
-        s.reporter.progress(0.75, f"pair-level search of tile {t.tile.id} ({results[t.tile.id].n_matches} matches)")
-        new = research_tile(t, s.pair_spec)
-        s.pair_searched.append({"tile_id": t.tile.id, "n_before": results[t.tile.id].n_matches,
-                                "n_after": new.n_matches, **new.extras.get("pair_search", {})})
-        if new.n_matches > results[t.tile.id].n_matches:
-            results[t.tile.id] = new
-    if redo:
+    if s.matcher_name == "ufm" and s.spec.instance is None:
+        few = sorted((t for t in s.tasks if needs_pair_search(results.get(t.tile.id), t.min_valid)),
+                     key=lambda t: -results[t.tile.id].valid_fraction)[:MAX_RESEARCHED_TILES]
+        for t in few:
+            old = results[t.tile.id]
+            new = _research(s, t, f"{old.n_matches} matches")
+            _record(s, old, new, new.n_matches > old.n_matches, why="few matches")
+        _research_disagreeing(s, {t.tile.id for t in few})
+    if s.pair_searched:
         s.timer.lap("pair search")
 
     failed = [r for r in results.values() if r.status.startswith("failed")]
@@ -129,3 +133,48 @@ def search_pairs(s: RunState) -> None:
             raise CoregistrationError(
                 f"the {s.matcher_name} matcher failed on every tile ({failed[0].status}); try another --matcher"
             )
+
+
+def _research(s: RunState, task, what: str):
+    """Tile ``task`` matched again at pair level (:func:`~ufm_coreg.matching.pair_search.research_tile`);
+    ``what``: why, for the progress message."""
+    from ..matching.pair_search import research_tile
+
+    check_cancelled(s.reporter)
+    s.reporter.progress(0.75, f"pair-level search of tile {task.tile.id} ({what})")
+    return research_tile(task, s.pair_spec)
+
+
+def _record(s: RunState, old, new, kept: bool, **entry) -> None:
+    """The tile's entry of ``pair_searched`` (why it was searched, its match counts, whether the new
+    result replaced the tile's, the search's own report); the new result kept when ``kept``."""
+    if kept:
+        s.results[new.tile_id] = new
+    s.pair_searched.append({"tile_id": new.tile_id, "why": entry.pop("why"), "n_before": old.n_matches,
+                            "n_after": new.n_matches, **entry, "kept": bool(kept),
+                            **new.extras.get("pair_search", {})})
+
+
+def _research_disagreeing(s: RunState, searched: set) -> None:
+    """The tiles whose median displacement disagrees with their neighbours'
+    (:func:`ufm_coreg.geo.filtering.neighbour_disagreement`, on the GCPs the masks leave), at most
+    :data:`MAX_DISAGREEING_TILES` not searched yet, matched again at pair level. The new result is kept
+    when it agrees with the neighbours' prediction (within the tile's limit), or agrees better and
+    has more matches."""
+    import numpy as np
+
+    from ..geo.filtering import neighbour_disagreement, tile_medians
+    from .gcps import tile_gcps
+
+    cfg = s.cfg.filter
+    test = neighbour_disagreement(drop_masked(tile_gcps(s, s.results.values()), s.masks)[0], cfg)
+    task_of = {t.tile.id: t for t in s.tasks}
+    for tid in [t for t in test["disagreeing"] if t not in searched][:MAX_DISAGREEING_TILES]:
+        row, old = test["tiles"][tid], s.results[tid]
+        new = _research(s, task_of[tid], f"{row['deviation_px']:.1f} px from its neighbours' displacement")
+        med = tile_medians(drop_masked(tile_gcps(s, [new]), s.masks)[0], cfg).get(tid)
+        dev = None if med is None else float(np.hypot(*(med["median"] - np.asarray(row["prediction_px"]))))
+        kept = dev is not None and (dev <= row["limit_px"]
+                                    or (dev < row["deviation_px"] and new.n_matches > old.n_matches))
+        _record(s, old, new, kept, why="disagrees with neighbours", deviation_px=round(row["deviation_px"], 3),
+                limit_px=round(row["limit_px"], 3), deviation_after_px=None if dev is None else round(dev, 3))

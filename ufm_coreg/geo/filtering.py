@@ -25,6 +25,9 @@ Stages (each can be switched off by its parameter, see :class:`FilterConfig`):
    duplicates that overlapping tiles produce.
 
 :func:`reject_by_model` is the final residual-based pass after a transform is fitted.
+:func:`neighbour_disagreement` compares whole tiles: each tile's median displacement against the
+prediction of its neighbouring tiles (the engine searches a disagreeing tile again, before these
+stages run: :func:`ufm_coreg.engine.match.search_pairs`).
 """
 from __future__ import annotations
 
@@ -38,8 +41,8 @@ from .gcps import GCPSet
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FilterConfig", "filter_gcps", "reject_by_model", "region_holdout", "REGION_KINDS", "MotionConfig",
-           "split_motions", "exclude_second_motion"]
+__all__ = ["FilterConfig", "filter_gcps", "reject_by_model", "tile_medians", "neighbour_disagreement", "region_holdout",
+           "REGION_KINDS", "MotionConfig", "split_motions", "exclude_second_motion"]
 
 _MAD = 1.4826  # MAD → sigma for a normal distribution
 
@@ -317,6 +320,109 @@ def filter_gcps(gcps: GCPSet, config: FilterConfig | None = None) -> tuple[GCPSe
 
     log.info("GCP filtering: %d -> %d (%s)", n0, len(g), ", ".join(f"{s['name']} {s['out']}" for s in stages))
     return g, {"stages": stages, "config": cfg.to_dict(), "n_in": n0, "n_out": len(g)}
+
+
+#: the nearest tiles whose displacements predict a tile's (:func:`neighbour_disagreement`)
+TILE_NEIGHBOURS = 8
+#: a tile is tested only when at least this many other tiles have a displacement of their own (five:
+#: an affine takes three, and one of them may disagree with the other four)
+MIN_TILE_NEIGHBOURS = 5
+#: a tile disagrees with its neighbours when its median displacement lies farther from their
+#: prediction than this many robust sigmas (the spread of every tile's deviation, with the tile's
+#: own standard error added in quadrature; the per-tile stage's ``tile_mad_k``) ...
+TILE_DISAGREEMENT_K = 4.0
+#: ... and farther than this (px): the global-model stage's MAGSAC threshold (``ransac_threshold_px``),
+#: beyond which a tile's matches are outliers of any smooth model through its neighbours
+TILE_DISAGREEMENT_MIN_PX = 3.0
+
+
+def tile_medians(gcps: GCPSet, config: FilterConfig | None = None) -> dict:
+    """Each tile's displacement, from its GCPs that pass the ``finite`` and ``confidence`` stages
+    (tiles with at least ``tile_min_points`` of them): ``{tile_id: {"centre": (2,), "median": (2,),
+    "se": standard error of the median (px), "n"}}``, in work-grid pixels."""
+    cfg = config if config is not None else FilterConfig()
+    ok = np.isfinite(gcps.ref_xy).all(1) & np.isfinite(gcps.mov_xy).all(1) & np.isfinite(gcps.confidence)
+    ok &= np.isfinite(gcps.sigma2) & (gcps.confidence >= cfg.min_confidence)
+    if cfg.max_sigma2 > 0:
+        ok &= gcps.sigma2 <= cfg.max_sigma2
+    g = gcps.subset(ok)
+    disp = g.displacement()
+    out = {}
+    for t in np.unique(g.tile_id):
+        idx = np.flatnonzero(g.tile_id == t)
+        if len(idx) < cfg.tile_min_points:
+            continue
+        med = np.median(disp[idx], axis=0)
+        spread = _MAD * float(np.median(np.hypot(*(disp[idx] - med).T)))
+        # the median's standard error: sqrt(pi / 2) times the mean's
+        out[int(t)] = {"centre": g.ref_xy[idx].mean(0), "median": med,
+                       "se": 1.2533 * spread / np.sqrt(len(idx)), "n": int(len(idx))}
+    return out
+
+
+def _consensus_affine(xy: np.ndarray, d: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The displacement at ``at`` of an affine through displacements ``d`` at ``xy`` (K, 2) that the
+    ones disagreeing with the rest do not move: of the affines through three of them, the one of
+    least truncated squared residual (MSAC, truncated at ``TILE_DISAGREEMENT_MIN_PX``), refitted by
+    least squares to those within ``TILE_DISAGREEMENT_MIN_PX`` of it; their median when no three
+    span a triangle."""
+    from itertools import combinations
+
+    c = xy.mean(0)
+    s = max(float(np.abs(xy - c).max()), 1.0)
+    a = np.column_stack([np.ones(len(xy)), (xy - c) / s])
+    tri = np.array(list(combinations(range(len(xy)), 3)))
+    tri = tri[np.abs(np.linalg.det(a[tri])) > 0.05]  # a triangle, not three tiles in a row
+    if not len(tri):
+        return np.median(d, axis=0)
+    coef = np.linalg.solve(a[tri], d[tri])  # (T, 3, 2)
+    res = np.hypot(*np.moveaxis(np.einsum("ki,tij->tkj", a, coef) - d, 2, 0))  # (T, K)
+    thr = TILE_DISAGREEMENT_MIN_PX
+    best = int(np.argmin(np.minimum(res, thr) ** 2 @ np.ones(len(xy))))
+    keep = res[best] <= thr
+    fit = coef[best]
+    if keep.sum() > 3:
+        fit, *_ = np.linalg.lstsq(a[keep], d[keep], rcond=None)
+    return np.concatenate([[1.0], (at - c) / s]) @ fit
+
+
+def neighbour_disagreement(gcps: GCPSet, config: FilterConfig | None = None) -> dict:
+    """Tiles whose displacement disagrees with their neighbours' (the tile-level counterpart of the
+    ``neighbour consistency`` stage).
+
+    Each tile's median displacement (:func:`tile_medians`) is predicted from its
+    :data:`TILE_NEIGHBOURS` nearest tiles, when at least :data:`MIN_TILE_NEIGHBOURS` others exist,
+    by an affine through them (it follows a scale or rotation between the rasters from tile to tile)
+    that neighbours which disagree themselves do not move (:func:`_consensus_affine`). A tile disagrees
+    when its deviation exceeds ``max(TILE_DISAGREEMENT_K · sqrt(sigma² + se²),
+    TILE_DISAGREEMENT_MIN_PX)``, sigma being 1.4826 × the median deviation of all tiles and se the
+    tile's own standard error.
+
+    Returns ``{"n_tested", "sigma_px", "tiles": {tile_id: {"median_px", "prediction_px",
+    "deviation_px", "limit_px", "n"}}, "disagreeing": [tile ids, the largest deviation relative to
+    its limit first]}``.
+    """
+    cfg = config if config is not None else FilterConfig()
+    med = tile_medians(gcps, cfg)
+    ids = sorted(med)
+    out = {"n_tested": 0, "sigma_px": None, "tiles": {}, "disagreeing": []}
+    if len(ids) < MIN_TILE_NEIGHBOURS + 1:
+        return out
+    xy = np.array([med[t]["centre"] for t in ids])
+    d = np.array([med[t]["median"] for t in ids])
+    nb = _knn(xy, xy, min(TILE_NEIGHBOURS, len(ids) - 1), True)
+    pred = np.array([_consensus_affine(xy[j], d[j], xy[i]) for i, j in enumerate(nb)])
+    dev = np.hypot(*(d - pred).T)
+    sigma = _MAD * float(np.median(dev))
+    rows = {}
+    for i, t in enumerate(ids):
+        limit = max(TILE_DISAGREEMENT_K * float(np.hypot(sigma, med[t]["se"])), TILE_DISAGREEMENT_MIN_PX)
+        rows[t] = {"median_px": [float(v) for v in d[i]], "prediction_px": [float(v) for v in pred[i]],
+                   "deviation_px": float(dev[i]), "limit_px": limit, "n": med[t]["n"]}
+    out.update(n_tested=len(ids), sigma_px=sigma, tiles=rows,
+               disagreeing=sorted((t for t in ids if rows[t]["deviation_px"] > rows[t]["limit_px"]),
+                                  key=lambda t: -rows[t]["deviation_px"] / rows[t]["limit_px"]))
+    return out
 
 
 def reject_by_model(T, gcps: GCPSet, k: float = 3.0, min_px: float = 0.1) -> tuple[GCPSet, dict]:
