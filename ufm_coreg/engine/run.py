@@ -58,7 +58,7 @@ def run_stages(s: RunState) -> CoregResult:
     masks.prepare_masks(s)    # 4. mask files, QA bands, cloud screen on the work grid
     match.search_offset(s)    # 5. rotation / coarse search: one displacement for the whole overlap
     match.match_tiles(s)      # 6. tile tasks through the executor
-    match.search_pairs(s)     # 7. pair-level search of the tiles that found too little
+    match.search_pairs(s)     # 7. pair-level search of tiles that found too little or disagree with neighbours
     gcps.collect_gcps(s)      # 8. matches -> GCPs on the work grid
     try:
         gcps.filter_gcps(s)   # 9. masks, staged filters, de-duplication, fit cap
