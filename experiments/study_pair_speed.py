@@ -139,13 +139,15 @@ def apply_rules(matcher: Matcher, rules: dict) -> Matcher:
         guided_mod._match_resampled = _match_resampled_radii
 
         def _guide(self, images, mods, prepared, res):
-            first = r1 if need is None or _support_fraction(res) >= float(need) else GUIDED_RADIUS
+            support = _support_fraction(res) if need is not None else None
+            first = r1 if need is None or support >= float(need) else GUIDED_RADIUS
             _RADII.update(radii=(first, r2), **{"pass": 0})
             try:
                 out = Matcher._guide(self, images, mods, prepared, res)
             finally:
                 _RADII.update(radii=None, **{"pass": 0})
             out.extras.setdefault("study_radius1", first)
+            out.extras.setdefault("study_support1", support)
             return out
 
         matcher._guide = types.MethodType(_guide, matcher)
@@ -182,6 +184,17 @@ def build_variant(fields: dict, threads: int) -> Matcher:
     return apply_rules(build_matcher("ufm", ufm_options={"preset": preset, "threads": threads, **options}), rules)
 
 
+def skip_first(specs: list, skip: int) -> list:
+    """``specs`` without the first ``skip`` of each category (in the set's order)."""
+    seen: dict = {}
+    out = []
+    for spec in specs:
+        seen[spec.category] = seen.get(spec.category, 0) + 1
+        if seen[spec.category] > skip:
+            out.append(spec)
+    return out
+
+
 # ------------------------------------------------------------------ summaries
 def summarise(rows: list[dict], names) -> tuple[dict, dict]:
     """(per matcher: aggregate overall and per category, per UFM variant: the median over pairs of
@@ -192,11 +205,16 @@ def summarise(rows: list[dict], names) -> tuple[dict, dict]:
         summary[name] = {"overall": aggregate(mine)}
         for cat in dict.fromkeys(r["category"] for r in mine):
             summary[name][cat] = aggregate([r for r in mine if r["category"] == cat])
+    ratio = {name: _median_ratio(rows, name, "time_s") for name in names if name != "sift"}
+    return summary, ratio
+
+
+def _median_ratio(rows: list[dict], name: str, key: str, over: str = "sift") -> float:
+    """The median over pairs of matcher ``name``'s ``key`` (seconds) over matcher ``over``'s."""
     t = {}
     for r in rows:
-        t.setdefault((r["category"], r["id"]), {})[r["matcher"]] = r["time_s"]
-    ratio = {name: float(np.median([v[name] / v["sift"] for v in t.values()])) for name in names if name != "sift"}
-    return summary, ratio
+        t.setdefault((r["category"], r["id"]), {})[r["matcher"]] = r.get(key)
+    return float(np.median([v[name] / max(v[over], 1e-9) for v in t.values()]))
 
 
 def _cell(s: dict) -> str:
@@ -219,6 +237,11 @@ def markdown(out: dict) -> str:
                      + f" | {summary['sift'][c]['time_per_pair_s']:.2f} |")
     lines.append("| **median over pairs of the time / SIFT's** | " + " | ".join(f"{ratio[n]:.2f}×" for n in names)
                  + f" | 1× (median {out['median_sift_s']:.2f} s) |")
+    if "median_cpu_over_after" in out:
+        lines.append("| median over pairs of the CPU time / SIFT's | "
+                     + " | ".join(f"{out['median_cpu_over_sift'][n]:.2f}×" for n in names) + " | 1× |")
+        lines.append("| median over pairs of the CPU time / `after`'s | "
+                     + " | ".join(f"{out['median_cpu_over_after'][n]:.2f}" for n in names) + " | |")
     pairs = {}
     for r in out["pairs"]:
         pairs.setdefault((r["category"], r["id"]), {})[r["matcher"]] = r
@@ -235,6 +258,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--set", default="scene-disjoint")
     ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--skip", type=int, default=0, help="leave out the first SKIP pairs of each category")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--categories", default=None, help="comma-separated categories to keep")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of UFM (default 1)")
@@ -250,7 +274,8 @@ def main() -> None:
     variants["after"] = {}
     for fields in variants.values():
         split_variant(fields)  # unknown keys fail before any pair is loaded
-    specs = make_pair_set(a.set, limit=a.limit, seed=a.seed, categories=cats)
+    specs = make_pair_set(a.set, limit=None if a.limit is None else a.limit + a.skip, seed=a.seed, categories=cats)
+    specs = skip_first(specs, a.skip)
     matchers = {"sift": build_matcher("sift")}
     for name, fields in variants.items():
         matchers[name] = build_variant(fields, a.threads)
@@ -262,21 +287,27 @@ def main() -> None:
         for name, m in matchers.items():
             if i == 0:
                 match_pair(m, pair)  # warm-up, untimed
+            cpu = time.process_time()
             res, secs, _ = match_pair(m, pair)
+            cpu = time.process_time() - cpu
             row = score_pair(pair, res, secs)
+            row["cpu_s"] = cpu
             ex = res.extras
             row.update(matcher=name, hypothesis=ex.get("hypothesis"), gate=ex.get("hypothesis_gate"),
                        settled=ex.get("guided_settled"), fine_passes=ex.get("fine_passes"),
-                       recheck=ex.get("recheck"), radius1=ex.get("study_radius1"))
+                       recheck=ex.get("recheck"), radius1=ex.get("study_radius1"),
+                       support1=ex.get("study_support1"))
             rows.append(row)
-            print(f"{name:10s} {pair.category}/{pair.id}: corner error {row['corner_error']:.2f} px, {secs:.2f} s",
-                  flush=True)
+            print(f"{name:10s} {pair.category}/{pair.id}: corner error {row['corner_error']:.2f} px, {secs:.2f} s "
+                  f"({cpu:.2f} s CPU)", flush=True)
         load.append(os.getloadavg())
     summary, ratio = summarise(rows, matchers)
-    out = {"set": a.set, "limit": a.limit, "seed": a.seed, "threads": a.threads, "variants": variants,
+    out = {"set": a.set, "limit": a.limit, "skip": a.skip, "seed": a.seed, "threads": a.threads, "variants": variants,
            "started": started, "finished": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "load_average": os.getloadavg(), "load_range_1min": [min(x[0] for x in load), max(x[0] for x in load)],
            "pairs": rows, "summary": summary, "median_time_over_sift": ratio,
+           "median_cpu_over_sift": {n: _median_ratio(rows, n, "cpu_s") for n in ratio},
+           "median_cpu_over_after": {n: _median_ratio(rows, n, "cpu_s", "after") for n in ratio},
            "median_sift_s": float(np.median([r["time_s"] for r in rows if r["matcher"] == "sift"]))}
     with open(a.json, "w") as f:
         json.dump(out, f, indent=1, default=float)
@@ -289,6 +320,7 @@ def main() -> None:
               f"{100 * s['success_rate']:.0f} %, median CE {s['median_corner_error']:.2f} px, "
               f"{s['time_per_pair_s']:.2f} s a pair (mean)")
     print("median over pairs of the time over SIFT's:", {k: round(v, 2) for k, v in ratio.items()})
+    print("the same of the CPU time:", {k: round(v, 2) for k, v in out["median_cpu_over_sift"].items()})
 
 
 if __name__ == "__main__":

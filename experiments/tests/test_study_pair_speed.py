@@ -95,7 +95,7 @@ def test_the_recheck_gate_rule_confirms_a_widely_supported_first_set(study, monk
 
 def test_markdown_lists_every_category_matcher_and_pair(study):
     row = lambda m, t, ce: {"matcher": m, "category": "Nighttime", "id": "141", "time_s": t,  # noqa: E731
-                            "corner_error": ce, "mma": [0.5] * 10, "success": ce < 10, "n_matches": 10,
+                            "corner_error": ce, "cpu_s": t, "mma": [0.5] * 10, "success": ce < 10, "n_matches": 10,
                             "n_inliers": 8, "H_rmse": 1.0, "V_rmse": 1.0, "HV_rmse": 1.0}
     rows = [row("sift", 1.0, 20.0), row("after", 4.0, 2.0), row("mm500", 2.5, 2.5)]
     summary, ratio = study.summarise(rows, ["sift", "after", "mm500"])
@@ -104,3 +104,10 @@ def test_markdown_lists_every_category_matcher_and_pair(study):
     assert "| Nighttime (1) |" in text and "| **overall** (1) |" in text
     assert "| 4.00× | 2.50× | 1× (median 1.00 s) |" in text
     assert "| Nighttime 141 | 1.00 | 2.00, 4.0× | 2.50, 2.5× |" in text
+
+
+def test_skip_leaves_out_the_first_pairs_of_each_category(study):
+    specs = [types.SimpleNamespace(category=c, id=i) for c, i in
+             [("A", "1"), ("A", "2"), ("A", "3"), ("B", "1"), ("B", "2"), ("C", "1")]]
+    assert [(s.category, s.id) for s in study.skip_first(specs, 1)] == [("A", "2"), ("A", "3"), ("B", "2")]
+    assert study.skip_first(specs, 0) == specs
