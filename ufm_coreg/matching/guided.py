@@ -52,6 +52,11 @@ pairs they run from integral images of the two feature stacks' channel products,
 for all templates at a time (``box_search``, the preset's field; the same surfaces as one FFT per
 template, to float rounding); the engine's tiles keep the FFT search.
 
+:func:`guided_from_model` runs steps 2–5 around a given model instead of a set's homography (the UFM
+matcher's correlation hypothesis on small pairs: a whole-image shift); its set is kept when at least
+``min_matches`` of it agree. Every fit of the passes, verification and the fine pass is a homography
+unless ``model`` says ``"similarity"`` or ``"affine"`` (the UFM matcher's small pairs).
+
 Input that needs no rescue is left alone: when 90 % of it (and at least 30 matches) already agrees
 with one homography at 3 px, steps 2–5 are skipped (``skip_fraction``, ``skip_min``).
 
@@ -79,7 +84,7 @@ import numpy as np
 
 from .base import MatchResult
 
-__all__ = ["guided_rematch", "fine_rematch", "fit_homography", "verify_matches", "verify_mask", "scene_guided_step",
+__all__ = ["guided_rematch", "guided_from_model", "fine_rematch", "fit_homography", "verify_matches", "verify_mask", "scene_guided_step",
            "TEMPLATE", "STEP", "SCENE_STEP", "ACCEPT_STEP", "VERIFY_PX", "FINE_TEMPLATE", "FINE_STEP", "FINE_RADIUS",
            "FINE_ITERATIONS", "FINE_MAX_TEMPLATES"]
 
@@ -104,27 +109,30 @@ FINE_TEMPLATE, FINE_STEP, FINE_RADIUS, FINE_ITERATIONS = 32, 8, 4, 2
 FINE_MAX_TEMPLATES = 16384
 
 
-def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float) -> tuple[np.ndarray | None, np.ndarray]:
-    """MAGSAC++ homography k0 -> k1 (``threshold`` px in image 1); ``(H, inliers)``, H None when
-    fewer than four matches, the fit fails or H is singular (it is inverted to resample)."""
+def fit_homography(k0: np.ndarray, k1: np.ndarray, threshold: float,
+                   model: str = "homography") -> tuple[np.ndarray | None, np.ndarray]:
+    """MAGSAC++ homography k0 -> k1 (``threshold`` px in image 1; ``model``: or ``"affine"``,
+    ``"similarity"``, as a 3×3 matrix); ``(H, inliers)``, H None when too few matches, the fit fails
+    or H is singular (it is inverted to resample)."""
     from ..geo.homography import estimate_homography
 
-    H, inl = estimate_homography(k0, k1, "magsac", threshold, confidence=0.999, max_iters=5000)
+    H, inl = estimate_homography(k0, k1, "magsac", threshold, model=model, confidence=0.999, max_iters=5000)
     if H is not None and abs(np.linalg.det(H)) < 1e-12:
         return None, np.zeros(len(inl), bool)
     return H, inl
 
 
 def verify_mask(result: MatchResult, max_residual: float = VERIFY_PX, threshold: float = 3.0,
-                min_keep: int = 8) -> np.ndarray | None:
+                min_keep: int = 8, model: str = "homography") -> np.ndarray | None:
     """The matches of ``result`` within ``max_residual`` px of its own MAGSAC++ homography at
-    ``threshold`` px, as a boolean mask; None when there is nothing to verify against (no model, or
-    fewer than ``min_keep`` matches in all or within the bound). See :func:`verify_matches`."""
+    ``threshold`` px (``model``: or ``"affine"``, its own affine), as a boolean mask; None when there
+    is nothing to verify against (no model, or fewer than ``min_keep`` matches in all or within the
+    bound). See :func:`verify_matches`."""
     from ..geo.homography import apply_homography, estimate_homography
 
     if max_residual is None or len(result) < max(4, int(min_keep)):
         return None
-    H, _ = estimate_homography(result.keypoints0, result.keypoints1, "magsac", float(threshold))
+    H, _ = estimate_homography(result.keypoints0, result.keypoints1, "magsac", float(threshold), model=model)
     if H is None:
         return None
     r = np.linalg.norm(apply_homography(H, result.keypoints0) - result.keypoints1, axis=1)
@@ -133,7 +141,7 @@ def verify_mask(result: MatchResult, max_residual: float = VERIFY_PX, threshold:
 
 
 def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, threshold: float = 3.0,
-                   min_keep: int = 8) -> MatchResult:
+                   min_keep: int = 8, model: str = "homography") -> MatchResult:
     """Keep the matches of ``result`` within ``max_residual`` px of its own homography.
 
     The homography is MAGSAC++'s at ``threshold`` px (the evaluation's fit,
@@ -146,7 +154,7 @@ def verify_matches(result: MatchResult, max_residual: float = VERIFY_PX, thresho
     ``verified`` (whether the set was cut) and ``verify_dropped`` (how many were); the rule was chosen
     among others on the validation split (``experiments/study_verify_rules.py``, docs/MODEL.md
     "Studied and not adopted")."""
-    keep = verify_mask(result, max_residual, threshold, min_keep)
+    keep = verify_mask(result, max_residual, threshold, min_keep, model)
     if keep is None:
         return result
     out = result.subset(keep)
@@ -173,6 +181,7 @@ def guided_rematch(
     accept_step: int = ACCEPT_STEP,
     settle_fraction: float | None = None,
     box_search: bool = False,
+    model: str = "homography",
 ) -> tuple[MatchResult, dict]:
     """Re-match ``image0`` (moving) to ``image1`` (reference) around the model of ``result``.
 
@@ -190,26 +199,74 @@ def guided_rematch(
     would find the same templates (None: every pass that moves the model). ``box_search``: the
     templates' search by :class:`~ufm_coreg.matching.structural.StructuralMatcher`'s integral-image
     surfaces (``match_features(box_search=True)``: the same to float rounding, faster on this
-    lattice). Returns
+    lattice). ``model``: what every fit of the pass is (``"homography"``; ``"similarity"`` or
+    ``"affine"``: the UFM matcher's small pairs, whose templates cover too little of the image for
+    eight parameters). Returns
     ``(result', info)``: ``result'`` is the guided set or ``result`` itself (see the module doc);
     ``info`` says which and the agreement counts."""
-    from ..modalities import normalize
-    from .structural import StructuralMatcher
-
     k0, k1 = result.keypoints0, result.keypoints1
     info: dict = {"guided": False}
     if len(k0) < min_matches:
         info["guided_reason"] = "too few matches for a model"
         return result, info
-    _, inl_in = fit_homography(k0, k1, accept_threshold)
+    _, inl_in = fit_homography(k0, k1, accept_threshold, model)
     base = int(inl_in.sum())
     if base >= max(skip_min, skip_fraction * len(k0)):
         info.update(guided_agree_input=base, guided_reason="the matches already agree with one model")
         return result, info
-    H, inl = fit_homography(k0, k1, model_threshold)
+    H, inl = fit_homography(k0, k1, model_threshold, model)
     if H is None or int(inl.sum()) < min_matches:
         info["guided_reason"] = "no model with enough support"
         return result, info
+    return _guided_passes(image0, image1, modalities, valid0, valid1, H, result, base, info, iterations,
+                          accept_threshold, min_matches, template_size, step, search_radius, accept_step,
+                          settle_fraction, box_search, model)
+
+
+def guided_from_model(
+    image0: np.ndarray,
+    image1: np.ndarray,
+    modalities,
+    valid0: np.ndarray,
+    valid1: np.ndarray,
+    H: np.ndarray,
+    extras: dict | None = None,
+    iterations: int = 2,
+    accept_threshold: float = 3.0,
+    min_matches: int = 6,
+    template_size: int = TEMPLATE,
+    step: int = STEP,
+    search_radius: int = 8,
+    accept_step: int = ACCEPT_STEP,
+    settle_fraction: float | None = None,
+    box_search: bool = False,
+    model: str = "homography",
+) -> tuple[MatchResult, dict]:
+    """Guided re-matching (:func:`guided_rematch`, steps 2–5) around a given model instead of the
+    homography of a set of matches: ``H`` maps ``image0`` (moving) pixels to ``image1`` (reference)
+    pixels (the UFM matcher's correlation hypothesis: a whole-image shift,
+    :func:`~ufm_coreg.matching.structural.masked_shift`). There is no input set to compare with: the
+    guided set is returned when at least ``min_matches`` of it (counted as :func:`guided_rematch`
+    counts) agree with one homography at ``accept_threshold`` px, otherwise an empty result.
+    ``extras``: the result's extras (the guided pass adds its own); ``model`` as in
+    :func:`guided_rematch`. Returns ``(result, info)``."""
+    info: dict = {"guided": False}
+    empty = MatchResult.empty(**dict(extras or {}))
+    return _guided_passes(image0, image1, modalities, valid0, valid1, np.asarray(H, np.float64), empty, 0, info,
+                          iterations, accept_threshold, min_matches, template_size, step, search_radius,
+                          accept_step, settle_fraction, box_search, model)
+
+
+def _guided_passes(image0, image1, modalities, valid0, valid1, H, result: MatchResult, base: int, info: dict,
+                   iterations: int, accept_threshold: float, min_matches: int, template_size: int, step: int,
+                   search_radius: int, accept_step: int, settle_fraction: float | None,
+                   box_search: bool, model: str) -> tuple[MatchResult, dict]:
+    """Steps 2–5 of :func:`guided_rematch` from the model ``H``: ``result`` is returned when the
+    templates do not confirm it (fewer than ``max(min_matches, base + 1)`` agree, ``base``: the
+    input's own agreement), else the best pass's set; ``info`` is updated and returned with it."""
+    from ..modalities import normalize
+    from .structural import StructuralMatcher
+
     # the resampled pair is aligned by the model up to a few px: no global shift to estimate, the
     # templates search ± search_radius px around zero displacement
     sm = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
@@ -226,7 +283,7 @@ def guided_rematch(
         g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, box_search)
         if len(g) < min_matches:
             break
-        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold)
+        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold, model)
         if H2 is None:
             break
         n = int(inl2.sum())
@@ -287,6 +344,7 @@ def fine_rematch(
     max_templates: int = FINE_MAX_TEMPLATES,
     settle_px: float | None = None,
     box_search: bool = False,
+    model: str = "homography",
 ) -> tuple[MatchResult, dict]:
     """A pair's last pass: small, dense CFOG templates around its own (verified) homography.
 
@@ -314,7 +372,7 @@ def fine_rematch(
     if len(result) < min_matches:
         info["fine_reason"] = "too few matches for a model"
         return result, info
-    H, inl = fit_homography(result.keypoints0, result.keypoints1, threshold)
+    H, inl = fit_homography(result.keypoints0, result.keypoints1, threshold, model)
     if H is None or int(inl.sum()) < min_matches:
         info["fine_reason"] = "no model with enough support"
         return result, info
@@ -335,11 +393,11 @@ def fine_rematch(
         new = MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, dict(result.extras))
         if keep_input:
             new = _join(result, new)
-        new = verify_matches(new, verify_px)
+        new = verify_matches(new, verify_px, model=model)
         out = new
         info.update(fine=True, fine_added=int(len(g)), fine_passes=it + 1)
         used = H
-        H, inl = fit_homography(out.keypoints0, out.keypoints1, threshold)
+        H, inl = fit_homography(out.keypoints0, out.keypoints1, threshold, model)
         if H is None or int(inl.sum()) < min_matches:
             break
         if settle_px is not None and _corner_move(used, H, corners) < float(settle_px):

@@ -38,6 +38,9 @@ same for every applied shift, so it belongs to the data (its provenance says ≤
 method. Sub-pixel locking, each template against itself unshifted over a sweep of fractional shifts:
 ≤ 0.026 px.
 
+:func:`masked_shift` correlates two whole feature stacks over their overlap (masked NCC): the UFM
+matcher's correlation hypothesis on small pairs, whose shift may be a quarter of the image.
+
 Output: like the classical matcher, one match per retained template, ``keypoints1`` = template centre
 in the reference tile, ``keypoints0`` = centre + displacement in the moving tile (x = column,
 y = row, 0-based pixel centres). Deterministic. Tiles must have the same size (one work grid).
@@ -57,7 +60,7 @@ from .base import MatchResult, PerPairBatch, drop_invalid, lattice_starts, same_
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences"]
+__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences", "masked_shift"]
 
 #: confidence = clip(ncc × distinctiveness × CONFIDENCE_SCALE, 0, 1); see the module doc
 CONFIDENCE_SCALE = 5.0
@@ -564,3 +567,72 @@ def _global_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float) -> tuple[np.
     sec = float(far.max()) if np.isfinite(far).any() else 0.0
     distinct = 1.0 - max(sec, 0.0) / pk if pk > 0 else 0.0
     return d, float(distinct)
+
+
+def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: float = 0.4,
+                 centre=(0.0, 0.0)) -> tuple[np.ndarray, float, float]:
+    """The displacement (x, y) that best aligns two whole feature stacks: the moving features ``f0``
+    (C, H0, W0) at ``p + d`` against the reference's ``f1`` (C, H1, W1) at ``p``, by masked
+    normalised cross-correlation (Padfield, "Masked object registration in the Fourier domain",
+    IEEE TIP 21(5), 2012): at every displacement within ± ``max_shift`` px of ``centre`` the NCC of
+    all channels at once over the pixels where both stacks are non-zero (:func:`cfog_features`
+    zeroes invalid pixels and their margins), from FFTs of the features, their squares and the masks.
+    Unlike the whitened, windowed whole-tile correlation of :func:`_global_shift` the overlap is
+    measured as it is, so a shift of a quarter of the image is found as well as a small one.
+    Displacements whose overlap is less than ``min_overlap`` of the smaller stack's non-zero pixels
+    are not considered. Returns ``(d, ncc, distinctiveness)``: integer peak plus a parabolic vertex
+    per axis, the NCC there, and 1 − the best NCC outside ± 3 px / the peak; ``d`` is NaN when no
+    displacement overlaps enough."""
+    from scipy import fft as sfft
+
+    f0 = np.asarray(f0, np.float32)
+    f1 = np.asarray(f1, np.float32)
+    m0 = (f0 != 0).any(0).astype(np.float32)
+    m1 = (f1 != 0).any(0).astype(np.float32)
+    R = int(np.floor(max_shift))
+    cx, cy = (int(round(float(c))) for c in centre)
+    # padded so that no displacement within reach wraps onto another one
+    H = sfft.next_fast_len(max(f0.shape[1], f1.shape[1]) + R + abs(cy) + 1, real=True)
+    W = sfft.next_fast_len(max(f0.shape[2], f1.shape[2]) + R + abs(cx) + 1, real=True)
+    workers = _fft_workers()
+
+    def fwd(x):
+        return sfft.rfft2(x, s=(H, W), workers=workers)
+
+    def corr(A, B):  # c[d] = sum_p a(p + d) b(p), every d modulo (H, W)
+        return sfft.irfft2(A * np.conj(B), s=(H, W), workers=workers)
+
+    F0, F1 = fwd(f0), fwd(f1)  # the masks are where the features are non-zero: f * m = f
+    M0, M1 = fwd(m0), fwd(m1)
+    n = corr(M0, M1)
+    s0 = corr(F0, M1[None])  # per channel: the moving features summed over the overlap
+    s1 = corr(M0[None], F1)
+    cov = corr(F0, F1).sum(0)
+    q0 = corr(fwd((f0 * f0).sum(0)), M1)
+    q1 = corr(M0, fwd((f1 * f1).sum(0)))
+    ys = (np.arange(-R, R + 1) + cy) % H
+    xs = (np.arange(-R, R + 1) + cx) % W
+    pick = np.ix_(ys, xs)
+    n, cov, q0, q1 = n[pick], cov[pick], q0[pick], q1[pick]
+    s0, s1 = s0[(slice(None),) + pick], s1[(slice(None),) + pick]
+    nn = np.maximum(n, 1e-9)
+    e0 = q0 - (s0 * s0).sum(0) / nn
+    e1 = q1 - (s1 * s1).sum(0) / nn
+    surf = (cov - (s0 * s1).sum(0) / nn) / np.sqrt(np.maximum(e0, 1e-12) * np.maximum(e1, 1e-12))
+    enough = n >= float(min_overlap) * min(float(m0.sum()), float(m1.sum())) - 0.5
+    if not enough.any():
+        return np.full(2, np.nan), 0.0, 0.0
+    surf = np.where(enough, surf, -np.inf)
+    iy, ix = np.unravel_index(int(surf.argmax()), surf.shape)
+    pk = float(surf[iy, ix])
+    d = np.array([ix - R + cx, iy - R + cy], np.float64)
+    for axis, (a, b) in enumerate(((surf[iy, ix - 1] if ix > 0 else -np.inf, surf[iy, ix + 1] if ix < 2 * R else -np.inf),
+                                   (surf[iy - 1, ix] if iy > 0 else -np.inf, surf[iy + 1, ix] if iy < 2 * R else -np.inf))):
+        den = a - 2.0 * pk + b
+        if np.isfinite(den) and den < 0:
+            d[axis] += 0.5 * (a - b) / den
+    far = surf.copy()
+    far[max(0, iy - _EXCLUDE_PX): iy + _EXCLUDE_PX + 1, max(0, ix - _EXCLUDE_PX): ix + _EXCLUDE_PX + 1] = -np.inf
+    sec = float(far.max()) if np.isfinite(far).any() else 0.0
+    distinct = 1.0 - max(sec, 0.0) / pk if pk > 0 else 0.0
+    return d, pk, float(distinct)

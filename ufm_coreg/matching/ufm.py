@@ -48,6 +48,28 @@ MAX_AUTO_BATCH = 64
 #: 25.1 / 24.7, published 8.4 / 7.1 / 7.3), and on 512-px engine tiles of speckled SAR its matches
 #: are denser and closer (docs/MODEL.md, "Studied and not adopted")
 DEFAULT_MAX_SIDE = 384
+#: a pair is small when no image's smaller side exceeds this (px; the largest training crop side): it
+#: gets the correlation hypothesis and similarity fits (:class:`Matcher`; 0: no pair
+#: is). On the 120-px BigEarthNet patches of the scene-disjoint split (shifts up to 30 px, a quarter
+#: of the image) the network's matches lie 19-30 px off at every input side (128-256) and the
+#: structural matcher's 48-px templates every 32 px give 1-2 matches, too few to seed the guided
+#: pass; every pair of the other scene-disjoint categories has an image of 226 px or more
+SMALL_SIDE = 192
+#: a small pair's fits (:data:`SMALL_SIDE`: verification, the fine pass, the correlation hypothesis's
+#: guided pass) are similarities: on a 100-px image the templates cover too little for the eight
+#: parameters of a homography, which bends to the matches near one edge. On six BigEarthNet patches
+#: moved as the scene-disjoint split moves them (three seeds: 18 pairs, 12 of them of the four patches
+#: whose content fixes a shift) homographies put the corners of four of those pairs 8.8-11.8 px off,
+#: similarities 2.5-3.2 px: 8 pairs within 10 px with homography fits, 10 with affine ones, 11 (all
+#: within 5.2 px) with similarities (AUC@5 6.8 / 14.5 / 24.5)
+SMALL_MODEL = "similarity"
+#: the correlation hypothesis's guided lattice (:data:`SMALL_SIDE`): the fine pass's 32-px templates
+#: every 8 px, their agreement counted at the density of a 16-px lattice (the pair preset's guided step;
+#: :func:`~ufm_coreg.matching.guided.guided_rematch`, ``accept_step``). On the 18 pairs above: 11
+#: within 10 px (AUC@5 24.5); 64-px templates every 16 px 9 (14.0), and 5 counted at 24 px (the
+#: guided pass's own rule); counted at 12 px every one of six mismatched pairs (a patch's red band
+#: against another's VV) returned a set, at 16 px only the two that the network's own sets give
+CORRELATION_TEMPLATE, CORRELATION_STEP, CORRELATION_ACCEPT_STEP = 32, 8, 16
 log = logging.getLogger(__name__)
 #: modalities on whose pairs the pair-level search tries its structural and scale hypotheses (scope "sar")
 RADAR = modalities_with("radar")
@@ -278,6 +300,14 @@ class Matcher:
        matches on one homography before it (what the evaluation's rotation search ranks rotations
        by, :func:`ufm_coreg.eval.runner.match_pair`).
 
+    A **small pair** (:data:`SMALL_SIDE`: no image's smaller side above it, a 120-px BigEarthNet patch)
+    gets one more candidate in step 6 wherever the structural hypothesis runs or the pair is
+    rechecked, whatever the gate says: the **correlation hypothesis** (``"correlation"``), the
+    whole moving image's displacement against the whole reference by masked NCC of their CFOG
+    features (± ``hypothesis_max_shift`` px), guided by :data:`CORRELATION_TEMPLATE` px templates
+    every :data:`CORRELATION_STEP` px around it and verified; and its verification, fine pass and
+    that candidate's guided fits are similarities (:data:`SMALL_MODEL`) instead of homographies.
+
     ``"scene"`` (the engine's tiles) runs steps 2-3 only and keeps every match.
     """
 
@@ -377,7 +407,7 @@ class Matcher:
             for k, res in enumerate(results):
                 if len(res):
                     results[k] = self._guide(pairs[k], mods[k], prepared[k], res)
-        results = [self._verify(r) for r in results]
+        results = [self._verify(r, pairs[k]) for k, r in enumerate(results)]
         checks = [self._check(pairs[k], mods[k], prepared[k], r) for k, r in enumerate(results)]
         recheck = [c is not None and not c["confirmed"] for c in checks]
         gated = [self._gate(results[k], prepared[k], mods[k]) for k in range(len(pairs))]
@@ -394,6 +424,8 @@ class Matcher:
             if ((recheck[k] or (self._runs(pre.structural_hypothesis, mods[k]) and not gated[k])) and p0.cells.any()
                     and p1.cells.any() and np.shape(g0)[:2] == np.shape(g1)[:2]):
                 candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k])
+            if self._correlates(pairs[k], mods[k], prepared[k], recheck[k]):
+                candidates[k]["correlation"] = self._correlation(pairs[k], mods[k], prepared[k])
         results = [self._choose(c) if len(c) > 1 else c["network"] for c in candidates]
         if self.preset.guided and self.preset.fine_template is not None:
             for res in results:  # the evidence for the model, before the fine pass densifies the set
@@ -451,13 +483,24 @@ class Matcher:
         for k, q, res in zip(todo, again, self._network(again, [mods[k] for k in todo])):
             if len(res):
                 res = self._guide(pairs[k], mods[k], q, res)
-            out[k] = self._verify(res)
+            out[k] = self._verify(res, pairs[k])
         return out
 
-    def _verify(self, res: MatchResult) -> MatchResult:
+    def _small(self, images) -> bool:
+        """Whether a pair is small: no image's smaller side above :data:`SMALL_SIDE`."""
+        return max(min(np.shape(i)[:2]) for i in images) <= SMALL_SIDE
+
+    def _model(self, images) -> str:
+        """The model the pair-level steps fit on a pair: a homography, on a small pair
+        :data:`SMALL_MODEL` (:data:`SMALL_SIDE`)."""
+        return SMALL_MODEL if self._small(images) else "homography"
+
+    def _verify(self, res: MatchResult, images) -> MatchResult:
+        """Verification of one candidate set (see ``verify_px``): against its own homography, on a
+        small pair (:data:`SMALL_SIDE`) against its own :data:`SMALL_MODEL`."""
         from .guided import verify_matches
 
-        return verify_matches(res, self.preset.verify_px)  # verify_px None: unchanged
+        return verify_matches(res, self.preset.verify_px, model=self._model(images))  # verify_px None: unchanged
 
     def _check(self, images, mods, prepared, res: MatchResult) -> dict | None:
         """The recheck's test of a pair's first set (see ``recheck``): ``{"windows", "residual_px",
@@ -510,7 +553,41 @@ class Matcher:
             res = drop_invalid(res, p0.valid, p1.valid)
         if len(res):
             res = self._guide(images, mods, prepared, res)
-        return self._verify(res)
+        return self._verify(res, images)
+
+    def _correlates(self, images, mods, prepared, recheck: bool) -> bool:
+        """Whether the correlation hypothesis runs on a pair (see :data:`SMALL_SIDE`): a small pair with
+        both images valid, rechecked or in the structural hypothesis's scope (the gate does not skip it)."""
+        p0, p1 = prepared
+        return ((recheck or self._runs(self.preset.structural_hypothesis, mods)) and p0.cells.any()
+                and p1.cells.any() and self._small(images))
+
+    def _correlation(self, images, mods, prepared) -> MatchResult:
+        """The correlation hypothesis's set (see :data:`SMALL_SIDE`): the displacement of the whole
+        moving image against the whole reference by masked NCC of their CFOG features
+        (:func:`~ufm_coreg.matching.structural.masked_shift`, ± ``hypothesis_max_shift`` px), the
+        guided pass around that shift (:func:`~ufm_coreg.matching.guided.guided_from_model`, the
+        lattice of :data:`CORRELATION_TEMPLATE`) and verification, like the other candidates;
+        ``extras["correlation"]``: the shift, its NCC and distinctiveness."""
+        from .guided import guided_from_model
+        from .structural import StructuralMatcher, masked_shift
+
+        (p0, p1), (i0, i1), pre = prepared, images, self.preset
+        sm = StructuralMatcher()
+        d, ncc, distinct = masked_shift(sm.features(np.asarray(i0), mods[0], p0.valid),
+                                        sm.features(np.asarray(i1), mods[1], p1.valid), pre.hypothesis_max_shift)
+        info = {"shift": [round(float(v), 3) for v in d], "ncc": round(ncc, 4), "distinctiveness": round(distinct, 4)}
+        if not np.isfinite(d).all():
+            return MatchResult.empty(reason="no displacement overlaps enough", correlation=info)
+        H = np.array([[1.0, 0.0, -d[0]], [0.0, 1.0, -d[1]], [0.0, 0.0, 1.0]])  # moving px -> reference px
+        out, ginfo = guided_from_model(i0, i1, mods, p0.valid, p1.valid, H, {"correlation": info},
+                                       template_size=CORRELATION_TEMPLATE, step=CORRELATION_STEP,
+                                       accept_step=CORRELATION_ACCEPT_STEP, settle_fraction=pre.guided_settle,
+                                       box_search=pre.box_search, model=self._model(images))
+        if ginfo["guided"]:
+            out = self._keep_valid(out, p0, p1)
+        out.extras.update(ginfo)
+        return self._verify(out, images)
 
     @staticmethod
     def _choose(candidates: dict) -> MatchResult:
@@ -544,7 +621,8 @@ class Matcher:
         pre = self.preset
         out, info = fine_rematch(i0, i1, mods, p0.valid, p1.valid, res, template_size=pre.fine_template,
                                  step=pre.fine_step, search_radius=pre.fine_radius, verify_px=pre.verify_px,
-                                 settle_px=pre.fine_settle_px, box_search=pre.box_search)
+                                 settle_px=pre.fine_settle_px, box_search=pre.box_search,
+                                 model=self._model(images))
         return self._keep_valid(out, p0, p1) if info["fine"] else out
 
     def _keep_valid(self, res: MatchResult, p0: Prepared, p1: Prepared) -> MatchResult:
