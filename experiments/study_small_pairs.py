@@ -11,6 +11,7 @@ shipped weights' training data; the correlation hypothesis and the fits learn no
 
     python experiments/study_small_pairs.py --fits similarity homography --json OUT.json
     python experiments/study_small_pairs.py --lattice 32/8/16 64/16/24
+    PYTHONPATH=BASE_CHECKOUT python experiments/study_small_pairs.py --as-is    # before
 """
 from __future__ import annotations
 
@@ -52,6 +53,23 @@ def _corner_error(res, H_gt, shape) -> float:
     return float(np.linalg.norm(apply_homography(H, c) - apply_homography(H_gt, c), axis=1).mean())
 
 
+def _shift(p) -> dict:
+    """The whole-image correlation of the pair (:func:`~ufm_coreg.matching.structural.masked_shift`,
+    ± 32 px) against the truth's displacement at the reference's centre."""
+    from ufm_coreg.geo.homography import apply_homography
+    from ufm_coreg.matching.structural import StructuralMatcher, masked_shift
+
+    sm = StructuralMatcher()
+    v0 = np.ones(p.image0.shape[:2], bool) if p.mask0 is None else p.mask0
+    v1 = np.ones(p.image1.shape[:2], bool) if p.mask1 is None else p.mask1
+    d, ncc, distinct = masked_shift(sm.features(p.image0, p.modalities[0], v0),
+                                    sm.features(p.image1, p.modalities[1], v1), 32)
+    h, w = v1.shape
+    c = np.array([[(w - 1) / 2, (h - 1) / 2]])
+    truth = (c - apply_homography(p.H_gt, c))[0]
+    return {"shift_error": round(float(np.linalg.norm(d - truth)), 2), "distinctiveness": round(distinct, 3)}
+
+
 def _summary(errors) -> dict:
     e = np.asarray(errors, np.float64)
     auc = {f"auc@{t}": round(float(np.mean(np.clip(1 - e / t, 0, 1))) * 100, 1) for t in (3, 5, 10)}
@@ -66,20 +84,27 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--as-is", action="store_true", help="the matcher as installed, no fits or lattice set "
+                    "(a checkout without the small-pair steps, for a before/after)")
     args = ap.parse_args(argv)
 
     from ufm_coreg.matching import ufm as U
 
     matcher = U.Matcher.from_pretrained(device="cpu", threads=args.threads)
     pairs = list(_pairs(args.seeds))
-    default = (U.CORRELATION_TEMPLATE, U.CORRELATION_STEP, U.CORRELATION_ACCEPT_STEP)
+    try:
+        shifts = {name: _shift(p) for _, name, p in pairs}
+    except ImportError:  # a checkout without masked_shift (--as-is)
+        shifts = {name: {} for _, name, p in pairs}
+    default = None if args.as_is else (U.CORRELATION_TEMPLATE, U.CORRELATION_STEP, U.CORRELATION_ACCEPT_STEP)
     lattices = [tuple(int(v) for v in s.split("/")) for s in args.lattice] if args.lattice else [default]
     out = []
     try:
-        for fits in args.fits:
+        for fits in (["as-is"] if args.as_is else args.fits):
             for lattice in lattices:
-                U.SMALL_MODEL = fits
-                U.CORRELATION_TEMPLATE, U.CORRELATION_STEP, U.CORRELATION_ACCEPT_STEP = lattice
+                if not args.as_is:
+                    U.SMALL_MODEL = fits
+                    U.CORRELATION_TEMPLATE, U.CORRELATION_STEP, U.CORRELATION_ACCEPT_STEP = lattice
                 rows = []
                 for kind, name, p in pairs:
                     t0 = time.perf_counter()
@@ -87,16 +112,17 @@ def main(argv=None) -> int:
                     rows.append({"kind": kind, "pair": name, "matches": len(res),
                                  "hypothesis": res.extras.get("hypothesis"),
                                  "corner_error": round(_corner_error(res, p.H_gt, p.image1.shape[:2]), 2),
-                                 "seconds": round(time.perf_counter() - t0, 3)})
-                run = {"fits": fits, "lattice": "/".join(map(str, lattice)), "rows": rows,
+                                 "seconds": round(time.perf_counter() - t0, 3), **shifts[name]})
+                run = {"fits": fits, "lattice": "/".join(map(str, lattice or ())), "rows": rows,
                        **{kind: _summary([r["corner_error"] for r in rows if r["kind"] == kind])
                           for kind in ("true", "mismatched")}}
                 out.append(run)
                 print(f"fits {fits:10s} lattice {run['lattice']:9s} true {run['true']}  mismatched "
                       f"{run['mismatched']}", flush=True)
     finally:
-        U.SMALL_MODEL = "similarity"
-        U.CORRELATION_TEMPLATE, U.CORRELATION_STEP, U.CORRELATION_ACCEPT_STEP = default
+        if default is not None:
+            U.SMALL_MODEL = "similarity"
+            U.CORRELATION_TEMPLATE, U.CORRELATION_STEP, U.CORRELATION_ACCEPT_STEP = default
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -129,20 +129,50 @@ def test_the_correlation_hypothesis_and_similarity_fits_are_for_small_pairs_only
     assert PRESETS["scene"].structural_hypothesis is None  # the scene tiles run no hypothesis
 
 
+def test_a_correlation_peak_that_does_not_stand_out_gives_no_candidate():
+    """Vertical stripes every 12 px: their whole-image correlation peaks as high a period away and
+    anywhere along them (distinctiveness about 0), so the correlation hypothesis gives no set; the
+    textured pair's peak stands out and gives one."""
+    side = 120
+    y, x = np.mgrid[0:side, 0:side].astype(np.float32)
+    grating = (0.5 + 0.4 * np.sin(2 * np.pi * x / 12.0)).astype(np.float32)
+    m = Matcher(NoUFM(), device="cpu", preset=replace(PRESETS["pair"], refine=None))
+    mods = ("sar", "optical")
+
+    def correlation(mov, ref):
+        prepared = m._prepare((mov, ref), mods, (None, None), m.max_side, ((0, 0), (0, 0)))
+        return m._correlation((mov, ref), mods, prepared)
+
+    flat = correlation(np.roll(grating, 5, axis=1), grating)
+    assert len(flat) == 0 and flat.extras["reason"] == "no displacement stands out", flat.extras
+    assert flat.extras["correlation"]["distinctiveness"] < ufm.CORRELATION_MIN_DISTINCTIVENESS
+    mov, ref = _small_pair(similarity(1.0, 1.0, 10.0, 6.0, (side - 1) / 2), side)
+    found = correlation(mov, ref)
+    assert len(found) >= 20 and found.extras["correlation"]["distinctiveness"] > 0.3
+
+
 def test_small_fits_are_similarities():
-    """On a small pair the fine pass and verification fit similarities: a set whose matches bend
-    a homography (a perspective-like pull at one corner) keeps the ones on one similarity."""
+    """On a small pair the cascade fits similarities (verification, the fine pass, the correlation
+    candidate's guided pass), on a larger one homographies. A set that follows a homography with a
+    perspective pull (0-6 px across the image): verified against its own homography it keeps every
+    match, against its own similarity only the ones within 2 px of one."""
+    from ufm_coreg.geo.homography import estimate_homography
     from ufm_coreg.matching.base import MatchResult
     from ufm_coreg.matching.guided import verify_matches
 
+    m = Matcher(NoUFM(), device="cpu")
+    assert m._model((np.zeros((120, 100)), np.zeros((110, 120)))) == "similarity"
+    assert m._model((np.zeros((120, 100)), np.zeros((256, 256)))) == "homography"
     rng = np.random.default_rng(2)
-    k1 = rng.uniform(10, 110, (60, 2))
-    k0 = k1 + np.array([5.0, -3.0])
-    bent = (k1[:, 0] > 85) & (k1[:, 1] > 85)  # one corner pulled by 2.5-4 px
-    k0[bent] += np.array([2.5, 2.5]) + rng.uniform(0, 1.5, (bent.sum(), 2))
-    res = MatchResult(k0, k1, np.ones(60), None, {})
+    k0 = rng.uniform(0, 120, (80, 2))
+    H = np.array([[1.0, 0.0, 5.0], [0.0, 1.0, -3.0], [4e-4, 3e-4, 1.0]])
+    k1 = apply_h(H, k0)
+    res = MatchResult(k0, k1, np.ones(80), None, {})
+    assert len(verify_matches(res, 2.0, model="homography")) == 80
     sim = verify_matches(res, 2.0, model="similarity")
-    assert sim.extras["verified"] and sim.extras["verify_dropped"] == int(bent.sum())
+    assert sim.extras["verified"] and 8 <= len(sim) < 80
+    S, _ = estimate_homography(sim.keypoints0, sim.keypoints1, "lsq", model="similarity")
+    assert np.linalg.norm(apply_h(S, sim.keypoints0) - sim.keypoints1, axis=1).max() < 2.5
 
 
 @pytest.mark.parametrize("pid", ["S1A_IW_GRDH_1SDV_20170925T043256_35VPK_69_24"])

@@ -58,18 +58,25 @@ SMALL_SIDE = 192
 #: a small pair's fits (:data:`SMALL_SIDE`: verification, the fine pass, the correlation hypothesis's
 #: guided pass) are similarities: on a 100-px image the templates cover too little for the eight
 #: parameters of a homography, which bends to the matches near one edge. On six BigEarthNet patches
-#: moved as the scene-disjoint split moves them (three seeds: 18 pairs, 12 of them of the four patches
-#: whose content fixes a shift) homographies put the corners of four of those pairs 8.8-11.8 px off,
-#: similarities 2.5-3.2 px: 8 pairs within 10 px with homography fits, 10 with affine ones, 11 (all
-#: within 5.2 px) with similarities (AUC@5 6.8 / 14.5 / 24.5)
+#: moved as the scene-disjoint split moves them (``experiments/study_small_pairs.py``: three seeds, 18
+#: pairs, 12 of them of the four patches whose content fixes a shift) 11 pairs came within 10 px at
+#: the corners with each model; within 5 px 4 with homographies, 8 with affines, 9 with similarities
+#: (AUC@5 8.2 / 13.3 / 21.9)
 SMALL_MODEL = "similarity"
 #: the correlation hypothesis's guided lattice (:data:`SMALL_SIDE`): the fine pass's 32-px templates
-#: every 8 px, their agreement counted at the density of a 16-px lattice (the pair preset's guided step;
-#: :func:`~ufm_coreg.matching.guided.guided_rematch`, ``accept_step``). On the 18 pairs above: 11
-#: within 10 px (AUC@5 24.5); 64-px templates every 16 px 9 (14.0), and 5 counted at 24 px (the
-#: guided pass's own rule); counted at 12 px every one of six mismatched pairs (a patch's red band
-#: against another's VV) returned a set, at 16 px only the two that the network's own sets give
+#: every 8 px, their agreement counted at the density of a 16-px lattice (the pair preset's guided
+#: step; :func:`~ufm_coreg.matching.guided.guided_rematch`, ``accept_step``). On the 18 pairs above:
+#: 11 within 10 px (AUC@5 21.9); 64-px templates every 16 px 10 (20.1); 24-px ones 11 (24.2);
+#: counted at 24 px (the guided pass's own rule) 3; counted at 12 px 12 (22.5), but the
+#: correlation's set was also kept on three pairs of the two patches that fix no shift, 14-37 px off
 CORRELATION_TEMPLATE, CORRELATION_STEP, CORRELATION_ACCEPT_STEP = 32, 8, 16
+#: the correlation hypothesis gives no set when its peak stands out by less than this (1 - the best
+#: NCC outside ± 3 px / the peak's). The four BigEarthNet patches that fix a shift, unmoved, stand
+#: out by 0.36-0.49; 29SND 56_35, which fixes none, by 0.062 at a false peak 25 px away, and without
+#: this floor its set went through the engine's pair-level search to an aligned answer 17.9 px off
+#: (``benchmarks/bench_scenes.py --cases bigearthnet``, the affine case). Over the 18 moved pairs the
+#: right shifts stood out by 0.02-0.44, the wrong ones by 0.07-0.12: the floor is a guard, not a test
+CORRELATION_MIN_DISTINCTIVENESS = 0.08
 log = logging.getLogger(__name__)
 #: modalities on whose pairs the pair-level search tries its structural and scale hypotheses (scope "sar")
 RADAR = modalities_with("radar")
@@ -579,6 +586,8 @@ class Matcher:
         info = {"shift": [round(float(v), 3) for v in d], "ncc": round(ncc, 4), "distinctiveness": round(distinct, 4)}
         if not np.isfinite(d).all():
             return MatchResult.empty(reason="no displacement overlaps enough", correlation=info)
+        if distinct < CORRELATION_MIN_DISTINCTIVENESS:
+            return MatchResult.empty(reason="no displacement stands out", correlation=info)
         H = np.array([[1.0, 0.0, -d[0]], [0.0, 1.0, -d[1]], [0.0, 0.0, 1.0]])  # moving px -> reference px
         out, ginfo = guided_from_model(i0, i1, mods, p0.valid, p1.valid, H, {"correlation": info},
                                        template_size=CORRELATION_TEMPLATE, step=CORRELATION_STEP,
