@@ -2,10 +2,14 @@
 
 The engine's tile matcher runs the ``"scene"`` preset, the pair-level cascade switched off
 (:data:`ufm_coreg.matching.presets.PRESETS`): a tile's matches go to the engine's own filters and
-fit. On a scene no larger than one tile (a 120-px BigEarthNet patch, a 512-px chip) that leaves a handful of matches: a 120-px Sentinel-1 ↔
-Sentinel-2 patch gives the network 5–9 verified correspondences even with its full cascade, too
-few for the engine's verdict. The information is there all the same: oriented-gradient (CFOG)
-templates placed densely over the whole pair agree on one displacement.
+fit. On a scene no larger than one tile (a 120-px BigEarthNet patch, a 512-px chip) that leaves a
+handful of matches: on a 120-px Sentinel-1 ↔ Sentinel-2 patch the network finds 5–11 verified
+correspondences, too few for the engine's verdict. The information is there all the same:
+oriented-gradient (CFOG) templates placed densely over the whole pair agree on one displacement. The
+UFM pair preset finds it on such a small pair by its correlation hypothesis
+(:class:`~ufm_coreg.matching.ufm.Matcher`, ``SMALL_SIDE``: 124–171 matches on the four BigEarthNet
+patches whose content fixes a shift, none or the network's few on the other two); the dense pass
+below is the same evidence for every matcher.
 
 :func:`pair_search` matches one pair in three steps:
 
