@@ -97,6 +97,112 @@ def test_a_scattered_tile_has_a_wider_limit():
 # the engine: a UFM tile whose matches are displaced is searched again at pair level
 # ------------------------------------------------------------------------------------------------
 
+TRUE = np.array([2.0, -1.0])  # the scene's displacement (work px)
+
+
+def _tile_result(tid, tile, disp, n=40, seed=0):
+    from ufm_coreg.execute.tasks import TileResult
+
+    rng = np.random.default_rng(seed + tid)
+    k1 = rng.uniform(0, tile, (n, 2))
+    k0 = k1 + np.asarray(disp) + rng.normal(scale=0.2, size=(n, 2))
+    return TileResult(tid, "matched", 0.95, k0, k1, np.full(n, 0.9), np.full(n, 0.5))
+
+
+def _stage7(monkeypatch, displaced, fixed, matcher="ufm", n_side=4, tile=256, found=None):
+    """Stage 7 on a 4x4-tile state whose tiles found ``TRUE`` but ``displaced`` (tile id -> displacement);
+    the pair-level search (stubbed) finds ``TRUE`` in 200 matches on the tiles in ``fixed``, the
+    displacement ``found`` gives a tile, and the same displaced matches elsewhere. Returns the state and
+    the tiles searched, in order."""
+    from types import SimpleNamespace
+
+    from ufm_coreg.engine import match
+    from ufm_coreg.engine.state import RunState, Timer, make_config
+    from ufm_coreg.geo.tiling import Tile
+    from ufm_coreg.matching import pair_search
+    from ufm_coreg.progress import NullReporter
+
+    s = RunState(make_config(None, {}), NullReporter(), Timer(), "m.tif", "r.tif")
+    s.matcher_name, s.spec = matcher, SimpleNamespace(instance=None)
+    s.selected = [Tile(i, (i % n_side) * tile, (i // n_side) * tile, tile, tile) for i in range(n_side * n_side)]
+    s.tasks = [SimpleNamespace(tile=t, min_valid=0.5) for t in s.selected]
+    s.results = {t.id: _tile_result(t.id, tile, displaced.get(t.id, TRUE)) for t in s.selected}
+    searched = []
+
+    def research(task, spec):
+        tid = task.tile.id
+        searched.append(tid)
+        disp = TRUE if tid in fixed else (found or {}).get(tid, displaced.get(tid, TRUE))
+        return _tile_result(tid, tile, disp, n=200, seed=100)
+
+    monkeypatch.setattr(pair_search, "research_tile", research)
+    match.search_pairs(s)
+    return s, searched
+
+
+def test_stage7_searches_the_disagreeing_tile_and_keeps_what_agrees(monkeypatch):
+    s, searched = _stage7(monkeypatch, {5: TRUE + (12.0, -7.0)}, fixed={5})
+    assert searched == [5]
+    (e,) = s.pair_searched
+    assert e["tile_id"] == 5 and e["why"] == "disagrees with neighbours" and e["kept"] is True
+    assert (e["n_before"], e["n_after"]) == (40, 200) and e["deviation_px"] == pytest.approx(13.9, abs=0.3)
+    assert e["limit_px"] == TILE_DISAGREEMENT_MIN_PX and e["deviation_after_px"] < 0.2
+    assert s.results[5].n_matches == 200 and "pair search" in s.timer.t
+    # the search finds the same wrong place again: the tile keeps its first result
+    s, searched = _stage7(monkeypatch, {5: TRUE + (12.0, -7.0)}, fixed=set())
+    assert searched == [5] and s.pair_searched[0]["kept"] is False and s.results[5].n_matches == 40
+    assert s.pair_searched[0]["deviation_after_px"] == pytest.approx(13.9, abs=0.3)
+    # closer by more than the limit, with more matches: kept; closer by less: not
+    for closer, kept in ((5.0, True), (2.0, False)):
+        wrong = TRUE + (12.0, -7.0)
+        s, _ = _stage7(monkeypatch, {5: wrong}, fixed=set(), found={5: wrong - closer * np.array([12.0, -7.0]) / 13.89})
+        assert s.pair_searched[0]["kept"] is kept, (closer, s.pair_searched[0])
+
+
+def test_stage7_searches_at_most_four_disagreeing_tiles_the_worst_first(monkeypatch):
+    from ufm_coreg.engine.match import MAX_DISAGREEING_TILES
+
+    # five tiles of 5x5, 5 to 17 px off in different directions
+    off = {t: TRUE + m * np.array([np.cos(a), np.sin(a)])
+           for t, m, a in ((0, 5.0, 0.0), (4, 8.0, 2.0), (12, 11.0, 4.0), (20, 14.0, 1.0), (24, 17.0, 3.0))}
+    s, searched = _stage7(monkeypatch, off, fixed=set(off), n_side=5)
+    assert MAX_DISAGREEING_TILES == 4 and searched == [24, 20, 12, 4]
+    assert [e["kept"] for e in s.pair_searched] == [True] * 4 and s.results[0].n_matches == 40
+
+
+def test_stage7_leaves_agreeing_tiles_and_other_matchers_alone(monkeypatch):
+    s, searched = _stage7(monkeypatch, {}, fixed=set())
+    assert searched == [] and s.pair_searched == [] and "pair search" not in s.timer.t
+    s, searched = _stage7(monkeypatch, {5: TRUE + (12.0, -7.0)}, fixed={5}, matcher="classical")
+    assert searched == [] and s.pair_searched == []
+
+
+def test_stage7_a_tile_that_found_too_little_is_searched_once(monkeypatch):
+    """A tile with few matches is searched for that reason ("few matches"); the tiles that disagree after
+    it are searched besides."""
+    from ufm_coreg.execute.tasks import TileResult
+
+    s, searched = _stage7(monkeypatch, {5: TRUE + (12.0, -7.0)}, fixed={5, 10})
+    assert [e["why"] for e in s.pair_searched] == ["disagrees with neighbours"]
+
+    def few_at_10(s_results):
+        s_results[10] = TileResult(10, "matched", 0.95, np.zeros((3, 2)), np.zeros((3, 2)), np.ones(3))
+
+    from ufm_coreg.engine import match
+
+    first = match.search_pairs
+
+    def with_few(state):
+        few_at_10(state.results)
+        first(state)
+
+    monkeypatch.setattr(match, "search_pairs", with_few)
+    s, searched = _stage7(monkeypatch, {5: TRUE + (12.0, -7.0)}, fixed={5, 10})
+    assert searched == [10, 5]
+    assert [(e["tile_id"], e["why"], e["kept"]) for e in s.pair_searched] == [
+        (10, "few matches", True), (5, "disagrees with neighbours", True)]
+
+
 TILE = 256
 WRONG = (11.0, -7.0)  # added to one tile's moving keypoints after the tiles' own search
 
@@ -164,6 +270,7 @@ def test_tiles_that_agree_are_not_searched_again(scene, tmp_path, monkeypatch):
     assert res.report["pair_search"] is None and "pair search" not in res.report["timings"]
 
 
+@pytest.mark.slow  # the classical matcher on nine 256-px tiles: 14 s measured under load
 def test_classical_tiles_are_not_searched_again(scene, tmp_path, monkeypatch):
     """The classical matcher's tiles run as its pairs do: a disagreeing tile is left to the filters."""
     res = _run(scene, tmp_path, monkeypatch, "classical", wrong_tile=4)

@@ -159,8 +159,8 @@ def _research_disagreeing(s: RunState, searched: set) -> None:
     """The tiles whose median displacement disagrees with their neighbours'
     (:func:`ufm_coreg.geo.filtering.neighbour_disagreement`, on the GCPs the masks leave), at most
     :data:`MAX_DISAGREEING_TILES` not searched yet, matched again at pair level. The new result is kept
-    when it agrees with the neighbours' prediction (within the tile's limit), or agrees better and
-    has more matches."""
+    when it agrees with the neighbours' prediction (within the tile's limit), or has more matches and
+    comes closer to it by more than the limit."""
     import numpy as np
 
     from ..geo.filtering import neighbour_disagreement, tile_medians
@@ -174,7 +174,8 @@ def _research_disagreeing(s: RunState, searched: set) -> None:
         new = _research(s, task_of[tid], f"{row['deviation_px']:.1f} px from its neighbours' displacement")
         med = tile_medians(drop_masked(tile_gcps(s, [new]), s.masks)[0], cfg).get(tid)
         dev = None if med is None else float(np.hypot(*(med["median"] - np.asarray(row["prediction_px"]))))
-        kept = dev is not None and (dev <= row["limit_px"]
-                                    or (dev < row["deviation_px"] and new.n_matches > old.n_matches))
+        # agrees now; or comes closer by more than the limit (no noise) and has more matches
+        kept = dev is not None and (dev <= row["limit_px"] or (dev < row["deviation_px"] - row["limit_px"]
+                                                                and new.n_matches > old.n_matches))
         _record(s, old, new, kept, why="disagrees with neighbours", deviation_px=round(row["deviation_px"], 3),
                 limit_px=round(row["limit_px"], 3), deviation_after_px=None if dev is None else round(dev, 3))
