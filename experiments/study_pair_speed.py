@@ -6,7 +6,9 @@ and every guided and fine pass; ``--no-before`` leaves it out), to each ``--vari
 with the shipped `pair` preset (``after``) in turn, one torch thread each by default, so that all
 see the machine in the same state. Per matcher the summary of
 :func:`ufm_coreg.eval.runner.aggregate` overall and per category, and the median over pairs of each
-UFM variant's time over SIFT's.
+UFM variant's time over SIFT's, and of its CPU time (``time.process_time``; on a loaded machine
+the measure of a variant's own cost) over SIFT's and over the shipped preset's. ``--skip N`` leaves
+out the first N pairs of each category (``--skip 2 --limit 3``: the third to fifth).
 
 ``--variant NAME:KEY=VAL,...`` adds a variant. A key is a preset field of `pair` (e.g.
 ``--variant no-settle:guided_settle=none,fine_settle_px=none``, ``--variant r512:recheck_sides=512``;
@@ -296,7 +298,7 @@ def main() -> None:
             row.update(matcher=name, hypothesis=ex.get("hypothesis"), gate=ex.get("hypothesis_gate"),
                        settled=ex.get("guided_settled"), fine_passes=ex.get("fine_passes"),
                        recheck=ex.get("recheck"), radius1=ex.get("study_radius1"),
-                       support1=ex.get("study_support1"))
+                       support1=ex.get("study_support1"), n_coarse=ex.get("n_coarse"))
             rows.append(row)
             print(f"{name:10s} {pair.category}/{pair.id}: corner error {row['corner_error']:.2f} px, {secs:.2f} s "
                   f"({cpu:.2f} s CPU)", flush=True)

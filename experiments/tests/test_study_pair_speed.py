@@ -111,3 +111,32 @@ def test_skip_leaves_out_the_first_pairs_of_each_category(study):
              [("A", "1"), ("A", "2"), ("A", "3"), ("B", "1"), ("B", "2"), ("C", "1")]]
     assert [(s.category, s.id) for s in study.skip_first(specs, 1)] == [("A", "2"), ("A", "3"), ("B", "2")]
     assert study.skip_first(specs, 0) == specs
+
+
+def test_a_variant_reaches_the_matcher_as_options_preset_fields_and_rules(study, monkeypatch):
+    from ufm_coreg.matching.ufm import Matcher
+
+    got = {}
+
+    def fake_build(name, ufm_options):
+        got.update(name=name, **ufm_options)
+        m = object.__new__(Matcher)
+        m.preset = ufm_options["preset"]
+        return m
+
+    monkeypatch.setattr(study, "build_matcher", fake_build)
+    m = study.build_variant({"max_matches": 500, "max_side": 320, "recheck_sides": 512, "recheck_gate": 0.25}, 1)
+    assert got["name"] == "ufm" and got["max_matches"] == 500 and got["max_side"] == 320 and got["threads"] == 1
+    assert got["preset"].recheck_sides == (512,) and got["preset"] == dataclasses.replace(PRESETS["pair"], recheck_sides=512)
+    assert "_check" in vars(m) and "_guide" not in vars(m)  # the rule patched into this instance only
+
+
+def test_the_recheck_without_structural_rule_keeps_the_sar_pairs_structural_set(study, monkeypatch):
+    from ufm_coreg.matching.ufm import Matcher
+
+    monkeypatch.setattr(Matcher, "_structural", lambda self, *a: "structural set")
+    m = object.__new__(Matcher)
+    m.preset = PRESETS["pair"]
+    study.apply_rules(m, {"recheck_structural": False})
+    assert len(m._structural(None, ("optical", "optical"), None, None)) == 0  # a recheck's: empty
+    assert m._structural(None, ("sar", "optical"), None, None) == "structural set"  # the hypothesis's
