@@ -270,7 +270,7 @@ def test_tiles_that_agree_are_not_searched_again(scene, tmp_path, monkeypatch):
     assert res.report["pair_search"] is None and "pair search" not in res.report["timings"]
 
 
-@pytest.mark.slow  # the classical matcher on nine 256-px tiles: 14 s measured under load
+@pytest.mark.slow  # the classical matcher on nine 256-px tiles: 4.4 s measured (14 s under load)
 def test_classical_tiles_are_not_searched_again(scene, tmp_path, monkeypatch):
     """The classical matcher's tiles run as its pairs do: a disagreeing tile is left to the filters."""
     res = _run(scene, tmp_path, monkeypatch, "classical", wrong_tile=4)
