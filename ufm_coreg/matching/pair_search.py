@@ -1,4 +1,5 @@
-"""The engine's pair-level search: a scene of about one tile, or a tile that found too little.
+"""The engine's pair-level search: a scene of about one tile, a tile that found too little, or a tile
+whose displacement disagrees with its neighbouring tiles' (:func:`ufm_coreg.engine.match.search_pairs`).
 
 The engine's tile matcher runs the ``"scene"`` preset, the pair-level cascade switched off
 (:data:`ufm_coreg.matching.presets.PRESETS`): a tile's matches go to the engine's own filters and
