@@ -191,7 +191,7 @@ UFM_NOT_IN_THE_ENGINE_TABLE = {
     "structural_hypothesis": "off in scene tiles", "hypothesis_max_shift": "off in scene tiles",
     "scale_hypothesis": "off in scene tiles", "hypothesis_sides": "off in scene tiles",
     "hypothesis_gate": "gates the hypotheses, which are off in scene tiles",
-    "recheck": "off in scene tiles", "recheck_sides": "off in scene tiles",
+    "recheck": "off in scene tiles", "recheck_sides": "off in scene tiles", "recheck_structural": "off in scene tiles",
     "fine_step": "matcher level", "fine_radius": "matcher level", "crop_to_valid": "off in scene tiles",
     "crop_margin": "off in scene tiles", "common_scale": "scene tiles are the same size",
     "guided_settle": "off in scene tiles (speed only: tests/geo/test_pair_speed.py)",

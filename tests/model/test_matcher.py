@@ -443,9 +443,9 @@ def test_scale_hypothesis_rescues_a_network_wrong_at_full_scale_on_sar_pairs_onl
 def test_recheck_searches_when_the_images_do_not_confirm_a_same_modality_pair():
     """recheck="same-modality" (the default): an optical pair whose first set the images confirm
     (local phase correlation after its homography: >= 8 windows within 3 px) is matched once; one
-    they do not confirm gets every hypothesis (recheck_sides and the structural one) and the
-    best-supported right set; cross-modal pairs are not rechecked, and recheck=None turns it off.
-    Bad values are one-line ConfigErrors."""
+    they do not confirm gets the network at every recheck side (with recheck_structural the
+    structural set too) and the best-supported right set; cross-modal pairs are not rechecked, and
+    recheck=None turns it off. Bad values are one-line ConfigErrors."""
     from ufm_coreg.errors import ConfigError
 
     shift = np.array([6.3, -4.2])
@@ -458,16 +458,18 @@ def test_recheck_searches_when_the_images_do_not_confirm_a_same_modality_pair():
     assert chk["confirmed"] is True and chk["windows"] >= 8 and chk["residual_px"] < 0.5, chk
     assert net.calls == [384] and "hypothesis" not in r.extras
     # wrong at 384 px, right below it: not confirmed, every recheck side runs (512 too: the whole
-    # 512-px image, wrong again) and the structural matcher; a right set wins
-    net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
-    r = Matcher(net, device="cpu", preset=pair(**opts)).match(img0, img1, ("optical", "optical"))
-    assert r.extras["recheck"]["confirmed"] is False
-    assert net.calls == [384, 224, 192, 160, 128, 512], net.calls
-    sup = r.extras["hypothesis_support"]
-    assert list(sup) == ["network", "network@224", "network@192", "network@160", "network@128", "network@512",
-                         "structural"], sup
-    assert r.extras["hypothesis"] not in ("network", "network@512") and sup[r.extras["hypothesis"]] > sup["network"]
-    assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
+    # 512-px image, wrong again), and with recheck_structural the structural matcher; a right set wins
+    for structural in (False, True):
+        net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)
+        r = Matcher(net, device="cpu", preset=pair(recheck_structural=structural, **opts)).match(
+            img0, img1, ("optical", "optical"))
+        assert r.extras["recheck"]["confirmed"] is False
+        assert net.calls == [384, 224, 192, 160, 128, 512], net.calls
+        sup = r.extras["hypothesis_support"]
+        assert list(sup) == ["network", "network@224", "network@192", "network@160", "network@128", "network@512"
+                             ] + ["structural"] * structural, sup
+        assert r.extras["hypothesis"] not in ("network", "network@512") and sup[r.extras["hypothesis"]] > sup["network"]
+        assert np.median(np.linalg.norm(r.keypoints1 - r.keypoints0 - shift, axis=1)) < 0.3
     # off, or a cross-modal pair (no scale hypothesis: only SAR pairs have them): the wrong set stays
     for kw, mods in (({"recheck": None}, ("optical", "optical")), ({"scale_hypothesis": None}, ("optical", "nir"))):
         net = ScaleDependentUFM(tuple(shift), full=512, wrong_from=384)

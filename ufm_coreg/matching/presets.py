@@ -31,7 +31,7 @@ from ..errors import ConfigError
 from .guided import FINE_RADIUS, FINE_STEP, FINE_TEMPLATE, STEP as GUIDED_STEP, TEMPLATE as GUIDED_TEMPLATE, VERIFY_PX
 
 __all__ = ["MatcherPreset", "PRESETS", "PRESET_FIELDS", "resolve_preset", "describe_preset", "split_options",
-           "HYPOTHESIS_SIDES", "RECHECK_SIDES", "HYPOTHESIS_MAX_SHIFT", "HYPOTHESIS_GATE", "CROP_MARGIN",
+           "HYPOTHESIS_SIDES", "RECHECK_SIDES", "RECHECK_STRUCTURAL", "HYPOTHESIS_MAX_SHIFT", "HYPOTHESIS_GATE", "CROP_MARGIN",
            "GUIDED_SETTLE", "FINE_SETTLE_PX"]
 
 #: the longer sides of the scale hypotheses' network inputs: around the training crops' size
@@ -41,6 +41,11 @@ HYPOTHESIS_SIDES = (224, 192, 160, 128)
 #: the recheck's network input sides: the scale hypotheses' and 512, which lets the network see more
 #: of a large image than the default 384-px input (docs/MODEL.md)
 RECHECK_SIDES = (512,) + HYPOTHESIS_SIDES
+#: whether the recheck also runs the structural hypothesis: on the 20 SRIF Optical-Optical validation
+#: pairs (seed 0) the structural set won none of the 11 rechecks, the network at RECHECK_SIDES every
+#: one the first set did not keep, so without it every result is the same for 0.71-0.97 (median
+#: 0.86) of a rechecked pair's time (experiments/results/pair_speed_2026-12-24.md)
+RECHECK_STRUCTURAL = False
 #: the structural hypothesis's global shift search (px): on the S1↔S2 validation crops moved 24 px
 #: further, 32 px found more pairs than the structural matcher's own 16 px and than 48 px (docs/MODEL.md)
 HYPOTHESIS_MAX_SHIFT = 32.0
@@ -116,8 +121,9 @@ class MatcherPreset:
     # --- verification of each candidate set ---
     verify_px: float | None = VERIFY_PX  # keep matches this close to the pair's homography; None: all
     # --- recheck of one-modality pairs by local phase correlation ---
-    recheck: str | None = "same-modality"  # not confirmed: every hypothesis runs; None: never
+    recheck: str | None = "same-modality"  # not confirmed: the network at recheck_sides; None: never
     recheck_sides: tuple = RECHECK_SIDES  # the recheck's scale hypotheses' input sides (px, >= 16)
+    recheck_structural: bool = RECHECK_STRUCTURAL  # the recheck also runs the structural hypothesis
     # --- hypotheses: further candidate sets; the most matches on one homography at 3 px wins ---
     structural_hypothesis: str | None = "sar"  # scope of the structural matcher's set (same-size pairs)
     hypothesis_max_shift: float = HYPOTHESIS_MAX_SHIFT  # its global shift search (px, >= 0)
@@ -155,6 +161,7 @@ class MatcherPreset:
             f"verify_px must be a positive number of pixels or None, got {self.verify_px!r}"))
         s("recheck", _scope(self.recheck, "recheck", ("same-modality",)))
         s("recheck_sides", _sides(self.recheck_sides, "recheck_sides"))
+        s("recheck_structural", bool(self.recheck_structural))
         s("structural_hypothesis", _scope(self.structural_hypothesis, "structural_hypothesis"))
         s("hypothesis_max_shift", _pixels(self.hypothesis_max_shift, lambda v: v >= 0,
                                           f"hypothesis_max_shift must be >= 0 px, got {self.hypothesis_max_shift!r}"))

@@ -286,9 +286,9 @@ class Matcher:
     5. **recheck** (``recheck="same-modality"``): on a pair of one modality local phase correlation
        of the two images, the moving one warped back by the first set's homography, must measure at
        most 3 px in at least 8 windows of 128 px (:mod:`ufm_coreg.matching.content`); when it does not,
-       every hypothesis runs on the pair, the scale ones at ``recheck_sides``
-       (``extras["recheck"]``). Cross-modal pairs are not rechecked: phase correlation compares
-       intensities;
+       the network runs again at each of ``recheck_sides`` (and the structural hypothesis with
+       ``recheck_structural``), each a candidate of step 6 (``extras["recheck"]``). Cross-modal
+       pairs are not rechecked: phase correlation compares intensities;
     6. **hypotheses**, unless the gate skips them (``hypothesis_gate``: the guided lattice around the
        first set's model agrees with one homography at 3 px on at least that fraction of its
        templates; ``extras["hypothesis_gate"]``): the network again with its longer side at most each
@@ -428,7 +428,8 @@ class Matcher:
                 candidates[k]["network@%d" % side] = r
         for k, (p0, p1) in enumerate(prepared):
             g0, g1 = originals[k][0]
-            if ((recheck[k] or (self._runs(pre.structural_hypothesis, mods[k]) and not gated[k])) and p0.cells.any()
+            if (((recheck[k] and pre.recheck_structural) or (self._runs(pre.structural_hypothesis, mods[k])
+                                                              and not gated[k])) and p0.cells.any()
                     and p1.cells.any() and np.shape(g0)[:2] == np.shape(g1)[:2]):
                 candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k])
             if self._correlates(pairs[k], mods[k], prepared[k], recheck[k]):
