@@ -5,7 +5,9 @@ The scene benchmark's ``l8c-thermal-red`` case (``benchmarks/bench_scenes.py``: 
 displaced by a known warp, the engine run as the benchmark runs it, the error at its 1000 check
 points in 30 m px) with the engine's default matcher and:
 
-- ``none``: no mask (the default: the cloud screen does not run on a thermal side);
+- ``default``: the product's defaults (the cloud screen on the red side, masked correlation over
+  the pixels clear in both: docs/trust.md);
+- ``none``: no mask (the screen off, ``cloud_screen="none"``);
 - ``red-ref``: the red band's bright pixels (median + 1 robust sigma after a 1.5 px Gaussian, the
   built-in screen's rule) grown by ``R`` px, as a reference mask file;
 - ``field-ref``: where at least 10 % of a 31-px box is red-bright, grown by 12 px (the cloud field as
@@ -15,7 +17,7 @@ points in 30 m px) with the engine's default matcher and:
 - ``same``: the red-bright mask grown by ``R`` px given for both sides (the same pixels of the grid);
 - ``bqa-same``: the Landsat BQA cloud bits as the QA band of both sides (the QA grid is not moved
   with the displaced moving band, so the mask lies at the same pixels on both sides);
-- ``res-<m>``: no mask, ``work_resolution`` m (the band's content resolution is ~100 m:
+- ``res-<m>``: no mask (the screen off), ``work_resolution`` m (the band's content resolution is ~100 m:
   ``experiments/band_resolution.py`` measures 3.4 x its 30 m pixel).
 
 A variant ending in ``+fill`` runs with the matchers' invalid pixels filled smoothly (a normalised
@@ -40,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-VARIANTS = ("none", "red-ref-12", "field-ref", "own-4", "own-12", "same-12", "bqa-same", "res-60", "res-90")
+VARIANTS = ("default", "none", "red-ref-12", "field-ref", "own-4", "own-12", "same-12", "bqa-same", "res-60", "res-90")
 
 
 def _band(path: str) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -133,10 +135,12 @@ def options(variant: str, prep, folder: Path, root: Path) -> dict:
     """Engine options (flat config keys) of one variant for one prepared case."""
     import cv2
 
-    if variant == "none":
+    if variant == "default":
         return {}
+    if variant == "none":
+        return {"cloud_screen": "none"}
     if variant.startswith("res-"):
-        return {"work_resolution": float(variant.split("-")[1])}
+        return {"work_resolution": float(variant.split("-")[1]), "cloud_screen": "none"}
     if variant == "bqa-same":
         qa = str(root / "landsat8_sentinel2/landsat8/small_full_data_cloudy/l8_BQA.tif")
         return {"moving_qa": qa, "reference_qa": qa, "qa_classes": ["cloud"], "min_valid": 0.3}

@@ -17,6 +17,14 @@ after the matching (filters, fit, verdict, warp) runs in the original frame. A s
 is left to the tile matchers, which search it themselves, so a pair that is nearly aligned is
 matched exactly as without this stage.
 
+A thermal band against a reflective one whose clouds the cloud screen masked (a ``screened`` pair,
+:func:`ufm_coreg.engine.masks.screened_pair`) gets one more step, :func:`screened_offset`: the whole
+overlap's displacement by masked correlation over the pixels clear in both, ±
+:data:`~ufm_coreg.matching.structural.SCREENED_TILE_SHIFT` work px around the coarse estimate (when
+applied), always applied: its tiles search only ± SCREENED_RADIUS px around it. The whole scene
+decides because single tiles of a cloud field do not: on the cloudy Landsat-8 subset the two
+upper 512-px tiles correlate best at the clouds' displacement, the whole overlap at the ground's.
+
 The default search is ± ``SEARCH_FRACTION`` of the overlap's shorter side, within ``SEARCH_MIN_PX``
 and ``SEARCH_MAX_PX``; ``--max-shift`` sets it; ``coarse_search="off"`` (``--coarse-search off``)
 skips the stage. The run's masks (mask files, QA bands, the cloud screen; :mod:`ufm_coreg.geo.masks`)
@@ -34,7 +42,7 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-__all__ = ["coarse_offset", "search_radius", "COARSE_MAX_PX", "COARSE_MAX_SEARCH_PX", "SEARCH_FRACTION",
+__all__ = ["coarse_offset", "screened_offset", "search_radius", "COARSE_MAX_PX", "COARSE_MAX_SEARCH_PX", "SEARCH_FRACTION",
            "SEARCH_MIN_PX", "SEARCH_MAX_PX", "APPLY_MIN_PX", "AGREE_PX", "MIN_AGREEING", "MIN_AGREEMENT"]
 
 #: the coarse grid has at most this many pixels on its longer side ...
@@ -184,4 +192,46 @@ def coarse_offset(moving, reference, grid, modalities, max_shift: float | None =
                    reason=f"{size:.1f} px found on the coarse grid: the moving tiles are read displaced by {off}")
     out["seconds"] = round(time.perf_counter() - t0, 3)
     log.info("coarse search: %s", out["reason"])
+    return out
+
+
+def screened_offset(moving, reference, grid, modalities, masks, coarse: dict) -> dict:
+    """The displacement of a screened pair (module doc) for the report's ``coarse_search``:
+    ``coarse`` (:func:`coarse_offset`'s finding) updated with ``offset`` (whole work px, applied
+    unless nothing overlaps enough) and ``screened`` = ``{"estimate_px", "ncc", "distinctiveness",
+    "reason"}``."""
+    import cv2
+    import rasterio
+
+    from .geo.tiling import coarse_grid
+    from .matching.structural import SCREENED_GROW_PX, SCREENED_TILE_SHIFT, cfog_features, masked_shift
+    from .modalities import normalize
+
+    t0 = time.perf_counter()
+    cgrid, _ = coarse_grid(grid, max(1.0, max(grid.width, grid.height) / COARSE_MAX_PX))
+    fx, fy = grid.width / cgrid.width, grid.height / cgrid.height
+    f = max(fx, fy)
+    feats = []
+    for side, role, mod in ((moving, "moving", modalities[0]), (reference, "reference", modalities[1])):
+        img, ok = _read(side[0], side[1], cgrid)
+        fe = cfog_features(normalize(img, mod, ok), ok)
+        if masks is not None and masks.path(role):
+            g = max(1, int(math.ceil(SCREENED_GROW_PX / f)))
+            hidden = ~_coarse_mask(masks.path(role), cgrid)
+            fe[:, cv2.dilate(hidden.astype(np.uint8), np.ones((2 * g + 1, 2 * g + 1), np.uint8)) > 0] = 0.0
+        feats.append(fe)
+    centre = np.array(coarse["estimate_px"] if coarse.get("applied") else (0.0, 0.0), float) / [fx, fy]
+    d, ncc, distinct = masked_shift(feats[0], feats[1], SCREENED_TILE_SHIFT / f, centre=tuple(centre))
+    out = dict(coarse)
+    if not np.isfinite(d).all():
+        out["screened"] = {"estimate_px": None, "reason": "too little of the overlap clear in both images"}
+        return out
+    est = d * [fx, fy]
+    off = [int(np.rint(est[0])), int(np.rint(est[1]))]
+    out.update(applied=True, offset=off)
+    out["screened"] = {"estimate_px": [round(float(v), 2) for v in est], "ncc": round(float(ncc), 4),
+                       "distinctiveness": round(float(distinct), 4), "seconds": round(time.perf_counter() - t0, 3),
+                       "reason": f"masked correlation over the pixels clear in both: ({est[0]:.2f}, {est[1]:.2f}) px; "
+                                 f"the moving tiles are read displaced by {off}"}
+    out["reason"] = out["screened"]["reason"]
     return out

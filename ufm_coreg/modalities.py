@@ -52,6 +52,9 @@ class Modality:
     #: side-looking radar (speckle, layover): UFM's pair-level search tries its structural and scale
     #: hypotheses on pairs with such a side
     radar: bool = False
+    #: clouds show cold (dark) in this modality: against a reflective band the default cloud screen
+    #: looks for areas bright in the one and cold in the other (:mod:`ufm_coreg.geo.masks`)
+    cold_clouds: bool = False
 
 
 _REFLECTIVE = dict(reflective=True, optical_family=True, bright_clouds=True)
@@ -62,7 +65,7 @@ MODALITIES: dict[str, Modality] = {
         Modality("sar", "synthetic aperture radar backscatter (dB or linear)", 1.0, 99.0, True, radar=True),
         Modality("nir", "near infrared (Landsat B5, Sentinel-2 B8/B8A)", **_REFLECTIVE),
         Modality("swir", "short-wave infrared (Landsat B6/B7, Sentinel-2 B11/B12)", **_REFLECTIVE),
-        Modality("thermal", "thermal infrared (Landsat B10/B11)"),
+        Modality("thermal", "thermal infrared (Landsat B10/B11)", cold_clouds=True),
         Modality("infrared", "infrared photographs of unknown band (SRIF Optical-Infrared)",
                  optical_family=True, bright_clouds=True),
         Modality("depth", "depth or elevation rendered as an image"),
@@ -74,7 +77,7 @@ MODALITIES: dict[str, Modality] = {
 
 def modalities_with(trait: str) -> frozenset[str]:
     """The names of the modalities that have ``trait`` (a boolean field of :class:`Modality`)."""
-    if trait not in {"reflective", "optical_family", "bright_clouds", "radar"}:
+    if trait not in {"reflective", "optical_family", "bright_clouds", "radar", "cold_clouds"}:
         raise ValueError(f"unknown modality trait {trait!r}")
     return frozenset(name for name, m in MODALITIES.items() if getattr(m, trait))
 

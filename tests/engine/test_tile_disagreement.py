@@ -125,7 +125,7 @@ def _stage7(monkeypatch, displaced, fixed, matcher="ufm", n_side=4, tile=256, fo
     s = RunState(make_config(None, {}), NullReporter(), Timer(), "m.tif", "r.tif")
     s.matcher_name, s.spec = matcher, SimpleNamespace(instance=None)
     s.selected = [Tile(i, (i % n_side) * tile, (i // n_side) * tile, tile, tile) for i in range(n_side * n_side)]
-    s.tasks = [SimpleNamespace(tile=t, min_valid=0.5) for t in s.selected]
+    s.tasks = [SimpleNamespace(tile=t, min_valid=0.5, screened=False) for t in s.selected]
     s.results = {t.id: _tile_result(t.id, tile, displaced.get(t.id, TRUE)) for t in s.selected}
     searched = []
 

@@ -217,3 +217,49 @@ def test_zero_max_shift_searches_around_zero_and_features_entry_point_agrees():
     # beyond the search radius around zero there is nothing to find
     far = StructuralMatcher(template_size=64, step=24, max_shift=0).match(fourier_shift(ref, (12.4, 0.0)), ref)
     assert not (np.hypot(*(far.keypoints0 - far.keypoints1 - (12.4, 0.0)).T) < 1.0).any()
+
+
+def _cloudy_pair(d_ground, d_clouds, seed=5, n=384):
+    """(thermal-like moving, reflective reference, the reference's cloud mask): ground texture whose
+    moving copy is inverted and displaced by ``d_ground``; a field of clouds, bright with sharp
+    edges on the reference and cold on the moving image, displaced by ``d_clouds`` there."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    ground = _texture(n, n, seed=seed)
+    blobs = np.zeros((n, n), np.float32)
+    for _ in range(120):
+        cx, cy = rng.uniform(0, n, 2)
+        cv2.circle(blobs, (int(cx), int(cy)), int(rng.uniform(6, 16)), 1.0, -1)
+    clouds = cv2.GaussianBlur(blobs, (0, 0), 1.0)
+    ref = 0.1 * ground + 1.5 * clouds
+    mov = 0.1 * (1.0 - fourier_shift(ground, d_ground)) - 1.5 * _shift(clouds, d_clouds)
+    return mov.astype(np.float32), ref.astype(np.float32), clouds > 0.5
+
+
+def test_screened_correlation_follows_the_ground_not_the_masked_clouds():
+    """Clouds bright on the reference and cold on the moving image, displaced differently from the
+    ground: masked out of the reference (the features computed first, then zeroed: the mask's
+    outline is no structure), the windows find the ground's displacement; without the mask they
+    follow the clouds."""
+    from ufm_coreg.matching.structural import screened_correlation
+
+    d_ground, d_clouds = np.array([2.37, -1.61]), np.array([-4.0, 9.0])
+    mov, ref, cloud = _cloudy_pair(d_ground, d_clouds)
+    ok = np.ones(ref.shape, bool)
+    r = screened_correlation(mov, ref, ("thermal", "optical"), ok, ok, None, ~cloud)
+    conf = r.confidence >= 0.2
+    err = np.hypot(*(r.keypoints0 - r.keypoints1 - d_ground).T)
+    assert conf.sum() >= 10 and np.median(err[conf]) < 0.3, (conf.sum(), np.median(err[conf]))
+    assert r.extras["matcher"] == "screened correlation" and r.extras["support_px"] == 96
+    assert np.hypot(*(np.asarray(r.extras["global_shift"]) - d_ground)) < 1.0
+    assert ((r.confidence > 0) & (r.confidence <= 1)).all() and (r.sigma2 > 0).all()
+    # the keypoints measure where the windows are clear: none inside the (grown) clouds' mask centre
+    assert not cloud[np.rint(r.keypoints1[:, 1]).astype(int), np.rint(r.keypoints1[:, 0]).astype(int)].all()
+    blind = screened_correlation(mov, ref, ("thermal", "optical"), ok, ok, None, None)
+    assert np.hypot(*(np.asarray(blind.extras["global_shift"]) - d_clouds)) < 1.5
+    # aligned already (tile_shift 0): the windows search around zero, and find the ground there too
+    near = screened_correlation(fourier_shift(mov, -np.rint(d_ground)), ref, ("thermal", "optical"), ok, ok, None,
+                                ~cloud, tile_shift=0.0)
+    e0 = np.hypot(*(near.keypoints0 - near.keypoints1 - (d_ground - np.rint(d_ground))).T)
+    assert np.median(e0[near.confidence >= 0.2]) < 0.3

@@ -328,6 +328,40 @@ def test_default_screen_runs_only_on_a_pair_whose_bands_share_bright_clouds(tmp_
     assert not build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, sar, tmp_path / "c").any()
 
 
+def test_default_screen_against_a_thermal_band_wants_bright_and_cold(tmp_path, raster):
+    """A thermal side: the screen runs on the reflective side where it is bright *and* the thermal
+    band cold (a cloud), the thermal side itself is not screened; bright ground that is warm in the
+    thermal band (sand, roofs in daylight) switches nothing on."""
+    import cv2
+    from rasterio.windows import Window
+
+    from ufm_coreg.engine.masks import screened_pair
+
+    grid = _grid()
+    for sub in "ab":
+        (tmp_path / sub).mkdir()
+    rng = np.random.default_rng(1)
+    ground = cv2.GaussianBlur(rng.normal(0, 1, (grid.height, grid.width)).astype(np.float32), (0, 0), 2.0)
+    ground /= ground.std()
+    blob = np.zeros(ground.shape, np.float32)
+    blob[40:100, 50:130] = 1.0  # 15 % of the scene
+    red = 500 + 50 * ground + 3000 * blob
+    cold = {"moving": (raster("b10.tif", 300 + 2 * ground - 30 * blob), (1,), "thermal"),
+            "reference": (raster("red.tif", red), (1,), "optical")}
+    out = build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, cold, tmp_path / "a")
+    ev = out.report["cloud_screen"]
+    assert ev["clouds"] is True and ev["cold_side"] is True and 0.12 < ev["fraction"] < 0.18, ev
+    assert out.path("moving") is None and out.path("reference") is not None
+    valid = read_mask_window(out.path("reference"), Window(0, 0, grid.width, grid.height))
+    assert not valid[45:95, 55:125].any() and valid[130:, :].mean() > 0.7
+    assert screened_pair(out, ("thermal", "optical")) and not screened_pair(out, ("nir", "optical"))
+    warm = {"moving": (raster("b10w.tif", 300 + 2 * ground + 30 * blob), (1,), "thermal"),
+            "reference": (raster("red1.tif", red), (1,), "optical")}
+    out = build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, warm, tmp_path / "b")
+    assert not out.any() and out.report["cloud_screen"]["clouds"] is False
+    assert out.report["cloud_screen"]["fraction"] < 0.01 and not screened_pair(out, ("thermal", "optical"))
+
+
 def test_cloud_screen_flags_reach_the_config():
     """--cloud-screen forces the screen on both sides, --no-cloud-screen switches it off, neither keeps
     the default ("auto")."""

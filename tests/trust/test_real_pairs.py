@@ -230,7 +230,7 @@ def test_landsat_thermal_to_red_on_the_cloud_field_is_refused(landsat, tmp_path,
     out = tmp_path / "o.tif"
     with pytest.raises(CoregistrationError) as ei:
         coregister(m, str(landsat / "l8_B4.tif"), output=out, matcher="classical", moving_modality="thermal",
-                   reference_modality="optical")
+                   reference_modality="optical", cloud_screen="none")
     res = ei.value.result
     v = res.report["verdict"]
     c = v["evidence"]["content"]
@@ -257,7 +257,7 @@ def test_landsat_thermal_to_red_on_a_coarser_work_grid_is_not_silent(landsat, tm
     m = _crop(landsat / "l8_B10.tif", tmp_path / "m.tif")
     try:
         res = coregister(m, str(landsat / "l8_B4.tif"), matcher="classical", moving_modality="thermal",
-                         reference_modality="optical", work_resolution=90)
+                         reference_modality="optical", work_resolution=90, cloud_screen="none")
     except CoregistrationError as exc:  # refused is as good: the result rides on the error
         res = exc.result
     v = res.report["verdict"]
@@ -274,6 +274,33 @@ def test_landsat_thermal_to_red_on_a_coarser_work_grid_is_not_silent(landsat, tm
     assert len(flagged) == 1 and flagged[0]["n_contradicted"] == c["n_contradicted"]
     got = [s["code"] for s in v["suggestion_codes"]]
     assert "coarser_work_resolution" not in got and "mask_clouds" in got
+
+
+@pytest.mark.parametrize("shift", [(0.0, 0.0), (2.37, -1.61)])
+def test_landsat_thermal_to_red_on_the_cloud_field_by_default(landsat, tmp_path, shift):
+    """The same pair with the default settings: the red band's clouds are bright where the thermal
+    band is cold, so the cloud screen masks them and the tiles are matched by masked correlation
+    over the pixels clear in both (the whole overlap's displacement first): the ground's
+    displacement is recovered to < 0.3 px (the unperturbed pair comes back as the identity or within
+    that), the report names the screen and the screened matching."""
+    m = _crop(landsat / "l8_B10.tif", tmp_path / "m.tif", shift_px=shift)
+    out = tmp_path / "o.tif"
+    res = coregister(m, str(landsat / "l8_B4.tif"), output=out, moving_modality="thermal",
+                     reference_modality="optical")
+    v, rep = res.report["verdict"], res.report
+    err = _applied_error(res, shift, (603, 627))
+    print(f"L8 B10->B4 + {shift}, defaults: {v['status']}, {res.transform.kind}, applied {v['applied']}, "
+          f"error {err:.3f} px, screen {rep['masks']['cloud_screen']['fraction']}, "
+          f"coarse {rep['coarse_search']['screened']['estimate_px']}")
+    assert v["status"] in ("aligned", "aligned-with-warnings") and out.exists()
+    assert err < 0.3
+    if shift != (0.0, 0.0):
+        assert v["applied"] == "fitted"
+    assert rep["masks"]["cloud_screen"]["clouds"] and rep["masks"]["cloud_screen"]["cold_side"]
+    assert rep["masks"]["reference"]["by_source"]["cloud screen"] > 0.1 and "moving" not in rep["masks"]
+    sc = rep["coarse_search"]["screened"]
+    assert np.hypot(*(np.asarray(sc["estimate_px"]) - np.asarray(shift))) < 1.0  # the ground's, not the clouds'
+    assert not rep["pair_search"]  # screened tiles are not searched again by the matcher
 
 
 def test_landsat_thermal_to_red_with_the_bqa_is_recovered(landsat, tmp_path):

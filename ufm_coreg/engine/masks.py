@@ -11,7 +11,7 @@ import numpy as np
 
 from .state import RunState
 
-__all__ = ["prepare_masks", "build_masks", "task_min_valid", "task_masks", "drop_masked"]
+__all__ = ["prepare_masks", "build_masks", "task_min_valid", "task_masks", "drop_masked", "screened_pair"]
 
 
 def prepare_masks(s: RunState) -> None:
@@ -21,6 +21,22 @@ def prepare_masks(s: RunState) -> None:
     s.masks = build_masks(s.cfg.masks, s.grid, sides, s.scratch)
     s.min_valid_of = task_min_valid(s.masks, s.selected, s.cfg.tiling.min_valid)
     s.timer.lap("masks")
+
+
+def screened_pair(masks, modalities) -> bool:
+    """Whether the tiles are matched by masked correlation over the pixels clear in both
+    (:func:`~ufm_coreg.matching.structural.screened_correlation`): a thermal band against a reflective
+    one whose clouds the cloud screen masked. The matchers see a mask's outline as structure of
+    either image, and the thermal band's clouds (cold, seen from another angle) as ground."""
+    from ..modalities import modalities_with
+
+    if masks is None or not masks.any():
+        return False
+    cold, reflective = modalities_with("cold_clouds"), modalities_with("reflective")
+    if not (any(m in cold for m in modalities) and any(m in reflective for m in modalities)):
+        return False
+    return any(src.get("kind") == "cloud screen" and "skipped" not in src
+               for role in ("moving", "reference") for src in masks.report.get(role, {}).get("sources", []))
 
 
 def build_masks(mask_cfg, grid, sides: dict, scratch):

@@ -19,7 +19,7 @@ from dataclasses import replace
 from ..errors import CoregistrationError
 from ..geo.reasons import Reason
 from ..progress import Stage, check_cancelled
-from .masks import drop_masked, task_masks
+from .masks import drop_masked, screened_pair, task_masks
 from .state import RunState
 
 __all__ = ["search_offset", "match_tiles", "search_pairs", "MAX_DISAGREEING_TILES"]
@@ -54,6 +54,10 @@ def search_offset(s: RunState) -> None:
     else:  # the rotation search's warp holds the displacement too
         s.coarse = {"mode": mcfg.coarse_search, "applied": False, "offset": [0, 0],
                     "reason": "not run: the rotation search's warp includes the displacement"}
+    if s.warp is None and mcfg.coarse_search != "off" and screened_pair(s.masks, s.modalities):
+        from ..coarse import screened_offset
+
+        s.coarse = screened_offset(mov_side, ref_side, s.grid, s.modalities, s.masks, s.coarse)
     s.offset = tuple(s.coarse["offset"])
     if s.coarse["applied"]:
         reporter.info(f"coarse search: {s.coarse['reason']}")
@@ -63,10 +67,14 @@ def search_offset(s: RunState) -> None:
 def _tile_tasks(s: RunState) -> list:
     from ..execute.tasks import TileTask
 
+    screened = screened_pair(s.masks, s.modalities)
     tasks = [TileTask(t, (s.mov.path, s.mov_bands.bands), (s.ref.path, s.ref_bands.bands), s.grid, s.modalities,
                       s.spec, s.min_valid_of[t.id], "bilinear", s.cfg.input.gdal_cache_mb,
-                      task_masks(s.masks, t, s.offset), s.offset)
+                      task_masks(s.masks, t, s.offset), s.offset, screened=screened)
              for t in s.selected]
+    if screened:
+        s.reporter.info("clouds on a thermal/reflective pair: the tiles are matched by masked correlation "
+                        "over the pixels clear in both")
     if s.warp is not None:
         # read through the rotation found; a moving mask then applies to the GCPs only (masks.drop_masked)
         tasks = [replace(t, moving_warp=s.warp, masks=(None, t.masks[1])) for t in tasks]
@@ -114,7 +122,8 @@ def search_pairs(s: RunState) -> None:
     # only for UFM, whose scene tiles run without its pair-level cascade (the scene preset); the other
     # matchers match a tile as they match a pair (dense templates added to a classical run turned an
     # unmatchable S1 VH / clouded S2 NIR pair into "aligned": tests/trust/test_refusals.py)
-    if s.matcher_name == "ufm" and s.spec.instance is None:
+    # (a screened pair's tiles are matched by masked correlation, the matcher does not see them)
+    if s.matcher_name == "ufm" and s.spec.instance is None and not any(t.screened for t in s.tasks):
         few = sorted((t for t in s.tasks if needs_pair_search(results.get(t.tile.id), t.min_valid)),
                      key=lambda t: -results[t.tile.id].valid_fraction)[:MAX_RESEARCHED_TILES]
         for t in few:

@@ -131,7 +131,7 @@ def plan_rounds(tasks: list, spec, executor, batch_size: int) -> tuple[Callable[
 
     group = tile_group_size(spec, executor)
     workers = executor_workers(executor)
-    if group <= 1:
+    if group <= 1 or any(t.screened for t in tasks):  # screened tiles never reach the matcher
         fn, units = run_tile_task, list(tasks)
     else:
         fn, units = run_tile_group, [list(tasks[i: i + group]) for i in range(0, len(tasks), group)]

@@ -53,7 +53,10 @@ class TileTask:
     ``moving_warp``: None, or a 2×3 affine (nested tuples) of work-grid pixels: the moving tile is
     read through it, its pixel at work position p showing the moving image's work-grid pixel
     ``moving_warp(p)`` (the rotation search's finding, :mod:`ufm_coreg.rotation`; used instead of
-    ``moving_offset``, and the task then carries no moving mask window)."""
+    ``moving_offset``, and the task then carries no moving mask window). ``screened``: the masks hide
+    clouds of a thermal/reflective pair, and the tile is matched by masked correlation over the
+    pixels clear in both (:func:`~ufm_coreg.matching.structural.screened_correlation`) instead of
+    the matcher."""
 
     tile: Any
     moving: tuple
@@ -67,6 +70,7 @@ class TileTask:
     masks: tuple = (None, None)
     moving_offset: tuple = (0, 0)
     moving_warp: tuple | None = None
+    screened: bool = False
 
 
 @dataclass
@@ -209,7 +213,16 @@ def moving_to_work(task: TileTask, keypoints: np.ndarray) -> np.ndarray:
 
 
 def read_tile_pair(task: TileTask):
-    """``(moving image, moving valid, reference image, reference valid)`` of the task's window."""
+    """``(moving image, moving valid, reference image, reference valid)`` of the task's window; the
+    masks' pixels are invalid."""
+    mov, mov_ok, mov_clear, ref, ref_ok, ref_clear = read_tile_sides(task)
+    return (mov, mov_ok if mov_clear is None else mov_ok & mov_clear,
+            ref, ref_ok if ref_clear is None else ref_ok & ref_clear)
+
+
+def read_tile_sides(task: TileTask):
+    """``(moving image, its valid data, its mask's clear pixels or None, the same three of the
+    reference)`` of the task's window."""
     from rasterio.windows import Window
 
     from ..geo.raster import BandSelection, read_on_grid
@@ -229,11 +242,12 @@ def read_tile_pair(task: TileTask):
             mwin = Window(win.col_off + dx, win.row_off + dy, win.width, win.height)
         src, vrt = _reader(path, grid, task.resampling)
         img, valid = read_on_grid(vrt, BandSelection(tuple(bands)), win, src, grid)
+        clear = None
         if mask:
             from ..geo.masks import mask_valid
 
-            valid &= mask_valid(mask, mwin)
-        out += [img, valid]
+            clear = mask_valid(mask, mwin)
+        out += [img, valid, clear]
     return tuple(out)
 
 
@@ -248,8 +262,34 @@ def read_task(task: TileTask):
     return mov, mov_valid, ref, ref_valid, float(both.mean()) if both.size else 0.0
 
 
+def read_screened(task: TileTask):
+    """``(sides, valid fraction)`` of a ``screened`` task: :func:`read_tile_sides` in the task's GDAL
+    environment, and the fraction of the window valid and unmasked in both rasters."""
+    from ..geo.raster import gdal_env
+
+    with gdal_env(task.gdal_cache_mb):
+        sides = read_tile_sides(task)
+    mov_ok, mov_clear, ref_ok, ref_clear = sides[1], sides[2], sides[4], sides[5]
+    both = (mov_ok if mov_clear is None else mov_ok & mov_clear) & (ref_ok if ref_clear is None else ref_ok & ref_clear)
+    return sides, float(both.mean()) if both.size else 0.0
+
+
+def match_screened(sides, modalities):
+    """:func:`~ufm_coreg.matching.structural.screened_correlation` of :func:`read_tile_sides`'s
+    ``sides``, around the displacement the tiles are read with (the whole overlap's,
+    :func:`ufm_coreg.coarse.screened_offset`); the matches on masked pixels dropped like any matcher's."""
+    from ..matching.base import drop_invalid
+    from ..matching.structural import screened_correlation
+
+    mov, mov_ok, mov_clear, ref, ref_ok, ref_clear = sides
+    res = screened_correlation(mov, ref, modalities, mov_ok, ref_ok, mov_clear, ref_clear, tile_shift=0.0)
+    return drop_invalid(res, mov_ok if mov_clear is None else mov_ok & mov_clear,
+                        ref_ok if ref_clear is None else ref_ok & ref_clear)
+
+
 def run_tile_task(task: TileTask) -> TileResult:
-    """Read the tile of both rasters on the work grid and match moving -> reference.
+    """Read the tile of both rasters on the work grid and match moving -> reference (a ``screened``
+    task by masked correlation, :func:`match_screened`).
 
     Errors that are the user's to fix (:class:`~ufm_coreg.errors.UfmError`) and interruptions
     propagate; any other exception marks the tile ``failed`` and is logged.
@@ -258,15 +298,20 @@ def run_tile_task(task: TileTask) -> TileResult:
 
     tid = task.tile.id
     t0 = time.perf_counter()
-    mov, mov_valid, ref, ref_valid, frac = read_task(task)
+    if task.screened:
+        sides, frac = read_screened(task)
+    else:
+        mov, mov_valid, ref, ref_valid, frac = read_task(task)
     t1 = time.perf_counter()
     if frac < task.min_valid:
         return TileResult(tid, f"skipped: {frac:.0%} valid, below min_valid {task.min_valid:.0%}", frac,
                           seconds_read=t1 - t0)
-    matcher = _matcher(task.matcher)
     try:
-        res = matcher.match(mov, ref, modalities=task.modalities, mask0=mov_valid, mask1=ref_valid)
-        res = drop_invalid(res, mov_valid, ref_valid)
+        if task.screened:
+            res = match_screened(sides, task.modalities)
+        else:
+            res = _matcher(task.matcher).match(mov, ref, modalities=task.modalities, mask0=mov_valid, mask1=ref_valid)
+            res = drop_invalid(res, mov_valid, ref_valid)
     except UfmError:
         raise
     except Exception as exc:  # a bad tile must not sink the whole scene

@@ -28,9 +28,13 @@ source says so):
   same content, move with the rest of the scene). The motion is measured on the ≤ 1024-px
   decimated read and must also exceed :data:`_EVIDENCE_MIN_DECIMATED_PX` of its pixels (the
   measurement's noise): on a scene ``f`` times larger than 1024 px a parallax under ``0.2·f`` work
-  pixels goes unseen and the screen stays off. Never against a SAR or thermal side (on the
-  120-px BigEarthNet patches it masked about a third of the Sentinel-2 side, bright fields grown
-  by the buffer, and the pair-level search's dense templates lost their valid windows).
+  pixels goes unseen and the screen stays off. Against a thermal side it runs on the reflective
+  band when at least :data:`AUTO_CLOUD_FRACTION` of the overlap is bright there and cold in the
+  thermal band (:func:`cold_cloud_evidence`); the engine then matches the pair by masked
+  correlation over the pixels clear in both (:func:`ufm_coreg.matching.structural.screened_correlation`).
+  Never against a SAR side (on the 120-px BigEarthNet patches it masked about a third of the
+  Sentinel-2 side, bright fields grown by the buffer, and the pair-level search's dense templates
+  lost their valid windows).
 
 Every invalid area is grown by ``mask_buffer_px`` work pixels (cloud edges carry the strongest
 gradients, and their parallax is what biases a fit).
@@ -71,6 +75,7 @@ __all__ = [
     "cloud_pair_fraction",
     "cloud_motion",
     "cloud_evidence",
+    "cold_cloud_evidence",
     "WorkMasks",
     "MaskWindow",
     "build_work_masks",
@@ -130,6 +135,11 @@ _EVIDENCE_MIN_WINDOWS = 8
 #: the motion must also exceed this in decimated pixels (the noise of its measurement)
 _EVIDENCE_MIN_DECIMATED_PX = 0.2
 _SCREEN_MODALITIES = modalities_with("bright_clouds")
+#: modalities whose clouds are cold (thermal): against a reflective band the default screen runs
+#: on the reflective side when at least AUTO_CLOUD_FRACTION of the overlap is bright there and cold
+#: in the other band (:func:`cold_cloud_evidence`; the cloudy Landsat-8 red/B10 pair 12.1 %, the
+#: red/NIR and red/SWIR1 pairs of the same scene 0.0 %)
+_COLD_CLOUD_MODALITIES = modalities_with("cold_clouds")
 
 
 @dataclass(frozen=True)
@@ -145,8 +155,9 @@ class MaskConfig:
     cloud_screen: the built-in screen: ``auto`` (default) on a pair of reflective bands (both
         sides optical, NIR or SWIR; a pan band is optical) that shows clouds (:func:`cloud_evidence`:
         bright in both bands on at least :data:`AUTO_CLOUD_FRACTION` of the overlap, and moving
-        against the ground by at least :data:`AUTO_CLOUD_MOTION_PX`), when neither side has a QA
-        band or a mask file; ``none``; or on the ``moving``, ``reference`` or ``both`` sides whatever
+        against the ground by at least :data:`AUTO_CLOUD_MOTION_PX`), or on the reflective side of
+        a reflective/thermal pair that shows clouds (:func:`cold_cloud_evidence`), when neither side
+        has a QA band or a mask file; ``none``; or on the ``moving``, ``reference`` or ``both`` sides whatever
         their QA bands (optical, NIR, SWIR, infrared and night modalities); True = both, False = none.
     cloud_screen_k / water_screen_k: thresholds of the screen in robust sigmas.
     mask_buffer_px: masked areas grow by this many work pixels.
@@ -642,14 +653,39 @@ def cloud_evidence(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> di
                       f"{'clouds' if clouds else 'bright ground'})"}
 
 
+def cold_cloud_evidence(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> dict:
+    """Whether a reflective band and a thermal one (in either order) show clouds, for
+    ``cloud_screen="auto"``: at least :data:`AUTO_CLOUD_FRACTION` of the overlap (≤ 1024-px decimated
+    read) brighter than the reflective band's median + ``cloud_k`` robust σ **and** colder than the
+    thermal band's median − ``cloud_k`` robust σ. Clouds are white and cold; bright ground in
+    daylight (sand, roofs, bare soil) is warm. Returns ``{"fraction", "clouds", "reason"}``."""
+    data, valid, _ = _pair_sample(sides, grid)
+    cold = [m in _COLD_CLOUD_MODALITIES for _, _, m in sides.values()]
+    out = valid.copy()
+    for d, is_cold in zip(data, cold):
+        st = screen_stats(d[valid])
+        out &= (d < st["median"] - cloud_k * st["sigma"]) if is_cold else (d > st["median"] + cloud_k * st["sigma"])
+    frac = float(out.sum() / max(int(valid.sum()), 1))
+    clouds = frac >= AUTO_CLOUD_FRACTION
+    return {"fraction": round(frac, 4), "clouds": bool(clouds), "cold_side": True,
+            "reason": f"bright in the reflective band and cold in the thermal one on {100 * frac:.1f} % of the "
+                      f"overlap ({'at least' if clouds else 'below'} {100 * AUTO_CLOUD_FRACTION:.0f} %"
+                      f"{': clouds' if clouds else ''})"}
+
+
 def _auto_screen(config: MaskConfig, grid, sides: Mapping[str, tuple]) -> dict | None:
     """The decision of the default screen (``cloud_screen="auto"``), or None when it is not asked."""
     if config.cloud_screen != "auto" or not any(config.side(r)["screen"] == "auto" for r in sides):
         return None  # not asked, or the user masks a side (mask file, QA band): the masks are theirs
-    if not all(m in _AUTO_SCREEN_MODALITIES for _, _, m in sides.values()):
-        return {"clouds": False, "reason": "the default screen is for pairs of reflective bands"}
     if len(sides) != 2:
         return {"clouds": False, "reason": "the default screen needs both sides of the pair"}
+    mods = [m for _, _, m in sides.values()]
+    if sorted(m in _COLD_CLOUD_MODALITIES for m in mods) == [False, True] and \
+            any(m in _AUTO_SCREEN_MODALITIES for m in mods):
+        return cold_cloud_evidence(sides, grid, config.cloud_screen_k)
+    if not all(m in _AUTO_SCREEN_MODALITIES for m in mods):
+        return {"clouds": False, "reason": "the default screen is for pairs of reflective bands, or a "
+                                           "reflective band and a thermal one"}
     return cloud_evidence(sides, grid, config.cloud_screen_k)
 
 

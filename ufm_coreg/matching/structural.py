@@ -60,7 +60,7 @@ from .base import MatchResult, PerPairBatch, drop_invalid, lattice_starts, same_
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences", "masked_shift"]
+__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences", "masked_shift", "screened_correlation"]
 
 #: confidence = clip(ncc × distinctiveness × CONFIDENCE_SCALE, 0, 1); see the module doc
 CONFIDENCE_SCALE = 5.0
@@ -77,6 +77,22 @@ _BATCH = 32
 #: float32) stays within this many bytes (a vote searching ± 96 px holds 256² windows; the tiles' own
 #: searches, ± 8 and ± 16 px around 96-px templates, keep the 32)
 _BATCH_BYTES = 16 * 1024 * 1024
+#: :func:`screened_correlation`: the tile's own displacement is searched within ± this (px, at most a
+#: quarter of the tile's smaller side) ...
+SCREENED_TILE_SHIFT = 24.0
+#: ... then windows of this side (px, at most half the tile's smaller side), this far apart, are
+#: searched ± SCREENED_RADIUS px around it. On the Landsat-8 B10 -> red scene of docs/trust.md
+#: (its benchmark warps, an affine fitted to the windows on the screen's mask): 96-px windows every
+#: 48 px 0.20-0.21 px (shift, affine) and 0.62 px (poly2); 128 every 64: 0.35 / 0.49 / 0.55 px;
+#: 96 every 32: 0.25 / 0.25 / 0.55 px; 64 every 32: 0.31 / 0.18 / 0.78 px
+SCREENED_WINDOW, SCREENED_STEP, SCREENED_RADIUS = 96, 48, 6
+#: a window is searched when at least this share of it is clear (valid and unmasked) in the reference
+SCREENED_MIN_CLEAR = 0.25
+#: the masked areas grow by this many px before the features are zeroed: a coarser band blurs a
+#: cloud's edge beyond the finer band's mask (on the Landsat-8 B10 -> red scene with the screen's
+#: cloud rule: grown by 2-4 px the tile still correlates best at the clouds' displacement, 12 px off;
+#: 6, 8 and 12 px find the ground, 0.22-0.33 px)
+SCREENED_GROW_PX = 12
 
 
 def cfog_features(
@@ -569,19 +585,9 @@ def _global_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float) -> tuple[np.
     return d, float(distinct)
 
 
-def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: float = 0.4,
-                 centre=(0.0, 0.0)) -> tuple[np.ndarray, float, float]:
-    """The displacement (x, y) that best aligns two whole feature stacks: the moving features ``f0``
-    (C, H0, W0) at ``p + d`` against the reference's ``f1`` (C, H1, W1) at ``p``, by masked
-    normalised cross-correlation (Padfield, "Masked object registration in the Fourier domain",
-    IEEE TIP 21(5), 2012): at every displacement within ± ``max_shift`` px of ``centre`` the NCC of
-    all channels at once over the pixels where both stacks are non-zero (:func:`cfog_features`
-    zeroes invalid pixels and their margins), from FFTs of the features, their squares and the masks.
-    Unlike the whitened, windowed whole-tile correlation of :func:`_global_shift` the overlap is
-    measured as it is, so a shift of a quarter of the image is found as well as a small one.
-    Displacements whose overlap is less than ``min_overlap`` of the smaller stack's non-zero pixels
-    are not considered. Returns ``(d, ncc, distinctiveness)``: integer peak plus a parabolic vertex
-    per axis, the NCC there, and 1 − the best NCC outside ± 3 px / the peak; ``d`` is NaN when no
+def _masked_surface(f0: np.ndarray, f1: np.ndarray, R: int, min_overlap: float, centre=(0, 0)) -> np.ndarray | None:
+    """The masked NCC surface of :func:`masked_shift`, ``(2R + 1, 2R + 1)`` displacements around the
+    integer ``centre`` (x, y), ``-inf`` where the overlap is below ``min_overlap``; None when no
     displacement overlaps enough."""
     from scipy import fft as sfft
 
@@ -589,8 +595,7 @@ def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: 
     f1 = np.asarray(f1, np.float32)
     m0 = (f0 != 0).any(0).astype(np.float32)
     m1 = (f1 != 0).any(0).astype(np.float32)
-    R = int(np.floor(max_shift))
-    cx, cy = (int(round(float(c))) for c in centre)
+    cx, cy = (int(c) for c in centre)
     # padded so that no displacement within reach wraps onto another one
     H = sfft.next_fast_len(max(f0.shape[1], f1.shape[1]) + R + abs(cy) + 1, real=True)
     W = sfft.next_fast_len(max(f0.shape[2], f1.shape[2]) + R + abs(cx) + 1, real=True)
@@ -621,8 +626,29 @@ def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: 
     surf = (cov - (s0 * s1).sum(0) / nn) / np.sqrt(np.maximum(e0, 1e-12) * np.maximum(e1, 1e-12))
     enough = n >= float(min_overlap) * min(float(m0.sum()), float(m1.sum())) - 0.5
     if not enough.any():
+        return None
+    return np.where(enough, surf, -np.inf)
+
+
+def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: float = 0.4,
+                 centre=(0.0, 0.0)) -> tuple[np.ndarray, float, float]:
+    """The displacement (x, y) that best aligns two whole feature stacks: the moving features ``f0``
+    (C, H0, W0) at ``p + d`` against the reference's ``f1`` (C, H1, W1) at ``p``, by masked
+    normalised cross-correlation (Padfield, "Masked object registration in the Fourier domain",
+    IEEE TIP 21(5), 2012): at every displacement within ± ``max_shift`` px of ``centre`` the NCC of
+    all channels at once over the pixels where both stacks are non-zero (:func:`cfog_features`
+    zeroes invalid pixels and their margins), from FFTs of the features, their squares and the masks.
+    Unlike the whitened, windowed whole-tile correlation of :func:`_global_shift` the overlap is
+    measured as it is, so a shift of a quarter of the image is found as well as a small one.
+    Displacements whose overlap is less than ``min_overlap`` of the smaller stack's non-zero pixels
+    are not considered. Returns ``(d, ncc, distinctiveness)``: integer peak plus a parabolic vertex
+    per axis, the NCC there, and 1 − the best NCC outside ± 3 px / the peak; ``d`` is NaN when no
+    displacement overlaps enough."""
+    R = int(np.floor(max_shift))
+    cx, cy = (int(round(float(c))) for c in centre)
+    surf = _masked_surface(f0, f1, R, min_overlap, (cx, cy))
+    if surf is None:
         return np.full(2, np.nan), 0.0, 0.0
-    surf = np.where(enough, surf, -np.inf)
     iy, ix = np.unravel_index(int(surf.argmax()), surf.shape)
     pk = float(surf[iy, ix])
     d = np.array([ix - R + cx, iy - R + cy], np.float64)
@@ -636,3 +662,67 @@ def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: 
     sec = float(far.max()) if np.isfinite(far).any() else 0.0
     distinct = 1.0 - max(sec, 0.0) / pk if pk > 0 else 0.0
     return d, pk, float(distinct)
+
+
+def screened_correlation(image0: np.ndarray, image1: np.ndarray, modalities: Sequence[str], valid0: np.ndarray,
+                         valid1: np.ndarray, clear0: np.ndarray | None, clear1: np.ndarray | None,
+                         tile_shift: float = SCREENED_TILE_SHIFT) -> MatchResult:
+    """Match moving ``image0`` to reference ``image1`` (one work grid) where masks hide moving content
+    (clouds): CFOG features computed over each image's valid data (``valid0``/``valid1``), then zeroed
+    where its mask hides it, grown by :data:`SCREENED_GROW_PX` (``clear0``/``clear1``: True = unmasked,
+    None = nothing masked), and
+    masked NCC (:func:`masked_shift`) over the pixels clear in both, first for the whole tile
+    (± ``tile_shift`` px; 0: none, the tiles are aligned already), then for a lattice of windows (:data:`SCREENED_WINDOW` px every
+    :data:`SCREENED_STEP`, ± :data:`SCREENED_RADIUS` px around the tile's displacement). A mask's
+    outline is then no structure of either image: features computed after masking have edges
+    along it, which the template matchers find in both images (and which move with the clouds).
+    Output as :meth:`StructuralMatcher.match`: one match per window, ``keypoints1`` the centroid of
+    its clear pixels (where it measures, so that the engine's GCPs fall mostly outside the masks), with
+    the confidence and sigma2 of the structural matcher; ``extras["global_shift"]`` the tile's."""
+    t0 = time.perf_counter()
+    m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
+    v0, v1 = same_grid_masks("screened correlation", image0, image1, valid0, valid1)
+    f0 = cfog_features(normalize(image0, m0, v0), v0)
+    f1 = cfog_features(normalize(image1, m1, v1), v1)
+    for f, clear in ((f0, clear0), (f1, clear1)):
+        if clear is not None and not np.all(clear):
+            import cv2
+
+            k = np.ones((2 * SCREENED_GROW_PX + 1, 2 * SCREENED_GROW_PX + 1), np.uint8)
+            f[:, cv2.dilate((~np.asarray(clear, bool)).astype(np.uint8), k) > 0] = 0.0
+    h, w = v1.shape
+    d0, ncc0, dist0 = masked_shift(f0, f1, min(tile_shift, min(h, w) / 4.0)) if tile_shift > 0 else (np.zeros(2), 0.0, 0.0)
+    info = {"matcher": "screened correlation", "global_shift": [float(v) for v in d0],
+            "global_distinctiveness": float(dist0)}
+    if not np.isfinite(d0).all():
+        return MatchResult.empty(reason="too little of the tile clear in both images",
+                                 seconds=time.perf_counter() - t0, **info)
+    t = template_side(h, w, SCREENED_WINDOW)
+    r, c = SCREENED_RADIUS, np.rint(d0).astype(int)
+    pad = r + int(np.abs(c).max())
+    f0p = np.pad(f0, ((0, 0), (pad, pad), (pad, pad)))  # zero features: outside, they match nothing
+    starts = [(y, x) for y in lattice_starts(h, t, SCREENED_STEP) for x in lattice_starts(w, t, SCREENED_STEP)]
+    surfaces, centres = [], []
+    for y, x in starts:
+        b = f1[:, y:y + t, x:x + t]
+        if (b != 0).any(0).mean() < SCREENED_MIN_CLEAR:
+            continue
+        y0, x0 = y + c[1] - r + pad, x + c[0] - r + pad
+        surf = _masked_surface(f0p[:, y0:y0 + t + 2 * r, x0:x0 + t + 2 * r], b, r, 0.5, (r, r))
+        if surf is not None:
+            surfaces.append(np.where(np.isfinite(surf), surf, -1.0))
+            yy, xx = np.nonzero((b != 0).any(0))  # the window's clear part: where it measures
+            centres.append((x + float(xx.mean()), y + float(yy.mean())))
+    n = len(surfaces)
+    disp, ncc, dist, curv = np.full((n, 2), np.nan), np.zeros(n), np.zeros(n), np.zeros(n)
+    if n:
+        _peaks(np.stack(surfaces), r, np.broadcast_to(c, (n, 2)), (disp, ncc, dist, curv))
+    centres = np.asarray(centres, np.float64).reshape(-1, 2)
+    conf = _confidence(ncc, dist)
+    kp0 = centres + disp
+    ok = np.isfinite(kp0).all(1) & (conf > 0)
+    res = MatchResult(kp0[ok], centres[ok], conf[ok], _sigma2(ncc, curv)[ok],
+                      {**info, "n_patches": n, "support_px": t, "seconds": 0.0})
+    res = drop_invalid(res, v0, v1)
+    res.extras["seconds"] = time.perf_counter() - t0
+    return res
