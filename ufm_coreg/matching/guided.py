@@ -80,6 +80,9 @@ the validation pairs and the scale benchmark: ``docs/MODEL.md`` ("The matcher ar
 """
 from __future__ import annotations
 
+import inspect
+from dataclasses import dataclass, fields
+
 import numpy as np
 
 from .base import MatchResult
@@ -218,9 +221,30 @@ def guided_rematch(
     if H is None or int(inl.sum()) < min_matches:
         info["guided_reason"] = "no model with enough support"
         return result, info
-    return _guided_passes(image0, image1, modalities, valid0, valid1, H, result, base, info, iterations,
-                          accept_threshold, min_matches, template_size, step, search_radius, accept_step,
-                          settle_fraction, box_search, model)
+    passes = _Passes(iterations, accept_threshold, min_matches, template_size, step, search_radius, accept_step,
+                     settle_fraction, box_search, model)
+    return _guided_passes(image0, image1, modalities, valid0, valid1, H, result, base, info, passes)
+
+
+@dataclass(frozen=True)
+class _Passes:
+    """The settings of the guided passes (steps 2–5), as :func:`guided_rematch` documents them;
+    :func:`guided_from_model` takes the same ones, with the same defaults."""
+
+    iterations: int
+    accept_threshold: float
+    min_matches: int
+    template_size: int
+    step: int
+    search_radius: int
+    accept_step: int
+    settle_fraction: float | None
+    box_search: bool
+    model: str
+
+
+#: :func:`guided_rematch`'s defaults of the pass settings, the ones :func:`guided_from_model` uses
+_PASS_DEFAULTS = {f.name: inspect.signature(guided_rematch).parameters[f.name].default for f in fields(_Passes)}
 
 
 def guided_from_model(
@@ -231,16 +255,7 @@ def guided_from_model(
     valid1: np.ndarray,
     H: np.ndarray,
     extras: dict | None = None,
-    iterations: int = 2,
-    accept_threshold: float = 3.0,
-    min_matches: int = 6,
-    template_size: int = TEMPLATE,
-    step: int = STEP,
-    search_radius: int = 8,
-    accept_step: int = ACCEPT_STEP,
-    settle_fraction: float | None = None,
-    box_search: bool = False,
-    model: str = "homography",
+    **settings,
 ) -> tuple[MatchResult, dict]:
     """Guided re-matching (:func:`guided_rematch`, steps 2–5) around a given model instead of the
     homography of a set of matches: ``H`` maps ``image0`` (moving) pixels to ``image1`` (reference)
@@ -248,29 +263,35 @@ def guided_from_model(
     :func:`~ufm_coreg.matching.structural.masked_shift`). There is no input set to compare with: the
     guided set is returned when at least ``min_matches`` of it (counted as :func:`guided_rematch`
     counts) agree with one homography at ``accept_threshold`` px, otherwise an empty result.
-    ``extras``: the result's extras (the guided pass adds its own); ``model`` as in
-    :func:`guided_rematch`. Returns ``(result, info)``."""
+    ``extras``: the result's extras (the guided pass adds its own). ``settings``: the pass settings
+    of :func:`guided_rematch` by keyword (``iterations``, ``accept_threshold``, ``min_matches``,
+    ``template_size``, ``step``, ``search_radius``, ``accept_step``, ``settle_fraction``,
+    ``box_search``, ``model``), with its defaults and meanings; any other keyword is a TypeError.
+    Returns ``(result, info)``."""
+    unknown = [name for name in settings if name not in _PASS_DEFAULTS]
+    if unknown:
+        raise TypeError(f"guided_from_model() got an unexpected keyword argument {unknown[0]!r}")
+    passes = _Passes(**{**_PASS_DEFAULTS, **settings})
     info: dict = {"guided": False}
     empty = MatchResult.empty(**dict(extras or {}))
     return _guided_passes(image0, image1, modalities, valid0, valid1, np.asarray(H, np.float64), empty, 0, info,
-                          iterations, accept_threshold, min_matches, template_size, step, search_radius,
-                          accept_step, settle_fraction, box_search, model)
+                          passes)
 
 
 def _guided_passes(image0, image1, modalities, valid0, valid1, H, result: MatchResult, base: int, info: dict,
-                   iterations: int, accept_threshold: float, min_matches: int, template_size: int, step: int,
-                   search_radius: int, accept_step: int, settle_fraction: float | None,
-                   box_search: bool, model: str) -> tuple[MatchResult, dict]:
-    """Steps 2–5 of :func:`guided_rematch` from the model ``H``: ``result`` is returned when the
-    templates do not confirm it (fewer than ``max(min_matches, base + 1)`` agree, ``base``: the
-    input's own agreement), else the best pass's set; ``info`` is updated and returned with it."""
+                   passes: _Passes) -> tuple[MatchResult, dict]:
+    """Steps 2–5 of :func:`guided_rematch` from the model ``H`` with the settings ``passes``:
+    ``result`` is returned when the templates do not confirm it (fewer than
+    ``max(passes.min_matches, base + 1)`` agree, ``base``: the input's own agreement), else the best
+    pass's set; ``info`` is updated and returned with it."""
     from ..modalities import normalize
     from .structural import StructuralMatcher
 
+    p = passes
     # the resampled pair is aligned by the model up to a few px: no global shift to estimate, the
     # templates search ± search_radius px around zero displacement
-    sm = StructuralMatcher(template_size=template_size, step=step, max_shift=0, search_radius=search_radius)
-    lattice = max(1.0, float(np.count_nonzero(valid1)) / float(step) ** 2)
+    sm = StructuralMatcher(template_size=p.template_size, step=p.step, max_shift=0, search_radius=p.search_radius)
+    lattice = max(1.0, float(np.count_nonzero(valid1)) / float(p.step) ** 2)
     corners = _corners(valid1.shape)
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
     # each image normalised once by its own modality (SAR to dB, percentile stretch), so the
@@ -279,18 +300,18 @@ def _guided_passes(image0, image1, modalities, valid0, valid1, H, result: MatchR
     img0 = normalize(image0, m0, valid0)
     f1 = sm.features(normalize(image1, m1, valid1), "optical", valid1)
     best: tuple[int, MatchResult] | None = None
-    for _ in range(max(1, int(iterations))):
-        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, box_search)
-        if len(g) < min_matches:
+    for _ in range(max(1, int(p.iterations))):
+        g, g0 = _match_resampled(sm, img0, valid0, H, f1, valid1, p.box_search)
+        if len(g) < p.min_matches:
             break
-        H2, inl2 = fit_homography(g0, g.keypoints1, accept_threshold, model)
+        H2, inl2 = fit_homography(g0, g.keypoints1, p.accept_threshold, p.model)
         if H2 is None:
             break
         n = int(inl2.sum())
         if best is None or n > best[0]:
             extras = dict(result.extras, guided=True, support_px=g.extras.get("support_px"), n_guided=int(len(g)))
             best = (n, MatchResult(g0, g.keypoints1, g.confidence, g.sigma2, extras))
-        if settle_fraction is not None and n >= settle_fraction * lattice:
+        if p.settle_fraction is not None and n >= p.settle_fraction * lattice:
             info["guided_settled"] = True
             break  # the templates confirm the model widely: another pass would find them again
         if _corner_move(H2, H, corners) < 0.5:
@@ -299,10 +320,10 @@ def _guided_passes(image0, image1, modalities, valid0, valid1, H, result: MatchR
     # overlapping templates see the same pixels: on a lattice denser than accept_step their agreement
     # is counted at accept_step's density, so that a denser lattice does not confirm a wrong model
     # by numbers alone
-    density = min(1.0, (float(step) / float(accept_step)) ** 2)
+    density = min(1.0, (float(p.step) / float(p.accept_step)) ** 2)
     agree = None if best is None else best[0] * density
     info.update(guided_agree_input=base, guided_agree=None if best is None else best[0])
-    if best is None or agree < max(min_matches, base + 1):
+    if best is None or agree < max(p.min_matches, base + 1):
         info["guided_reason"] = "the templates did not confirm the model"
         return result, info
     info["guided"] = True

@@ -426,11 +426,11 @@ class Matcher:
                     or (side in pre.hypothesis_sides and self._runs(pre.scale_hypothesis, mods[k]) and not gated[k])]
             for k, r in self._scaled(pairs, mods, masks, prepared, side, todo).items():
                 candidates[k]["network@%d" % side] = r
-        for k, (p0, p1) in enumerate(prepared):
+        for k in range(len(prepared)):
             g0, g1 = originals[k][0]
-            if (((recheck[k] and pre.recheck_structural) or (self._runs(pre.structural_hypothesis, mods[k])
-                                                              and not gated[k])) and p0.cells.any()
-                    and p1.cells.any() and np.shape(g0)[:2] == np.shape(g1)[:2]):
+            wanted = ((recheck[k] and pre.recheck_structural)
+                      or (self._runs(pre.structural_hypothesis, mods[k]) and not gated[k]))
+            if self._candidate_runs(wanted, prepared[k]) and np.shape(g0)[:2] == np.shape(g1)[:2]:
                 candidates[k]["structural"] = self._structural(pairs[k], mods[k], prepared[k], originals[k])
             if self._correlates(pairs[k], mods[k], prepared[k], recheck[k]):
                 candidates[k]["correlation"] = self._correlation(pairs[k], mods[k], prepared[k])
@@ -566,9 +566,15 @@ class Matcher:
     def _correlates(self, images, mods, prepared, recheck: bool) -> bool:
         """Whether the correlation hypothesis runs on a pair (see :data:`SMALL_SIDE`): a small pair with
         both images valid, rechecked or in the structural hypothesis's scope (the gate does not skip it)."""
+        wanted = recheck or self._runs(self.preset.structural_hypothesis, mods)
+        return self._candidate_runs(wanted, prepared) and self._small(images)
+
+    @staticmethod
+    def _candidate_runs(wanted: bool, prepared) -> bool:
+        """Whether a hypothesis's candidate set is computed on a pair: ``wanted`` (its scope, the
+        recheck or the gate asks for it) and both prepared images have valid cells."""
         p0, p1 = prepared
-        return ((recheck or self._runs(self.preset.structural_hypothesis, mods)) and p0.cells.any()
-                and p1.cells.any() and self._small(images))
+        return bool(wanted) and bool(p0.cells.any()) and bool(p1.cells.any())
 
     def _correlation(self, images, mods, prepared) -> MatchResult:
         """The correlation hypothesis's set (see :data:`SMALL_SIDE`): the displacement of the whole
