@@ -263,3 +263,27 @@ def test_screened_correlation_follows_the_ground_not_the_masked_clouds():
                                 ~cloud, tile_shift=0.0)
     e0 = np.hypot(*(near.keypoints0 - near.keypoints1 - (d_ground - np.rint(d_ground))).T)
     assert np.median(e0[near.confidence >= 0.2]) < 0.3
+
+
+def test_box_surfaces_do_not_depend_on_the_thread_count(monkeypatch):
+    """The box search's displacements run on several threads; each is computed alone, so the NCC
+    surfaces are bit for bit those of one thread, and those of the per-template FFT search to float
+    rounding."""
+    import ufm_coreg.matching.structural as S
+
+    f0 = S.cfog_features(_texture(160, 160, seed=2))
+    f1 = S.cfog_features(fourier_shift(_texture(160, 160, seed=2), (1.6, -2.3)))
+    t, r = 32, 5
+    space = S._SearchSpace(f0, r, t)
+    ys, xs = (a.ravel() for a in np.meshgrid(np.arange(8, 120, 12), np.arange(8, 120, 12), indexing="ij"))
+    out = {}
+    for n in (1, 2, 3):
+        monkeypatch.setattr(S, "_thread_count", lambda n=n: n)
+        out[n] = S._box_surfaces(space.f0p, space.pad, space.box_c, space.box_q, f1, ys, xs, t, r)
+    assert np.array_equal(out[1], out[2]) and np.array_equal(out[1], out[3])
+    disp, *_ = StructuralMatcher(template_size=t, max_shift=0, search_radius=r)._local(
+        f0, f1, ys, xs, np.zeros(2, int), t, r=r, space=space)
+    assert np.isfinite(out[1]).all() and out[1].shape == (len(ys), 2 * r + 1, 2 * r + 1)
+    peak = np.array([np.unravel_index(int(s.argmax()), s.shape) for s in out[1]])[:, ::-1] - r
+    ok = np.isfinite(disp).all(1)
+    assert ok.sum() >= 0.8 * len(ys) and (np.abs(np.rint(disp[ok]) - peak[ok]) <= 1).all()

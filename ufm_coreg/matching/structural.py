@@ -162,6 +162,18 @@ def _fft_workers() -> int:
     return n if n > 0 else -1
 
 
+def _thread_count() -> int:
+    """:func:`_fft_workers` as a number of threads: ``OMP_NUM_THREADS`` when set, else the cores
+    this process may run on."""
+    n = _fft_workers()
+    if n > 0:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _box_sums(x: np.ndarray, t: int) -> np.ndarray:
     """Sums over every t×t window of the last two axes (float64): shape (..., H - t + 1, W - t + 1)."""
     c = _cumsum2(x)
@@ -495,17 +507,30 @@ def _box_surfaces(f0p: np.ndarray, pad: int, box_c: np.ndarray, box_q: np.ndarra
     mean_t = b1 / (t * t)
     cov = np.empty((len(ys), k, k))
     e_s = np.empty((len(ys), k, k))
-    prod = np.empty(ref.shape[1:], np.float32)
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            prod[:] = 0.0
-            moved = f0p[:, pad + y0 + dy : pad + y1 + dy, pad + x0 + dx : pad + x1 + dx]
-            for c in range(ref.shape[0]):
-                cv2.accumulateProduct(ref[c], moved[c], prod)
-            b0 = box_c[:, ys + pad + dy, xs + pad + dx]  # (C, N): the search windows' channel sums
-            # sum over the window of (template - its channel means) x moving features
-            cov[:, dy + r, dx + r] = box(cv2.integral(prod, sdepth=cv2.CV_64F)) - (mean_t * b0).sum(0)
-            e_s[:, dy + r, dx + r] = box_q[ys + pad + dy, xs + pad + dx] - (b0 ** 2).sum(0) / (t * t)
+
+    def rows(dys):  # the displacements of some rows of the search window, into cov / e_s
+        prod = np.empty(ref.shape[1:], np.float32)
+        for dy in dys:
+            for dx in range(-r, r + 1):
+                prod[:] = 0.0
+                moved = f0p[:, pad + y0 + dy : pad + y1 + dy, pad + x0 + dx : pad + x1 + dx]
+                for c in range(ref.shape[0]):
+                    cv2.accumulateProduct(ref[c], moved[c], prod)
+                b0 = box_c[:, ys + pad + dy, xs + pad + dx]  # (C, N): the search windows' channel sums
+                # sum over the window of (template - its channel means) x moving features
+                cov[:, dy + r, dx + r] = box(cv2.integral(prod, sdepth=cv2.CV_64F)) - (mean_t * b0).sum(0)
+                e_s[:, dy + r, dx + r] = box_q[ys + pad + dy, xs + pad + dx] - (b0 ** 2).sum(0) / (t * t)
+
+    # the rows on the available cores (OpenCV's products and integral images release the GIL; each
+    # displacement is computed alone, so the surfaces do not depend on the thread count)
+    n = min(_thread_count(), k)
+    if n <= 1:
+        rows(range(-r, r + 1))
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            list(pool.map(rows, [range(-r + i, r + 1, n) for i in range(n)]))
     return cov / np.sqrt(np.maximum(e_s, 1e-12) * np.maximum(e_t, 1e-12)[:, None, None])
 
 
