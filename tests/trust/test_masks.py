@@ -283,6 +283,14 @@ def test_masks_reach_workers_that_cannot_read_the_mask_rasters(tmp_path, monkeyp
     assert remote.gcps.ref_xy[:, 1].min() > size / 3  # the cloud band still gave no GCP
 
 
+def _ground(grid, rng) -> np.ndarray:
+    """A smooth random ground texture on ``grid``, unit standard deviation."""
+    import cv2
+
+    g = cv2.GaussianBlur(rng.normal(0, 1, (grid.height, grid.width)).astype(np.float32), (0, 0), 2.0)
+    return g / g.std()
+
+
 def test_default_screen_runs_only_on_a_pair_whose_bands_share_bright_clouds(tmp_path, raster):
     """``cloud_screen="auto"``: a white blob bright in both bands that moves against the ground
     between them (a cloud) switches the screen on and masks it; the same blob in place in both bands
@@ -297,8 +305,7 @@ def test_default_screen_runs_only_on_a_pair_whose_bands_share_bright_clouds(tmp_
     for sub in "abcd":
         (tmp_path / sub).mkdir()
     rng = np.random.default_rng(0)
-    ground = cv2.GaussianBlur(rng.normal(0, 1, (grid.height, grid.width)).astype(np.float32), (0, 0), 2.0)
-    ground /= ground.std()
+    ground = _ground(grid, rng)
     red = 500 + 50 * ground
     nir = 1500 - 150 * ground + rng.normal(0, 5, ground.shape).astype(np.float32)
     cloud = np.zeros(ground.shape, np.float32)
@@ -332,7 +339,6 @@ def test_default_screen_against_a_thermal_band_wants_bright_and_cold(tmp_path, r
     """A thermal side: the screen runs on the reflective side where it is bright *and* the thermal
     band cold (a cloud), the thermal side itself is not screened; bright ground that is warm in the
     thermal band (sand, roofs in daylight) switches nothing on."""
-    import cv2
     from rasterio.windows import Window
 
     from ufm_coreg.engine.masks import screened_pair
@@ -340,9 +346,7 @@ def test_default_screen_against_a_thermal_band_wants_bright_and_cold(tmp_path, r
     grid = _grid()
     for sub in "ab":
         (tmp_path / sub).mkdir()
-    rng = np.random.default_rng(1)
-    ground = cv2.GaussianBlur(rng.normal(0, 1, (grid.height, grid.width)).astype(np.float32), (0, 0), 2.0)
-    ground /= ground.std()
+    ground = _ground(grid, np.random.default_rng(1))
     blob = np.zeros(ground.shape, np.float32)
     blob[40:100, 50:130] = 1.0  # 15 % of the scene
     red = 500 + 50 * ground + 3000 * blob
