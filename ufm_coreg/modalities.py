@@ -52,8 +52,9 @@ class Modality:
     #: side-looking radar (speckle, layover): UFM's pair-level search tries its structural and scale
     #: hypotheses on pairs with such a side
     radar: bool = False
-    #: clouds show cold (dark) in this modality: against a reflective band the default cloud screen
-    #: looks for areas bright in the one and cold in the other (:mod:`ufm_coreg.geo.masks`)
+    #: clouds show cold (dark) in this modality: the cloud screen masks its cold pixels, and against a
+    #: reflective band the default screen runs where the one is bright and the other cold
+    #: (:mod:`ufm_coreg.geo.masks`)
     cold_clouds: bool = False
 
 

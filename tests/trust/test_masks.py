@@ -336,9 +336,9 @@ def test_default_screen_runs_only_on_a_pair_whose_bands_share_bright_clouds(tmp_
 
 
 def test_default_screen_against_a_thermal_band_wants_bright_and_cold(tmp_path, raster):
-    """A thermal side: the screen runs on the reflective side where it is bright *and* the thermal
-    band cold (a cloud), the thermal side itself is not screened; bright ground that is warm in the
-    thermal band (sand, roofs in daylight) switches nothing on."""
+    """A thermal side: the screen runs where the reflective band is bright *and* the thermal band
+    cold (a cloud), masking the bright pixels of the one and the cold pixels of the other; bright
+    ground that is warm in the thermal band (sand, roofs in daylight) switches nothing on."""
     from rasterio.windows import Window
 
     from ufm_coreg.engine.masks import screened_pair
@@ -355,9 +355,10 @@ def test_default_screen_against_a_thermal_band_wants_bright_and_cold(tmp_path, r
     out = build_work_masks(MaskConfig(cloud_screen="auto", mask_buffer_px=0), grid, cold, tmp_path / "a")
     ev = out.report["cloud_screen"]
     assert ev["clouds"] is True and ev["cold_side"] is True and 0.12 < ev["fraction"] < 0.18, ev
-    assert out.path("moving") is None and out.path("reference") is not None
-    valid = read_mask_window(out.path("reference"), Window(0, 0, grid.width, grid.height))
-    assert not valid[45:95, 55:125].any() and valid[130:, :].mean() > 0.7
+    whole = Window(0, 0, grid.width, grid.height)
+    for role in ("reference", "moving"):  # bright on the reflective side, cold on the thermal one
+        valid = read_mask_window(out.path(role), whole)
+        assert not valid[45:95, 55:125].any() and valid[130:, :].mean() > 0.7, role
     assert screened_pair(out, ("thermal", "optical")) and not screened_pair(out, ("nir", "optical"))
     warm = {"moving": (raster("b10w.tif", 300 + 2 * ground + 30 * blob), (1,), "thermal"),
             "reference": (raster("red1.tif", red), (1,), "optical")}

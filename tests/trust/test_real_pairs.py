@@ -279,7 +279,7 @@ def test_landsat_thermal_to_red_on_a_coarser_work_grid_is_not_silent(landsat, tm
 @pytest.mark.parametrize("shift", [(0.0, 0.0), (2.37, -1.61)])
 def test_landsat_thermal_to_red_on_the_cloud_field_by_default(landsat, tmp_path, shift):
     """The same pair with the default settings: the red band's clouds are bright where the thermal
-    band is cold, so the cloud screen masks them and the tiles are matched by masked correlation
+    band is cold, so the cloud screen masks them on both sides and the tiles are matched by masked correlation
     over the pixels clear in both (the whole overlap's displacement first): the ground's
     displacement is recovered to < 0.3 px (the unperturbed pair comes back as the identity or within
     that), the report names the screen and the screened matching."""
@@ -297,7 +297,8 @@ def test_landsat_thermal_to_red_on_the_cloud_field_by_default(landsat, tmp_path,
     if shift != (0.0, 0.0):
         assert v["applied"] == "fitted"
     assert rep["masks"]["cloud_screen"]["clouds"] and rep["masks"]["cloud_screen"]["cold_side"]
-    assert rep["masks"]["reference"]["by_source"]["cloud screen"] > 0.1 and "moving" not in rep["masks"]
+    assert rep["masks"]["reference"]["by_source"]["cloud screen"] > 0.1  # the red band's bright clouds
+    assert rep["masks"]["moving"]["by_source"]["cloud screen"] > 0.05  # B10's cold ones
     sc = rep["coarse_search"]["screened"]
     assert np.hypot(*(np.asarray(sc["estimate_px"]) - np.asarray(shift))) < 1.0  # the ground's, not the clouds'
     assert not rep["pair_search"]  # screened tiles are not searched again by the matcher

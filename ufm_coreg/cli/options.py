@@ -358,8 +358,8 @@ def trust_options(f):
         click.option("--cloud-screen/--no-cloud-screen", default=None,
                      help="Built-in cloud/water screen for optical data without a QA band. Default: on for a "
                      "pair of reflective bands without a QA band or mask file when the pair shows clouds "
-                     "(bright in both bands and moving against the ground), and on the reflective side of "
-                     "a reflective/thermal pair whose bright areas are cold in the thermal band "
+                     "(bright in both bands and moving against the ground), and on a reflective/thermal pair "
+                     "whose bright areas are cold in the thermal band "
                      "(docs/trust.md); --cloud-screen: on both sides whatever they carry; --no-cloud-screen: off."),
         click.option("--min-quality", type=click.Choice(["aligned", "aligned-with-warnings"]), default=None,
                      help="Lowest verdict whose result is written (default aligned-with-warnings)."),

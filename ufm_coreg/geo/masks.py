@@ -30,7 +30,8 @@ source says so):
   measurement's noise): on a scene ``f`` times larger than 1024 px a parallax under ``0.2·f`` work
   pixels goes unseen and the screen stays off. Against a thermal side it runs on the reflective
   band when at least :data:`AUTO_CLOUD_FRACTION` of the overlap is bright there and cold in the
-  thermal band (:func:`cold_cloud_evidence`); the engine then matches the pair by masked
+  thermal band (:func:`cold_cloud_evidence`), and on the thermal band its cold pixels (median −
+  ``cloud_screen_k`` robust sigmas: clouds are cold there); the engine then matches the pair by masked
   correlation over the pixels clear in both (:func:`ufm_coreg.matching.structural.screened_correlation`).
   Never against a SAR side (on the 120-px BigEarthNet patches it masked about a third of the
   Sentinel-2 side, bright fields grown by the buffer, and the pair-level search's dense templates
@@ -136,8 +137,8 @@ _EVIDENCE_MIN_WINDOWS = 8
 _EVIDENCE_MIN_DECIMATED_PX = 0.2
 _SCREEN_MODALITIES = modalities_with("bright_clouds")
 #: modalities whose clouds are cold (thermal): against a reflective band the default screen runs
-#: on the reflective side when at least AUTO_CLOUD_FRACTION of the overlap is bright there and cold
-#: in the other band (:func:`cold_cloud_evidence`; the cloudy Landsat-8 red/B10 pair 12.1 %, the
+#: (bright clouds on the reflective side, cold ones on the thermal side) when at least
+#: AUTO_CLOUD_FRACTION of the overlap is bright in the one band and cold in the other (:func:`cold_cloud_evidence`; the cloudy Landsat-8 red/B10 pair 12.1 %, the
 #: red/NIR and red/SWIR1 pairs of the same scene 0.0 %)
 _COLD_CLOUD_MODALITIES = modalities_with("cold_clouds")
 
@@ -155,9 +156,9 @@ class MaskConfig:
     cloud_screen: the built-in screen: ``auto`` (default) on a pair of reflective bands (both
         sides optical, NIR or SWIR; a pan band is optical) that shows clouds (:func:`cloud_evidence`:
         bright in both bands on at least :data:`AUTO_CLOUD_FRACTION` of the overlap, and moving
-        against the ground by at least :data:`AUTO_CLOUD_MOTION_PX`), or on the reflective side of
-        a reflective/thermal pair that shows clouds (:func:`cold_cloud_evidence`), when neither side
-        has a QA band or a mask file; ``none``; or on the ``moving``, ``reference`` or ``both`` sides whatever
+        against the ground by at least :data:`AUTO_CLOUD_MOTION_PX`), or on both sides of a
+        reflective/thermal pair that shows clouds (:func:`cold_cloud_evidence`; bright clouds on the
+        one, cold ones on the other), when neither side has a QA band or a mask file; ``none``; or on the ``moving``, ``reference`` or ``both`` sides whatever
         their QA bands (optical, NIR, SWIR, infrared and night modalities); True = both, False = none.
     cloud_screen_k / water_screen_k: thresholds of the screen in robust sigmas.
     mask_buffer_px: masked areas grow by this many work pixels.
@@ -365,7 +366,8 @@ def cloud_screen(image: np.ndarray, valid: np.ndarray, stats: dict, modality: st
 
     image: (H, W) or (H, W, C) values of the band being matched (composites are averaged); valid:
     (H, W) bool; stats: :func:`screen_stats` of the whole overlap (so every block uses the same
-    thresholds); modality: water is only screened on ``nir``/``swir``.
+    thresholds); modality: water is only screened on ``nir``/``swir``; on a band whose clouds are
+    cold (thermal) clouds are the pixels colder than the median − ``cloud_k`` robust sigmas.
     """
     import cv2
 
@@ -379,6 +381,8 @@ def cloud_screen(image: np.ndarray, valid: np.ndarray, stats: dict, modality: st
         return cloud, water
     fill = np.where(ok, img, np.float32(stats["median"]))
     sm = cv2.GaussianBlur(fill, (0, 0), 1.5)
+    if modality in _COLD_CLOUD_MODALITIES:
+        return ok & (sm < stats["median"] - cloud_k * stats["sigma"]), water
     cloud = ok & (sm > stats["median"] + cloud_k * stats["sigma"])
     if modality in ("nir", "swir"):
         mean = cv2.blur(fill, (7, 7))
@@ -718,7 +722,7 @@ def _open_sources(config: MaskConfig, role: str, s: dict, grid, image: tuple, au
                                "classes": ["fill", *config.qa_classes], "confidence": config.qa_confidence})
     if s["screen"] == "auto" and not auto["clouds"]:
         rep["sources"].append({"kind": "cloud screen", "default": True, "skipped": auto["reason"]})
-    elif s["screen"] and modality not in _SCREEN_MODALITIES:
+    elif s["screen"] and modality not in _SCREEN_MODALITIES | _COLD_CLOUD_MODALITIES:
         log.info("cloud screen skipped on the %s side: modality %s is not optical", role, modality)
         rep["sources"].append({"kind": "cloud screen", "skipped": f"modality {modality} is not optical"})
     elif s["screen"]:
