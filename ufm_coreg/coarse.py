@@ -200,11 +200,8 @@ def screened_offset(moving, reference, grid, modalities, masks, coarse: dict) ->
     ``coarse`` (:func:`coarse_offset`'s finding) updated with ``offset`` (whole work px, applied
     unless nothing overlaps enough) and ``screened`` = ``{"estimate_px", "ncc", "distinctiveness",
     "reason"}``."""
-    import cv2
-    import rasterio
-
     from .geo.tiling import coarse_grid
-    from .matching.structural import SCREENED_GROW_PX, SCREENED_TILE_SHIFT, cfog_features, masked_shift
+    from .matching.structural import SCREENED_GROW_PX, SCREENED_TILE_SHIFT, cfog_features, hide_masked, masked_shift
     from .modalities import normalize
 
     t0 = time.perf_counter()
@@ -214,12 +211,9 @@ def screened_offset(moving, reference, grid, modalities, masks, coarse: dict) ->
     feats = []
     for side, role, mod in ((moving, "moving", modalities[0]), (reference, "reference", modalities[1])):
         img, ok = _read(side[0], side[1], cgrid)
-        fe = cfog_features(normalize(img, mod, ok), ok)
-        if masks is not None and masks.path(role):
-            g = max(1, int(math.ceil(SCREENED_GROW_PX / f)))
-            hidden = ~_coarse_mask(masks.path(role), cgrid)
-            fe[:, cv2.dilate(hidden.astype(np.uint8), np.ones((2 * g + 1, 2 * g + 1), np.uint8)) > 0] = 0.0
-        feats.append(fe)
+        clear = _coarse_mask(masks.path(role), cgrid) if masks is not None and masks.path(role) else None
+        feats.append(hide_masked(cfog_features(normalize(img, mod, ok), ok), clear,
+                                 max(1, int(math.ceil(SCREENED_GROW_PX / f)))))
     centre = np.array(coarse["estimate_px"] if coarse.get("applied") else (0.0, 0.0), float) / [fx, fy]
     d, ncc, distinct = masked_shift(feats[0], feats[1], SCREENED_TILE_SHIFT / f, centre=tuple(centre))
     out = dict(coarse)

@@ -28,12 +28,9 @@ def screened_pair(masks, modalities) -> bool:
     (:func:`~ufm_coreg.matching.structural.screened_correlation`): a thermal band against a reflective
     one whose clouds the cloud screen masked. The matchers see a mask's outline as structure of
     either image, and the thermal band's clouds (cold, seen from another angle) as ground."""
-    from ..modalities import modalities_with
+    from ..geo.masks import reflective_thermal_pair
 
-    if masks is None or not masks.any():
-        return False
-    cold, reflective = modalities_with("cold_clouds"), modalities_with("reflective")
-    if not (any(m in cold for m in modalities) and any(m in reflective for m in modalities)):
+    if masks is None or not masks.any() or not reflective_thermal_pair(modalities):
         return False
     return any(src.get("kind") == "cloud screen" and "skipped" not in src
                for role in ("moving", "reference") for src in masks.report.get(role, {}).get("sources", []))

@@ -37,6 +37,7 @@ import threading
 from typing import Any, Callable, Iterator, Sequence
 
 from ..errors import ConfigError, CoregistrationError
+from ..matching.base import available_cores
 
 log = logging.getLogger(__name__)
 
@@ -228,7 +229,7 @@ class DaskExecutor:
                         "(tcp://host:port) and that 'dask scheduler' is running there"
                     ) from exc
             else:
-                n = int(n_workers) if n_workers is not None else _default_workers()
+                n = int(n_workers) if n_workers is not None else available_cores()
                 if n < 1:
                     raise ConfigError(f"n_workers must be at least 1, got {n_workers}")
                 cluster_kwargs.setdefault("dashboard_address", "127.0.0.1:0")  # a free port, never 8787
@@ -364,12 +365,3 @@ class DaskExecutor:
     def __exit__(self, *exc):
         self.close()
         return False
-
-
-def _default_workers() -> int:
-    import os
-
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)

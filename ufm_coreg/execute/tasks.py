@@ -216,8 +216,12 @@ def read_tile_pair(task: TileTask):
     """``(moving image, moving valid, reference image, reference valid)`` of the task's window; the
     masks' pixels are invalid."""
     mov, mov_ok, mov_clear, ref, ref_ok, ref_clear = read_tile_sides(task)
-    return (mov, mov_ok if mov_clear is None else mov_ok & mov_clear,
-            ref, ref_ok if ref_clear is None else ref_ok & ref_clear)
+    return mov, _usable(mov_ok, mov_clear), ref, _usable(ref_ok, ref_clear)
+
+
+def _usable(valid: np.ndarray, clear: np.ndarray | None) -> np.ndarray:
+    """A side's valid data that its mask leaves (``clear`` None: no mask)."""
+    return valid if clear is None else valid & clear
 
 
 def read_tile_sides(task: TileTask):
@@ -269,22 +273,18 @@ def read_screened(task: TileTask):
 
     with gdal_env(task.gdal_cache_mb):
         sides = read_tile_sides(task)
-    mov_ok, mov_clear, ref_ok, ref_clear = sides[1], sides[2], sides[4], sides[5]
-    both = (mov_ok if mov_clear is None else mov_ok & mov_clear) & (ref_ok if ref_clear is None else ref_ok & ref_clear)
+    both = _usable(sides[1], sides[2]) & _usable(sides[4], sides[5])
     return sides, float(both.mean()) if both.size else 0.0
 
 
 def match_screened(sides, modalities):
     """:func:`~ufm_coreg.matching.structural.screened_correlation` of :func:`read_tile_sides`'s
     ``sides``, around the displacement the tiles are read with (the whole overlap's,
-    :func:`ufm_coreg.coarse.screened_offset`); the matches on masked pixels dropped like any matcher's."""
-    from ..matching.base import drop_invalid
+    :func:`ufm_coreg.coarse.screened_offset`)."""
     from ..matching.structural import screened_correlation
 
     mov, mov_ok, mov_clear, ref, ref_ok, ref_clear = sides
-    res = screened_correlation(mov, ref, modalities, mov_ok, ref_ok, mov_clear, ref_clear, tile_shift=0.0)
-    return drop_invalid(res, mov_ok if mov_clear is None else mov_ok & mov_clear,
-                        ref_ok if ref_clear is None else ref_ok & ref_clear)
+    return screened_correlation(mov, ref, modalities, mov_ok, ref_ok, mov_clear, ref_clear, tile_shift=0.0)
 
 
 def run_tile_task(task: TileTask) -> TileResult:

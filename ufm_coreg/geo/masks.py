@@ -77,6 +77,7 @@ __all__ = [
     "cloud_motion",
     "cloud_evidence",
     "cold_cloud_evidence",
+    "reflective_thermal_pair",
     "WorkMasks",
     "MaskWindow",
     "build_work_masks",
@@ -657,6 +658,11 @@ def cloud_evidence(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> di
                       f"{'clouds' if clouds else 'bright ground'})"}
 
 
+def reflective_thermal_pair(modalities) -> bool:
+    """Whether a pair's modalities are a reflective band and one whose clouds are cold (thermal)."""
+    return any(m in _COLD_CLOUD_MODALITIES for m in modalities) and any(m in _AUTO_SCREEN_MODALITIES for m in modalities)
+
+
 def cold_cloud_evidence(sides: Mapping[str, tuple], grid, cloud_k: float = 1.0) -> dict:
     """Whether a reflective band and a thermal one (in either order) show clouds, for
     ``cloud_screen="auto"``: at least :data:`AUTO_CLOUD_FRACTION` of the overlap (≤ 1024-px decimated
@@ -684,8 +690,7 @@ def _auto_screen(config: MaskConfig, grid, sides: Mapping[str, tuple]) -> dict |
     if len(sides) != 2:
         return {"clouds": False, "reason": "the default screen needs both sides of the pair"}
     mods = [m for _, _, m in sides.values()]
-    if sorted(m in _COLD_CLOUD_MODALITIES for m in mods) == [False, True] and \
-            any(m in _AUTO_SCREEN_MODALITIES for m in mods):
+    if reflective_thermal_pair(mods):
         return cold_cloud_evidence(sides, grid, config.cloud_screen_k)
     if not all(m in _AUTO_SCREEN_MODALITIES for m in mods):
         return {"clouds": False, "reason": "the default screen is for pairs of reflective bands, or a "

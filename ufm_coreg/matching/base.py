@@ -10,7 +10,8 @@ from typing import Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-__all__ = ["MatchResult", "BaseMatcher", "PerPairBatch", "drop_invalid", "lattice_starts", "same_grid_masks", "valid_mask"]
+__all__ = ["MatchResult", "BaseMatcher", "PerPairBatch", "drop_invalid", "lattice_starts", "same_grid_masks", "valid_mask",
+           "available_cores"]
 
 
 @dataclass
@@ -144,6 +145,16 @@ class PerPairBatch:
     ) -> list[MatchResult]:
         masks = masks if masks is not None else [(None, None)] * len(pairs)
         return [self.match(a, b, modalities, ma, mb) for (a, b), (ma, mb) in zip(pairs, masks)]
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS reports one)."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def lattice_starts(n: int, size: int, step: int) -> np.ndarray:

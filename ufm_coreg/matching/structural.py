@@ -56,11 +56,12 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..modalities import normalize
-from .base import MatchResult, PerPairBatch, drop_invalid, lattice_starts, same_grid_masks
+from .base import MatchResult, PerPairBatch, available_cores, drop_invalid, lattice_starts, same_grid_masks
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences", "masked_shift", "screened_correlation"]
+__all__ = ["StructuralMatcher", "cfog_features", "refine_correspondences", "masked_shift", "hide_masked",
+           "screened_correlation"]
 
 #: confidence = clip(ncc × distinctiveness × CONFIDENCE_SCALE, 0, 1); see the module doc
 CONFIDENCE_SCALE = 5.0
@@ -166,12 +167,7 @@ def _thread_count() -> int:
     """:func:`_fft_workers` as a number of threads: ``OMP_NUM_THREADS`` when set, else the cores
     this process may run on."""
     n = _fft_workers()
-    if n > 0:
-        return n
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
+    return n if n > 0 else available_cores()
 
 
 def _box_sums(x: np.ndarray, t: int) -> np.ndarray:
@@ -689,6 +685,18 @@ def masked_shift(f0: np.ndarray, f1: np.ndarray, max_shift: float, min_overlap: 
     return d, pk, float(distinct)
 
 
+def hide_masked(features: np.ndarray, clear: np.ndarray | None, grow_px: int = SCREENED_GROW_PX) -> np.ndarray:
+    """``features`` (C, H, W) zeroed, in place, where ``clear`` (H, W; True = unmasked, None =
+    nothing masked) is False, the masked areas grown by ``grow_px``; :func:`masked_shift` then leaves
+    those pixels out of both sides' statistics. Returns ``features``."""
+    if clear is not None and not np.all(clear):
+        import cv2
+
+        k = np.ones((2 * grow_px + 1, 2 * grow_px + 1), np.uint8)
+        features[:, cv2.dilate((~np.asarray(clear, bool)).astype(np.uint8), k) > 0] = 0.0
+    return features
+
+
 def screened_correlation(image0: np.ndarray, image1: np.ndarray, modalities: Sequence[str], valid0: np.ndarray,
                          valid1: np.ndarray, clear0: np.ndarray | None, clear1: np.ndarray | None,
                          tile_shift: float = SCREENED_TILE_SHIFT) -> MatchResult:
@@ -703,18 +711,13 @@ def screened_correlation(image0: np.ndarray, image1: np.ndarray, modalities: Seq
     along it, which the template matchers find in both images (and which move with the clouds).
     Output as :meth:`StructuralMatcher.match`: one match per window, ``keypoints1`` the centroid of
     its clear pixels (where it measures, so that the engine's GCPs fall mostly outside the masks), with
-    the confidence and sigma2 of the structural matcher; ``extras["global_shift"]`` the tile's."""
+    the confidence and sigma2 of the structural matcher, none on an invalid or masked pixel;
+    ``extras["global_shift"]`` the tile's."""
     t0 = time.perf_counter()
     m0, m1 = (tuple(modalities) + ("optical", "optical"))[:2]
     v0, v1 = same_grid_masks("screened correlation", image0, image1, valid0, valid1)
-    f0 = cfog_features(normalize(image0, m0, v0), v0)
-    f1 = cfog_features(normalize(image1, m1, v1), v1)
-    for f, clear in ((f0, clear0), (f1, clear1)):
-        if clear is not None and not np.all(clear):
-            import cv2
-
-            k = np.ones((2 * SCREENED_GROW_PX + 1, 2 * SCREENED_GROW_PX + 1), np.uint8)
-            f[:, cv2.dilate((~np.asarray(clear, bool)).astype(np.uint8), k) > 0] = 0.0
+    f0 = hide_masked(cfog_features(normalize(image0, m0, v0), v0), clear0)
+    f1 = hide_masked(cfog_features(normalize(image1, m1, v1), v1), clear1)
     h, w = v1.shape
     d0, ncc0, dist0 = masked_shift(f0, f1, min(tile_shift, min(h, w) / 4.0)) if tile_shift > 0 else (np.zeros(2), 0.0, 0.0)
     info = {"matcher": "screened correlation", "global_shift": [float(v) for v in d0],
@@ -748,6 +751,7 @@ def screened_correlation(image0: np.ndarray, image1: np.ndarray, modalities: Seq
     ok = np.isfinite(kp0).all(1) & (conf > 0)
     res = MatchResult(kp0[ok], centres[ok], conf[ok], _sigma2(ncc, curv)[ok],
                       {**info, "n_patches": n, "support_px": t, "seconds": 0.0})
-    res = drop_invalid(res, v0, v1)
+    # a match on a masked pixel is dropped, as the engine drops any matcher's
+    res = drop_invalid(res, v0 if clear0 is None else v0 & clear0, v1 if clear1 is None else v1 & clear1)
     res.extras["seconds"] = time.perf_counter() - t0
     return res

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..modalities import get_modality, modalities_with, normalize
-from .base import MatchResult, drop_invalid
+from .base import MatchResult, available_cores, drop_invalid
 from .presets import PRESETS, MatcherPreset, resolve_preset
 
 __all__ = ["Matcher", "MatcherPreset", "PRESETS", "Prepared", "prepare_image", "to_input_pixels", "pick_device",
@@ -236,13 +236,6 @@ def _valid_crop(image, mask, margin: int = 0) -> tuple[np.ndarray, np.ndarray | 
     return img[y0:y1, x0:x1], (None if mask is None else np.asarray(mask)[y0:y1, x0:x1]), (x0, y0)
 
 
-def _available_cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
-
-
 class Matcher:
     """The learned UFM matcher (``name = "ufm"``); implements :class:`~ufm_coreg.matching.base.BaseMatcher`.
 
@@ -341,7 +334,7 @@ class Matcher:
         self._sizes: dict = {}  # image shapes -> pairs per call (auto batch, or halved after OOM)
         self.amp = bool(amp) and self.device.startswith("cuda")
         if self.device == "cpu":
-            n = threads or _env_threads() or _available_cores()
+            n = threads or _env_threads() or available_cores()
             if torch.get_num_threads() != n:
                 torch.set_num_threads(n)
 
